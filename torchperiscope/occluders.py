@@ -1,0 +1,268 @@
+"""Occluders: trimesh meshes turned into planar convex polygons, posed by a translation (+ rotation).
+
+An :class:`Occluder` holds its polygons in *local* metres relative to its reference point. A pose
+``theta`` (B, 3) is the world position of the reference point; (B, 6) adds an axis-angle rotation
+(radians) about it. Vertices flagged ``floor`` (a bar or chair legs that stand on the floor) get
+world z = 0 whatever the pose, so a support always reaches the floor.
+
+Presets and their reference points:
+
+* :func:`card` -- a square in a plane of constant y, reference = lower-left corner (smallest x, z).
+* :func:`card_with_bar` -- the D11 card on a vertical bar (0.0055 wide) under its centre down to z = 0.
+* :func:`chair` -- the 12-plate cardboard chair of the published "Chair" experiment, reference =
+  the seat's front-left corner (smallest x, y; the seat's z).
+* :func:`load_mesh` -- any file trimesh reads (OBJ/STL/PLY/GLB), in world metres, reference = the
+  file's origin.
+
+Coplanar adjacent triangles are merged into one convex polygon where they form one, so that a card
+made of two triangles has no internal edge (in soft visibility every polygon edge is a shadow edge).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ._checks import PeriscopeError, check_finite, check_positive, check_shape
+
+__all__ = ["Occluder", "card", "card_with_bar", "chair", "load_mesh", "from_polygons", "axis_angle_to_matrix"]
+
+
+@dataclass(frozen=True)
+class Occluder:
+    """Planar convex polygons ``polygons`` (F, K, 3) in local metres, ``valid`` (F, K) marks real
+    vertices (shorter polygons are padded by repeating their last vertex), ``floor`` (F, K) marks
+    vertices pinned to z = 0 in world coordinates."""
+
+    polygons: torch.Tensor
+    valid: torch.Tensor
+    floor: torch.Tensor
+    name: str = "mesh"
+
+    def __post_init__(self):
+        b = check_shape(self.polygons, ["F", "K", 3], "occluder.polygons")
+        check_shape(self.valid, [b["F"], b["K"]], "occluder.valid")
+        check_shape(self.floor, [b["F"], b["K"]], "occluder.floor")
+        if b["F"] == 0:
+            raise PeriscopeError("occluder: the mesh has no faces")
+        check_finite(self.polygons, "occluder.polygons")
+
+    @property
+    def n_faces(self) -> int:
+        return self.polygons.shape[0]
+
+    def is_axis_aligned_rectangles(self) -> bool:
+        """True when every polygon is an axis-aligned rectangle in a plane of constant y (its
+        shadow from a point is a rectangle: the transport's separable fast path applies)."""
+        P, v = self.polygons, self.valid
+        if not bool((v.sum(1) == 4).all()) or P.shape[1] != 4:
+            return False
+        y = P[..., 1]
+        if not bool(((y - y[:, :1]).abs() < 1e-12).all()):
+            return False
+        for c in (0, 2):
+            vals = P[..., c]
+            lo, hi = vals.min(1, keepdim=True).values, vals.max(1, keepdim=True).values
+            at_edge = ((vals - lo).abs() < 1e-12) | ((vals - hi).abs() < 1e-12)
+            if not bool(at_edge.all()) or not bool(((vals - lo).abs() < 1e-12).sum(1).eq(2).all()):
+                return False
+        return True
+
+    def vertices(self, pose: torch.Tensor) -> torch.Tensor:
+        """World vertices (B, F, K, 3) for poses (B, 3) or (B, 6); differentiable in ``pose``."""
+        pose = check_pose(pose)
+        P = self.polygons.to(dtype=pose.dtype, device=pose.device)
+        if pose.shape[1] == 6:
+            R = axis_angle_to_matrix(pose[:, 3:])  # (B, 3, 3)
+            V = torch.einsum("bij,fkj->bfki", R, P)
+        else:
+            V = P.unsqueeze(0).expand(pose.shape[0], -1, -1, -1)
+        V = V + pose[:, None, None, :3]
+        floor = self.floor.to(pose.device)
+        if bool(floor.any()):
+            V = torch.cat([V[..., :2], torch.where(floor, torch.zeros_like(V[..., 2]), V[..., 2])[..., None]], -1)
+        return V
+
+    def to_trimesh(self, pose: torch.Tensor | None = None):
+        """The polygons (fan-triangulated) as a ``trimesh.Trimesh`` in world metres."""
+        import trimesh
+
+        V = (self.polygons if pose is None else self.vertices(pose.reshape(1, -1))[0]).detach().cpu().numpy()
+        verts, faces = [], []
+        for f in range(V.shape[0]):
+            k = int(self.valid[f].sum())
+            base = len(verts)
+            verts.extend(V[f, :k])
+            faces.extend([base, base + i, base + i + 1] for i in range(1, k - 1))
+        return trimesh.Trimesh(np.asarray(verts), np.asarray(faces), process=False)
+
+
+def check_pose(pose: torch.Tensor, name: str = "pose") -> torch.Tensor:
+    """Validate occluder poses: (B, 3) translations or (B, 6) translation + axis-angle, finite."""
+    if not isinstance(pose, torch.Tensor):
+        pose = torch.as_tensor(pose, dtype=torch.float64)
+    if pose.ndim == 1:
+        pose = pose.unsqueeze(0)
+    if pose.ndim != 2 or pose.shape[1] not in (3, 6):
+        raise PeriscopeError(f"{name}: expected shape (B, 3) or (B, 6), got {tuple(pose.shape)}")
+    if not pose.is_floating_point():
+        pose = pose.to(torch.float64)
+    check_finite(pose, name)
+    return pose
+
+
+def axis_angle_to_matrix(r: torch.Tensor) -> torch.Tensor:
+    """Rodrigues: axis-angle (B, 3) in radians -> rotation matrices (B, 3, 3), smooth at 0."""
+    theta2 = (r * r).sum(-1, keepdim=True)[..., None]  # (B, 1, 1)
+    small = theta2 < 1e-8
+    t2 = torch.where(small, torch.ones_like(theta2), theta2)
+    theta = t2.sqrt()
+    a = torch.where(small, 1 - theta2 / 6, torch.sin(theta) / theta)
+    b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(theta)) / t2)
+    zero = torch.zeros_like(r[:, 0])
+    Kx = torch.stack([zero, -r[:, 2], r[:, 1], r[:, 2], zero, -r[:, 0], -r[:, 1], r[:, 0], zero], -1)
+    Kx = Kx.reshape(-1, 3, 3)
+    eye = torch.eye(3, dtype=r.dtype, device=r.device).expand_as(Kx)
+    return eye + a * Kx + b * (Kx @ Kx)
+
+
+def _rect_y(x0, x1, z0, z1, y, floor_low=False):
+    """Axis-aligned rectangle in the plane of constant y, corners counter-clockwise in (x, z)."""
+    pts = [[x0, y, z0], [x1, y, z0], [x1, y, z1], [x0, y, z1]]
+    return pts, [floor_low, floor_low, False, False]
+
+
+def _rect_z(x0, x1, y0, y1, z):
+    return [[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]], [False] * 4
+
+
+def from_polygons(polygons, floor=None, name: str = "mesh") -> Occluder:
+    """Build an occluder from a list of planar convex polygons (each a (k, 3) array, any vertex
+    order: they are sorted around their centroid), ``floor`` an optional list of per-vertex flags."""
+    polys = [np.asarray(p, dtype=np.float64) for p in polygons]
+    if not polys:
+        raise PeriscopeError("occluder: the mesh has no faces")
+    floor = floor if floor is not None else [[False] * len(p) for p in polys]
+    out, flags = [], []
+    for p, fl in zip(polys, floor):
+        if p.ndim != 2 or p.shape[1] != 3 or len(p) < 3:
+            raise PeriscopeError(f"occluder: each polygon must be (k >= 3, 3), got {p.shape}")
+        order = _convex_order(p)
+        if order is None:  # degenerate: zero area
+            continue
+        out.append(p[order])
+        flags.append(np.asarray(fl, dtype=bool)[order])
+    if not out:
+        raise PeriscopeError("occluder: every face is degenerate (zero area)")
+    K = max(len(p) for p in out)
+    P = np.stack([np.concatenate([p, np.repeat(p[-1:], K - len(p), 0)]) for p in out])
+    V = np.stack([np.arange(K) < len(p) for p in out])
+    Fl = np.stack([np.concatenate([f, np.repeat(f[-1:], K - len(f))]) for f in flags])
+    return Occluder(torch.from_numpy(P), torch.from_numpy(V), torch.from_numpy(Fl), name)
+
+
+def _convex_order(p: np.ndarray, tol: float = 1e-12):
+    """Indices ordering a planar polygon's vertices around its centroid; None if it has no area."""
+    c = p.mean(0)
+    _, s, vt = np.linalg.svd(p - c)
+    if s.size < 2 or s[1] <= tol * max(s[0], 1e-300):
+        return None
+    u, v = (p - c) @ vt[0], (p - c) @ vt[1]
+    return np.argsort(np.arctan2(v, u))
+
+
+def card(size: float = 0.075) -> Occluder:
+    """A square card of side ``size`` (m) in a plane of constant y; reference = lower-left corner."""
+    s = check_positive(size, "occluder.size")
+    pts, fl = _rect_y(0.0, s, 0.0, s, 0.0)
+    return from_polygons([pts], [fl], name="card")
+
+
+def card_with_bar(size: float = 0.075, bar_width: float = 0.0055) -> Occluder:
+    """The D11 occluder: a card of side ``size`` on a vertical bar ``bar_width`` wide under its
+    centre, from the card's bottom edge down to the floor z = 0; reference = the card's lower-left corner."""
+    s = check_positive(size, "occluder.size")
+    b = check_positive(bar_width, "occluder.bar_width")
+    c, fc = _rect_y(0.0, s, 0.0, s, 0.0)
+    bar, fb = _rect_y(s / 2 - b / 2, s / 2 + b / 2, -1.0, 0.0, 0.0, floor_low=True)
+    return from_polygons([c, bar], [fc, fb], name="card_with_bar")
+
+
+def chair(size: float = 0.075) -> Occluder:
+    """The cardboard chair of the published "Chair" experiment (dimensions scale with ``size``, the
+    seat's side, 0.075 m as built); reference = the seat's front-left corner c.
+
+    Seat in the plane z = c.z with a second plate 4 mm below; back in y = c.y + s rising from the
+    seat; four legs (0.2 s wide) at x offsets 0 and 0.8 s, y offsets 0 and s, plus four more leg
+    faces at y offsets s/15 and 14 s/15, down to z = 0; a cross bar in y = c.y from 0.8 s to s below the seat.
+    """
+    s = check_positive(size, "occluder.size")
+    k = s / 0.075
+    parts, flags = [], []
+
+    def add(pf):
+        parts.append(pf[0])
+        flags.append(pf[1])
+
+    add(_rect_z(0, s, 0, s, 0.0))
+    add(_rect_z(0, s, 0, s, -0.004 * k))
+    add(_rect_y(0, s, 0, s, s))
+    leg = 0.015 * k
+    for y in (0.0, s, 0.005 * k, 0.070 * k):
+        for x0 in (0.0, 0.060 * k):
+            add(_rect_y(x0, x0 + leg, -1.0, 0.0, y, floor_low=True))
+    add(_rect_y(0, s, -0.075 * k, -0.060 * k, 0.0))
+    return from_polygons(parts, flags, name="chair")
+
+
+def load_mesh(path: str | Path) -> Occluder:
+    """Read a mesh file (anything trimesh reads) in world metres; reference point = the file's origin.
+
+    Degenerate faces are dropped; coplanar adjacent triangles forming a convex polygon are merged.
+    """
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise PeriscopeError(f"occluder.mesh: no such file: {path}")
+    try:
+        mesh = trimesh.load(path, force="mesh", process=True)
+    except Exception as e:  # trimesh raises many types for unreadable files
+        raise PeriscopeError(f"occluder.mesh: cannot read {path}: {e}") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise PeriscopeError(f"occluder.mesh: {path} holds no triangle faces")
+    if not np.isfinite(mesh.vertices).all():
+        raise PeriscopeError(f"occluder.mesh: {path} has non-finite vertex coordinates")
+    mesh.update_faces(mesh.nondegenerate_faces())
+    if len(mesh.faces) == 0:
+        raise PeriscopeError(f"occluder.mesh: every face of {path} is degenerate")
+    polygons, used = [], np.zeros(len(mesh.faces), dtype=bool)
+    areas = mesh.area_faces
+    for facet in mesh.facets:
+        pts = mesh.vertices[np.unique(mesh.faces[facet])]
+        order = _convex_order(pts)
+        if order is None:
+            continue
+        hull = _hull_2d(pts)
+        if hull is not None and abs(hull[1] - areas[facet].sum()) <= 1e-9 * max(hull[1], 1e-300):
+            polygons.append(pts[hull[0]])
+            used[facet] = True
+    polygons.extend(mesh.vertices[f] for f in mesh.faces[~used])
+    return from_polygons(polygons, name=path.stem)
+
+
+def _hull_2d(pts: np.ndarray):
+    """Convex hull of coplanar points: (vertex indices in order, area) or None."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    c = pts.mean(0)
+    _, _, vt = np.linalg.svd(pts - c)
+    uv = (pts - c) @ vt[:2].T
+    try:
+        h = ConvexHull(uv)
+    except QhullError:
+        return None
+    return h.vertices, h.volume

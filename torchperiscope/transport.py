@@ -1,0 +1,485 @@
+"""Light transport A(theta) from the hidden scene plane to the wall (paper eqs. 5-7).
+
+``A[b, m, n] = sum_s w[n, s] * D^2 / |p_m - s|^4 * e(s, p_m) * v_b(s, p_m)``: sources ``s`` of patch
+``n`` (a :class:`~torchperiscope.geometry.Quadrature`), Lambertian emitter and wall on parallel
+planes (cos * cos / r^2 = D^2 / r^4), an optional emitter profile
+``e = cos(angle_h)^p_h * cos(angle_v)^p_v`` (angles at the source, in the horizontal and vertical
+planes; ``(1, 18)`` is the published LCD model), and the visibility ``v`` of the posed occluder
+(:mod:`torchperiscope.visibility`). Rows ``m = iz * W + ix`` (wall row 0 at the top), columns
+``n = r * w + c`` (scene column 0 at the largest x). Units: weights in m^2 make ``A f`` the
+irradiance (per unit radiance, up to the wall's albedo / pi) of a scene of radiance ``f``.
+
+Two evaluation paths, chosen automatically, agree to ~1e-9 relative:
+
+* **separable** -- when the patch sources form tensor grids and the occluder is a set of
+  axis-aligned rectangles in planes of constant y (cards, the D11 card on its bar) posed by a
+  translation. ``1 / r^4`` is expanded in a positive exponential sum (``exp(-t dx^2) exp(-t dz^2)``
+  per term, trapezoid rule on ``1/x^2 = int exp(2u - e^u x) du``) and each rectangle's shadow is a
+  product of an x- and a z-indicator, so A is a short sum of Kronecker products: built by one
+  matrix product, and ``render`` applies it without materializing A.
+* **general** -- any polygon mesh and pose: the unoccluded transport minus the shadowed part,
+  evaluated per patch inside the bounding window of its shadows, chunked to bound memory
+  (checkpointed in backward).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+from itertools import combinations
+
+import numpy as np
+import torch
+from torch import nn
+
+from ._checks import PeriscopeError, check_finite, check_positive, check_shape
+from .geometry import Geometry, Quadrature, grid_quadrature
+from .occluders import Occluder, check_pose
+from .visibility import check_between, edge_lines, project, shadow
+
+__all__ = ["transport_matrix", "render", "render_adjoint", "Transport", "expsum_inverse_square"]
+
+_MAX_ELEMENTS = 1 << 22  # elements per chunk tensor in the general path
+
+
+@lru_cache(maxsize=32)
+def expsum_inverse_square(R: float, tol: float = 1e-10) -> tuple[np.ndarray, np.ndarray]:
+    """Rates ``t`` and positive weights ``c`` with ``|sum c exp(-t x) - x^-2| <= tol x^-2`` on [1, R]."""
+    R = max(float(R), 1.0 + 1e-6)
+    u_lo = 0.5 * math.log(2 * tol / (3 * R * R))
+    T = 1.0
+    while (1 + T) * math.exp(-T) > tol / 3:
+        T += 1.0
+    u_hi = math.log(T)
+    x = np.geomspace(1.0, R, 2001)
+    for h in (1.0, 0.8, 0.6, 0.5, 0.45, 0.4, 0.35, 0.3, 0.25, 0.2, 0.15, 0.1):
+        u = np.arange(u_lo, u_hi + h, h)
+        t, c = np.exp(u), h * np.exp(2 * u)
+        err = np.abs((c[None] * np.exp(-t[None] * x[:, None])).sum(1) * x * x - 1).max()
+        if err <= tol:
+            return t, c
+    raise RuntimeError(f"exponential sum did not reach {tol} on [1, {R}]")  # pragma: no cover
+
+
+def _check_emitter(emitter) -> tuple[float, float]:
+    try:
+        ph, pv = (float(e) for e in emitter)
+    except (TypeError, ValueError):
+        raise PeriscopeError(f"emitter: expected [p_horizontal, p_vertical], got {emitter!r}") from None
+    if not (math.isfinite(ph) and math.isfinite(pv) and ph >= 0 and pv >= 0):
+        raise PeriscopeError(f"emitter: exponents must be finite and >= 0, got {emitter!r}")
+    return ph, pv
+
+
+def _grid_axes(quad: Quadrature, h: int, w: int):
+    """(SX (w, qx), SZ (h, qz), patch weights (N,)) when ``quad`` is a per-patch tensor grid."""
+    if quad.grid_shape is None:
+        return None
+    qz, qx = quad.grid_shape
+    P = quad.points.reshape(h, w, qz, qx, 3)
+    SX, SZ = P[0, :, 0, :, 0], P[:, 0, :, 0, 2]
+    if not (torch.equal(P[..., 0], SX[None, :, None, :].expand_as(P[..., 0]))
+            and torch.equal(P[..., 2], SZ[:, None, :, None].expand_as(P[..., 2]))):
+        return None
+    wts = quad.weights
+    if not bool((wts == wts[:, :1]).all()):
+        return None
+    return SX, SZ, wts[:, 0]
+
+
+@dataclass
+class _Setup:
+    """Everything pose-independent, in one dtype/device."""
+
+    geometry: Geometry
+    quad: Quadrature
+    xs: torch.Tensor  # (W,) wall sample x
+    zs: torch.Tensor  # (H,) wall sample z
+    pixel: tuple[float, float]  # (dz, dx)
+    emitter: tuple[float, float]
+    axes: tuple | None  # separable quadrature axes
+    expsum: tuple[torch.Tensor, torch.Tensor] | None
+
+
+def _setup(geometry, quadrature, wall, emitter, dtype, device) -> _Setup:
+    if not isinstance(geometry, Geometry):
+        raise PeriscopeError(f"geometry: expected a Geometry, got {type(geometry).__name__}")
+    if isinstance(quadrature, Quadrature):
+        quad = quadrature.to(dtype=dtype, device=device)
+        check_shape(quad.points, [geometry.N, "S", 3], "quadrature.points")
+    else:
+        quad = grid_quadrature(geometry.scene, quadrature, dtype, device)
+    if wall is None:
+        xs, zs = geometry.wall.grid(dtype, device)
+        pixel = geometry.wall.pixel_size
+    else:
+        xs, zs = (torch.as_tensor(t, dtype=dtype, device=device) for t in wall)
+        check_shape(xs, [geometry.wall.resolution[1]], "wall x samples")
+        check_shape(zs, [geometry.wall.resolution[0]], "wall z samples")
+        pixel = (float((zs[0] - zs[-1]).abs()) / max(len(zs) - 1, 1),
+                 float((xs[-1] - xs[0]).abs()) / max(len(xs) - 1, 1))
+    axes = _grid_axes(quad, *geometry.scene.resolution)
+    es = None
+    if axes is not None:
+        D2 = geometry.depth ** 2
+        dxm = max(abs(float(xs.max() - quad.points[..., 0].min())), abs(float(xs.min() - quad.points[..., 0].max())))
+        dzm = max(abs(float(zs.max() - quad.points[..., 2].min())), abs(float(zs.min() - quad.points[..., 2].max())))
+        t, c = expsum_inverse_square(round(1 + (dxm ** 2 + dzm ** 2) / D2 + 1e-3, 3))
+        es = (torch.as_tensor(t, dtype=dtype, device=device), torch.as_tensor(c, dtype=dtype, device=device))
+    return _Setup(geometry, quad, xs, zs, pixel, _check_emitter(emitter), axes, es)
+
+
+def _posed(occluder: Occluder | None, pose, setup: _Setup, dtype, device):
+    if occluder is None:
+        return None, None
+    if not isinstance(occluder, Occluder):
+        raise PeriscopeError(f"occluder: expected an Occluder, got {type(occluder).__name__}")
+    if pose is None:
+        raise PeriscopeError("pose: required with an occluder, expected shape (B, 3) or (B, 6)")
+    pose = check_pose(torch.as_tensor(pose) if not isinstance(pose, torch.Tensor) else pose)
+    pose = pose.to(dtype=dtype, device=device)
+    V = occluder.vertices(pose)
+    check_between(V, setup.geometry.depth)
+    return pose, V
+
+
+def _rectangles(occluder: Occluder, V: torch.Tensor):
+    """(y (F,), x0, x1, z0, z1 (B, F)) of posed axis-aligned rectangles."""
+    return V[0, :, 0, 1], V[..., 0].amin(-1), V[..., 0].amax(-1), V[..., 2].amin(-1), V[..., 2].amax(-1)
+
+
+def _step(d: torch.Tensor, mode: str, width: float) -> torch.Tensor:
+    """Coverage of a half-line ``d >= 0`` (pixels): hard indicator or sigmoid of width ``width``."""
+    return (d >= 0).to(d.dtype) if mode == "hard" else torch.sigmoid(d / width)
+
+
+def _separable_factors(setup: _Setup, occluder, V, mode, width):
+    """Factors ``Fz`` (B, L, H, h) and ``Ex`` (B, L, W, w) with ``A[b] = sum_L Fz[b, L] (x) Ex[b, L]``."""
+    g = setup.geometry
+    D, D2 = g.depth, g.depth ** 2
+    SX, SZ, wn = setup.axes
+    t, c = setup.expsum
+    ph, pv = setup.emitter
+    dx = setup.xs[:, None, None] - SX[None]  # (W, w, qx)
+    dz = setup.zs[:, None, None] - SZ[None]  # (H, h, qz)
+    phi = torch.exp(-t[:, None, None, None] * (dx * dx / D2)[None])  # (K, W, w, qx)
+    psi = (c / D2)[:, None, None, None] * torch.exp(-t[:, None, None, None] * (1 + dz * dz / D2)[None])
+    if ph:
+        phi = phi * (D2 / (D2 + dx * dx)) ** (ph / 2)
+    if pv:
+        psi = psi * (D2 / (D2 + dz * dz)) ** (pv / 2)
+    h, w = g.scene.resolution
+    wrow = wn.reshape(h, w)
+    if not bool((wrow == wrow[:1]).all()):  # fold per-column weights into Ex, per-row into Fz
+        raise PeriscopeError("quadrature: separable weights must be uniform over scene rows")
+    wcol = wrow[0]
+    B = 1 if V is None else V.shape[0]
+    Fs = [psi.sum(-1)[None].expand(B, -1, -1, -1)]  # (B, K, H, h)
+    Es = [(phi.sum(-1) * wcol)[None].expand(B, -1, -1, -1)]  # (B, K, W, w)
+    if V is not None:
+        ys, x0, x1, z0, z1 = _rectangles(occluder, V)
+        m = D / ys  # (F,) magnification from a source on y = 0
+        dzp, dxp = setup.pixel
+        # wall x of the shadow edges for every (b, f, c, i): sx (1 - m) + X m, in pixels
+        sx = SX[None, None] * (1 - m)[None, :, None, None]
+        sz = SZ[None, None] * (1 - m)[None, :, None, None]
+        ex0 = (sx + (x0 * m)[..., None, None]) / dxp  # (B, F, w, qx)
+        ex1 = (sx + (x1 * m)[..., None, None]) / dxp
+        ez0 = (sz + (z0 * m)[..., None, None]) / dzp
+        ez1 = (sz + (z1 * m)[..., None, None]) / dzp
+        u = (setup.xs / dxp)[None, None, :, None, None]  # (1, 1, W, 1, 1)
+        v = (setup.zs / dzp)[None, None, :, None, None]
+        X = _step(u - ex0[:, :, None], mode, width) * _step(ex1[:, :, None] - u, mode, width)  # (B, F, W, w, qx)
+        Z = _step(v - ez0[:, :, None], mode, width) * _step(ez1[:, :, None] - v, mode, width)  # (B, F, H, h, qz)
+        F = X.shape[1]
+        for k in range(1, F + 1):
+            for sub in combinations(range(F), k):
+                XS, ZS = X[:, sub[0]], Z[:, sub[0]]
+                for f in sub[1:]:
+                    XS, ZS = XS * X[:, f], ZS * Z[:, f]
+                sign = -1.0 if k % 2 else 1.0
+                Es.append(sign * torch.einsum("kxci,bxci->bkxc", phi, XS) * wcol)
+                Fs.append(torch.einsum("kzrj,bzrj->bkzr", psi, ZS))
+    return torch.cat(Fs, 1), torch.cat(Es, 1)
+
+
+def _free_direct(setup: _Setup) -> torch.Tensor:
+    """Unoccluded transport (M, N) summed source by source (any quadrature)."""
+    g = setup.geometry
+    H, W = g.wall.resolution
+    P, wts = setup.quad.points, setup.quad.weights
+    out = []
+    step = max(1, _MAX_ELEMENTS // (P.shape[1] * H * W))
+    for n0 in range(0, P.shape[0], step):
+        k = _kernel(setup, P[n0:n0 + step], setup.xs[None, None, None, :], setup.zs[None, None, :, None])
+        out.append((k * wts[n0:n0 + step, :, None, None]).sum(1).reshape(-1, H * W))
+    return torch.cat(out, 0).T
+
+
+def _kernel(setup: _Setup, S: torch.Tensor, px: torch.Tensor, pz: torch.Tensor) -> torch.Tensor:
+    """``D^2 / r^4 * emitter`` for sources S (..., 3) and wall points (px, pz) broadcast after them."""
+    D2 = setup.geometry.depth ** 2
+    dx2 = (px - S[..., 0, None, None]) ** 2
+    dz2 = (pz - S[..., 2, None, None]) ** 2
+    r2 = D2 + dx2 + dz2
+    k = D2 / (r2 * r2)
+    ph, pv = setup.emitter
+    if ph:
+        k = k * (D2 / (D2 + dx2)) ** (ph / 2)
+    if pv:
+        k = k * (D2 / (D2 + dz2)) ** (pv / 2)
+    return k
+
+
+def _shadow_general(setup: _Setup, V: torch.Tensor, mode: str, width: float) -> torch.Tensor:
+    """Shadowed part of the transport, (B, N, H, W): per patch, inside its shadows' window."""
+    g = setup.geometry
+    H, W = g.wall.resolution
+    dzp, dxp = setup.pixel
+    P, wts = setup.quad.points, setup.quad.weights
+    N, S = wts.shape
+    B = V.shape[0]
+    scale = torch.tensor([1 / dxp, 1 / dzp], dtype=V.dtype, device=V.device)
+    x0p, z0p = float(setup.xs[0]) / dxp, float(setup.zs[0]) / dzp  # pixel coords of sample (0, 0)
+    sx = 1.0 if float(setup.xs[-1] - setup.xs[0]) >= 0 else -1.0  # index direction along x
+    sz = 1.0 if float(setup.zs[-1] - setup.zs[0]) >= 0 else -1.0
+    pad = 0.0 if mode == "hard" else 16.0 * width
+    with torch.no_grad():  # windows: index ranges of each (b, n) patch's shadows, padded for soft tails
+        proj = project(V.detach()[:, None, None], P[None, :, :, None], g.depth) * scale
+        fi = sx * (proj[..., 0].flatten(2) - x0p)  # (B, N, S*F*K) fractional column index
+        fj = sz * (proj[..., 1].flatten(2) - z0p)
+        ia = torch.floor(fi.amin(-1) - pad).clamp(0, W - 1).long()
+        ib = torch.ceil(fi.amax(-1) + pad).clamp(0, W - 1).long()
+        ja = torch.floor(fj.amin(-1) - pad).clamp(0, H - 1).long()
+        jb = torch.ceil(fj.amax(-1) + pad).clamp(0, H - 1).long()
+        empty = (fi.amax(-1) + pad < 0) | (fi.amin(-1) - pad > W - 1) | (fj.amax(-1) + pad < 0) | (fj.amin(-1) - pad > H - 1)
+        Bw, Bh = int((ib - ia + 1).max()), int((jb - ja + 1).max())
+    out = torch.zeros(B * N * H * W, dtype=V.dtype, device=V.device)
+    chunk = max(1, _MAX_ELEMENTS // (B * S * Bh * Bw))
+    ar_h, ar_w = torch.arange(Bh, device=V.device), torch.arange(Bw, device=V.device)
+    for n0 in range(0, N, chunk):
+        sl = slice(n0, n0 + chunk)
+        args = (V, P[sl], wts[sl], ia[:, sl], ja[:, sl], Bh, Bw, mode, width)
+        if torch.is_grad_enabled() and V.requires_grad:
+            vals = torch.utils.checkpoint.checkpoint(_window_contrib, setup, *args, use_reentrant=False)
+        else:
+            vals = _window_contrib(setup, *args)
+        iz = ja[:, sl, None, None] + ar_h[:, None]
+        ix = ia[:, sl, None, None] + ar_w[None, :]
+        ok = ((iz < H) & (ix < W) & ~empty[:, sl, None, None]).expand_as(vals)
+        bn = (torch.arange(B, device=V.device)[:, None] * N + torch.arange(N, device=V.device)[sl][None])
+        flat = (bn[..., None, None] * H + iz.clamp(max=H - 1)) * W + ix.clamp(max=W - 1)
+        out = out.index_add(0, flat.expand_as(vals)[ok], vals[ok])
+    return out.reshape(B, N, H, W)
+
+
+def _window_contrib(setup, V, P, wts, ia, ja, Bh, Bw, mode, width):
+    """Sum over the sources of each patch of ``w K (1 - v)`` on its window: (B, n, Bh, Bw)."""
+    g = setup.geometry
+    H, W = g.wall.resolution
+    dzp, dxp = setup.pixel
+    scale = torch.tensor([1 / dxp, 1 / dzp], dtype=V.dtype, device=V.device)
+    iz = (ja[..., None] + torch.arange(Bh, device=V.device)).clamp(max=H - 1)  # (B, n, Bh)
+    ix = (ia[..., None] + torch.arange(Bw, device=V.device)).clamp(max=W - 1)  # (B, n, Bw)
+    pz, px = setup.zs[iz], setup.xs[ix]
+    proj = project(V[:, None, None], P[None, :, :, None], g.depth) * scale  # (B, n, S, F, K, 2)
+    lines = tuple(t[:, :, :, None, None] for t in edge_lines(proj))  # (B, n, S, 1, 1, F[, K])
+    u = (px / dxp)[:, :, None, None, :]  # (B, n, 1, 1, Bw)
+    v = (pz / dzp)[:, :, None, :, None]  # (B, n, 1, Bh, 1)
+    sh = shadow(lines, u, v, mode, width)  # (B, n, S, Bh, Bw)
+    k = _kernel(setup, P[None], px[:, :, None, None, :], pz[:, :, None, :, None])
+    return torch.einsum("bnsyx,ns->bnyx", sh * k, wts)
+
+
+def _check_mode(visibility: str, width: float):
+    if visibility not in ("hard", "soft"):
+        raise PeriscopeError(f"visibility: expected 'hard' or 'soft', got {visibility!r}")
+    return check_positive(width, "width")
+
+
+def _dtype_of(pose, dtype):
+    if dtype is not None:
+        return dtype
+    if isinstance(pose, torch.Tensor) and pose.is_floating_point():
+        return pose.dtype
+    return torch.get_default_dtype()
+
+
+def _device_of(pose, device):
+    if device is not None:
+        return torch.device(device)
+    return pose.device if isinstance(pose, torch.Tensor) else torch.device("cpu")
+
+
+def transport_matrix(
+    geometry: Geometry,
+    occluder: Occluder | None,
+    pose: torch.Tensor | None,
+    *,
+    quadrature: int | tuple[int, int] | Quadrature = 4,
+    wall: tuple[torch.Tensor, torch.Tensor] | None = None,
+    visibility: str = "hard",
+    width: float = 1.0,
+    emitter=(0.0, 0.0),
+    dtype: torch.dtype | None = None,
+    device=None,
+) -> torch.Tensor:
+    """The transport matrix A(theta), shape (B, M, N) (B = 1 without an occluder).
+
+    Args:
+        geometry: scene plane and wall (their resolutions set N = h w and M = H W).
+        occluder: an :class:`Occluder` or None for the unoccluded transport.
+        pose: (B, 3) translations (or (B, 6) with axis-angle) of the occluder's reference point, m.
+        quadrature: sources per axis per patch (midpoint rule) or an explicit :class:`Quadrature`.
+        wall: optional explicit wall samples ``(xs (W,), zs (H,))`` replacing the pixel centres.
+        visibility: ``'hard'`` or ``'soft'`` (differentiable in ``pose``); ``width`` in wall pixels.
+        emitter: cos exponents (horizontal, vertical) of the emitter profile; (0, 0) = Lambertian.
+        dtype, device: default to the pose's (or torch's default dtype, CPU).
+
+    Example:
+        >>> from torchperiscope.geometry import Geometry, ScenePlane, Wall
+        >>> from torchperiscope.occluders import card
+        >>> g = Geometry(ScenePlane((0.02, 0.43), (0.14, 0.44), (9, 11)), Wall(1.03, (0.52, 0.96), (0.05, 0.49), (13, 15)))
+        >>> transport_matrix(g, card(0.05), torch.tensor([[0.52, 0.57, 0.30]])).shape
+        torch.Size([1, 195, 99])
+    """
+    width = _check_mode(visibility, width)
+    dtype, device = _dtype_of(pose, dtype), _device_of(pose, device)
+    setup = _setup(geometry, quadrature, wall, emitter, dtype, device)
+    pose, V = _posed(occluder, pose, setup, dtype, device)
+    return _matrix(setup, occluder, pose, V, visibility, width)
+
+
+def _separable(setup: _Setup, occluder, pose) -> bool:
+    return (setup.axes is not None and (occluder is None or (pose.shape[1] == 3 and occluder.n_faces <= 4
+                                                               and occluder.is_axis_aligned_rectangles())))
+
+
+def _matrix(setup, occluder, pose, V, mode, width) -> torch.Tensor:
+    g = setup.geometry
+    H, W = g.wall.resolution
+    h, w = g.scene.resolution
+    if _separable(setup, occluder, pose):
+        Fz, Ex = _separable_factors(setup, occluder, V, mode, width)
+        B, L = Fz.shape[:2]
+        A = torch.bmm(Fz.permute(0, 2, 3, 1).reshape(B, H * h, L), Ex.reshape(B, L, W * w))
+        return A.reshape(B, H, h, W, w).permute(0, 1, 3, 2, 4).reshape(B, H * W, h * w).clamp_min(0)
+    free = _free(setup)
+    if V is None:
+        return free[None]
+    sh = _shadow_general(setup, V, mode, width)
+    return (free[None] - sh.reshape(V.shape[0], g.N, H * W).transpose(1, 2)).clamp_min(0)
+
+
+def _free(setup: _Setup) -> torch.Tensor:
+    if setup.axes is not None:
+        Fz, Ex = _separable_factors(setup, None, None, "hard", 1.0)
+        H, W = setup.geometry.wall.resolution
+        h, w = setup.geometry.scene.resolution
+        A = torch.einsum("lar,lxc->axrc", Fz[0], Ex[0])
+        return A.reshape(H * W, h * w)
+    return _free_direct(setup)
+
+
+def _scene_pose(scene, pose, name="scene"):
+    b = check_shape(scene, ["B", "C", "h", "w"], name)
+    if pose is not None and pose.shape[0] not in (1, b["B"]):
+        raise PeriscopeError(f"pose: expected batch 1 or {b['B']} (the {name} batch), got {pose.shape[0]}")
+    return b
+
+
+def _apply(setup, occluder, pose, V, mode, width, x, adjoint: bool):
+    """y = A x (x: (B, C, h, w)) or x = A^T y (y: (B, C, H, W)) for the posed occluder."""
+    g = setup.geometry
+    if _separable(setup, occluder, pose):
+        Fz, Ex = _separable_factors(setup, occluder, V, mode, width)
+        if Fz.shape[0] != x.shape[0]:
+            Fz, Ex = Fz.expand(x.shape[0], -1, -1, -1), Ex.expand(x.shape[0], -1, -1, -1)
+        out = 0
+        for l0 in range(0, Fz.shape[1], 32):  # chunks over terms bound the intermediate's size
+            F_, E_ = Fz[:, l0:l0 + 32], Ex[:, l0:l0 + 32]
+            eq = "blar,bkax,blxc->bkrc" if adjoint else "blar,bkrc,blxc->bkax"
+            out = out + torch.einsum(eq, F_, x, E_)
+        return out
+    A = _matrix(setup, occluder, pose, V, mode, width)
+    H, W = g.wall.resolution
+    h, w = g.scene.resolution
+    if adjoint:
+        return torch.matmul(x.flatten(-2), A).reshape(x.shape[0], x.shape[1], h, w)
+    return torch.matmul(x.flatten(-2), A.transpose(1, 2)).reshape(x.shape[0], x.shape[1], H, W)
+
+
+def render(
+    scene: torch.Tensor,
+    geometry: Geometry,
+    occluder: Occluder | None,
+    pose: torch.Tensor | None,
+    **kwargs,
+) -> torch.Tensor:
+    """The wall image ``A(theta) f`` of scenes (B, C, h, w) -> (B, C, H, W), without materializing
+    A on the separable path. Keyword arguments as :func:`transport_matrix`; pose batch 1 or B."""
+    return _render(scene, geometry, occluder, pose, adjoint=False, **kwargs)
+
+
+def render_adjoint(photo: torch.Tensor, geometry: Geometry, occluder, pose, **kwargs) -> torch.Tensor:
+    """The adjoint ``A(theta)^T y`` of :func:`render`: photos (B, C, H, W) -> (B, C, h, w)."""
+    return _render(photo, geometry, occluder, pose, adjoint=True, **kwargs)
+
+
+def _render(x, geometry, occluder, pose, *, adjoint, quadrature=4, wall=None, visibility="hard", width=1.0,
+            emitter=(0.0, 0.0), dtype=None, device=None):
+    width = _check_mode(visibility, width)
+    dtype = dtype or (x.dtype if x.is_floating_point() else torch.get_default_dtype())
+    device = device or x.device
+    setup = _setup(geometry, quadrature, wall, emitter, dtype, device)
+    pose, V = _posed(occluder, pose, setup, dtype, device)
+    shape = ["B", "C", *geometry.wall.resolution] if adjoint else ["B", "C", *geometry.scene.resolution]
+    _scene_pose(x, pose, "photo" if adjoint else "scene")
+    check_shape(x, shape, "photo" if adjoint else "scene")
+    check_finite(x, "photo" if adjoint else "scene")
+    return _apply(setup, occluder, pose, V, visibility, width, x.to(dtype), adjoint)
+
+
+class Transport(nn.Module):
+    """Transport model with fixed geometry, occluder shape and settings; the pose is an input.
+
+    ``T.matrix(pose)`` -> (B, M, N); ``T(scene, pose)`` -> photos; ``T.adjoint(photo, pose)``.
+    Pose-independent quantities (sources, wall samples, exponential sum) are built once.
+    """
+
+    def __init__(self, geometry: Geometry, occluder: Occluder | None, *, quadrature=4, wall=None,
+                 visibility: str = "hard", width: float = 1.0, emitter=(0.0, 0.0), dtype=torch.float32,
+                 device=None):
+        super().__init__()
+        self.geometry, self.occluder = geometry, occluder
+        self.visibility, self.width = visibility, _check_mode(visibility, width)
+        self.dtype = dtype
+        self._setup = _setup(geometry, quadrature, wall, emitter, dtype, torch.device(device or "cpu"))
+
+    def extra_repr(self) -> str:
+        g = self.geometry
+        q = self._setup.quad
+        return (f"wall={g.wall.resolution}, scene={g.scene.resolution}, sources/patch={q.points.shape[1]}, "
+                f"occluder={getattr(self.occluder, 'name', None)}, visibility={self.visibility}, "
+                f"width={self.width}, emitter={self._setup.emitter}, dtype={self.dtype}")
+
+    def _pose(self, pose):
+        return _posed(self.occluder, pose, self._setup, self.dtype, self._setup.xs.device)
+
+    def matrix(self, pose=None, *, visibility=None, width=None) -> torch.Tensor:
+        pose, V = self._pose(pose)
+        mode = visibility or self.visibility
+        return _matrix(self._setup, self.occluder, pose, V, mode, _check_mode(mode, width or self.width))
+
+    def forward(self, scene: torch.Tensor, pose=None) -> torch.Tensor:
+        pose, V = self._pose(pose)
+        _scene_pose(scene, pose)
+        check_shape(scene, ["B", "C", *self.geometry.scene.resolution], "scene")
+        return _apply(self._setup, self.occluder, pose, V, self.visibility, self.width, scene.to(self.dtype), False)
+
+    def adjoint(self, photo: torch.Tensor, pose=None) -> torch.Tensor:
+        pose, V = self._pose(pose)
+        _scene_pose(photo, pose, "photo")
+        check_shape(photo, ["B", "C", *self.geometry.wall.resolution], "photo")
+        return _apply(self._setup, self.occluder, pose, V, self.visibility, self.width, photo.to(self.dtype), True)

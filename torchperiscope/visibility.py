@@ -1,0 +1,143 @@
+"""Shadows of occluder polygons on the wall, hard or soft (differentiable in the vertices).
+
+A point source ``s`` on the scene plane (y = 0) and a polygon with vertices strictly between the
+scene plane and the wall (0 < y < D) cast the polygon's central projection onto the wall y = D.
+Distances on the wall are measured in *wall pixels* (x scaled by 1/pixel width, z by 1/pixel
+height), so a soft width means the same on every axis.
+
+* hard: a wall point is shadowed when it lies inside (or on the boundary of) a projected polygon.
+* soft: a polygon covers a point with probability ``p = prod_edges sigmoid(-d_e / width)`` (``d_e``
+  the signed distance to the edge's line, positive outside), and visibility is the union over
+  polygons in log space, ``v = exp(sum_f log1p(-p_f))``. As ``width -> 0`` this tends to the hard
+  mask (1/2 on edges). Degenerate projections (a source in a polygon's plane, coincident projected
+  vertices) and zero-length edges are skipped, so values and gradients stay finite.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ._checks import PeriscopeError, check_finite, check_positive, check_shape
+
+__all__ = ["project", "edge_lines", "shadow", "visibility", "check_between"]
+
+
+def check_between(vertices: torch.Tensor, depth: float, name: str = "occluder") -> None:
+    """Raise unless every vertex has 0 < y < depth (between the scene plane and the wall)."""
+    y = vertices[..., 1]
+    if bool((y <= 0).any()) or bool((y >= depth).any()):
+        lo, hi = float(y.min()), float(y.max())
+        where = "behind the wall" if hi >= depth else "in front of the scene plane"
+        raise PeriscopeError(
+            f"{name}: vertices must lie between the scene plane (y = 0) and the wall (y = {depth:g}); "
+            f"got y in [{lo:.4g}, {hi:.4g}] ({where})"
+        )
+
+
+def project(vertices: torch.Tensor, sources: torch.Tensor, depth: float) -> torch.Tensor:
+    """Central projection onto the wall: vertices (..., V, 3), sources (..., 3) broadcastable over
+    the leading dims, both world metres, sources on y = 0 -> wall (x, z) of shape (..., V, 2)."""
+    t = depth / vertices[..., 1]  # (..., V); y > 0 checked by callers
+    s = sources[..., None, :]
+    x = s[..., 0] + (vertices[..., 0] - s[..., 0]) * t
+    z = s[..., 2] + (vertices[..., 2] - s[..., 2]) * t
+    return torch.stack([x, z], dim=-1)
+
+
+def edge_lines(proj: torch.Tensor, eps: float = 1e-9):
+    """Edge lines of projected convex polygons, in pixel units.
+
+    Args:
+        proj: (..., F, K, 2) projected vertices in pixel units (x / dx, z / dz). Padded polygons
+            repeat their last vertex, which gives zero-length edges: they are flagged, not used.
+    Returns:
+        ``(alpha, beta, gamma, edge_ok, face_ok)``: ``d = alpha * u + beta * v + gamma`` is the
+        signed distance (pixels, positive outside) of point (u, v) to each edge; shapes (..., F, K);
+        ``face_ok`` (..., F) is False for projections of (near) zero area.
+    """
+    a = proj
+    b = torch.roll(proj, -1, dims=-2)
+    e = b - a
+    len2 = (e * e).sum(-1)
+    edge_ok = len2 > eps * eps
+    inv_len = torch.rsqrt(torch.where(edge_ok, len2, torch.ones_like(len2)))
+    area2 = (a[..., 0] * b[..., 1] - b[..., 0] * a[..., 1]).sum(-1)  # twice the signed area
+    face_ok = area2.abs() > eps
+    orient = torch.where(area2 >= 0, torch.ones_like(area2), -torch.ones_like(area2))[..., None]
+    alpha = orient * e[..., 1] * inv_len
+    beta = -orient * e[..., 0] * inv_len
+    gamma = -(alpha * a[..., 0] + beta * a[..., 1])
+    return alpha, beta, gamma, edge_ok, face_ok
+
+
+def shadow(lines, u: torch.Tensor, v: torch.Tensor, mode: str = "hard", width: float = 1.0) -> torch.Tensor:
+    """Shadowed fraction ``1 - visibility`` at pixel-unit points (u, v).
+
+    ``lines`` from :func:`edge_lines` with shapes (..., F, K); ``u`` and ``v`` broadcast against
+    ``(..., P)`` where P indexes points (e.g. (..., 1, Wb) and (..., Hb, 1) for a window; then the
+    leading dims of ``lines`` must be padded with singleton point dims by the caller).
+    Returns a tensor of the broadcast point shape, in [0, 1].
+    """
+    alpha, beta, gamma, edge_ok, face_ok = lines
+    F, K = alpha.shape[-2], alpha.shape[-1]
+    if mode == "hard":
+        covered = None
+        for f in range(F):
+            inside = None
+            for k in range(K):
+                d = alpha[..., f, k] * u + beta[..., f, k] * v + gamma[..., f, k]
+                ok = (d <= 0) | ~edge_ok[..., f, k]
+                inside = ok if inside is None else inside & ok
+            inside = inside & face_ok[..., f]
+            covered = inside if covered is None else covered | inside
+        return covered.to(u.dtype if u.is_floating_point() else alpha.dtype)
+    if mode != "soft":
+        raise PeriscopeError(f"visibility: expected mode 'hard' or 'soft', got {mode!r}")
+    width = check_positive(width, "width")
+    one_minus = 1 - torch.finfo(alpha.dtype).eps * 4
+    log_v = None
+    for f in range(F):
+        log_p = None
+        for k in range(K):
+            d = alpha[..., f, k] * u + beta[..., f, k] * v + gamma[..., f, k]
+            term = torch.nn.functional.logsigmoid(-d / width) * edge_ok[..., f, k]
+            log_p = term if log_p is None else log_p + term
+        p = torch.exp(log_p).clamp(max=one_minus) * face_ok[..., f]
+        lv = torch.log1p(-p)
+        log_v = lv if log_v is None else log_v + lv
+    return -torch.expm1(log_v)
+
+
+def visibility(
+    vertices: torch.Tensor,
+    sources: torch.Tensor,
+    wall_x: torch.Tensor,
+    wall_z: torch.Tensor,
+    depth: float,
+    pixel_size: tuple[float, float],
+    *,
+    mode: str = "hard",
+    width: float = 1.0,
+) -> torch.Tensor:
+    """Dense visibility of wall points from sources: 1 = lit, 0 = in the occluder's shadow.
+
+    Args:
+        vertices: (B, F, K, 3) posed occluder polygons, world metres (:meth:`Occluder.vertices`).
+        sources: (S, 3) points on y = 0.
+        wall_x: (W,) and wall_z: (H,) wall sample coordinates (m).
+        pixel_size: (dz, dx) wall pixel size in metres (the unit of ``width``).
+    Returns:
+        (B, S, H, W) visibility in [0, 1]; differentiable in ``vertices`` when ``mode='soft'``.
+    """
+    check_shape(vertices, ["B", "F", "K", 3], "vertices")
+    check_shape(sources, ["S", 3], "sources")
+    check_finite(vertices, "vertices")
+    check_between(vertices, depth)
+    dz, dx = pixel_size
+    proj = project(vertices[:, None], sources[None, :, None, :], depth)  # (B, S, F, K, 2)
+    scale = torch.tensor([1 / dx, 1 / dz], dtype=proj.dtype, device=proj.device)
+    lines = edge_lines(proj * scale)
+    lines = tuple(t[:, :, None, None] for t in lines)  # broadcast over (H, W)
+    u = (wall_x / dx).to(proj.dtype)[None, None, None, :]
+    v = (wall_z / dz).to(proj.dtype)[None, None, :, None]
+    return 1 - shadow(lines, u, v, mode, width)
