@@ -232,8 +232,11 @@ def _kernel(setup: _Setup, S: torch.Tensor, px: torch.Tensor, pz: torch.Tensor) 
     return k
 
 
-def _shadow_general(setup: _Setup, V: torch.Tensor, mode: str, width: float) -> torch.Tensor:
-    """Shadowed part of the transport, (B, N, H, W): per patch, inside its shadows' window."""
+def _shadow_general(setup: _Setup, V: torch.Tensor, mode: str, width: float, f=None) -> torch.Tensor:
+    """Shadowed part of the transport, (B, N, H, W): per patch, inside its shadows' window.
+
+    With scenes ``f`` (B, C, N) it returns the shadowed part of the photos, (B, C, H, W), without
+    holding the (B, N, H, W) tensor."""
     g = setup.geometry
     H, W = g.wall.resolution
     dzp, dxp = setup.pixel
@@ -255,7 +258,8 @@ def _shadow_general(setup: _Setup, V: torch.Tensor, mode: str, width: float) -> 
         jb = torch.ceil(fj.amax(-1) + pad).clamp(0, H - 1).long()
         empty = (fi.amax(-1) + pad < 0) | (fi.amin(-1) - pad > W - 1) | (fj.amax(-1) + pad < 0) | (fj.amin(-1) - pad > H - 1)
         Bw, Bh = int((ib - ia + 1).max()), int((jb - ja + 1).max())
-    out = torch.zeros(B * N * H * W, dtype=V.dtype, device=V.device)
+    C = 1 if f is None else f.shape[1]
+    out = torch.zeros(B * (N if f is None else C) * H * W, dtype=V.dtype, device=V.device)
     chunk = max(1, _MAX_ELEMENTS // (B * S * Bh * Bw))
     ar_h, ar_w = torch.arange(Bh, device=V.device), torch.arange(Bw, device=V.device)
     for n0 in range(0, N, chunk):
@@ -267,11 +271,18 @@ def _shadow_general(setup: _Setup, V: torch.Tensor, mode: str, width: float) -> 
             vals = _window_contrib(setup, *args)
         iz = ja[:, sl, None, None] + ar_h[:, None]
         ix = ia[:, sl, None, None] + ar_w[None, :]
-        ok = ((iz < H) & (ix < W) & ~empty[:, sl, None, None]).expand_as(vals)
-        bn = (torch.arange(B, device=V.device)[:, None] * N + torch.arange(N, device=V.device)[sl][None])
-        flat = (bn[..., None, None] * H + iz.clamp(max=H - 1)) * W + ix.clamp(max=W - 1)
+        ok = (iz < H) & (ix < W) & ~empty[:, sl, None, None]
+        pix = iz.clamp(max=H - 1) * W + ix.clamp(max=W - 1)  # (B, n, Bh, Bw)
+        if f is None:
+            bn = torch.arange(B, device=V.device)[:, None] * N + torch.arange(N, device=V.device)[sl][None]
+            flat, ok = bn[..., None, None] * (H * W) + pix, ok.expand_as(vals)
+        else:  # weight by the scene and sum over the chunk's patches per (b, c)
+            vals = vals[:, None] * f[:, :, sl, None, None]  # (B, C, n, Bh, Bw)
+            bc = torch.arange(B * C, device=V.device).reshape(B, C)
+            flat = bc[:, :, None, None, None] * (H * W) + pix[:, None]
+            ok = ok[:, None].expand_as(vals)
         out = out.index_add(0, flat.expand_as(vals)[ok], vals[ok])
-    return out.reshape(B, N, H, W)
+    return out.reshape(B, N if f is None else C, H, W)
 
 
 def _window_contrib(setup, V, P, wts, ia, ja, Bh, Bw, mode, width):
@@ -402,12 +413,20 @@ def _apply(setup, occluder, pose, V, mode, width, x, adjoint: bool):
             eq = "blar,bkax,blxc->bkrc" if adjoint else "blar,bkrc,blxc->bkax"
             out = out + torch.einsum(eq, F_, x, E_)
         return out
-    A = _matrix(setup, occluder, pose, V, mode, width)
     H, W = g.wall.resolution
     h, w = g.scene.resolution
-    if adjoint:
+    if adjoint:  # the general path's adjoint goes through the matrix
+        A = _matrix(setup, occluder, pose, V, mode, width)
         return torch.matmul(x.flatten(-2), A).reshape(x.shape[0], x.shape[1], h, w)
-    return torch.matmul(x.flatten(-2), A.transpose(1, 2)).reshape(x.shape[0], x.shape[1], H, W)
+    if setup.axes is not None:
+        free = _apply(setup, None, None, None, mode, width, x, False)
+    else:
+        free = torch.matmul(x.flatten(-2), _free_direct(setup).T).reshape(x.shape[0], x.shape[1], H, W)
+    if V is None:
+        return free
+    f = x.flatten(-2)
+    Vb = V.expand(x.shape[0], -1, -1, -1) if V.shape[0] != x.shape[0] else V
+    return (free - _shadow_general(setup, Vb, mode, width, f)).clamp_min(0)
 
 
 def render(

@@ -1,0 +1,516 @@
+"""Typed run configuration: frozen dataclasses read from YAML, validated, with dotted overrides.
+
+Every field has a default (the D11 experiment of the reference README), except the few marked
+required; ``simulate`` and ``occluder.search`` are optional sections (``None`` when absent).
+Unknown keys are rejected with the dotted key named and close matches suggested. Lengths are metres
+in the world frame (x right, y depth: scene plane y = 0, wall y = ``wall.depth``, z up).
+
+Input paths (``photo.path``, ``occluder.mesh`` when not a preset, ``simulate.scene`` when not
+``builtin:NAME``) are resolved to absolute paths and must exist: relative to the YAML file's folder
+when they come from a file, to the working directory when they come from an override or a dict.
+``output.dir`` is kept as written (relative to the working directory).
+
+Example:
+    >>> cfg = Config.from_dict({"solver": {"lam": 0.02}})
+    >>> cfg.solver.lam, cfg.wall.depth, cfg.simulate is None
+    (0.02, 1.03, True)
+    >>> apply_overrides({}, ["scene.resolution=[10, 12]"])
+    {'scene': {'resolution': [10, 12]}}
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import difflib
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import MISSING, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import yaml
+
+from torchperiscope._checks import PeriscopeError, check_positive, check_range
+
+__all__ = [
+    "MESH_PRESETS",
+    "SceneConfig",
+    "WallConfig",
+    "SearchBox",
+    "OccluderConfig",
+    "PhotoConfig",
+    "ModelConfig",
+    "SimulateConfig",
+    "SolverConfig",
+    "LocalizeConfig",
+    "RefineConfig",
+    "AnalysisConfig",
+    "OutputConfig",
+    "Config",
+    "load_config",
+    "apply_overrides",
+]
+
+MESH_PRESETS = ("card", "card_with_bar", "chair")
+_BUILTIN = "builtin:"
+
+Parser = Callable[[Any, str], Any]
+
+
+# ---------------------------------------------------------------- value parsers: (value, dotted name)
+def _number(v: Any, name: str) -> float:
+    """A finite real; numeric strings are accepted (PyYAML reads ``1e-6`` as a string)."""
+    if isinstance(v, bool) or not isinstance(v, int | float | str):
+        raise PeriscopeError(f"{name}: expected a number, got {v!r}")
+    try:
+        x = float(v)
+    except ValueError:
+        raise PeriscopeError(f"{name}: expected a number, got {v!r}") from None
+    if not math.isfinite(x):
+        raise PeriscopeError(f"{name}: expected a finite number, got {v!r}")
+    return x
+
+
+def _positive(v: Any, name: str) -> float:
+    return check_positive(_number(v, name), name)
+
+
+def _nonneg(v: Any, name: str) -> float:
+    return check_positive(_number(v, name), name, strict=False)
+
+
+def _fraction(v: Any, name: str) -> float:
+    x = _number(v, name)
+    if not 0.0 < x <= 1.0:
+        raise PeriscopeError(f"{name}: expected a number in (0, 1], got {v!r}")
+    return x
+
+
+def _integer(minimum: int) -> Parser:
+    def parse(v: Any, name: str) -> int:
+        if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
+            raise PeriscopeError(f"{name}: expected an integer >= {minimum}, got {v!r}")
+        return v
+
+    return parse
+
+
+def _bool(v: Any, name: str) -> bool:
+    if not isinstance(v, bool):
+        raise PeriscopeError(f"{name}: expected true or false, got {v!r}")
+    return v
+
+
+def _string(v: Any, name: str) -> str:
+    if not isinstance(v, str) or not v:
+        raise PeriscopeError(f"{name}: expected a non-empty string, got {v!r}")
+    return v
+
+
+def _choice(*options: str) -> Parser:
+    def parse(v: Any, name: str) -> str:
+        if v not in options:
+            raise PeriscopeError(f"{name}: expected one of {', '.join(options)}, got {v!r}")
+        return v
+
+    return parse
+
+
+def _tuple(item: Parser, n: int | None, what: str) -> Parser:
+    """A list of ``n`` items (``n=None``: one or more) parsed by ``item``, returned as a tuple."""
+
+    def parse(v: Any, name: str) -> tuple:
+        if not isinstance(v, list | tuple) or (len(v) != n if n is not None else not v):
+            raise PeriscopeError(f"{name}: expected {what}, got {v!r}")
+        return tuple(item(x, f"{name}[{i}]") for i, x in enumerate(v))
+
+    return parse
+
+
+def _optional(parse: Parser) -> Parser:
+    return lambda v, name: None if v is None else parse(v, name)
+
+
+def _range(v: Any, name: str) -> tuple[float, float]:
+    if not isinstance(v, list | tuple) or len(v) != 2:
+        raise PeriscopeError(f"{name}: expected a pair [lo, hi], got {v!r}")
+    return check_range([_number(x, f"{name}[{i}]") for i, x in enumerate(v)], name)
+
+
+_resolution = _tuple(_integer(1), 2, "[rows, columns] (positive integers)")
+_vec3 = _tuple(_number, 3, "[x, y, z]")
+_matrix3 = _tuple(_tuple(_number, 3, "a row of 3 numbers"), 3, "a 3 x 3 matrix (3 rows of 3 numbers)")
+
+
+def _existing_file(v: Any, name: str, what: str) -> str:
+    p = Path(_string(v, name)).expanduser()
+    p = p if p.is_absolute() else Path.cwd() / p
+    if not p.is_file():
+        raise PeriscopeError(f"{name}: {what} {p} not found")
+    return str(p)
+
+
+def _mesh(v: Any, name: str) -> str:
+    if v in MESH_PRESETS:
+        return v
+    return _existing_file(v, name, f"expected a preset ({', '.join(MESH_PRESETS)}) or a mesh file; file")
+
+
+def _scene_source(v: Any, name: str) -> str:
+    s = _string(v, name)
+    if s.startswith(_BUILTIN):
+        if len(s) == len(_BUILTIN):
+            raise PeriscopeError(f"{name}: expected 'builtin:NAME' with a name, got {s!r}")
+        return s
+    return _existing_file(s, name, "scene image")
+
+
+def _photo_path(v: Any, name: str) -> str:
+    return _existing_file(v, name, "photo")
+
+
+# ---------------------------------------------------------------- field declarations
+def _value(default: Any, parse: Parser) -> Any:
+    return field(default=default, metadata={"parse": parse})
+
+
+def _required(parse: Parser) -> Any:
+    return field(metadata={"parse": parse})
+
+
+def _section(cls: type, *, optional: bool = False) -> Any:
+    def parse(v: Any, name: str) -> Any:
+        return None if optional and v is None else _parse_section(cls, v, name)
+
+    meta = {"parse": parse, "section": cls}
+    return field(default=None, metadata=meta) if optional else field(default_factory=cls, metadata=meta)
+
+
+def _parse_section(cls: type, data: Any, name: str) -> Any:
+    if data is None:
+        data = {}
+    if not isinstance(data, Mapping):
+        raise PeriscopeError(f"{name or 'config'}: expected a mapping, got {data!r}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for key in data:
+        if key not in fields:
+            raise _unknown_key(str(key), fields, name)
+    kwargs = {}
+    for f in fields.values():
+        dotted = f"{name}.{f.name}" if name else f.name
+        if f.name in data:
+            kwargs[f.name] = f.metadata["parse"](data[f.name], dotted)
+        elif f.default is MISSING and f.default_factory is MISSING:
+            raise PeriscopeError(f"{dotted}: missing (required)")
+    obj = cls(**kwargs)
+    obj._validate(name)
+    return obj
+
+
+def _unknown_key(key: str, fields: Mapping[str, Any], prefix: str) -> PeriscopeError:
+    dotted = f"{prefix}.{key}" if prefix else key
+    close = difflib.get_close_matches(key, list(fields), n=3, cutoff=0.6)
+    if close:
+        hint = "did you mean " + " or ".join(f"{prefix}.{c}" if prefix else c for c in close) + "?"
+    else:
+        hint = "expected one of " + ", ".join(fields)
+    return PeriscopeError(f"{dotted}: unknown key; {hint}")
+
+
+class _Section:
+    """Mixin: cross-field checks after parsing (``_validate``) and plain-dict export."""
+
+    def _validate(self, name: str) -> None:
+        """Checks that involve more than one field (none by default)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict of lists, numbers, strings and None (tuples become lists)."""
+        return _plain(self)
+
+
+def _plain(v: Any) -> Any:
+    if dataclasses.is_dataclass(v):
+        return {f.name: _plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+    if isinstance(v, tuple | list):
+        return [_plain(x) for x in v]
+    return v
+
+
+# ---------------------------------------------------------------- sections
+@dataclass(frozen=True)
+class SceneConfig(_Section):
+    """The hidden scene plane y = 0: extent (m) and recovered image size (rows, columns)."""
+
+    x: tuple[float, float] = _value((0.021, 0.429), _range)
+    z: tuple[float, float] = _value((0.136, 0.4445), _range)
+    resolution: tuple[int, int] = _value((29, 36), _resolution)
+
+
+@dataclass(frozen=True)
+class WallConfig(_Section):
+    """The wall plane y = depth (m) and the camera's field of view on it (m)."""
+
+    depth: float = _value(1.03, _positive)
+    x: tuple[float, float] = _value((0.521, 0.9582), _range)
+    z: tuple[float, float] = _value((0.048, 0.4852), _range)
+
+
+@dataclass(frozen=True)
+class SearchBox(_Section):
+    """Box (m) in which the occluder's reference point is localized; all three ranges required."""
+
+    x: tuple[float, float] = _required(_range)
+    y: tuple[float, float] = _required(_range)
+    z: tuple[float, float] = _required(_range)
+
+
+@dataclass(frozen=True)
+class OccluderConfig(_Section):
+    """Occluder mesh (preset or file), preset size (m), pose (m, axis-angle radians), search box."""
+
+    mesh: str = _value("card_with_bar", _mesh)
+    size: float = _value(0.075, _positive)
+    position: tuple[float, float, float] = _value((0.475, 0.570, 0.214), _vec3)
+    rotation: tuple[float, float, float] | None = _value(None, _optional(_vec3))
+    search: SearchBox | None = _section(SearchBox, optional=True)
+
+
+@dataclass(frozen=True)
+class PhotoConfig(_Section):
+    """Photo input (see :func:`torchperiscope.camera.load_photo`); ``path`` None when simulating."""
+
+    path: str | None = _value(None, _optional(_photo_path))
+    resolution: tuple[int, int] = _value((126, 126), _resolution)
+    corners: tuple[tuple[float, float], ...] | None = _value(
+        None, _optional(_tuple(_tuple(_number, 2, "[x, y]"), 4, "4 pixel positions [x, y] (TL, TR, BR, BL)"))
+    )
+    white_balance: tuple[float, float, float] | None = _value(
+        None, _optional(_tuple(_positive, 3, "3 gains [r, g, b]"))
+    )
+    camera_matrix: tuple[tuple[float, float, float], ...] | None = _value(None, _optional(_matrix3))
+    saturation: float = _value(0.98, _fraction)
+
+
+@dataclass(frozen=True)
+class ModelConfig(_Section):
+    """Forward model: q x q sources per scene patch, cos^p emitter [horizontal, vertical], mask."""
+
+    quadrature: int = _value(4, _integer(1))
+    emitter: tuple[float, float] = _value((0.0, 0.0), _tuple(_nonneg, 2, "[horizontal, vertical] exponents"))
+    visibility: str = _value("hard", _choice("hard", "soft"))
+    soft_width: float = _value(1.0, _positive)
+    dtype: str = _value("float32", _choice("float32", "float64"))
+    device: str = _value("cpu", _choice("cpu", "cuda", "auto"))
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        """``torch.float32`` or ``torch.float64``."""
+        return getattr(torch, self.dtype)
+
+    def torch_device(self) -> torch.device:
+        """The device to compute on; ``auto`` picks CUDA when available."""
+        cuda = torch.cuda.is_available()
+        if self.device == "cuda" and not cuda:
+            raise PeriscopeError("model.device: cuda requested but torch.cuda.is_available() is False")
+        return torch.device("cuda" if self.device == "cuda" or (self.device == "auto" and cuda) else "cpu")
+
+
+@dataclass(frozen=True)
+class SimulateConfig(_Section):
+    """Synthetic photo: scene source, grids, noise (``snr_db`` None = noiseless), true pose."""
+
+    scene: str = _required(_scene_source)
+    resolution: tuple[int, int] = _value((100, 100), _resolution)
+    photo_resolution: tuple[int, int] = _value((1008, 1008), _resolution)
+    quadrature: int = _value(8, _integer(1))
+    snr_db: float | None = _value(45.0, _optional(_number))
+    sbr: float | None = _value(None, _optional(_positive))
+    poisson_peak: float | None = _value(None, _optional(_positive))
+    emitter: tuple[float, float] | None = _value(
+        None, _optional(_tuple(_nonneg, 2, "[horizontal, vertical] exponents"))
+    )
+    position: tuple[float, float, float] | None = _value(None, _optional(_vec3))
+    seed: int = _value(0, _integer(0))
+
+
+@dataclass(frozen=True)
+class SolverConfig(_Section):
+    """TV-FISTA: weight, iteration cap, relative tolerance, options, optional upper bound."""
+
+    lam: float = _value(0.01, _nonneg)
+    iterations: int = _value(500, _integer(1))
+    tol: float = _value(1.0e-6, _nonneg)
+    monotone: bool = _value(False, _bool)
+    differencing: bool = _value(True, _bool)
+    upper_bound: float | None = _value(None, _optional(_positive))
+
+
+@dataclass(frozen=True)
+class LocalizeConfig(_Section):
+    """Occluder localization: wall grid, sources per block, search grid, refinements, rank."""
+
+    wall_resolution: tuple[int, int] = _value((63, 63), _resolution)
+    quadrature: int = _value(2, _integer(1))
+    grid: tuple[int, int, int] = _value((9, 9, 9), _tuple(_integer(1), 3, "[nx, ny, nz] (positive integers)"))
+    refine_steps: int = _value(3, _integer(0))
+    rank: int = _value(10, _integer(1))
+
+
+@dataclass(frozen=True)
+class RefineConfig(_Section):
+    """Gradient pose refinement with a soft mask of annealed widths (wall pixels)."""
+
+    enabled: bool = _value(True, _bool)
+    iterations: int = _value(40, _integer(1))
+    widths: tuple[float, ...] = _value((3.0, 1.5, 0.75), _tuple(_positive, None, "a non-empty list of widths"))
+    lr: float = _value(0.002, _positive)
+
+
+@dataclass(frozen=True)
+class AnalysisConfig(_Section):
+    """Computable field of view, Cramér–Rao bound (grid size, noise standard deviation)."""
+
+    cfov: bool = _value(True, _bool)
+    crb: bool = _value(False, _bool)
+    crb_resolution: tuple[int, int] = _value((10, 10), _resolution)
+    noise_sigma: float = _value(1.0, _positive)
+
+
+@dataclass(frozen=True)
+class OutputConfig(_Section):
+    """Run folder (relative to the working directory unless absolute)."""
+
+    dir: str = _value("runs/default", _string)
+
+
+@dataclass(frozen=True)
+class Config(_Section):
+    """The whole run configuration; see the module docstring for path and default rules."""
+
+    scene: SceneConfig = _section(SceneConfig)
+    wall: WallConfig = _section(WallConfig)
+    occluder: OccluderConfig = _section(OccluderConfig)
+    photo: PhotoConfig = _section(PhotoConfig)
+    model: ModelConfig = _section(ModelConfig)
+    simulate: SimulateConfig | None = _section(SimulateConfig, optional=True)
+    solver: SolverConfig = _section(SolverConfig)
+    localize: LocalizeConfig = _section(LocalizeConfig)
+    refine: RefineConfig = _section(RefineConfig)
+    analysis: AnalysisConfig = _section(AnalysisConfig)
+    output: OutputConfig = _section(OutputConfig)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any] | None) -> Config:
+        """Parse and validate a nested dict (as read from YAML); relative paths against the cwd."""
+        return _parse_section(cls, data, "")
+
+    def dump_yaml(self) -> str:
+        """YAML text that :func:`load_config` reads back to an equal config."""
+        return yaml.dump(self.to_dict(), Dumper=_Dumper, sort_keys=False)
+
+    def _validate(self, name: str) -> None:
+        depth = self.wall.depth
+
+        def inside(y: float, what: str) -> None:
+            if not 0.0 < y < depth:
+                raise PeriscopeError(
+                    f"{what}: y = {y} must lie strictly between the scene plane (0) and the wall "
+                    f"(wall.depth = {depth})"
+                )
+
+        inside(self.occluder.position[1], "occluder.position")
+        if self.occluder.search is not None:
+            lo, hi = self.occluder.search.y
+            inside(lo, "occluder.search.y")
+            inside(hi, "occluder.search.y")
+        sim = self.simulate
+        if sim is not None:
+            if sim.position is not None:
+                inside(sim.position[1], "simulate.position")
+            if any(p < r for p, r in zip(sim.photo_resolution, self.photo.resolution)):
+                raise PeriscopeError(
+                    f"simulate.photo_resolution: expected at least photo.resolution "
+                    f"{list(self.photo.resolution)} (binning cannot upsample), got {list(sim.photo_resolution)}"
+                )
+
+
+class _Dumper(yaml.SafeDumper):
+    """Block-style mappings, flow-style lists (``x: [0.021, 0.429]``)."""
+
+
+_Dumper.add_representer(list, lambda d, v: d.represent_sequence("tag:yaml.org,2002:seq", v, flow_style=True))
+
+
+# ---------------------------------------------------------------- loading and overrides
+_INPUT_PATHS = (("photo", "path"), ("occluder", "mesh"), ("simulate", "scene"))
+
+
+def _resolve_input_paths(data: dict[str, Any], base: Path) -> None:
+    """Make relative input paths in a raw dict absolute against ``base`` (in place)."""
+    for section, key in _INPUT_PATHS:
+        sec = data.get(section)
+        value = sec.get(key) if isinstance(sec, dict) else None
+        if not isinstance(value, str) or value in MESH_PRESETS or value.startswith(_BUILTIN):
+            continue
+        p = Path(value).expanduser()
+        if not p.is_absolute():
+            sec[key] = str(base / p)
+
+
+def apply_overrides(data: Mapping[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
+    """Return a copy of ``data`` with ``KEY=VALUE`` items set (VALUE read by ``yaml.safe_load``).
+
+    Keys are dotted paths checked against the schema (``solver.lam=0.02``); a missing section is
+    created (``simulate.scene=builtin:x``); ``simulate=null`` removes an optional section.
+    """
+    out = copy.deepcopy(dict(data))
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise PeriscopeError(f"--set: expected KEY=VALUE, got {item!r}")
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError:
+            raise PeriscopeError(f"--set {key}: cannot read value {text!r} as YAML") from None
+        _set_dotted(out, key, value)
+    return out
+
+
+def _set_dotted(data: dict[str, Any], key: str, value: Any) -> None:
+    parts = key.split(".")
+    cls: type = Config
+    node = data
+    for i, part in enumerate(parts):
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        prefix = ".".join(parts[:i])
+        if part not in fields:
+            raise _unknown_key(part, fields, prefix)
+        if i == len(parts) - 1:
+            node[part] = value
+            return
+        sub = fields[part].metadata.get("section")
+        if sub is None:
+            raise PeriscopeError(f"{key}: {'.'.join(parts[: i + 1])} is a value, not a section")
+        if not isinstance(node.get(part), dict):
+            node[part] = {}
+        node, cls = node[part], sub
+
+
+def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
+    """Read a YAML config, apply dotted overrides, validate; raises PeriscopeError naming the field."""
+    path = Path(path)
+    if not path.is_file():
+        raise PeriscopeError(f"{path}: no such config file")
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except yaml.YAMLError as e:
+        raise PeriscopeError(f"{path}: not valid YAML ({' '.join(str(e).split())})") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise PeriscopeError(f"{path}: expected a mapping of sections at the top level, got {type(data).__name__}")
+    _resolve_input_paths(data, path.resolve().parent)
+    return Config.from_dict(apply_overrides(data, overrides))

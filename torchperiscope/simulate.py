@@ -1,0 +1,184 @@
+"""Synthetic photographs: ``photo = bin(A_fine f) + b + noise`` with explicit randomness.
+
+To avoid the inverse crime, :func:`simulate_photo` renders on a finer model than an inversion
+uses: a fine ground-truth grid, many sources per ground-truth pixel, a fine wall grid that is then
+area-binned to the working resolution (pixel integration instead of centre sampling), an optional
+emitter profile, a smooth ambient term at a target signal-to-background ratio (SBR) and Gaussian or
+Poisson-Gaussian noise at a target SNR.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+
+from ._checks import PeriscopeError, check_finite, check_positive, check_shape
+from .geometry import Geometry
+from .transport import render
+
+__all__ = ["area_resample", "bin_photo", "ambient_field", "add_noise", "simulate_photo", "SimulatedPhoto",
+           "builtin_scene", "BUILTIN_SCENES"]
+
+
+def _overlap(n_out: int, n_in: int, dtype, device) -> torch.Tensor:
+    """(n_out, n_in) matrix of the fraction of each output cell covered by each input cell."""
+    a = torch.arange(n_out + 1, dtype=torch.float64) / n_out
+    b = torch.arange(n_in + 1, dtype=torch.float64) / n_in
+    lo = torch.maximum(a[:-1, None], b[None, :-1])
+    hi = torch.minimum(a[1:, None], b[None, 1:])
+    return ((hi - lo).clamp_min(0) * n_out).to(dtype=dtype, device=device)
+
+
+def area_resample(image: torch.Tensor, resolution: tuple[int, int]) -> torch.Tensor:
+    """Exact area averaging of (B, C, H0, W0) images onto an (h, w) grid of the same extent
+    (any ratio; a pixel of the output is the mean of the input over its area)."""
+    check_shape(image, ["B", "C", "H", "W"], "image")
+    h, w = (int(r) for r in resolution)
+    Rz = _overlap(h, image.shape[-2], image.dtype, image.device)
+    Rx = _overlap(w, image.shape[-1], image.dtype, image.device)
+    return Rz @ image @ Rx.T
+
+
+def bin_photo(photo: torch.Tensor, resolution: tuple[int, int]) -> torch.Tensor:
+    """Area-bin photos (B, C, H0, W0) to (B, C, H, W): mean pooling for integer factors."""
+    H0, W0 = photo.shape[-2:]
+    H, W = resolution
+    if H0 % H == 0 and W0 % W == 0:
+        return torch.nn.functional.avg_pool2d(photo, (H0 // H, W0 // W))
+    return area_resample(photo, resolution)
+
+
+def ambient_field(shape, generator: torch.Generator | None = None, dtype=torch.float64, variation: float = 0.3):
+    """A smooth positive ambient field of mean 1, shape (B, C, H, W): a random low-order (degree 2)
+    polynomial across the wall with relative peak-to-peak ``variation`` (light from outside the
+    CFOV varies slowly across the wall)."""
+    B, C, H, W = shape
+    z = torch.linspace(-1, 1, H, dtype=dtype)[:, None]
+    x = torch.linspace(-1, 1, W, dtype=dtype)[None, :]
+    basis = torch.stack([x.expand(H, W), z.expand(H, W), (x * x).expand(H, W) - 1 / 3,
+                         (z * z).expand(H, W) - 1 / 3, x * z])  # (5, H, W), zero-mean-ish
+    coef = torch.rand(B, C, 5, generator=generator, dtype=dtype) * 2 - 1
+    field_ = torch.einsum("bck,khw->bchw", coef, basis)
+    span = (field_.amax((-2, -1), keepdim=True) - field_.amin((-2, -1), keepdim=True)).clamp_min(1e-12)
+    field_ = 1 + variation * (field_ - field_.mean((-2, -1), keepdim=True)) / span
+    return field_ / field_.mean((-2, -1), keepdim=True)
+
+
+def add_noise(photo: torch.Tensor, snr_db: float | None, generator: torch.Generator | None = None,
+              poisson_peak: float | None = None) -> tuple[torch.Tensor, float]:
+    """Noisy photos and the Gaussian sigma used.
+
+    SNR (dB) = 10 log10(mean(photo^2) / sigma^2) per photo, for additive white Gaussian noise.
+    With ``poisson_peak`` (photons at the brightest pixel), shot noise is drawn first (Poisson on
+    the photon counts, rescaled back), then the Gaussian read noise at the SNR.
+    """
+    out = photo
+    if poisson_peak is not None:
+        peak = check_positive(poisson_peak, "poisson_peak")
+        scale = peak / photo.amax().clamp_min(1e-300)
+        out = torch.poisson((photo * scale).clamp_min(0), generator=generator) / scale
+    sigma = 0.0
+    if snr_db is not None:
+        power = (photo * photo).mean()
+        sigma = float(torch.sqrt(power / 10 ** (float(snr_db) / 10)))
+        out = out + sigma * torch.randn(photo.shape, generator=generator, dtype=photo.dtype, device=photo.device)
+    return out, sigma
+
+
+@dataclass
+class SimulatedPhoto:
+    """A simulated photograph (B, C, H, W) with its parts and settings."""
+
+    photo: torch.Tensor
+    clean: torch.Tensor  # binned A f, no ambient, no noise
+    ambient: torch.Tensor  # the ambient term added (zeros without)
+    sigma: float
+    meta: dict = field(default_factory=dict)
+
+
+def simulate_photo(
+    scene: torch.Tensor,
+    geometry: Geometry,
+    occluder,
+    pose: torch.Tensor,
+    *,
+    photo_resolution: tuple[int, int] | None = None,
+    quadrature: int = 8,
+    emitter=(0.0, 0.0),
+    snr_db: float | None = 45.0,
+    sbr: float | None = None,
+    poisson_peak: float | None = None,
+    generator: torch.Generator | None = None,
+    dtype=torch.float64,
+) -> SimulatedPhoto:
+    """Render ground-truth scenes (B, C, hg, wg) (radiance on ``geometry.scene``'s rectangle, the
+    scene convention: row 0 = largest z, column 0 = largest x) to photos at ``geometry.wall``'s
+    resolution.
+
+    The render uses ``quadrature`` x ``quadrature`` sources per ground-truth pixel and a wall grid of
+    ``photo_resolution`` (default: the working resolution) that is area-binned to
+    ``geometry.wall.resolution``; then ambient light ``b`` with mean(signal) / mean(b) = ``sbr`` and
+    noise are added.
+    """
+    check_shape(scene, ["B", "C", "h", "w"], "scene")
+    check_finite(scene, "scene")
+    if bool((scene < 0).any()):
+        raise PeriscopeError("scene: radiance must be non-negative")
+    fine = geometry.with_resolution(scene=scene.shape[-2:], wall=photo_resolution or geometry.wall.resolution)
+    Hf, Wf = fine.wall.resolution
+    H, W = geometry.wall.resolution
+    if Hf < H or Wf < W:
+        raise PeriscopeError(f"photo_resolution: expected at least the working resolution {(H, W)}, got {(Hf, Wf)}")
+    raw = render(scene.to(dtype), fine, occluder, pose, quadrature=quadrature, emitter=emitter, dtype=dtype)
+    clean = bin_photo(raw, (H, W))
+    amb = torch.zeros_like(clean)
+    if sbr is not None:
+        check_positive(sbr, "sbr")
+        level = clean.mean((-2, -1), keepdim=True).mean(1, keepdim=True) / float(sbr)
+        amb = level * ambient_field(clean.shape, generator, dtype)
+    photo, sigma = add_noise(clean + amb, snr_db, generator, poisson_peak)
+    meta = dict(photo_resolution=(Hf, Wf), quadrature=quadrature, emitter=tuple(emitter), snr_db=snr_db, sbr=sbr,
+                poisson_peak=poisson_peak, sigma=sigma, scene_resolution=tuple(scene.shape[-2:]))
+    return SimulatedPhoto(photo, clean, amb, sigma, meta)
+
+
+def _disk(zz, xx, cz, cx, r):
+    return ((zz - cz) ** 2 + (xx - cx) ** 2 <= r * r).double()
+
+
+def _shapes(h: int, w: int) -> torch.Tensor:
+    """Coloured shapes on a dark background, like the published card scenes."""
+    zz, xx = torch.meshgrid(torch.linspace(0, 1, h, dtype=torch.float64),
+                            torch.linspace(0, 1, w, dtype=torch.float64), indexing="ij")
+    img = torch.full((3, h, w), 0.05, dtype=torch.float64)
+    colours = [((1.0, 0.15, 0.1), _disk(zz, xx, 0.3, 0.28, 0.17)),
+               ((0.1, 0.9, 0.2), ((zz - 0.68).abs() < 0.16).double() * ((xx - 0.3).abs() < 0.16).double()),
+               ((0.15, 0.3, 1.0), ((zz > 0.52) & (zz < 0.9) & (xx > 0.55) & (xx < 0.9)
+                                  & ((xx - 0.55) > (0.9 - zz) * 0.9)).double()),
+               ((1.0, 0.9, 0.2), _disk(zz, xx, 0.25, 0.75, 0.12)),
+               ((0.9, 0.9, 0.9), ((zz - 0.47).abs() < 0.03).double() * ((xx - 0.5).abs() < 0.45).double())]
+    for rgb, mask in colours:
+        img = img * (1 - mask) + torch.tensor(rgb, dtype=torch.float64)[:, None, None] * mask
+    return img
+
+
+def _gradient_rings(h: int, w: int) -> torch.Tensor:
+    """Smooth colour gradients with rings: a scene with both smooth and sharp content."""
+    zz, xx = torch.meshgrid(torch.linspace(-1, 1, h, dtype=torch.float64),
+                            torch.linspace(-1, 1, w, dtype=torch.float64), indexing="ij")
+    r = torch.sqrt(zz ** 2 + xx ** 2)
+    ring = (torch.cos(8 * math.pi * r) > 0.3).double() * (r < 0.8).double()
+    return torch.stack([0.5 + 0.5 * xx, 0.5 + 0.5 * zz, 0.3 + 0.7 * ring]).clamp(0, 1)
+
+
+BUILTIN_SCENES = {"shapes": _shapes, "rings": _gradient_rings}
+
+
+def builtin_scene(name: str, resolution: tuple[int, int] = (100, 100)) -> torch.Tensor:
+    """A test scene (3, h, w) in [0, 1], float64, scene convention. Names: ``BUILTIN_SCENES``."""
+    if name not in BUILTIN_SCENES:
+        raise PeriscopeError(f"scene: unknown builtin {name!r}; expected one of {sorted(BUILTIN_SCENES)}")
+    h, w = (int(r) for r in resolution)
+    return BUILTIN_SCENES[name](h, w)
