@@ -145,8 +145,8 @@ def _posed(occluder: Occluder | None, pose, setup: _Setup, dtype, device):
 
 
 def _rectangles(occluder: Occluder, V: torch.Tensor):
-    """(y (F,), x0, x1, z0, z1 (B, F)) of posed axis-aligned rectangles."""
-    return V[0, :, 0, 1], V[..., 0].amin(-1), V[..., 0].amax(-1), V[..., 2].amin(-1), V[..., 2].amax(-1)
+    """(y, x0, x1, z0, z1), each (B, F), of posed axis-aligned rectangles."""
+    return V[..., 0, 1], V[..., 0].amin(-1), V[..., 0].amax(-1), V[..., 2].amin(-1), V[..., 2].amax(-1)
 
 
 def _step(d: torch.Tensor, mode: str, width: float) -> torch.Tensor:
@@ -179,11 +179,11 @@ def _separable_factors(setup: _Setup, occluder, V, mode, width):
     Es = [(phi.sum(-1) * wcol)[None].expand(B, -1, -1, -1)]  # (B, K, W, w)
     if V is not None:
         ys, x0, x1, z0, z1 = _rectangles(occluder, V)
-        m = D / ys  # (F,) magnification from a source on y = 0
+        m = D / ys  # (B, F) magnification from a source on y = 0
         dzp, dxp = setup.pixel
         # wall x of the shadow edges for every (b, f, c, i): sx (1 - m) + X m, in pixels
-        sx = SX[None, None] * (1 - m)[None, :, None, None]
-        sz = SZ[None, None] * (1 - m)[None, :, None, None]
+        sx = SX[None, None] * (1 - m)[..., None, None]
+        sz = SZ[None, None] * (1 - m)[..., None, None]
         ex0 = (sx + (x0 * m)[..., None, None]) / dxp  # (B, F, w, qx)
         ex1 = (sx + (x1 * m)[..., None, None]) / dxp
         ez0 = (sz + (z0 * m)[..., None, None]) / dzp

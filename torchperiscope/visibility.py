@@ -26,7 +26,7 @@ def check_between(vertices: torch.Tensor, depth: float, name: str = "occluder") 
     """Raise unless every vertex has 0 < y < depth (between the scene plane and the wall)."""
     y = vertices[..., 1]
     if bool((y <= 0).any()) or bool((y >= depth).any()):
-        lo, hi = float(y.min()), float(y.max())
+        lo, hi = float(y.detach().min()), float(y.detach().max())
         where = "behind the wall" if hi >= depth else "in front of the scene plane"
         raise PeriscopeError(
             f"{name}: vertices must lie between the scene plane (y = 0) and the wall (y = {depth:g}); "

@@ -1,0 +1,268 @@
+"""Transport A(theta): reference cross-check, physics, gradients, adjoint, precision, bad input."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from _setups import SHARED, d11, pose
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from torchperiscope._checks import PeriscopeError
+from torchperiscope.geometry import Geometry, Quadrature, ScenePlane, Wall, grid_quadrature
+from torchperiscope.occluders import card, card_with_bar, chair
+from torchperiscope.transport import Transport, expsum_inverse_square, render, render_adjoint, transport_matrix
+
+REF = SHARED / "reference" / "transport"
+
+
+@pytest.mark.parametrize("fname,occ", [("d11_card_bar_n63_nd2.npz", card_with_bar), ("chair_n63_nd2.npz", chair)])
+@pytest.mark.parametrize("separable", [True, False])
+def test_matches_reference_matrices(fname, occ, separable):
+    if not (REF / fname).exists():
+        pytest.skip(f"reference file not found: {REF / fname}")
+    d = np.load(REF / fname)
+    meta = json.loads(str(d["meta"]))
+    (x0, z0), s, n = meta["fov_lower_left_xz"], meta["fov_size"], meta["n"]
+    g = Geometry(ScenePlane((0.016, 0.429), (0.133, 0.4445), (29, 36)), Wall(1.03, (x0, x0 + s), (z0, z0 + s), (n, n)))
+    r, c = np.meshgrid(np.arange(29), np.arange(36), indexing="ij")
+    pts = torch.from_numpy(d["light_points"])[(c * 29 + r).reshape(-1)]  # file column j = c * 29 + r
+    if separable:  # the file's 2 x 2 sources are x-major; reorder z-major to declare the grid
+        quad = Quadrature(pts[:, [0, 2, 1, 3]], torch.ones(pts.shape[:2], dtype=torch.float64), (2, 2))
+    else:
+        quad = Quadrature.from_points(pts)
+    wall = (torch.from_numpy(d["wall_x"]), torch.from_numpy(d["wall_z"][::-1].copy()))
+    A = transport_matrix(g, occ(0.075), pose(*meta["occluder_lower_left"]), quadrature=quad, wall=wall)[0]
+    ref = torch.from_numpy(d["A"]).double().reshape(n, n, 36, 29).permute(1, 0, 3, 2).reshape(n * n, 29 * 36)
+    assert float((A - ref).norm() / ref.norm()) <= 1e-3
+    # the preset meshes are the published parts
+    V = occ(0.075).vertices(pose(*meta["occluder_lower_left"]))[0].numpy()
+    ours = sorted(map(tuple, np.round(V.reshape(-1, 3), 6)))
+    theirs = sorted(map(tuple, np.round(d["occluder_parts"].reshape(-1, 3), 6)))
+    assert set(ours) == set(theirs)
+
+
+def test_expsum_accuracy():
+    t, c = expsum_inverse_square(2.5, 1e-10)
+    x = np.linspace(1, 2.5, 10001)
+    assert np.abs((c * np.exp(-np.outer(x, t))).sum(1) * x * x - 1).max() <= 1e-10
+    assert (c > 0).all()
+
+
+def test_unoccluded_column_is_closed_form_irradiance():
+    g = d11()
+    q = grid_quadrature(g.scene, 3)
+    A0 = transport_matrix(g, None, None, quadrature=3, dtype=torch.float64)[0]
+    xs, zs = g.wall.grid()
+    Z, X = torch.meshgrid(zs, xs, indexing="ij")
+    for n in (0, 17, g.N - 1):
+        s = q.points[n]
+        r2 = g.depth**2 + (X.reshape(-1, 1) - s[:, 0]) ** 2 + (Z.reshape(-1, 1) - s[:, 2]) ** 2
+        expected = (q.weights[n] * g.depth**2 / r2**2).sum(1)
+        torch.testing.assert_close(A0[:, n], expected, rtol=1e-9, atol=0)
+
+
+def test_shadow_lands_by_similar_triangles():
+    """One source, a card: the dark wall pixels are the card scaled by D / y_card from the source."""
+    g = Geometry(ScenePlane((0.20, 0.22), (0.20, 0.22), (1, 1)), Wall(1.0, (0.0, 1.0), (0.0, 1.0), (101, 101)))
+    quad = Quadrature.from_points(torch.tensor([[[0.21, 0.0, 0.21]]], dtype=torch.float64))
+    A = transport_matrix(g, card(0.1), pose(0.3, 0.5, 0.3), quadrature=quad)[0, :, 0].reshape(101, 101)
+    xs, zs = g.wall.grid()
+    # similar triangles: wall coordinate = s + (c - s) * D / y_c, with D / y_c = 2
+    lo_x, hi_x = 0.21 + (0.3 - 0.21) * 2, 0.21 + (0.4 - 0.21) * 2
+    lo_z, hi_z = 0.21 + (0.3 - 0.21) * 2, 0.21 + (0.4 - 0.21) * 2
+    dark = (A == 0)
+    expect = ((zs >= lo_z) & (zs <= hi_z))[:, None] & ((xs >= lo_x) & (xs <= hi_x))[None, :]
+    assert int(expect.sum()) == 21 * 21  # 0.2 m at 0.0099 m pixels
+    assert torch.equal(dark, expect)
+
+
+def test_occluder_only_removes_light():
+    g = d11()
+    A0 = transport_matrix(g, None, None, quadrature=3, dtype=torch.float64)
+    for occ, p in [(card_with_bar(), pose(0.475, 0.57, 0.214)), (chair(), pose(0.52, 0.6, 0.23))]:
+        A = transport_matrix(g, occ, p, quadrature=3)
+        assert bool((A >= 0).all()) and bool((A <= A0 * (1 + 1e-9)).all())
+        assert float((A0 - A).sum()) > 0.01 * float(A0.sum())
+
+
+@pytest.mark.parametrize("soft", [False, True])
+def test_mirror_symmetric_setup_gives_mirror_symmetric_A(soft):
+    # scene and wall centred on x = 0.5, card centred too: A is symmetric under x -> 1 - x
+    g = Geometry(ScenePlane((0.3, 0.7), (0.1, 0.4), (5, 7)), Wall(1.0, (0.25, 0.75), (0.05, 0.45), (11, 13)))
+    kw = dict(quadrature=3, visibility="soft" if soft else "hard", width=0.7)
+    A = transport_matrix(g, card(0.1), pose(0.45, 0.5, 0.2), **kw)[0].reshape(11, 13, 5, 7)
+    torch.testing.assert_close(A, A.flip(1).flip(3), rtol=1e-9, atol=1e-12)
+    B = transport_matrix(g, card(0.1), pose(0.45, 0.5, 0.2, 0.0, 0.0, 0.0), **kw)[0].reshape(11, 13, 5, 7)  # general path
+    torch.testing.assert_close(B, B.flip(1).flip(3), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("mode", ["hard", "soft"])
+def test_separable_and_general_paths_agree(mode):
+    g = d11((6, 5), (17, 15))
+    p3 = pose(0.47, 0.55, 0.2)
+    p6 = torch.cat([p3, torch.zeros(1, 3, dtype=torch.float64)], 1)  # rotation => general path
+    for occ in (card(0.06), card_with_bar(0.075)):
+        a = transport_matrix(g, occ, p3, quadrature=3, visibility=mode)
+        b = transport_matrix(g, occ, p6, quadrature=3, visibility=mode)
+        assert float((a - b).norm() / a.norm()) < 1e-8
+
+
+def test_soft_tends_to_hard():
+    g = d11((5, 5), (21, 19))
+    p = pose(0.4712, 0.5533, 0.2011)  # generic: no pixel centre on an edge
+    hard = transport_matrix(g, card(0.06), p, quadrature=2)
+    errs = [float((transport_matrix(g, card(0.06), p, quadrature=2, visibility="soft", width=w) - hard).norm())
+            for w in (1.0, 0.1, 0.01, 0.001)]
+    # only (source, pixel) pairs within ~width of an edge differ: the Frobenius error falls like sqrt(width)
+    assert errs[0] > errs[1] > errs[2] > errs[3]
+    assert errs[3] < 3e-3 * float(hard.norm()) and errs[0] / errs[3] > 0.3 * 1000**0.5
+
+
+@pytest.mark.parametrize("occ,p", [(card(0.06), [0.47, 0.55, 0.2]), (chair(0.06), [0.47, 0.55, 0.2, 0.05, -0.1, 0.2])])
+def test_gradcheck_soft_transport(occ, p):
+    g = d11((3, 2), (5, 4))
+    theta = torch.tensor([p], dtype=torch.float64, requires_grad=True)
+    fn = lambda t: transport_matrix(g, occ, t, quadrature=2, visibility="soft", width=1.5)  # noqa: E731
+    assert torch.autograd.gradcheck(fn, (theta,), eps=1e-7, atol=1e-8, rtol=1e-4)
+
+
+def test_gradient_matches_finite_differences_at_realistic_size(gen):
+    g = d11((29, 36), (126, 126))
+    occ = card_with_bar(0.075)
+    truth = pose(0.475, 0.570, 0.214)
+    f = torch.rand(1, 1, 29, 36, generator=gen, dtype=torch.float64)
+    y = render(f, g, occ, truth, quadrature=2)
+    theta0 = pose(0.478, 0.566, 0.217)
+
+    def loss(t):
+        return 0.5 * ((render(f, g, occ, t, quadrature=2, visibility="soft", width=1.0) - y) ** 2).sum()
+
+    th = theta0.clone().requires_grad_(True)
+    (grad,) = torch.autograd.grad(loss(th), th)
+    h = 1e-6
+    fd = torch.stack([(loss(theta0 + h * e) - loss(theta0 - h * e)) / (2 * h) for e in torch.eye(3, dtype=torch.float64)])
+    torch.testing.assert_close(grad[0], fd, rtol=1e-4, atol=1e-4 * float(fd.abs().max()))
+
+
+def test_gradient_nonzero_near_shadow_edges():
+    """Moving the card changes the loss whenever a shadow edge lies within a few widths of a pixel."""
+    g = d11((3, 3), (15, 15))
+    f = torch.ones(1, 1, 3, 3, dtype=torch.float64)
+    for dx in np.linspace(0, 0.03, 7):
+        th = pose(0.45 + dx, 0.55, 0.2).requires_grad_(True)
+        y = render(f, g, card(0.06), th, quadrature=1, visibility="soft", width=1.0)
+        (gr,) = torch.autograd.grad(y.sum(), th)
+        assert float(gr[0, 0].abs()) > 1e-6 * float(y.detach().sum())
+
+
+@pytest.mark.parametrize("occ,p", [(card_with_bar(), [0.475, 0.57, 0.214]), (chair(), [0.52, 0.6, 0.23])])
+def test_render_adjoint(occ, p, gen):
+    g = d11((7, 9), (13, 11))
+    th = torch.tensor([p], dtype=torch.float64)
+    x = torch.rand(2, 3, 7, 9, generator=gen, dtype=torch.float64)
+    y = torch.rand(2, 3, 13, 11, generator=gen, dtype=torch.float64)
+    Ax, Aty = render(x, g, occ, th, quadrature=2), render_adjoint(y, g, occ, th, quadrature=2)
+    lhs, rhs = float((Ax * y).sum()), float((x * Aty).sum())
+    assert abs(lhs - rhs) <= 1e-10 * float(Ax.norm() * y.norm())
+    # autograd's gradient of 0.5 |A x|^2 is A^T A x
+    xr = x.clone().requires_grad_(True)
+    (gx,) = torch.autograd.grad(0.5 * (render(xr, g, occ, th, quadrature=2) ** 2).sum(), xr)
+    torch.testing.assert_close(gx, render_adjoint(Ax, g, occ, th, quadrature=2), rtol=1e-10, atol=0)
+    # render equals the matrix product
+    A = transport_matrix(g, occ, th, quadrature=2)[0]
+    torch.testing.assert_close(Ax.flatten(-2), x.flatten(-2) @ A.T, rtol=1e-10, atol=1e-14)
+
+
+def test_float32_matches_float64():
+    g = d11((29, 36), (63, 63))
+    for occ, p in [(card_with_bar(), [0.475, 0.57, 0.214]), (chair(), [0.52, 0.6, 0.23])]:
+        a64 = transport_matrix(g, occ, torch.tensor([p], dtype=torch.float64), quadrature=2)
+        a32 = transport_matrix(g, occ, torch.tensor([p], dtype=torch.float32), quadrature=2)
+        assert a32.dtype == torch.float32
+        assert float((a32.double() - a64).norm() / a64.norm()) <= 1e-5
+
+
+def test_batched_poses_equal_looped():
+    g = d11()
+    P = torch.tensor([[0.45, 0.55, 0.2], [0.5, 0.6, 0.25], [0.42, 0.5, 0.18]], dtype=torch.float64)
+    A = transport_matrix(g, card_with_bar(), P, quadrature=2)
+    for b in range(3):
+        torch.testing.assert_close(A[b], transport_matrix(g, card_with_bar(), P[b:b + 1], quadrature=2)[0])
+
+
+def test_emitter_profile_multiplies_by_cosines():
+    g = d11((3, 4), (5, 6))
+    q = grid_quadrature(g.scene, 1)
+    A = transport_matrix(g, None, None, quadrature=1, emitter=(1, 18), dtype=torch.float64)[0]
+    A0 = transport_matrix(g, None, None, quadrature=1, dtype=torch.float64)[0]
+    xs, zs = g.wall.grid()
+    Z, X = torch.meshgrid(zs, xs, indexing="ij")
+    s = q.points[:, 0]
+    D = g.depth
+    ch = D / torch.sqrt(D**2 + (X.reshape(-1, 1) - s[:, 0]) ** 2)
+    cv = D / torch.sqrt(D**2 + (Z.reshape(-1, 1) - s[:, 2]) ** 2)
+    torch.testing.assert_close(A, A0 * ch * cv**18, rtol=1e-9, atol=0)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    depth=st.floats(0.3, 3.0),
+    sx=st.floats(-1, 1), sw=st.floats(0.05, 1.0), wx=st.floats(-1, 1), ww=st.floats(0.05, 1.0),
+    fy=st.floats(0.05, 0.95), size=st.floats(0.005, 0.3), fx=st.floats(-1, 1), fz=st.floats(-0.5, 1),
+    rot=st.lists(st.floats(-3, 3), min_size=3, max_size=3), width=st.floats(0.05, 5),
+)
+def test_no_nan_for_random_valid_setups(depth, sx, sw, wx, ww, fy, size, fx, fz, rot, width):
+    g = Geometry(ScenePlane((sx, sx + sw), (0.0, sw), (3, 4)), Wall(depth, (wx, wx + ww), (0.0, ww), (6, 5)))
+    occ = chair(size) if size > 0.1 else card(size)
+    # keep every vertex strictly between the planes: put the reference mid-depth, small enough mesh
+    y = fy * depth
+    margin = 1.5 * size
+    if not (margin < y < depth - margin):
+        y = depth / 2
+        if not margin < y:
+            return
+    for p in (torch.tensor([[fx, y, fz]], dtype=torch.float64),
+              torch.tensor([[fx, y, fz, *rot]], dtype=torch.float64)):
+        p.requires_grad_(True)
+        try:
+            A = transport_matrix(g, occ, p, quadrature=2, visibility="soft", width=width)
+        except PeriscopeError:  # a rotation may push a vertex out of the slab: a clear error is fine
+            continue
+        (gr,) = torch.autograd.grad(A.sum(), p)
+        assert bool(torch.isfinite(A).all()) and bool(torch.isfinite(gr).all())
+        assert bool((A >= 0).all())
+
+
+def test_transport_module_matches_functional(gen):
+    g = d11()
+    T = Transport(g, card_with_bar(), quadrature=2, dtype=torch.float64)
+    p = pose(0.475, 0.57, 0.214)
+    torch.testing.assert_close(T.matrix(p), transport_matrix(g, card_with_bar(), p, quadrature=2))
+    x = torch.rand(1, 3, 7, 9, generator=gen, dtype=torch.float64)
+    torch.testing.assert_close(T(x, p), render(x, g, card_with_bar(), p, quadrature=2))
+    assert "sources/patch=4" in repr(T)
+
+
+@pytest.mark.parametrize(
+    "make,match",
+    [
+        (lambda: transport_matrix(d11(), card(0.05), pose(0.5, 1.2, 0.2)), "behind the wall"),
+        (lambda: transport_matrix(d11(), card(0.05), pose(0.5, -0.1, 0.2)), "in front of the scene plane"),
+        (lambda: transport_matrix(d11(), card(0.05), pose(0.5, float("nan"), 0.2)), "pose: expected finite"),
+        (lambda: transport_matrix(d11(), card(0.05), torch.zeros(2, 4)), r"pose: expected shape \(B, 3\)"),
+        (lambda: transport_matrix(d11(), card(0.05), None), "pose: required"),
+        (lambda: Wall(1.0, (0.5, 0.5), (0.0, 0.4)), r"wall.x: expected finite \[lo, hi\]"),
+        (lambda: Wall(-1.0, (0.0, 0.5), (0.0, 0.4)), "wall.depth"),
+        (lambda: ScenePlane((0, 1), (0, 1), (0, 3)), "scene.resolution"),
+        (lambda: transport_matrix(d11(), card(0.05), pose(0.5, 0.5, 0.2), visibility="fuzzy"), "visibility"),
+        (lambda: transport_matrix(d11(), card(0.05), pose(0.5, 0.5, 0.2), emitter=(-1, 0)), "emitter"),
+        (lambda: render(torch.zeros(1, 3, 4, 4), d11(), card(0.05), pose(0.5, 0.5, 0.2)), r"scene: expected shape"),
+        (lambda: render(torch.full((1, 1, 7, 9), float("inf")), d11(), None, None), "scene: expected finite"),
+        (lambda: card(0.0), "occluder.size"),
+    ],
+)
+def test_bad_input_raises_clear_errors(make, match):
+    with pytest.raises(PeriscopeError, match=match):
+        make()
