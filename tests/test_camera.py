@@ -1,0 +1,331 @@
+"""Photo input: real RAW (black level, Bayer binning, saturation), refusals, TIFF/PNG/JPEG/arrays,
+colour, rectification and area binning."""
+
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from torchperiscope._checks import PeriscopeError
+from torchperiscope.camera import _srgb_decode, bin_area, load_photo, rectify
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DNG = DATA / "Blackmagic.dng"
+NEF = DATA / "Nikon_uncompressed.nef"
+
+
+def _need(path: Path) -> Path:
+    if not path.exists():
+        pytest.skip(f"sample camera file not found: {path} (the shared data folder next to the repository)")
+    return path
+
+
+def _save_npy(path: Path, arr: np.ndarray) -> Path:
+    np.save(path, arr)
+    return path
+
+
+@pytest.fixture(scope="module")
+def dng_photo():
+    return load_photo(_need(DNG), dtype=torch.float64)
+
+
+# ---------------------------------------------------------------- RAW
+def test_dng_black_level_and_bayer_binning(dng_photo):
+    import rawpy
+
+    with rawpy.imread(str(DNG)) as raw:
+        crop = raw.raw_image_visible[:6, :10].astype(np.float64)
+        colors = raw.raw_colors_visible[:6, :10].copy()
+        black = np.asarray(raw.black_level_per_channel, dtype=np.float64)[colors]
+        white = float(raw.white_level)
+        desc = raw.color_desc.decode()
+    norm = (crop - black) / (white - black)
+    expected = np.zeros((3, 3, 5))
+    for i in range(2):
+        for j in range(2):
+            letter = desc[colors[i, j]]
+            site = norm[i::2, j::2]
+            if letter == "R":
+                expected[0] = site
+            elif letter == "B":
+                expected[2] = site
+            else:
+                expected[1] += site / 2
+    photo = dng_photo
+    assert tuple(photo.image.shape) == (3, 1088, 2064) and tuple(photo.valid.shape) == (1, 1088, 2064)
+    np.testing.assert_allclose(photo.image[:, :3, :5].numpy(), expected.clip(min=0), rtol=0, atol=1e-12)
+    assert photo.meta["black_level"] == [512.0] * 4 and photo.meta["white_level"] == 65535.0
+    assert photo.meta["bayer_pattern"] == "RGGB" and photo.meta["format"] == "raw"
+    assert photo.meta["exposure_factor"] == 1.0 and photo.meta["exposure_time"] is None  # not in this file
+    assert float(photo.image.min()) == 0.0 and 0 < photo.meta["negative_fraction"] < 0.01
+
+
+def test_dng_saturation_mask(dng_photo):
+    import rawpy
+
+    with rawpy.imread(str(DNG)) as raw:
+        data = raw.raw_image_visible.astype(np.float64)
+        black = np.asarray(raw.black_level_per_channel, dtype=np.float64)[raw.raw_colors_visible]
+        white = float(raw.white_level)
+    site = (data >= white) | ((data - black) / (white - black) >= 0.98)
+    expected = site[0::2, 0::2] | site[0::2, 1::2] | site[1::2, 0::2] | site[1::2, 1::2]
+    assert 100 < expected.sum() < 10_000  # the file does hold saturated highlights
+    np.testing.assert_array_equal(~dng_photo.valid[0].numpy(), expected)
+    assert dng_photo.meta["saturated_fraction"] == pytest.approx(expected.mean(), abs=1e-15)
+
+
+def test_nef_stack_is_refused():
+    with pytest.raises(
+        PeriscopeError, match=r"Nikon_uncompressed.nef: not a 2x2 Bayer mosaic .*\(593, 869, 4\)"
+    ):
+        load_photo(_need(NEF))
+
+
+def test_truncated_raw_names_the_file(tmp_path):
+    cut = tmp_path / "cut.dng"
+    cut.write_bytes(_need(DNG).read_bytes()[: DNG.stat().st_size // 2])
+    with pytest.raises(PeriscopeError, match=r"cut.dng: cannot read the RAW file \(LibRaw"):
+        load_photo(cut)
+    junk = tmp_path / "junk.cr2"
+    junk.write_bytes(b"not a raw file" * 10)
+    with pytest.raises(PeriscopeError, match="junk.cr2: cannot read the RAW file"):
+        load_photo(junk)
+
+
+# ---------------------------------------------------------------- TIFF / PNG / JPEG
+def test_linear_16bit_tiff(tmp_path, gen):
+    import tifffile
+
+    arr = torch.randint(0, 60000, (37, 31, 3), generator=gen).numpy().astype(np.uint16)
+    arr[4, 5, 1] = 65535  # one saturated channel masks the pixel
+    tifffile.imwrite(tmp_path / "p.tif", arr, photometric="rgb")
+    photo = load_photo(tmp_path / "p.tif", dtype=torch.float64)
+    np.testing.assert_array_equal(photo.image.numpy(), np.moveaxis(arr, -1, 0) / 65535.0)
+    expected_invalid = (arr / 65535.0 >= 0.98).any(axis=-1)
+    assert expected_invalid[4, 5] and photo.meta["encoding"] == "linear16"
+    np.testing.assert_array_equal(~photo.valid[0].numpy(), expected_invalid)
+
+
+def test_all_saturated_photo_is_refused(tmp_path):
+    import tifffile
+
+    tifffile.imwrite(tmp_path / "white.tif", np.full((9, 11, 3), 65535, np.uint16), photometric="rgb")
+    with pytest.raises(PeriscopeError, match=r"white.tif: every pixel is saturated \(>= 0.98"):
+        load_photo(tmp_path / "white.tif")
+
+
+def test_srgb_decoding_numbers():
+    np.testing.assert_allclose(
+        _srgb_decode(np.array([0.0, 0.04045, 0.5, 1.0])), [0, 0.04045 / 12.92, 0.21404, 1], atol=5e-6
+    )
+
+
+def test_8bit_png_is_decoded_with_a_warning(tmp_path):
+    import imageio.v3 as iio
+
+    arr = np.zeros((5, 7, 3), np.uint8)
+    arr[..., 0], arr[..., 1], arr[..., 2] = 128, 200, 10
+    arr[3, 4, 2] = 253  # decodes to 0.982 >= saturation
+    iio.imwrite(tmp_path / "p.png", arr)
+    with pytest.warns(UserWarning, match="8-bit sRGB input"):
+        photo = load_photo(tmp_path / "p.png", dtype=torch.float64)
+    expected = [((v / 255 + 0.055) / 1.055) ** 2.4 for v in (128, 200)] + [10 / 255 / 12.92]
+    np.testing.assert_allclose(photo.image[:, 0, 0].numpy(), expected, rtol=1e-6)
+    assert (~photo.valid[0]).nonzero().tolist() == [[3, 4]] and photo.meta["encoding"] == "srgb8"
+    assert photo.meta["warnings"] == [photo.meta["warnings"][0]] and "penumbra" in photo.meta["warnings"][0]
+
+
+def _write_png16(path: Path, arr: np.ndarray) -> None:
+    """A minimal 16-bit RGB PNG (Pillow cannot write one)."""
+    h, w, _ = arr.shape
+    raw = b"".join(b"\x00" + arr[i].astype(">u2").tobytes() for i in range(h))
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    header = struct.pack(">IIBBBBB", w, h, 16, 2, 0, 0, 0)
+    path.write_bytes(
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", header)
+        + chunk(b"IDAT", zlib.compress(raw))
+        + chunk(b"IEND", b"")
+    )
+
+
+def test_16bit_png_is_refused_not_truncated(tmp_path):
+    _write_png16(tmp_path / "p16.png", np.full((5, 7, 3), 1000, np.uint16))
+    with pytest.raises(PeriscopeError, match="p16.png: 16-bit PNG is not supported"):
+        load_photo(tmp_path / "p16.png")
+
+
+def test_unreadable_and_unsupported_files(tmp_path):
+    (tmp_path / "bad.jpg").write_bytes(b"garbage")
+    with pytest.raises(PeriscopeError, match="bad.jpg: cannot read the image"):
+        load_photo(tmp_path / "bad.jpg")
+    (tmp_path / "p.bmpx").write_bytes(b"")
+    with pytest.raises(PeriscopeError, match="p.bmpx: unsupported photo format '.bmpx'"):
+        load_photo(tmp_path / "p.bmpx")
+    with pytest.raises(PeriscopeError, match="absent.npy: no such photo file"):
+        load_photo(tmp_path / "absent.npy")
+    (tmp_path / "bad.npy").write_bytes(b"garbage")
+    with pytest.raises(PeriscopeError, match="bad.npy: cannot read the array"):
+        load_photo(tmp_path / "bad.npy")
+
+
+# ---------------------------------------------------------------- arrays
+def test_npy_round_trip_both_layouts(tmp_path, gen):
+    img = torch.rand(3, 37, 31, generator=gen, dtype=torch.float64)
+    hwc = load_photo(_save_npy(tmp_path / "hwc.npy", img.permute(1, 2, 0).numpy()), dtype=torch.float64)
+    chw = load_photo(_save_npy(tmp_path / "chw.npy", img.numpy()), dtype=torch.float64)
+    assert torch.equal(hwc.image, img) and torch.equal(chw.image, img) and bool(hwc.valid.all())
+    assert hwc.image.dtype == torch.float64 and load_photo(tmp_path / "hwc.npy").image.dtype == torch.float32
+    np.savez(tmp_path / "p.npz", image=img.numpy(), other=np.zeros(2))
+    assert torch.equal(load_photo(tmp_path / "p.npz", dtype=torch.float64).image, img)
+    np.savez(tmp_path / "two.npz", a=img.numpy(), b=img.numpy())
+    with pytest.raises(
+        PeriscopeError, match=r"two.npz: expected one array or one named 'image', found \['a', 'b'\]"
+    ):
+        load_photo(tmp_path / "two.npz")
+
+
+@pytest.mark.parametrize("shape", [(37, 31), (37, 31, 4), (4, 37, 31), (2, 37, 31, 3)])
+def test_wrong_array_shape(tmp_path, shape):
+    f = _save_npy(tmp_path / "p.npy", np.zeros(shape))
+    with pytest.raises(
+        PeriscopeError,
+        match=rf"p.npy: expected an RGB array of shape \(H, W, 3\) or \(3, H, W\), got \({shape[0]}",
+    ):
+        load_photo(f)
+
+
+def test_nan_and_integer_arrays(tmp_path):
+    arr = np.ones((5, 7, 3))
+    arr[1, 2, 0], arr[3, 3, 2] = np.nan, np.inf
+    with pytest.raises(PeriscopeError, match="nan.npy: expected finite values, found 1 NaN and 1 Inf"):
+        load_photo(_save_npy(tmp_path / "nan.npy", arr))
+    with pytest.raises(PeriscopeError, match="int.npy: expected a float array, got dtype int64"):
+        load_photo(_save_npy(tmp_path / "int.npy", np.ones((5, 7, 3), np.int64)))
+
+
+def test_negative_values_are_clipped_and_counted(tmp_path):
+    arr = np.full((5, 7, 3), 0.5)
+    arr[0, 0, 0], arr[2, 3, 1] = -0.1, -2.0
+    photo = load_photo(_save_npy(tmp_path / "p.npy", arr), dtype=torch.float64)
+    assert float(photo.image.min()) == 0.0 and photo.image[0, 0, 0] == 0.0 and photo.image[0, 0, 1] == 0.5
+    assert photo.meta["negative_fraction"] == pytest.approx(2 / 105)
+
+
+def test_white_balance_and_camera_matrix(tmp_path):
+    arr = np.broadcast_to(np.array([0.1, 0.2, 0.3]), (5, 7, 3)).copy()
+    f = _save_npy(tmp_path / "p.npy", arr)
+    wb = load_photo(f, white_balance=[2.0, 1.0, 0.5], dtype=torch.float64)
+    np.testing.assert_allclose(wb.image[:, 2, 3].numpy(), [0.2, 0.2, 0.15])
+    m = [[1.0, 0.5, 0.0], [0.0, 1.0, 0.0], [0.0, -1.0, 2.0]]
+    both = load_photo(f, white_balance=[2.0, 1.0, 0.5], camera_matrix=m, dtype=torch.float64)
+    np.testing.assert_allclose(both.image[:, 2, 3].numpy(), [0.3, 0.2, 0.1])
+    with pytest.raises(PeriscopeError, match=r"camera_matrix: expected shape \(3, 3\), got \(2, 3\)"):
+        load_photo(f, camera_matrix=m[:2])
+    with pytest.raises(PeriscopeError, match="white_balance: expected 3 positive gains"):
+        load_photo(f, white_balance=[1.0, -1.0, 1.0])
+    with pytest.raises(
+        PeriscopeError, match=r"resolution: expected 2 positive integers \(H, W\), got \[0, 5\]"
+    ):
+        load_photo(f, resolution=[0, 5])
+
+
+# ---------------------------------------------------------------- rectification and binning
+def _homography(src, dst) -> np.ndarray:
+    rows = []
+    for (x, y), (u, v) in zip(src, dst, strict=True):
+        rows += [[x, y, 1, 0, 0, 0, -u * x, -u * y, -u], [0, 0, 0, x, y, 1, -v * x, -v * y, -v]]
+    return np.linalg.svd(np.asarray(rows))[2][-1].reshape(3, 3)
+
+
+def _render_checkerboard(m: np.ndarray, shape, h, w, supersample=4) -> np.ndarray:
+    """Pixel-averaged image of an h x w checkerboard (8-pixel squares) seen through homography
+    ``m`` (photo pixel -> checkerboard pixel, integer = pixel centre); 0.05 outside it."""
+    yy, xx = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
+    acc = np.zeros(shape)
+    offsets = (np.arange(supersample) + 0.5) / supersample - 0.5
+    for dy in offsets:
+        for dx in offsets:
+            p = m @ np.stack([xx + dx, yy + dy, np.ones(shape)]).reshape(3, -1)
+            u, v = (p[:2] / p[2]).reshape(2, *shape)
+            inside = (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
+            acc += np.where(
+                inside, 0.2 + 0.6 * ((np.floor((u + 0.5) / 8) + np.floor((v + 0.5) / 8)) % 2), 0.05
+            )
+    return acc / supersample**2
+
+
+def test_rectification_recovers_a_warped_checkerboard(tmp_path):
+    h, w = 40, 48
+    grid_corners = [[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]]
+    corners = [[10.3, 7.2], [60.1, 11.0], [57.4, 50.6], [6.2, 47.9]]
+    photo = _render_checkerboard(_homography(corners, grid_corners), (59, 67), h, w)
+    truth = _render_checkerboard(np.eye(3), (h, w), h, w)
+    f = _save_npy(tmp_path / "p.npy", np.repeat(photo[:, :, None], 3, axis=2))
+    out = load_photo(f, corners=corners, resolution=(h, w), dtype=torch.float64)
+    assert out.meta["rectified_shape"] == [41, 51] and bool(out.valid.all())
+    err = float(np.abs(out.image[1].numpy() - truth).mean())
+    assert err < 0.07  # edge blur of bilinear sampling and 51 -> 48 binning; contrast is 0.6
+    shifted = load_photo(f, corners=[[x + 2, y] for x, y in corners], resolution=(h, w), dtype=torch.float64)
+    assert float(np.abs(shifted.image[1].numpy() - truth).mean()) > 2 * err
+
+
+def test_rectification_identity_and_validity(gen):
+    img = torch.rand(3, 9, 13, generator=gen, dtype=torch.float64)
+    full = [[-0.5, -0.5], [12.5, -0.5], [12.5, 8.5], [-0.5, 8.5]]
+    out, valid = rectify(img, None, full)
+    torch.testing.assert_close(out, img, rtol=0, atol=1e-12)
+    assert bool(valid.all())
+    mask = torch.ones(1, 9, 13, dtype=torch.bool)
+    mask[0, 4, 6] = False
+    _, valid = rectify(img, mask, full)
+    assert torch.equal(valid, mask)
+    _, valid = rectify(
+        img, None, [[-3.5, -0.5], [12.5, -0.5], [12.5, 8.5], [-3.5, 8.5]]
+    )  # beyond the left edge
+    assert not bool(valid[0, :, 0].any()) and bool(valid[0, :, -1].all())
+    with pytest.raises(PeriscopeError, match="corners: expected a convex quadrilateral ordered top-left"):
+        rectify(img, None, [full[0], full[3], full[2], full[1]])
+
+
+def test_binning_preserves_the_mean(gen):
+    img = torch.rand(3, 37, 31, generator=gen, dtype=torch.float64)
+    for res in [(5, 7), (37, 1), (12, 31)]:
+        out, valid = bin_area(img, None, res)
+        assert tuple(out.shape) == (3, *res) and bool(valid.all())
+        torch.testing.assert_close(out.mean(dim=(1, 2)), img.mean(dim=(1, 2)), rtol=1e-12, atol=0)
+    pooled, _ = bin_area(img[:, :36, :30], None, (12, 10))
+    torch.testing.assert_close(
+        pooled, torch.nn.functional.avg_pool2d(img[:, :36, :30], 3), rtol=1e-12, atol=0
+    )
+    with pytest.raises(
+        PeriscopeError,
+        match=r"resolution: expected 2 positive integers \(H, W\) at most the photo's size \(37, 31\), got",
+    ):
+        bin_area(img, None, (38, 31))
+
+
+def test_binning_averages_valid_pixels_only():
+    img = torch.arange(36, dtype=torch.float64).reshape(1, 6, 6)
+    valid = torch.ones(1, 6, 6, dtype=torch.bool)
+    valid[0, 1, 1] = False
+    out, v = bin_area(img, valid, (2, 2))
+    assert v.tolist() == [[[False, True], [True, True]]]
+    assert float(out[0, 0, 0]) == pytest.approx(float(img[0, :3, :3].sum() - img[0, 1, 1]) / 8)
+    assert float(out[0, 1, 1]) == pytest.approx(float(img[0, 3:, 3:].mean()))
+    dead = torch.zeros(1, 6, 6, dtype=torch.bool)
+    out, v = bin_area(img, dead, (2, 2))
+    assert not bool(v.any()) and float(out[0, 1, 1]) == pytest.approx(float(img[0, 3:, 3:].mean()))
+
+
+def test_corners_outside_the_photo_leave_no_valid_pixel(tmp_path):
+    f = _save_npy(tmp_path / "p.npy", np.ones((9, 11, 3)))
+    with pytest.raises(PeriscopeError, match="p.npy: no valid pixel left after rectification and binning"):
+        load_photo(f, corners=[[100, 100], [110, 100], [110, 110], [100, 110]])

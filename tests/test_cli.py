@@ -1,0 +1,146 @@
+"""Command line: --print-config round trip, one-line errors and exit codes, a stub pipeline."""
+
+import sys
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+import torchperiscope
+from torchperiscope._checks import PeriscopeError
+from torchperiscope.cli import main
+from torchperiscope.config import Config, load_config
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+SYNTHETIC = str(CONFIGS / "paper_synthetic.yaml")
+D11 = str(CONFIGS / "d11.yaml")
+
+
+@pytest.fixture
+def stub(monkeypatch):
+    """A fake ``torchperiscope.pipeline`` recording its calls; ``stub.error`` is raised if set."""
+    module = types.ModuleType("torchperiscope.pipeline")
+    module.calls = []
+    module.error = None
+
+    def record(name):
+        def fn(*args):
+            module.calls.append((name, args))
+            if module.error is not None:
+                raise module.error
+            return {"report": Path(args[-1]) / "report.html"} if name != "simulate" else {}
+
+        return fn
+
+    for name in ("run", "reconstruct", "simulate", "crb"):
+        setattr(module, name, record(name))
+    monkeypatch.setitem(sys.modules, "torchperiscope.pipeline", module)
+    monkeypatch.setattr(torchperiscope, "pipeline", module, raising=False)
+    return module
+
+
+def _one_error_line(capsys) -> str:
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith("torchperiscope: error: ")
+    return err[0]
+
+
+def test_print_config_parses_back(capsys, stub):
+    assert (
+        main(
+            [
+                "run",
+                SYNTHETIC,
+                "--set",
+                "solver.lam=0.02",
+                "--set",
+                "scene.resolution=[40, 40]",
+                "--print-config",
+            ]
+        )
+        == 0
+    )
+    printed = Config.from_dict(yaml.safe_load(capsys.readouterr().out))
+    assert printed == load_config(SYNTHETIC, ["solver.lam=0.02", "scene.resolution=[40, 40]"])
+    assert printed.solver.lam == 0.02 and printed.scene.resolution == (40, 40) and stub.calls == []
+
+
+def test_unknown_key_exits_2_naming_it(capsys, stub):
+    assert main(["run", SYNTHETIC, "--set", "solver.lamb=0.02"]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert captured.err == "torchperiscope: error: solver.lamb: unknown key; did you mean solver.lam?\n"
+
+
+def test_unknown_key_in_file_and_missing_mesh_exit_2(tmp_path, capsys, stub):
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text("solver: {lam: 0.01, itertions: 3}\n")
+    assert main(["run", str(cfg)]) == 2
+    assert "solver.itertions: unknown key; did you mean solver.iterations?" in _one_error_line(capsys)
+    cfg.write_text("occluder: {mesh: meshes/missing_part.obj}\nsimulate: {scene: 'builtin:x'}\n")
+    assert main(["run", str(cfg)]) == 2
+    line = _one_error_line(capsys)
+    assert "occluder.mesh:" in line and str(tmp_path / "meshes" / "missing_part.obj") in line
+    assert main(["run", str(tmp_path / "absent.yaml")]) == 2
+    assert "absent.yaml: no such config file" in _one_error_line(capsys)
+    assert stub.calls == []
+
+
+def test_run_calls_the_pipeline(tmp_path, capsys, stub):
+    out = tmp_path / "run1"
+    assert main(["run", SYNTHETIC, "--out", str(out), "--set", "solver.iterations=7"]) == 0
+    ((name, (cfg, out_dir)),) = stub.calls
+    assert name == "run" and out_dir == out and cfg.output.dir == str(out) and cfg.solver.iterations == 7
+    assert capsys.readouterr().out == f"torchperiscope: report: {out / 'report.html'}\n"
+    assert main(["run", D11]) == 2  # no photo and no simulate section
+    assert "photo.path: expected a photo to reconstruct or a simulate section" in _one_error_line(capsys)
+
+
+def test_reconstruct_simulate_crb(tmp_path, capsys, stub):
+    photo = tmp_path / "photo.npy"
+    np.save(photo, np.zeros((5, 5, 3)))
+    assert main(["reconstruct", str(photo), "--config", D11, "--out", str(tmp_path / "rec")]) == 0
+    name, (photo_path, cfg, out_dir) = stub.calls[-1]
+    assert (name, photo_path, cfg.photo.path, out_dir) == ("reconstruct", photo, str(photo), tmp_path / "rec")
+    assert main(["reconstruct", str(tmp_path / "nope.npy"), "--config", D11, "--out", str(tmp_path)]) == 2
+    assert "photo.path: photo" in _one_error_line(capsys)
+
+    assert main(["simulate", D11, "--scene", "builtin:bars", "--out", str(tmp_path / "sim.npy")]) == 0
+    name, (cfg, scene, out_path) = stub.calls[-1]
+    assert (name, str(scene), out_path, cfg.simulate.scene) == (
+        "simulate",
+        "builtin:bars",
+        tmp_path / "sim.npy",
+        "builtin:bars",
+    )
+    assert cfg.simulate.snr_db == 45.0  # the section was created with defaults
+    assert capsys.readouterr().out.splitlines()[-1] == f"torchperiscope: photo: {tmp_path / 'sim.npy'}"
+
+    assert main(["crb", str(CONFIGS / "crb.yaml")]) == 0
+    name, (cfg, out_dir) = stub.calls[-1]
+    assert name == "crb" and cfg.analysis.crb and out_dir == Path("runs/crb")
+
+
+def test_pipeline_errors_exit_codes_and_debug(tmp_path, capsys, stub):
+    stub.error = PeriscopeError("photo: expected shape (3, H, W),\ngot (2, 5)")
+    assert main(["run", SYNTHETIC, "--out", str(tmp_path)]) == 2
+    assert _one_error_line(capsys) == "torchperiscope: error: photo: expected shape (3, H, W), got (2, 5)"
+    stub.error = OSError(28, "No space left on device")
+    assert main(["run", SYNTHETIC, "--out", str(tmp_path)]) == 1
+    assert _one_error_line(capsys) == "torchperiscope: error: [Errno 28] No space left on device"
+    assert main(["run", SYNTHETIC, "--out", str(tmp_path), "--debug"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("Traceback (most recent call last):") and err.endswith("No space left on device\n")
+    stub.error = KeyboardInterrupt()
+    assert main(["run", SYNTHETIC, "--out", str(tmp_path)]) == 130
+
+
+def test_usage_errors_exit_2(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["reconstruct", "photo.npy"])  # --config and --out are required
+    assert (
+        e.value.code == 2
+        and "the following arguments are required: --config, --out" in capsys.readouterr().err
+    )

@@ -1,0 +1,199 @@
+"""Typed configs: shipped files, YAML round trip, unknown keys, overrides, validation, paths."""
+
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from torchperiscope._checks import PeriscopeError
+from torchperiscope.config import Config, apply_overrides, load_config
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+NAMES = ["paper_synthetic", "d11", "chair", "ambient", "crb"]
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_shipped_configs_load_and_round_trip(name, tmp_path):
+    cfg = load_config(CONFIGS / f"{name}.yaml")
+    saved = tmp_path / "resolved.yaml"
+    saved.write_text(cfg.dump_yaml())
+    assert load_config(saved) == cfg
+    assert cfg.wall.depth == 1.03 and cfg.scene.x == (0.021, 0.429) and cfg.scene.z == (0.136, 0.4445)
+    assert cfg.photo.resolution == (126, 126) and cfg.output.dir == f"runs/{name}"
+
+
+def test_shipped_config_values():
+    d11, chair = load_config(CONFIGS / "d11.yaml"), load_config(CONFIGS / "chair.yaml")
+    assert (d11.wall.x, d11.wall.z) == ((0.521, 0.9582), (0.048, 0.4852))
+    assert (d11.occluder.mesh, d11.occluder.size, d11.occluder.position) == (
+        "card_with_bar",
+        0.075,
+        (0.475, 0.57, 0.214),
+    )
+    assert d11.model.emitter == (1.0, 18.0) and d11.scene.resolution == (29, 36) and d11.simulate is None
+    assert (chair.wall.x, chair.wall.z) == ((0.543, 0.944), (0.064, 0.465))
+    assert (chair.occluder.mesh, chair.occluder.position) == ("chair", (0.52, 0.60, 0.23))
+    syn = load_config(CONFIGS / "paper_synthetic.yaml")
+    assert (syn.occluder.mesh, syn.occluder.size, syn.occluder.position) == ("card", 0.05, (0.52, 0.57, 0.30))
+    assert syn.scene.resolution == (50, 50) and syn.occluder.search.x == (0.47, 0.57)
+    assert [b[1] - b[0] for b in (syn.occluder.search.x, syn.occluder.search.y, syn.occluder.search.z)] == (
+        pytest.approx([0.1, 0.1, 0.1])
+    )
+    sim = syn.simulate
+    assert (sim.scene, sim.resolution, sim.photo_resolution, sim.snr_db, sim.sbr) == (
+        "builtin:mandrill_like",
+        (100, 100),
+        (1008, 1008),
+        45.0,
+        None,
+    )
+    ambient = load_config(CONFIGS / "ambient.yaml")
+    assert ambient.simulate.sbr == 1.0
+    assert replace(ambient, simulate=replace(ambient.simulate, sbr=None), output=syn.output) == syn
+    crb = load_config(CONFIGS / "crb.yaml")
+    assert crb.analysis.crb is True and replace(crb, analysis=d11.analysis, output=d11.output) == d11
+
+
+def test_defaults_and_plain_dict():
+    cfg = Config.from_dict({})
+    d = cfg.to_dict()
+    assert d["solver"] == {
+        "lam": 0.01,
+        "iterations": 500,
+        "tol": 1e-6,
+        "monotone": False,
+        "differencing": True,
+        "upper_bound": None,
+    }
+    assert d["scene"]["resolution"] == [29, 36] and d["simulate"] is None and d["occluder"]["search"] is None
+    assert Config.from_dict(yaml.safe_load(cfg.dump_yaml())) == cfg
+    assert cfg.model.torch_dtype is torch.float32 and cfg.model.torch_device() == torch.device("cpu")
+
+
+@pytest.mark.parametrize(
+    "data,message",
+    [
+        ({"solver": {"lamb": 0.1}}, "solver.lamb: unknown key; did you mean solver.lam?"),
+        ({"solvr": {}}, "solvr: unknown key; did you mean solver?"),
+        (
+            {"occluder": {"search": {"x": [0, 1], "y": [0.1, 0.2], "z": [0, 1], "w": 1}}},
+            "occluder.search.w: unknown",
+        ),
+        ({"scene": {"x": [0.4, 0.1]}}, "scene.x: expected finite [lo, hi] with lo < hi, got [0.4, 0.1]"),
+        ({"scene": {"resolution": [0, 3]}}, "scene.resolution[0]: expected an integer >= 1, got 0"),
+        ({"scene": {"resolution": [2.5, 3]}}, "scene.resolution[0]: expected an integer >= 1, got 2.5"),
+        ({"scene": {"resolution": [3]}}, "scene.resolution: expected [rows, columns]"),
+        ({"wall": {"depth": -1}}, "wall.depth: expected a finite number > 0, got -1"),
+        ({"solver": {"iterations": True}}, "solver.iterations: expected an integer >= 1, got True"),
+        ({"solver": {"lam": "abc"}}, "solver.lam: expected a number, got 'abc'"),
+        ({"solver": {"monotone": "yes"}}, "solver.monotone: expected true or false"),
+        ({"model": {"visibility": "fuzzy"}}, "model.visibility: expected one of hard, soft, got 'fuzzy'"),
+        ({"photo": {"saturation": 1.5}}, "photo.saturation: expected a number in (0, 1]"),
+        ({"photo": {"corners": [[1, 2]]}}, "photo.corners: expected 4 pixel positions"),
+        ({"photo": {"white_balance": [1, 0, 1]}}, "photo.white_balance[1]: expected a finite number > 0"),
+        ({"refine": {"widths": []}}, "refine.widths: expected a non-empty list"),
+        ({"occluder": {"position": [0.4, 1.2, 0.2]}}, "occluder.position: y = 1.2 must lie strictly between"),
+        ({"occluder": {"position": [0.4, 0.0, 0.2]}}, "occluder.position: y = 0.0 must lie strictly between"),
+        ({"occluder": {"search": {"x": [0, 1], "y": [0.1, 1.5], "z": [0, 1]}}}, "occluder.search.y: y = 1.5"),
+        ({"occluder": {"search": {"x": [0, 1]}}}, "occluder.search.y: missing (required)"),
+        ({"simulate": {}}, "simulate.scene: missing (required)"),
+        ({"simulate": {"scene": "builtin:"}}, "simulate.scene: expected 'builtin:NAME' with a name"),
+        ({"simulate": {"scene": "builtin:x", "photo_resolution": [100, 200]}}, "simulate.photo_resolution"),
+        ({"simulate": {"scene": "builtin:x", "position": [0.5, 2.0, 0.2]}}, "simulate.position: y = 2.0"),
+        ({"solver": 3}, "solver: expected a mapping, got 3"),
+    ],
+)
+def test_invalid_values_name_the_field(data, message):
+    with pytest.raises(PeriscopeError) as err:
+        Config.from_dict(data)
+    assert message in str(err.value) and "\n" not in str(err.value)
+
+
+def test_numeric_strings_and_null_sections():
+    cfg = Config.from_dict({"solver": {"tol": "1e-6"}, "occluder": {"search": None}, "simulate": None})
+    assert cfg.solver.tol == 1e-6 and cfg.occluder.search is None and cfg.simulate is None
+
+
+def test_overrides(tmp_path):
+    base = {"solver": {"lam": 0.01}}
+    out = apply_overrides(
+        base,
+        ["solver.lam=0.02", "scene.resolution=[10, 12]", "simulate.scene=builtin:x", "solver.upper_bound="],
+    )
+    assert out == {
+        "solver": {"lam": 0.02, "upper_bound": None},
+        "scene": {"resolution": [10, 12]},
+        "simulate": {"scene": "builtin:x"},
+    }
+    assert base == {"solver": {"lam": 0.01}}  # not modified
+    cfg = Config.from_dict(out)
+    assert cfg.solver.lam == 0.02 and cfg.scene.resolution == (10, 12) and cfg.simulate.seed == 0
+    assert (
+        Config.from_dict(apply_overrides({"simulate": {"scene": "builtin:x"}}, ["simulate=null"])).simulate
+        is None
+    )
+
+
+@pytest.mark.parametrize(
+    "item,message",
+    [
+        ("solver.lamb=1", "solver.lamb: unknown key; did you mean solver.lam?"),
+        ("sover.lam=1", "sover: unknown key; did you mean solver?"),
+        ("solver.lam.x=1", "solver.lam.x: solver.lam is a value, not a section"),
+        ("solver.lam", "--set: expected KEY=VALUE, got 'solver.lam'"),
+        ("=3", "--set: expected KEY=VALUE"),
+        ("solver.lam=[1", "--set solver.lam: cannot read value '[1' as YAML"),
+    ],
+)
+def test_bad_overrides(item, message):
+    with pytest.raises(PeriscopeError) as err:
+        apply_overrides({}, [item])
+    assert message in str(err.value)
+
+
+def test_paths_relative_to_the_config_file(tmp_path, monkeypatch):
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "photo.npy").write_bytes(b"")
+    (tmp_path / "data" / "part.obj").write_text("v 0 0 0\n")
+    (tmp_path / "scene.png").write_bytes(b"")
+    cfg_file = tmp_path / "data" / "cfg.yaml"
+    cfg_file.write_text(
+        "photo: {path: photo.npy}\noccluder: {mesh: part.obj}\nsimulate: {scene: ../scene.png}\n"
+    )
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    cfg = load_config(cfg_file)
+    assert Path(cfg.photo.path) == tmp_path / "data" / "photo.npy"
+    assert Path(cfg.occluder.mesh) == tmp_path / "data" / "part.obj"
+    assert Path(cfg.simulate.scene).resolve() == tmp_path / "scene.png"
+    (elsewhere / "other.npy").write_bytes(b"")  # overrides are relative to the working directory
+    assert Path(load_config(cfg_file, ["photo.path=other.npy"]).photo.path) == elsewhere / "other.npy"
+    assert load_config(cfg_file, ["occluder.mesh=chair"]).occluder.mesh == "chair"
+
+
+def test_missing_input_files_are_named(tmp_path):
+    cfg_file = tmp_path / "cfg.yaml"
+    cfg_file.write_text("occluder: {mesh: parts/missing.obj}\n")
+    with pytest.raises(PeriscopeError, match=r"occluder.mesh: .* file .*parts/missing.obj not found"):
+        load_config(cfg_file)
+    with pytest.raises(PeriscopeError, match=r"photo.path: photo .*nope.npy not found"):
+        Config.from_dict({"photo": {"path": str(tmp_path / "nope.npy")}})
+
+
+def test_bad_files(tmp_path):
+    with pytest.raises(PeriscopeError, match="no such config file"):
+        load_config(tmp_path / "absent.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("solver: {lam: [1, 2\n")
+    with pytest.raises(PeriscopeError, match=r"bad.yaml: not valid YAML") as err:
+        load_config(bad)
+    assert "\n" not in str(err.value)
+    bad.write_text("- 1\n- 2\n")
+    with pytest.raises(PeriscopeError, match="expected a mapping of sections at the top level, got list"):
+        load_config(bad)
+    empty = tmp_path / "empty.yaml"
+    empty.write_text("")
+    assert load_config(empty) == Config.from_dict({})

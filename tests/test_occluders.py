@@ -1,0 +1,94 @@
+"""Occluder meshes: presets, pose, rotation, mesh files, validation."""
+
+import numpy as np
+import pytest
+import torch
+
+from torchperiscope._checks import PeriscopeError
+from torchperiscope.occluders import axis_angle_to_matrix, card, card_with_bar, chair, load_mesh
+
+
+def test_card_reference_is_lower_left_corner():
+    V = card(0.05).vertices(torch.tensor([[0.52, 0.57, 0.30]], dtype=torch.float64))[0, 0]
+    assert V[:, 0].min() == 0.52 and V[:, 2].min() == 0.30
+    torch.testing.assert_close(V[:, 0].max(), torch.tensor(0.57, dtype=torch.float64))
+    assert bool((V[:, 1] == 0.57).all())
+
+
+def test_bar_reaches_the_floor_for_any_pose():
+    occ = card_with_bar(0.075)
+    for z in (0.1, 0.3):
+        V = occ.vertices(torch.tensor([[0.4, 0.5, z]], dtype=torch.float64))[0]
+        bar = V[1]
+        assert float(bar[:, 2].min()) == 0.0 and abs(float(bar[:, 2].max()) - z) < 1e-12
+        torch.testing.assert_close(bar[:, 0].mean(), torch.tensor(0.4 + 0.0375, dtype=torch.float64))
+        assert abs(float(bar[:, 0].max() - bar[:, 0].min()) - 0.0055) < 1e-12
+
+
+def test_chair_has_twelve_plates_with_seat_at_reference():
+    occ = chair()
+    assert occ.n_faces == 12 and not occ.is_axis_aligned_rectangles()
+    V = occ.vertices(torch.tensor([[0.5, 0.6, 0.2]], dtype=torch.float64))[0]
+    assert abs(float(V[..., 0].min()) - 0.5) < 1e-12 and abs(float(V[..., 1].min()) - 0.6) < 1e-12
+    assert abs(float(V[..., 2].max()) - 0.275) < 1e-12 and float(V[..., 2].min()) == 0.0
+
+
+def test_rotation_is_orthonormal_and_differentiable():
+    r = torch.tensor([[0.3, -0.2, 0.5], [0.0, 0.0, 0.0], [1e-6, 0.0, 0.0]], dtype=torch.float64, requires_grad=True)
+    R = axis_angle_to_matrix(r)
+    eye = torch.eye(3, dtype=torch.float64).expand(3, 3, 3)
+    torch.testing.assert_close(R @ R.transpose(1, 2), eye)
+    torch.testing.assert_close(torch.linalg.det(R), torch.ones(3, dtype=torch.float64))
+    assert torch.autograd.gradcheck(axis_angle_to_matrix, (r,))
+    # a quarter turn about z maps x to y
+    Rz = axis_angle_to_matrix(torch.tensor([[0, 0, np.pi / 2]], dtype=torch.float64))[0]
+    torch.testing.assert_close(Rz @ torch.tensor([1.0, 0, 0], dtype=torch.float64),
+                               torch.tensor([0.0, 1, 0], dtype=torch.float64))
+
+
+def test_pose_rotation_about_reference_point():
+    occ = card(0.1)
+    p = torch.tensor([[0.2, 0.5, 0.1, 0.0, 0.0, np.pi / 2]], dtype=torch.float64)
+    V = occ.vertices(p)[0, 0]
+    # the reference corner stays put; the card now lies in the plane x = 0.2
+    assert bool((V[:, 0] - 0.2).abs().max() < 1e-12)
+    assert any(torch.allclose(v, torch.tensor([0.2, 0.5, 0.1], dtype=torch.float64)) for v in V)
+
+
+def _write_obj(path, verts, faces):
+    with open(path, "w") as f:
+        for v in verts:
+            f.write("v {} {} {}\n".format(*v))
+        for fc in faces:
+            f.write("f {} {} {}\n".format(*(i + 1 for i in fc)))
+
+
+def test_load_mesh_merges_coplanar_triangles_and_drops_degenerate(tmp_path):
+    verts = [[0.4, 0.5, 0.2], [0.5, 0.5, 0.2], [0.5, 0.5, 0.3], [0.4, 0.5, 0.3], [0.45, 0.5, 0.25]]
+    faces = [[0, 1, 2], [0, 2, 3], [0, 4, 2]]  # the third is degenerate (collinear)
+    _write_obj(tmp_path / "card.obj", verts, faces)
+    occ = load_mesh(tmp_path / "card.obj")
+    assert occ.n_faces == 1 and int(occ.valid.sum()) == 4 and occ.is_axis_aligned_rectangles()
+    V = occ.vertices(torch.zeros(1, 3, dtype=torch.float64))[0, 0]
+    torch.testing.assert_close(V.amin(0), torch.tensor([0.4, 0.5, 0.2], dtype=torch.float64))
+
+
+def test_load_mesh_of_a_box_keeps_six_faces(tmp_path):
+    import trimesh
+
+    box = trimesh.creation.box(extents=(0.05, 0.05, 0.05))
+    box.apply_translation([0.5, 0.5, 0.2])
+    box.export(tmp_path / "box.stl")
+    occ = load_mesh(tmp_path / "box.stl")
+    assert occ.n_faces == 6 and bool((occ.valid.sum(1) == 4).all())
+
+
+def test_load_mesh_errors(tmp_path):
+    with pytest.raises(PeriscopeError, match="no such file"):
+        load_mesh(tmp_path / "missing.obj")
+    (tmp_path / "bad.stl").write_bytes(b"\x00garbage\xff" * 3)
+    with pytest.raises(PeriscopeError, match="bad.stl"):
+        load_mesh(tmp_path / "bad.stl")
+    (tmp_path / "empty.obj").write_text("# nothing\n")
+    with pytest.raises(PeriscopeError, match="empty.obj"):
+        load_mesh(tmp_path / "empty.obj")

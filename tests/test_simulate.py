@@ -1,0 +1,62 @@
+"""Synthetic photographs: resampling, noise level, ambient level, reproducibility, finer model."""
+
+import torch
+from _setups import d11, pose
+
+from torchperiscope.occluders import card
+from torchperiscope.simulate import add_noise, ambient_field, area_resample, bin_photo, builtin_scene, simulate_photo
+from torchperiscope.transport import render
+
+
+def test_area_resample_is_exact_area_average(gen):
+    x = torch.rand(2, 3, 10, 15, generator=gen, dtype=torch.float64)
+    y = area_resample(x, (4, 6))  # non-integer factors 2.5
+    torch.testing.assert_close(y.mean((-2, -1)), x.mean((-2, -1)))
+    torch.testing.assert_close(area_resample(x, (5, 5)), torch.nn.functional.avg_pool2d(x, (2, 3)))
+    # first output pixel of the 2.5 x 2.5 case: rows 0, 1 and half of row 2
+    w = torch.tensor([1, 1, 0.5], dtype=torch.float64) / 2.5
+    torch.testing.assert_close(y[0, 0, 0, 0], torch.einsum("i,j,ij->", w, w, x[0, 0, :3, :3]))
+
+
+def test_noise_reaches_target_snr_and_is_reproducible():
+    x = torch.rand(1, 3, 64, 64, generator=torch.Generator().manual_seed(0), dtype=torch.float64) + 1
+    y1, s = add_noise(x, 30, torch.Generator().manual_seed(3))
+    y2, _ = add_noise(x, 30, torch.Generator().manual_seed(3))
+    assert torch.equal(y1, y2)
+    snr = 10 * torch.log10((x**2).mean() / ((y1 - x) ** 2).mean())
+    assert abs(float(snr) - 30) < 0.1
+    y3, _ = add_noise(x, None, torch.Generator().manual_seed(3), poisson_peak=1e4)
+    rel = ((y3 - x) ** 2).mean() / x.mean() * 1e4 / x.max()
+    assert 0.8 < float(rel) < 1.2  # shot-noise variance = signal in photon units
+
+
+def test_ambient_field_is_smooth_with_unit_mean(gen):
+    b = ambient_field((2, 3, 20, 30), gen)
+    torch.testing.assert_close(b.mean((-2, -1)), torch.ones(2, 3, dtype=torch.float64))
+    assert float(b.min()) > 0.6 and float((b[..., 1:, :] - b[..., :-1, :]).abs().max()) < 0.05
+
+
+def test_simulation_hits_sbr_and_snr_and_converges_to_the_model():
+    g = d11((9, 11), (21, 21))
+    gt = builtin_scene("shapes", (18, 22))[None]
+    p = pose(0.5, 0.57, 0.3)
+    sim = simulate_photo(gt, g, card(0.05), p, photo_resolution=(63, 63), quadrature=4, snr_db=40, sbr=0.5,
+                         generator=torch.Generator().manual_seed(1))
+    sbr = sim.clean.mean() / sim.ambient.mean()
+    assert abs(float(sbr) - 0.5) < 1e-9
+    noise = sim.photo - sim.clean - sim.ambient
+    snr = 10 * torch.log10(((sim.clean + sim.ambient) ** 2).mean() / (noise**2).mean())
+    assert abs(float(snr) - 40) < 0.3
+    # the finer model differs from the coarse one, but by little: not an inverse crime, not a different world
+    coarse = render(area_resample(gt, (9, 11)), g, card(0.05), p, quadrature=1)
+    rel = float((coarse - sim.clean).norm() / sim.clean.norm())
+    assert 1e-4 < rel < 0.05
+    # and it converges: more sources and pixels change the photo less and less
+    fine2 = simulate_photo(gt, g, card(0.05), p, photo_resolution=(126, 126), quadrature=8, snr_db=None).clean
+    assert float((fine2 - sim.clean).norm() / fine2.norm()) < rel
+
+
+def test_bin_photo_integer_and_fractional():
+    x = torch.arange(36.0).reshape(1, 1, 6, 6)
+    torch.testing.assert_close(bin_photo(x, (3, 3)), torch.nn.functional.avg_pool2d(x, 2))
+    assert bin_photo(x, (4, 4)).shape == (1, 1, 4, 4)
