@@ -43,7 +43,7 @@ def test_shipped_config_values():
     )
     sim = syn.simulate
     assert (sim.scene, sim.resolution, sim.photo_resolution, sim.snr_db, sim.sbr) == (
-        "builtin:mandrill_like",
+        "builtin:shapes",
         (100, 100),
         (1008, 1008),
         45.0,

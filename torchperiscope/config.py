@@ -364,7 +364,9 @@ class RefineConfig(_Section):
 
     enabled: bool = _value(True, _bool)
     iterations: int = _value(40, _integer(1))
-    widths: tuple[float, ...] = _value((3.0, 1.5, 0.75), _tuple(_positive, None, "a non-empty list of widths"))
+    widths: tuple[float, ...] = _value(
+        (3.0, 1.5, 0.75), _tuple(_positive, None, "a non-empty list of widths")
+    )
     lr: float = _value(0.002, _positive)
 
 
@@ -429,10 +431,11 @@ class Config(_Section):
         if sim is not None:
             if sim.position is not None:
                 inside(sim.position[1], "simulate.position")
-            if any(p < r for p, r in zip(sim.photo_resolution, self.photo.resolution)):
+            if any(p < r for p, r in zip(sim.photo_resolution, self.photo.resolution, strict=True)):
+                need, got = list(self.photo.resolution), list(sim.photo_resolution)
                 raise PeriscopeError(
-                    f"simulate.photo_resolution: expected at least photo.resolution "
-                    f"{list(self.photo.resolution)} (binning cannot upsample), got {list(sim.photo_resolution)}"
+                    f"simulate.photo_resolution: expected at least photo.resolution {need} (binning "
+                    f"cannot upsample), got {got}"
                 )
 
 
@@ -511,6 +514,8 @@ def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
     if data is None:
         data = {}
     if not isinstance(data, dict):
-        raise PeriscopeError(f"{path}: expected a mapping of sections at the top level, got {type(data).__name__}")
+        raise PeriscopeError(
+            f"{path}: expected a mapping of sections at the top level, got {type(data).__name__}"
+        )
     _resolve_input_paths(data, path.resolve().parent)
     return Config.from_dict(apply_overrides(data, overrides))

@@ -374,8 +374,13 @@ def _matrix(setup, occluder, pose, V, mode, width) -> torch.Tensor:
     if _separable(setup, occluder, pose):
         Fz, Ex = _separable_factors(setup, occluder, V, mode, width)
         B, L = Fz.shape[:2]
-        A = torch.bmm(Fz.permute(0, 2, 3, 1).reshape(B, H * h, L), Ex.reshape(B, L, W * w))
-        return A.reshape(B, H, h, W, w).permute(0, 1, 3, 2, 4).reshape(B, H * W, h * w).clamp_min(0)
+        A = torch.empty(B, H, W, h, w, dtype=Fz.dtype, device=Fz.device)
+        Fp, Ex = Fz.permute(0, 2, 3, 1), Ex.reshape(B, L, W * w)
+        step = max(1, H // 8)  # blocks of wall rows: the transposed temporary stays ~1/8 of A
+        for i0 in range(0, H, step):
+            blk = torch.bmm(Fp[:, i0:i0 + step].reshape(B, -1, L), Ex).reshape(B, -1, h, W, w)
+            A[:, i0:i0 + step] = blk.permute(0, 1, 3, 2, 4)
+        return A.reshape(B, H * W, h * w).clamp_min_(0)
     free = _free(setup)
     if V is None:
         return free[None]

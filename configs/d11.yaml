@@ -1,0 +1,57 @@
+# Experiment "D11" (Saunders, Murray-Bruce & Goyal, Nature 2019): LCD monitor scene, square card
+# on a thin vertical bar. Geometry from /work/shared/reference/README.md; metres, scene plane y = 0,
+# wall y = D.
+# Reconstruct a photo with:  torchperiscope reconstruct PHOTO --config configs/d11.yaml --out DIR
+scene:
+  x: [0.021, 0.429]        # the 0.408 x 0.3085 m LCD, anchored at its largest-x, largest-z corner
+  z: [0.136, 0.4445]
+  resolution: [29, 36]     # 29 rows x 36 columns of 35 x 35-pixel LCD blocks
+wall:
+  depth: 1.03
+  x: [0.521, 0.9582]       # camera FOV on the wall (a 0.4372 m square)
+  z: [0.048, 0.4852]
+occluder:
+  mesh: card_with_bar
+  size: 0.075
+  position: [0.475, 0.570, 0.214]   # measured lower-left corner of the card
+  rotation: null
+  search: {x: [0.1, 0.6], y: [0.1, 0.6], z: [0.0, 0.3]}   # the published coarse search box
+photo:
+  path: null
+  resolution: [126, 126]   # 1008 x 1008 Bayer-binned photo, binned 8x
+  corners: null
+  white_balance: null
+  camera_matrix: null
+  saturation: 0.98
+model:
+  quadrature: 4            # the published reconstruction used 6 x 6 sources per block
+  emitter: [1, 18]         # the published LCD model: cos^1 horizontally, cos^18 vertically
+  visibility: hard
+  soft_width: 1.0
+  dtype: float32
+  device: auto
+solver:
+  lam: 0.01
+  iterations: 1100         # the published FISTA cap
+  tol: 1.0e-6
+  monotone: false
+  differencing: true
+  upper_bound: null
+localize:
+  wall_resolution: [63, 63]   # the published localization resolution (16x binning)
+  quadrature: 2
+  grid: [5, 5, 5]             # the published coarse grid
+  refine_steps: 3
+  rank: 10
+refine:
+  enabled: true
+  iterations: 40
+  widths: [3.0, 1.5, 0.75]
+  lr: 0.002
+analysis:
+  cfov: true
+  crb: false
+  crb_resolution: [10, 10]
+  noise_sigma: 1.0
+output:
+  dir: runs/d11

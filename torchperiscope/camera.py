@@ -1,0 +1,418 @@
+"""Photo input: one loader from camera RAW, 16-bit TIFF, 8-bit sRGB or float arrays to linear RGB.
+
+:func:`load_photo` returns a :class:`Photo`: ``image`` (3, H, W) linear RGB, ``valid`` (1, H, W)
+(False = saturated, outside the photo or otherwise unusable) and ``meta`` (JSON-serialisable).
+Row 0 is the top of the camera's field of view, column 0 its smallest x.
+
+Processing order: decode (per format, below) -> white balance -> camera matrix -> negative values
+clipped to 0 (count in ``meta["negative_fraction"]``: black-level noise and colour matrices produce
+them; clipping is the conventional, slightly biased choice) -> rectification from the FOV corners
+-> area binning to ``resolution``.
+
+Formats (by file suffix):
+
+- camera RAW (``.dng``, ``.nef``, ``.cr2``, ...) via rawpy: per-site black level, division by
+  ``white - black``, saturation mask (normalised value >= ``saturation`` or raw >= white level),
+  2 x 2 Bayer binning to R, mean of the two G, B (a binned pixel is invalid if any of its 4 sites is
+  saturated), then division by exposure time x ISO / 100 when the file records them. Files that are
+  not a 2 x 2 RGGB-type Bayer mosaic (Foveon, linear DNG, 4-channel stacks such as some NEFs) are
+  refused.
+- ``.tif``/``.tiff``, ``.png``, ``.jpg``/``.jpeg`` by pixel type: uint16 is linear (divided by
+  65535); uint8 is sRGB-encoded (decoded with colour-science, with a warning: 8 bits lose the
+  penumbra's faint contrast); float TIFF is linear as stored. 16-bit PNG is refused (Pillow reduces
+  16-bit RGB PNG to 8 bits). RGBA drops the alpha channel. Integer data are masked at ``saturation``.
+- ``.npy``/``.npz`` float arrays, linear as stored, (H, W, 3) or (3, H, W) (channels-last wins when
+  both fit); an ``.npz`` must hold one array or one named ``image``. Float data have no known full
+  scale, so nothing is masked as saturated.
+
+Example:
+    >>> import numpy as np, tempfile, pathlib
+    >>> f = pathlib.Path(tempfile.mkdtemp()) / "p.npy"
+    >>> np.save(f, np.ones((37, 31, 3)))
+    >>> photo = load_photo(f, resolution=(5, 7))
+    >>> tuple(photo.image.shape), bool(photo.valid.all()), photo.meta["format"]
+    ((3, 5, 7), True, 'npy')
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from torchperiscope._checks import PeriscopeError, check_finite, check_shape
+
+__all__ = ["Photo", "load_photo", "rectify", "bin_area", "RAW_SUFFIXES"]
+
+RAW_SUFFIXES = frozenset(
+    ".dng .nef .nrw .cr2 .cr3 .crw .arw .srf .sr2 .raf .orf .rw2 .pef .srw .3fr .iiq .erf .kdc .dcr "
+    ".mos .mrw .rwl .raw".split()
+)
+_IMAGE_SUFFIXES = {".tif": "tiff", ".tiff": "tiff", ".png": "png", ".jpg": "jpeg", ".jpeg": "jpeg"}
+_VALID_FRACTION = 0.999  # a resampled pixel is valid when at least this fraction of it is valid
+_EIGHT_BIT_WARNING = (
+    "8-bit sRGB input: quantization loses the penumbra's faint contrast; prefer RAW or 16-bit"
+)
+
+
+@dataclass
+class Photo:
+    """A linear photo of the wall: ``image`` (3, H, W), ``valid`` (1, H, W) bool, ``meta`` dict."""
+
+    image: torch.Tensor
+    valid: torch.Tensor
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def load_photo(
+    path: str | Path,
+    *,
+    resolution: Sequence[int] | None = None,
+    corners: Sequence[Sequence[float]] | None = None,
+    white_balance: Sequence[float] | None = None,
+    camera_matrix: Sequence[Sequence[float]] | None = None,
+    saturation: float = 0.98,
+    dtype: torch.dtype = torch.float32,
+) -> Photo:
+    """Load a photo of the wall as linear RGB (see the module docstring for formats and order).
+
+    Args:
+        path: RAW, TIFF, PNG, JPEG, ``.npy`` or ``.npz`` file.
+        resolution: working (H, W) after area binning; None keeps the (rectified) native size.
+        corners: pixel positions (x = column, y = row; integer = pixel centre) of the FOV's corners,
+            top-left, top-right, bottom-right, bottom-left, on the decoded grid (for RAW the
+            Bayer-binned one, half the sensor's size); the FOV is warped onto a grid whose pixel
+            cells tile it exactly (see :func:`rectify`).
+        white_balance: 3 positive gains multiplying R, G, B.
+        camera_matrix: 3 x 3 matrix applied to each pixel's RGB after white balance.
+        saturation: normalised level in (0, 1] at and above which integer data are saturated.
+        dtype: floating dtype of ``image``.
+
+    Returns:
+        :class:`Photo` with ``meta`` keys ``path``, ``format``, ``encoding``, ``native_shape``,
+        ``saturation``, ``saturated_fraction``, ``negative_fraction``, ``valid_fraction``,
+        ``shape``, ``warnings`` and, when they apply, ``bayer_pattern``, ``black_level``,
+        ``white_level``, ``exposure_time``, ``iso``, ``exposure_factor``, ``white_balance``,
+        ``camera_matrix``, ``corners``, ``rectified_shape``, ``cropped_to_even``.
+
+    Raises:
+        PeriscopeError: unreadable, unsupported or corrupt file (named), NaN/Inf, wrong array
+            shape, every pixel saturated, bad arguments.
+    """
+    path = Path(path)
+    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+        raise PeriscopeError(f"dtype: expected a floating torch dtype, got {dtype!r}")
+    if isinstance(saturation, bool) or not 0.0 < float(saturation) <= 1.0:
+        raise PeriscopeError(f"saturation: expected a number in (0, 1], got {saturation!r}")
+    if resolution is not None:
+        _check_resolution(resolution)
+    if not path.is_file():
+        raise PeriscopeError(f"{path}: no such photo file")
+    suffix = path.suffix.lower()
+    meta: dict[str, Any] = {"path": str(path), "saturation": float(saturation), "warnings": []}
+    if suffix in RAW_SUFFIXES:
+        image, valid = _read_raw(path, float(saturation), meta)
+    elif suffix in _IMAGE_SUFFIXES:
+        image, valid = _read_image(path, _IMAGE_SUFFIXES[suffix], float(saturation), meta)
+    elif suffix in (".npy", ".npz"):
+        image, valid = _read_array(path, meta)
+    else:
+        supported = sorted(RAW_SUFFIXES | set(_IMAGE_SUFFIXES) | {".npy", ".npz"})
+        raise PeriscopeError(
+            f"{path}: unsupported photo format {suffix!r}; expected one of {' '.join(supported)}"
+        )
+    meta["native_shape"] = list(image.shape[-2:])
+    meta["saturated_fraction"] = float((~valid).double().mean())
+    if not bool(valid.any()):
+        raise PeriscopeError(f"{path}: every pixel is saturated (>= {saturation} of full scale)")
+
+    if white_balance is not None:
+        gains = _as_tensor(white_balance, (3,), "white_balance")
+        if bool((gains <= 0).any()):
+            raise PeriscopeError(f"white_balance: expected 3 positive gains, got {list(white_balance)}")
+        image = image * gains[:, None, None]
+        meta["white_balance"] = gains.tolist()
+    if camera_matrix is not None:
+        matrix = _as_tensor(camera_matrix, (3, 3), "camera_matrix")
+        image = torch.einsum("ij,jhw->ihw", matrix, image)
+        meta["camera_matrix"] = matrix.tolist()
+    meta["negative_fraction"] = float((image < 0).double().mean())
+    image = image.clamp_min(0.0)
+
+    if corners is not None:
+        image, valid = rectify(image, valid, corners)
+        meta["corners"] = [[float(v) for v in c] for c in corners]
+        meta["rectified_shape"] = list(image.shape[-2:])
+    if resolution is not None:
+        image, valid = bin_area(image, valid, resolution)
+    if not bool(valid.any()):
+        raise PeriscopeError(f"{path}: no valid pixel left after rectification and binning")
+    meta["shape"] = list(image.shape[-2:])
+    meta["valid_fraction"] = float(valid.double().mean())
+    for message in meta["warnings"]:
+        warnings.warn(f"{path}: {message}", UserWarning, stacklevel=2)
+    return Photo(image.to(dtype), valid, meta)
+
+
+def rectify(
+    image: torch.Tensor, valid: torch.Tensor | None, corners: Sequence[Sequence[float]]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Warp the quadrilateral ``corners`` of ``image`` (C, H, W) onto an upright grid (kornia).
+
+    ``corners`` are (x = column, y = row) pixel positions, integer = pixel centre, ordered top-left,
+    top-right, bottom-right, bottom-left, and must form a convex quadrilateral. The output has
+    ``round(max(top, bottom edge length))`` columns and ``round(max(left, right))`` rows; its pixel
+    cells tile the quadrilateral exactly (output corner (-0.5, -0.5) <- top-left corner). Bilinear
+    sampling; ``valid`` (1, H, W) bool (None = all valid) is warped bilinearly and thresholded at
+    0.999, so pixels touching invalid ones or lying outside the photo are invalid.
+
+    Returns:
+        (image (C, h, w), valid (1, h, w) bool).
+    """
+    from kornia.geometry.transform import get_perspective_transform, warp_perspective
+
+    dims = check_shape(image, ["C", "H", "W"], "image")
+    valid = _valid_or_ones(valid, dims["H"], dims["W"], image.device)
+    c = _as_tensor(corners, (4, 2), "corners").to(image.device)
+    edges = c.roll(-1, dims=0) - c
+    cross = edges[:, 0] * edges.roll(-1, dims=0)[:, 1] - edges[:, 1] * edges.roll(-1, dims=0)[:, 0]
+    if not bool((cross > 0).all()):
+        raise PeriscopeError(
+            "corners: expected a convex quadrilateral ordered top-left, top-right, bottom-right, "
+            f"bottom-left (x = column, y = row), got {c.tolist()}"
+        )
+    lengths = edges.norm(dim=1)  # top, right, bottom, left
+    w = max(1, round(float(torch.maximum(lengths[0], lengths[2]))))
+    h = max(1, round(float(torch.maximum(lengths[1], lengths[3]))))
+    dst = c.new_tensor([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
+    m = get_perspective_transform(c[None], dst[None]).to(image.dtype)
+    kwargs = {"mode": "bilinear", "padding_mode": "zeros", "align_corners": True}
+    out = warp_perspective(image[None], m, (h, w), **kwargs)[0]
+    v = warp_perspective(valid[None].to(image.dtype), m, (h, w), **kwargs)[0]
+    return out, v >= _VALID_FRACTION
+
+
+def bin_area(
+    image: torch.Tensor, valid: torch.Tensor | None, resolution: Sequence[int]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Area-bin ``image`` (C, H, W) to ``resolution`` (h, w) <= (H, W), averaging valid pixels only.
+
+    Exact fractional-area weights, so the mean of a fully valid image is preserved for any factor
+    (an integer factor is plain mean pooling). A binned pixel is valid when >= 0.999 of its area is
+    valid; one with no valid area keeps the plain area mean. ``valid`` (1, H, W) bool, None = all.
+
+    Returns:
+        (image (C, h, w), valid (1, h, w) bool).
+    """
+    dims = check_shape(image, ["C", "H", "W"], "image")
+    valid = _valid_or_ones(valid, dims["H"], dims["W"], image.device)
+    h, w = _check_resolution(resolution, (dims["H"], dims["W"]))
+    if (h, w) == (dims["H"], dims["W"]):
+        return image, valid
+    rows = _area_matrix(dims["H"], h, image)
+    cols = _area_matrix(dims["W"], w, image)
+    weight = valid.to(image.dtype)
+    area = rows @ weight @ cols.T
+    plain = rows @ image @ cols.T
+    masked = rows @ (image * weight) @ cols.T
+    out = torch.where(area > 0, masked / area.clamp_min(torch.finfo(image.dtype).tiny), plain)
+    return out, area >= _VALID_FRACTION
+
+
+def _check_resolution(resolution: Sequence[int], limit: tuple[int, int] | None = None) -> tuple[int, int]:
+    """(h, w) of positive ints, at most ``limit`` (binning cannot upsample)."""
+    ok = (
+        isinstance(resolution, Sequence)
+        and len(resolution) == 2
+        and all(isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in resolution)
+    )
+    if not ok or (limit is not None and (resolution[0] > limit[0] or resolution[1] > limit[1])):
+        bound = "" if limit is None else f" at most the photo's size {limit}"
+        raise PeriscopeError(f"resolution: expected 2 positive integers (H, W){bound}, got {resolution!r}")
+    return resolution[0], resolution[1]
+
+
+def _area_matrix(n_in: int, n_out: int, like: torch.Tensor) -> torch.Tensor:
+    """(n_out, n_in) weights: overlap of output bin i with input pixel j over the bin width."""
+    scale = n_in / n_out
+    edges = torch.arange(n_out + 1, dtype=torch.float64) * scale
+    j = torch.arange(n_in, dtype=torch.float64)
+    overlap = (torch.minimum(edges[1:, None], j + 1) - torch.maximum(edges[:-1, None], j)).clamp_min(0.0)
+    return (overlap / scale).to(dtype=like.dtype, device=like.device)
+
+
+def _valid_or_ones(valid: torch.Tensor | None, h: int, w: int, device: torch.device) -> torch.Tensor:
+    if valid is None:
+        return torch.ones(1, h, w, dtype=torch.bool, device=device)
+    check_shape(valid, [1, h, w], "valid")
+    return valid.bool()
+
+
+def _as_tensor(value: Any, shape: tuple[int, ...], name: str) -> torch.Tensor:
+    try:
+        t = torch.as_tensor(np.asarray(value, dtype=np.float64))
+    except (TypeError, ValueError):
+        raise PeriscopeError(f"{name}: expected numbers of shape {shape}, got {value!r}") from None
+    if tuple(t.shape) != shape:
+        raise PeriscopeError(f"{name}: expected shape {shape}, got {tuple(t.shape)}")
+    check_finite(t, name)
+    return t
+
+
+# ---------------------------------------------------------------- RAW
+def _read_raw(path: Path, saturation: float, meta: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+    import rawpy
+
+    try:
+        with rawpy.imread(str(path)) as raw:
+            pattern = raw.raw_pattern
+            if raw.raw_type != rawpy.RawType.Flat or pattern is None or pattern.shape != (2, 2):
+                shape = tuple(raw.raw_image_visible.shape)
+                raise PeriscopeError(
+                    f"{path}: not a 2x2 Bayer mosaic (LibRaw gives a {shape} array, colour pattern "
+                    f"{None if pattern is None else pattern.tolist()}); convert it to a linear 16-bit TIFF"
+                )
+            data = raw.raw_image_visible.copy()  # a view into LibRaw's buffer: copy inside `with`
+            colors = raw.raw_colors_visible.copy()
+            black = np.asarray(raw.black_level_per_channel, dtype=np.float64)
+            white = float(raw.white_level)
+            desc = raw.color_desc.decode("ascii", "replace")
+            other = getattr(raw, "other", None)
+    except rawpy.LibRawError as e:
+        detail = e.args[0].decode("ascii", "replace") if e.args and isinstance(e.args[0], bytes) else str(e)
+        raise PeriscopeError(f"{path}: cannot read the RAW file ({type(e).__name__}: {detail})") from None
+
+    h, w = data.shape[0] // 2 * 2, data.shape[1] // 2 * 2
+    if (h, w) != data.shape:
+        meta["cropped_to_even"] = True
+        data, colors = data[:h, :w], colors[:h, :w]
+    site_colors = colors[:2, :2]
+    if not np.array_equal(colors, np.tile(site_colors, (h // 2, w // 2))):
+        raise PeriscopeError(f"{path}: not a 2x2 Bayer mosaic (the colour filter pattern varies)")
+    letters = [desc[c] if c < len(desc) else "?" for c in site_colors.ravel()]
+    if sorted(letters) != ["B", "G", "G", "R"]:
+        raise PeriscopeError(
+            f"{path}: unsupported colour filter pattern {''.join(letters)} (expected R, G, G, B)"
+        )
+
+    planes: dict[str, list[torch.Tensor]] = {"R": [], "G": [], "B": []}
+    saturated = torch.zeros(h // 2, w // 2, dtype=torch.bool)
+    for k, letter in enumerate(letters):
+        i, j = divmod(k, 2)
+        site = torch.from_numpy(data[i::2, j::2].astype(np.float64))
+        b = black[site_colors[i, j]]  # = black_level_per_channel[raw_colors_visible] on this site
+        norm = (site - b) / (white - b)
+        saturated |= (site >= white) | (norm >= saturation)
+        planes[letter].append(norm)
+    image = torch.stack([planes["R"][0], (planes["G"][0] + planes["G"][1]) / 2, planes["B"][0]])
+
+    shutter = float(getattr(other, "shutter_speed", 0.0) or 0.0)
+    iso = float(getattr(other, "iso_speed", 0.0) or 0.0)
+    factor = (1.0 / shutter if shutter > 0 else 1.0) * (100.0 / iso if iso > 0 else 1.0)
+    meta.update(
+        format="raw",
+        encoding="bayer",
+        bayer_pattern="".join(letters),
+        black_level=black.tolist(),
+        white_level=white,
+        exposure_time=shutter if shutter > 0 else None,
+        iso=iso if iso > 0 else None,
+        exposure_factor=factor,
+    )
+    return image * factor, ~saturated[None]
+
+
+# ---------------------------------------------------------------- TIFF / PNG / JPEG
+def _read_image(
+    path: Path, kind: str, saturation: float, meta: dict[str, Any]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    if kind == "png" and _png_bit_depth(path) == 16:
+        raise PeriscopeError(
+            f"{path}: 16-bit PNG is not supported (Pillow reduces 16-bit RGB to 8 bits); save a 16-bit TIFF"
+        )
+    try:
+        if kind == "tiff":
+            import tifffile
+
+            arr = tifffile.imread(path)
+        else:
+            import imageio.v3 as iio
+
+            arr = iio.imread(path, plugin="pillow")
+    except Exception as e:  # readers raise many types (OSError, ValueError, TiffFileError, ...)
+        raise PeriscopeError(f"{path}: cannot read the image ({type(e).__name__}: {e})") from None
+    arr = np.asarray(arr)
+    if arr.ndim == 3 and arr.shape[-1] == 4:
+        arr = arr[..., :3]
+    image = _channels_first(arr, path)
+    meta["format"] = kind
+    if arr.dtype == np.uint16:
+        meta["encoding"] = "linear16"
+        image = image / 65535.0
+    elif arr.dtype == np.uint8:
+        meta["encoding"] = "srgb8"
+        meta["warnings"].append(_EIGHT_BIT_WARNING)
+        image = torch.from_numpy(_srgb_decode(image.numpy() / 255.0))
+    elif np.issubdtype(arr.dtype, np.floating):
+        meta["encoding"] = "float"
+        check_finite(image, str(path))
+        return image, torch.ones(1, *image.shape[-2:], dtype=torch.bool)
+    else:
+        raise PeriscopeError(f"{path}: unsupported pixel type {arr.dtype} (expected uint8, uint16 or float)")
+    return image, ~(image >= saturation).any(dim=0, keepdim=True)
+
+
+def _png_bit_depth(path: Path) -> int | None:
+    """Bit depth from the PNG header, None when the file does not start like a PNG."""
+    with open(path, "rb") as f:
+        head = f.read(25)
+    if len(head) < 25 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        return None
+    return head[24]
+
+
+def _srgb_decode(v: np.ndarray) -> np.ndarray:
+    """sRGB-encoded values in [0, 1] to linear (IEC 61966-2-1) with colour-science."""
+    import colour
+
+    return np.asarray(colour.cctf_decoding(v, function="sRGB"), dtype=np.float64)
+
+
+# ---------------------------------------------------------------- arrays
+def _read_array(path: Path, meta: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+    try:
+        loaded = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as e:
+        raise PeriscopeError(f"{path}: cannot read the array ({type(e).__name__}: {e})") from None
+    if isinstance(loaded, np.lib.npyio.NpzFile):
+        with loaded:
+            names = list(loaded.files)
+            if "image" not in names and len(names) != 1:
+                raise PeriscopeError(f"{path}: expected one array or one named 'image', found {names}")
+            arr = loaded["image" if "image" in names else names[0]]
+        meta["format"] = "npz"
+    else:
+        arr = loaded
+        meta["format"] = "npy"
+    if not np.issubdtype(arr.dtype, np.floating):
+        raise PeriscopeError(f"{path}: expected a float array, got dtype {arr.dtype}")
+    meta["encoding"] = "float"
+    image = _channels_first(arr, path)
+    check_finite(image, str(path))
+    return image, torch.ones(1, *image.shape[-2:], dtype=torch.bool)
+
+
+def _channels_first(arr: np.ndarray, path: Path) -> torch.Tensor:
+    """(H, W, 3) or (3, H, W) -> float64 tensor (3, H, W); channels-last wins when both fit."""
+    if arr.ndim == 3 and arr.shape[-1] == 3:
+        arr = np.moveaxis(arr, -1, 0)
+    elif not (arr.ndim == 3 and arr.shape[0] == 3):
+        raise PeriscopeError(
+            f"{path}: expected an RGB array of shape (H, W, 3) or (3, H, W), got {arr.shape}"
+        )
+    return torch.from_numpy(np.ascontiguousarray(arr, dtype=np.float64))

@@ -1,0 +1,410 @@
+"""A generic, resumable stage runner (no physics): stages, callbacks, run folder, progress bars.
+
+A :class:`Runner` calls an ordered list of :class:`Stage` s. Each stage is ``fn(context) ->
+dict`` of outputs; ``context`` holds ``"config"`` (the plain config dict), ``"run"`` (the
+:class:`RunFolder`) and one entry per finished stage, ``context[name] -> outputs``. Outputs may be
+tensors, numpy arrays, JSON values (numbers, strings, bools, None, lists/dicts of them) and
+matplotlib figures. Run folder layout::
+
+    config.yaml                 resolved config, rewritten at every start
+    stages/<name>.pt            the stage's tensors (torch.save; reloaded on the CPU)
+    stages/<name>.npz           the stage's numpy arrays
+    stages/<name>.done.json     marker: fingerprint, upstream marker ids, seconds, JSON values, files
+    figures/<name>-<key>.png    figures (the context holds their Path; the figure is closed)
+    metrics.csv                 appended: run, stage, name, value for every numeric output and timing
+    result.json                 only after a successful run (removed when a run starts)
+
+Every file is written atomically (temporary file in the same folder, then ``os.replace``) and the
+marker last, so a stage without a marker is not finished. Resuming: a stage is skipped, and its
+outputs reloaded, when its marker exists, its fingerprint (stage name + the config values named by
+``Stage.depends``; the whole config when None) matches, and every upstream stage was itself reused;
+from the first stage whose inputs changed on, everything is recomputed.
+
+Example:
+    >>> import tempfile
+    >>> stages = [Stage("a", lambda ctx: {"x": 2.0}), Stage("b", lambda ctx: {"y": ctx["a"]["x"] + 1})]
+    >>> Runner(tempfile.mkdtemp(), stages, {"k": 1}, callbacks=[]).run()["stages"]["b"]["values"]
+    {'y': 3.0}
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import hashlib
+import json
+import os
+import re
+import sys
+import tempfile
+import time
+import uuid
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import IO, TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+import yaml
+
+from torchperiscope._checks import PeriscopeError
+
+if TYPE_CHECKING:
+    from tqdm import tqdm
+
+__all__ = ["Stage", "Callback", "PrintProgress", "RunFolder", "Runner", "atomic_open", "progress"]
+
+_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
+_RESERVED = ("config", "run")
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A named step: ``fn(context) -> dict`` of outputs; ``depends``: dotted config keys it reads."""
+
+    name: str
+    fn: Callable[[dict[str, Any]], Mapping[str, Any]]
+    depends: tuple[str, ...] | None = None
+
+
+class Callback:
+    """Hooks called by :class:`Runner`; override any of them."""
+
+    def on_stage_start(self, runner: Runner, stage: Stage, index: int) -> None:
+        """Before stage ``index`` (0-based) is computed or reloaded."""
+
+    def on_stage_end(self, runner: Runner, stage: Stage, record: dict[str, Any]) -> None:
+        """After a stage; ``record`` has ``seconds``, ``skipped``, ``values``, ``files``."""
+
+    def on_stage_error(self, runner: Runner, stage: Stage, error: BaseException) -> None:
+        """When a stage raised; the exception propagates afterwards."""
+
+    def on_run_end(self, runner: Runner, result: dict[str, Any]) -> None:
+        """After ``result.json`` was written."""
+
+
+class PrintProgress(Callback):
+    """One line per stage on ``stream`` (default stderr): ``[2/5] localize: 3.21 s``."""
+
+    def __init__(self, stream: IO[str] | None = None) -> None:
+        self.stream = stream
+
+    def _print(self, text: str) -> None:
+        print(text, file=self.stream or sys.stderr, flush=True)
+
+    def on_stage_start(self, runner: Runner, stage: Stage, index: int) -> None:
+        self._index = f"[{index + 1}/{len(runner.stages)}]"
+
+    def on_stage_end(self, runner: Runner, stage: Stage, record: dict[str, Any]) -> None:
+        state = "reused" if record["skipped"] else f"{record['seconds']:.2f} s"
+        self._print(f"{self._index} {stage.name}: {state}")
+
+    def on_stage_error(self, runner: Runner, stage: Stage, error: BaseException) -> None:
+        self._print(f"{self._index} {stage.name}: failed ({type(error).__name__})")
+
+    def on_run_end(self, runner: Runner, result: dict[str, Any]) -> None:
+        self._print(f"run finished in {result['seconds']:.2f} s: {runner.folder.result_path}")
+
+
+@contextlib.contextmanager
+def atomic_open(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
+    """Open a temporary file next to ``path``; on success ``os.replace`` it onto ``path``.
+
+    On an exception the temporary file is removed and ``path`` is untouched.
+    """
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as f:
+            yield f
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def progress(
+    iterable: Iterable[Any] | None = None, *, total: int | None = None, desc: str | None = None, **kwargs: Any
+) -> tqdm:
+    """A tqdm bar on stderr, disabled unless stderr is a TTY; ``TORCHPERISCOPE_PROGRESS=0`` turns it
+    off, ``=1`` on. Use as ``for x in progress(xs, desc="FISTA")`` or ``with progress(total=n) as bar``.
+    """
+    from tqdm import tqdm  # noqa: F811 (lazy import of the annotated class)
+
+    env = os.environ.get("TORCHPERISCOPE_PROGRESS")
+    disable = env == "0" if env in ("0", "1") else not sys.stderr.isatty()
+    kwargs.setdefault("leave", False)
+    return tqdm(iterable, total=total, desc=desc, disable=disable, dynamic_ncols=True, **kwargs)
+
+
+class RunFolder:
+    """Paths and atomic file operations of one run folder (see the module docstring)."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+
+    @property
+    def config_path(self) -> Path:
+        return self.root / "config.yaml"
+
+    @property
+    def stages_dir(self) -> Path:
+        return self.root / "stages"
+
+    @property
+    def figures_dir(self) -> Path:
+        return self.root / "figures"
+
+    @property
+    def metrics_path(self) -> Path:
+        return self.root / "metrics.csv"
+
+    @property
+    def result_path(self) -> Path:
+        return self.root / "result.json"
+
+    def marker_path(self, stage: str) -> Path:
+        return self.stages_dir / f"{stage}.done.json"
+
+    def write_json(self, path: Path, data: Any) -> None:
+        """Write ``data`` as indented JSON, atomically."""
+        with atomic_open(path, "w") as f:
+            json.dump(data, f, indent=2)
+            f.write("\n")
+
+    def read_marker(self, stage: str) -> dict[str, Any] | None:
+        """The stage's marker, or None when absent, unreadable or pointing at missing files."""
+        try:
+            marker = json.loads(self.marker_path(stage).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return None
+        files = list(marker.get("files", [])) + list(marker.get("figures", {}).values())
+        return marker if all((self.root / f).is_file() for f in files) else None
+
+    def clear_stage(self, stage: str) -> None:
+        """Remove a stage's marker (first) and files."""
+        marker = self.read_marker(stage)
+        with contextlib.suppress(FileNotFoundError):
+            self.marker_path(stage).unlink()
+        for f in [] if marker is None else list(marker["files"]) + list(marker["figures"].values()):
+            with contextlib.suppress(FileNotFoundError):
+                (self.root / f).unlink()
+
+
+class Runner:
+    """Run ``stages`` in order in ``folder``, reusing finished ones (see the module docstring).
+
+    Args:
+        folder: run folder (created if needed).
+        stages: unique names matching ``[A-Za-z0-9_][A-Za-z0-9_.-]*``, not ``config`` or ``run``.
+        config: plain, YAML-serialisable config dict (e.g. ``Config.to_dict()``).
+        callbacks: hooks; None = ``[PrintProgress()]``, ``[]`` = silent.
+    """
+
+    def __init__(
+        self,
+        folder: RunFolder | str | Path,
+        stages: Sequence[Stage],
+        config: Mapping[str, Any],
+        callbacks: Sequence[Callback] | None = None,
+    ) -> None:
+        self.folder = folder if isinstance(folder, RunFolder) else RunFolder(folder)
+        self.stages = list(stages)
+        self.config = dict(config)
+        self.callbacks = [PrintProgress()] if callbacks is None else list(callbacks)
+        names = [s.name for s in self.stages]
+        for name in names:
+            if not _NAME.fullmatch(name) or name in _RESERVED:
+                raise PeriscopeError(
+                    f"stage name {name!r}: expected [A-Za-z0-9_.-] characters, not config or run"
+                )
+        if len(set(names)) != len(names):
+            raise PeriscopeError(f"stages: names must be unique, got {names}")
+        self._fingerprints = {s.name: self._fingerprint(s) for s in self.stages}
+
+    def _fingerprint(self, stage: Stage) -> str:
+        selected: Any = self.config
+        if stage.depends is not None:
+            selected = {key: _get_dotted(self.config, key, stage.name) for key in stage.depends}
+        text = json.dumps({"stage": stage.name, "config": selected}, sort_keys=True, default=str)
+        return hashlib.sha256(text.encode()).hexdigest()
+
+    def run(self) -> dict[str, Any]:
+        """Run or reuse every stage; write and return ``result.json``'s content.
+
+        The result holds ``status``, ``config_hash``, ``seconds`` (this run's wall time), ``folder``
+        and ``stages``: per stage ``seconds`` (time of the computation, also when reused),
+        ``skipped``, ``values`` (JSON outputs), ``files`` and ``figures`` (relative paths).
+        """
+        start = time.perf_counter()
+        folder = self.folder
+        for d in (folder.root, folder.stages_dir, folder.figures_dir):
+            d.mkdir(parents=True, exist_ok=True)
+        with contextlib.suppress(FileNotFoundError):
+            folder.result_path.unlink()
+        with atomic_open(folder.config_path, "w") as f:
+            yaml.safe_dump(self.config, f, sort_keys=False)
+        run_id = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")
+        context: dict[str, Any] = {"config": self.config, "run": folder}
+        upstream: list[str] = []
+        records: dict[str, dict[str, Any]] = {}
+        for index, stage in enumerate(self.stages):
+            for cb in self.callbacks:
+                cb.on_stage_start(self, stage, index)
+            marker = folder.read_marker(stage.name)
+            fp = self._fingerprints[stage.name]
+            skipped = (
+                marker is not None and marker.get("fingerprint") == fp and marker.get("upstream") == upstream
+            )
+            if skipped:
+                outputs = self._load(marker)
+            else:
+                folder.clear_stage(stage.name)
+                t0 = time.perf_counter()
+                try:
+                    produced = stage.fn(context)
+                    seconds = time.perf_counter() - t0
+                    outputs, marker = self._save(stage.name, produced, fp, upstream, seconds, run_id)
+                except BaseException as e:
+                    for cb in self.callbacks:
+                        cb.on_stage_error(self, stage, e)
+                    raise
+                self._append_metrics(run_id, stage.name, marker)
+            upstream = upstream + [marker["id"]]
+            context[stage.name] = outputs
+            records[stage.name] = {
+                "seconds": marker["seconds"],
+                "skipped": skipped,
+                "values": marker["values"],
+                "files": marker["files"],
+                "figures": marker["figures"],
+            }
+            for cb in self.callbacks:
+                cb.on_stage_end(self, stage, records[stage.name])
+        config_text = json.dumps(self.config, sort_keys=True, default=str)
+        result = {
+            "status": "ok",
+            "config_hash": hashlib.sha256(config_text.encode()).hexdigest(),
+            "seconds": time.perf_counter() - start,
+            "folder": str(folder.root),
+            "stages": records,
+        }
+        folder.write_json(folder.result_path, result)
+        for cb in self.callbacks:
+            cb.on_run_end(self, result)
+        return result
+
+    def _save(
+        self, name: str, produced: Any, fingerprint: str, upstream: list[str], seconds: float, run_id: str
+    ) -> tuple[dict[str, Any], dict[str, Any]]:
+        if not isinstance(produced, Mapping):
+            raise TypeError(f"stage {name!r}: expected a dict of outputs, got {type(produced).__name__}")
+        tensors, arrays, values, figures = {}, {}, {}, {}
+        for key, v in produced.items():
+            if not isinstance(key, str) or not _NAME.fullmatch(key):
+                raise TypeError(f"stage {name!r}: output name {key!r} must match [A-Za-z0-9_.-]+")
+            if isinstance(v, torch.Tensor):
+                tensors[key] = v
+            elif isinstance(v, np.ndarray) and v.dtype != object:
+                arrays[key] = v
+            elif hasattr(v, "savefig"):
+                figures[key] = v
+            else:
+                values[key] = _json_value(v, f"stage {name!r} output {key!r}")
+        folder = self.folder
+        written: list[Path] = []
+        try:
+            if tensors:
+                written.append(folder.stages_dir / f"{name}.pt")
+                with atomic_open(written[-1]) as f:
+                    torch.save({k: t.detach().cpu() for k, t in tensors.items()}, f)
+            if arrays:
+                written.append(folder.stages_dir / f"{name}.npz")
+                with atomic_open(written[-1]) as f:
+                    np.savez(f, **arrays)
+            figure_files = {}
+            for key, fig in figures.items():
+                written.append(folder.figures_dir / f"{name}-{key}.png")
+                with atomic_open(written[-1]) as f:
+                    fig.savefig(f, format="png", dpi=150)
+                figure_files[key] = written[-1].relative_to(folder.root).as_posix()
+            marker = {
+                "id": uuid.uuid4().hex,
+                "stage": name,
+                "fingerprint": fingerprint,
+                "upstream": upstream,
+                "run": run_id,
+                "seconds": seconds,
+                "finished_at": datetime.now(timezone.utc).isoformat(),
+                "values": values,
+                "files": [p.relative_to(folder.root).as_posix() for p in written if p.suffix != ".png"],
+                "figures": figure_files,
+            }
+            folder.write_json(folder.marker_path(name), marker)
+        except BaseException:
+            for p in written:
+                with contextlib.suppress(FileNotFoundError):
+                    p.unlink()
+            raise
+        if figures:
+            import matplotlib.pyplot as plt
+
+            for fig in figures.values():
+                plt.close(fig)
+        outputs = {**tensors, **arrays, **values}
+        outputs.update({k: folder.root / p for k, p in figure_files.items()})
+        return outputs, marker
+
+    def _load(self, marker: dict[str, Any]) -> dict[str, Any]:
+        outputs: dict[str, Any] = dict(marker["values"])
+        for rel in marker["files"]:
+            path = self.folder.root / rel
+            if path.suffix == ".pt":
+                outputs.update(torch.load(path, map_location="cpu", weights_only=True))
+            else:
+                with np.load(path, allow_pickle=False) as npz:
+                    outputs.update({k: npz[k] for k in npz.files})
+        outputs.update({k: self.folder.root / p for k, p in marker["figures"].items()})
+        return outputs
+
+    def _append_metrics(self, run_id: str, stage: str, marker: dict[str, Any]) -> None:
+        rows = [(k, v) for k, v in marker["values"].items() if _is_number(v)] + [
+            ("seconds", marker["seconds"])
+        ]
+        path = self.folder.metrics_path
+        new = not path.exists()
+        with open(path, "a", newline="", encoding="utf-8") as f:
+            writer = csv.writer(f)
+            if new:
+                writer.writerow(["run", "stage", "name", "value"])
+            writer.writerows((run_id, stage, k, v) for k, v in rows)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _json_value(v: Any, where: str) -> Any:
+    """``v`` as plain JSON types (numpy scalars unwrapped, tuples to lists), or TypeError."""
+    if isinstance(v, np.generic):
+        v = v.item()
+    try:
+        return json.loads(json.dumps(v, allow_nan=True))
+    except (TypeError, ValueError):
+        raise TypeError(
+            f"{where}: unsupported type {type(v).__name__} (expected a tensor, array, figure or JSON value)"
+        ) from None
+
+
+def _get_dotted(config: Mapping[str, Any], key: str, stage: str) -> Any:
+    node: Any = config
+    for part in key.split("."):
+        if node is None:
+            return None
+        if not isinstance(node, Mapping) or part not in node:
+            raise PeriscopeError(f"stage {stage!r}: depends on {key!r}, which is not in the config")
+        node = node[part]
+    return node
