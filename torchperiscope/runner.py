@@ -202,6 +202,8 @@ class Runner:
         stages: unique names matching ``[A-Za-z0-9_][A-Za-z0-9_.-]*``, not ``config`` or ``run``.
         config: plain, YAML-serialisable config dict (e.g. ``Config.to_dict()``).
         callbacks: hooks; None = ``[PrintProgress()]``, ``[]`` = silent.
+        summarize: optional ``fn(context) -> dict`` merged into ``result.json`` after the last
+            stage (e.g. the keys a downstream tool reads).
     """
 
     def __init__(
@@ -210,7 +212,9 @@ class Runner:
         stages: Sequence[Stage],
         config: Mapping[str, Any],
         callbacks: Sequence[Callback] | None = None,
+        summarize: Callable[[dict[str, Any]], Mapping[str, Any]] | None = None,
     ) -> None:
+        self.summarize = summarize
         self.folder = folder if isinstance(folder, RunFolder) else RunFolder(folder)
         self.stages = list(stages)
         self.config = dict(config)
@@ -290,8 +294,11 @@ class Runner:
             "config_hash": hashlib.sha256(config_text.encode()).hexdigest(),
             "seconds": time.perf_counter() - start,
             "folder": str(folder.root),
+            "timings": {name: rec["seconds"] for name, rec in records.items()},
             "stages": records,
         }
+        if self.summarize is not None:
+            result.update(self.summarize(context))
         folder.write_json(folder.result_path, result)
         for cb in self.callbacks:
             cb.on_run_end(self, result)

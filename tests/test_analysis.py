@@ -1,0 +1,328 @@
+"""CFOV and Cramér–Rao bound (torchperiscope.analysis): algebra, hand-computed geometry, D11 maps."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torchperiscope._checks import PeriscopeError
+from torchperiscope.analysis import cfov_mask, cfov_polygon, crb, crb_map, plot_cfov, scene_extent
+from torchperiscope.geometry import Geometry, ScenePlane, Wall, grid_quadrature
+from torchperiscope.occluders import card, card_with_bar, chair
+from torchperiscope.visibility import visibility
+
+D11_POSE = torch.tensor([[0.475, 0.570, 0.214]], dtype=torch.float64)
+D11_WALL = Wall(depth=1.03, x=(0.521, 0.9582), z=(0.048, 0.4852), resolution=(63, 63))
+
+
+def d11_extended(h, w, wall=D11_WALL):
+    """The D11 wall, card and pose, with the hidden plane widened beyond the monitor.
+
+    The monitor rectangle x in [0.021, 0.429], z in [0.136, 0.4445] lies entirely inside the CFOV of
+    the card at its measured pose (the CFOV is x in [-0.124, 0.586], z < 0.588), so it has no
+    "outside" to compare with; the paper's Figs. 3-4 need a hidden region that crosses the boundary.
+    """
+    return Geometry(ScenePlane(x=(-0.4, 1.0), z=(0.0, 1.0), resolution=(h, w)), wall)
+
+
+# ------------------------------------------------------------------------------------------ CRB
+
+
+def random_tall(gen, M=37, N=11, B=None):
+    shape = (M, N) if B is None else (B, M, N)
+    return torch.randn(*shape, generator=gen, dtype=torch.float64) + 0.1
+
+
+def test_crb_matches_normal_equations_inverse(gen):
+    A = random_tall(gen)
+    res = crb(A, sigma=0.7)
+    ref = 0.49 * np.diag(np.linalg.inv(A.numpy().T @ A.numpy()))
+    np.testing.assert_allclose(res.variance.numpy(), ref, rtol=1e-10)
+    assert res.variance.shape == (11,) and res.variance.dtype == torch.float64
+    assert not bool(res.ill_posed) and int(res.rank) == 11 and bool(res.estimable.all())
+    s = np.linalg.svd(A.numpy(), compute_uv=False)
+    assert float(res.condition) == pytest.approx(s[0] / s[-1], rel=1e-10)
+
+
+def test_crb_row_permutation_and_scaling(gen):
+    A = random_tall(gen, 41, 13)
+    base = crb(A).variance
+    perm = torch.randperm(41, generator=gen)
+    torch.testing.assert_close(crb(A[perm]).variance, base, rtol=1e-11, atol=0)
+    torch.testing.assert_close(crb(3.5 * A).variance, base / 3.5**2, rtol=1e-11, atol=0)
+    torch.testing.assert_close(crb(A, sigma=2.0).variance, 4 * base, rtol=1e-12, atol=0)
+
+
+def test_crb_batched_equals_per_matrix_and_float32(gen):
+    A = random_tall(gen, 29, 7, B=3)
+    res = crb(A)
+    assert res.variance.shape == (3, 7) and res.rank.shape == (3,)
+    for b in range(3):
+        torch.testing.assert_close(res.variance[b], crb(A[b]).variance, rtol=1e-12, atol=0)
+    r32 = crb(A.float())
+    assert r32.variance.dtype == torch.float64
+    assert r32.rtol == pytest.approx(29 * torch.finfo(torch.float32).eps)
+    torch.testing.assert_close(r32.variance, crb(A.float().double()).variance, rtol=1e-9, atol=0)
+
+
+def test_crb_rank_deficient_marks_unidentifiable_pixels(gen):
+    A = random_tall(gen, 31, 6)
+    A = torch.cat([A, A[:, :1]], 1)  # column 6 duplicates column 0: f_0 + f_6 is all one can see
+    res = crb(A)
+    assert bool(res.ill_posed) and int(res.rank) == 6 and float(res.condition) >= 1 / res.rtol
+    est = res.estimable.tolist()
+    assert est == [False, True, True, True, True, True, False]
+    assert torch.isinf(res.variance[[0, 6]]).all()
+    # the identifiable pixels: e_n in the row space, bound = [(A^T A)^+]_nn
+    ref = np.diag(np.linalg.pinv(A.numpy().T @ A.numpy()))
+    np.testing.assert_allclose(res.variance[1:6].numpy(), ref[1:6], rtol=1e-8)
+    assert bool((res.variance_floor[[0, 6]] > 1e20).all()) and bool(torch.isfinite(res.variance_floor).all())
+    # a zero column and a wide matrix (M < N: A^T A singular, generic null space touches every pixel)
+    Z = random_tall(gen, 19, 5)
+    Z[:, 2] = 0
+    assert crb(Z).estimable.tolist() == [True, True, False, True, True]
+    wide = crb(random_tall(gen, 5, 9))
+    assert not bool(wide.estimable.any()) and math.isinf(float(wide.condition))
+    zero = crb(torch.zeros(4, 3, dtype=torch.float64))
+    assert int(zero.rank) == 0 and torch.isinf(zero.variance).all()
+
+
+def test_crb_never_negative_on_nearly_singular(gen):
+    # columns of a smooth kernel: A^T A is numerically singular; inv() would give negative diagonals
+    x = torch.linspace(0, 1, 53, dtype=torch.float64)
+    c = torch.linspace(0, 1, 17, dtype=torch.float64)
+    A = 1 / (1 + (x[:, None] - c[None]) ** 2)
+    res = crb(A)
+    assert bool(res.ill_posed)
+    assert bool((res.variance >= 0).all()) and bool((res.variance_floor >= 0).all())
+    assert bool(torch.isinf(res.variance).any())
+
+
+def test_crb_image_reshape(gen):
+    res = crb(random_tall(gen, 40, 15, B=2))
+    img = res.image((3, 5))
+    assert img.shape == (2, 3, 5)
+    torch.testing.assert_close(img[1, 2, 4], res.variance[1, 14])
+    with pytest.raises(PeriscopeError, match="resolution"):
+        res.image((4, 4))
+    with pytest.raises(PeriscopeError, match="field"):
+        res.image((3, 5), "rank")
+    assert "CRBResult" in repr(res)
+
+
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        (torch.tensor([[1.0, float("nan")], [0.0, 1.0]]), "A: expected finite"),
+        (torch.tensor([[1.0, float("inf")], [0.0, 1.0]]), "A: expected finite"),
+        (torch.ones(5), r"A: expected shape \(B, M, N\)"),
+        (torch.ones(2, 3, 4, 5), r"A: expected shape \(B, M, N\)"),
+        (torch.ones(1, 0, 3), "non-empty"),
+        (np.ones((3, 2)), "A: expected"),
+    ],
+)
+def test_crb_bad_input(bad, match):
+    with pytest.raises(PeriscopeError, match=match):
+        crb(bad)
+
+
+def test_crb_bad_parameters(gen):
+    A = random_tall(gen)
+    for kw, match in [
+        ({"sigma": 0.0}, "sigma"),
+        ({"sigma": float("nan")}, "sigma"),
+        ({"rtol": -1.0}, "rtol"),
+        ({"rtol": 2.0}, "rtol"),
+        ({"null_tol": -1.0}, "null_tol"),
+    ]:
+        with pytest.raises(PeriscopeError, match=match):
+            crb(A, **kw)
+
+
+# ----------------------------------------------------------------------------------------- CFOV
+
+# Hand geometry: D = 1, FOV = unit square, card of side 0.1 at y = 0.5 (magnification 2) with lower
+# left corner (0.45, 0.45): from a source at x = s the shadow is [0.9 - s, 1.1 - s] in x (same in z),
+# which meets [0, 1] iff -0.1 < s < 1.1.
+HAND_WALL = Wall(1.0, (0.0, 1.0), (0.0, 1.0), (21, 23))
+HAND_POSE = torch.tensor([[0.45, 0.5, 0.45]], dtype=torch.float64)
+
+
+def test_cfov_mask_by_hand():
+    # columns (largest x first): [1.3, 1.7] out, [0.9, 1.3] half in, [0.5, 0.9] in, [0.1, 0.5] in,
+    # [-0.3, 0.1] half in; rows: [1.1, 1.5] out, [0.7, 1.1] in, [0.3, 0.7] in.
+    g = Geometry(ScenePlane((-0.3, 1.7), (0.3, 1.5), (3, 5)), HAND_WALL)
+    m = cfov_mask(g, card(0.1), HAND_POSE, samples=4)
+    expect = torch.tensor([[0, 0, 0, 0, 0], [0, 0.5, 1, 1, 0.5], [0, 0.5, 1, 1, 0.5]], dtype=torch.float64)
+    torch.testing.assert_close(m[0], expect, rtol=0, atol=0)
+    poly = cfov_polygon(g, card(0.1), HAND_POSE)[0]
+    np.testing.assert_allclose(
+        np.sort(poly, 0), [[-0.1, -0.1], [-0.1, -0.1], [1.1, 1.1], [1.1, 1.1]], atol=1e-12
+    )
+    clipped = cfov_polygon(g, card(0.1), HAND_POSE, clip=True)[0]
+    np.testing.assert_allclose(clipped.min(0), [-0.1, 0.3], atol=1e-12)
+    np.testing.assert_allclose(clipped.max(0), [1.1, 1.1], atol=1e-12)
+
+
+def test_cfov_mask_excludes_full_cover():
+    # card of side 0.1 at y = 0.05 (magnification 20), lower-left (0.45, 0.05, 0.45): shadow x in
+    # [9 - 19 s, 11 - 19 s]; it covers [0, 1] for 9/19 <= s <= 10/19 and misses it beyond
+    # (8/19, 11/19). With z = 0.5 (covered in z) the source is in the CFOV iff x-partial.
+    g = Geometry(ScenePlane((0.41, 0.65), (0.47, 0.53), (1, 4)), HAND_WALL)  # centres 0.62, 0.56, 0.50, 0.44
+    pose = torch.tensor([[0.45, 0.05, 0.45]], dtype=torch.float64)
+    m = cfov_mask(g, card(0.1), pose, samples=1)
+    assert m[0, 0].tolist() == [0.0, 1.0, 0.0, 1.0]
+
+
+def brute_force_mask(g, occ, pose, samples):
+    V = occ.vertices(pose)
+    src = grid_quadrature(g.scene, samples).points.reshape(-1, 3)
+    xs, zs = g.wall.grid()
+    lit = visibility(V, src, xs, zs, g.depth, g.wall.pixel_size, mode="hard")
+    n = (lit < 0.5).sum((-1, -2))
+    part = (n > 0) & (n < lit.shape[-1] * lit.shape[-2])
+    return part.reshape(V.shape[0], g.N, -1).double().mean(-1).reshape(-1, *g.scene.resolution)
+
+
+@pytest.mark.parametrize(
+    "occ, pose",
+    [
+        (card_with_bar(0.075), [[0.475, 0.57, 0.214], [0.30, 0.20, 0.10]]),
+        (card_with_bar(0.075), [[0.475, 0.57, 0.214, 0.3, -0.5, 0.2]]),
+        (chair(), [[0.52, 0.60, 0.23]]),
+        (card(0.3), [[0.3, 0.1, 0.1]]),  # large and close to the scene: a full-cover hole
+    ],
+)
+def test_cfov_mask_equals_dense_visibility(occ, pose):
+    g = d11_extended(9, 7, Wall(1.03, (0.521, 0.9582), (0.048, 0.4852), (17, 19)))
+    pose = torch.tensor(pose, dtype=torch.float64)
+    m = cfov_mask(g, occ, pose, samples=3)
+    torch.testing.assert_close(m, brute_force_mask(g, occ, pose, 3), rtol=0, atol=0)
+
+
+def test_cfov_polygon_d11_card_analytic():
+    # card's CFOV is (1 - t) FOV + t card with t = D / (D - y): x in [(0.475 t - 0.9582) ... ]
+    g = d11_extended(11, 13)
+    poly = cfov_polygon(g, card(0.075), D11_POSE)[0]
+    t = 1.03 / (1.03 - 0.570)
+    x_lo, x_hi = 0.9582 + (0.475 - 0.9582) * t, 0.521 + (0.550 - 0.521) * t
+    z_lo, z_hi = 0.4852 + (0.214 - 0.4852) * t, 0.048 + (0.289 - 0.048) * t
+    np.testing.assert_allclose(poly.min(0), [x_lo, z_lo], atol=1e-12)
+    np.testing.assert_allclose(poly.max(0), [x_hi, z_hi], atol=1e-12)
+    assert (
+        len(poly) == 4
+        and x_hi == pytest.approx(0.58593, abs=1e-5)
+        and z_hi == pytest.approx(0.58763, abs=1e-5)
+    )
+
+
+def test_cfov_polygon_agrees_with_mask_for_tilted_card():
+    # a tilted card (varying y): the hull claim still holds; compare at patch centres away from the edge
+    g = d11_extended(21, 23)
+    pose = torch.tensor([[0.45, 0.55, 0.2, 0.4, 0.3, 0.1]], dtype=torch.float64)
+    m = cfov_mask(g, card(0.075), pose, samples=1)[0].numpy() > 0.5
+    poly = cfov_polygon(g, card(0.075), pose)[0]
+    xs, zs = g.scene.centres()
+    X, Z = np.meshgrid(xs.numpy(), zs.numpy())
+    # signed distance to the convex polygon's edges (CCW: inside has all cross products > 0)
+    e = np.roll(poly, -1, 0) - poly
+    cr = e[:, 0, None, None] * (Z[None] - poly[:, 1, None, None]) - e[:, 1, None, None] * (
+        X[None] - poly[:, 0, None, None]
+    )
+    dist = (cr / np.linalg.norm(e, axis=1)[:, None, None]).min(0)
+    far = np.abs(dist) > 0.02  # 2 cm: wall-grid discretization blurs the boundary
+    assert far.sum() > 300
+    np.testing.assert_array_equal(m[far], dist[far] > 0)
+
+
+def test_cfov_bad_input():
+    g = d11_extended(5, 5)
+    with pytest.raises(PeriscopeError, match="samples"):
+        cfov_mask(g, card(), D11_POSE, samples=0)
+    with pytest.raises(PeriscopeError, match="pose"):
+        cfov_mask(g, card(), torch.ones(1, 4))
+    with pytest.raises(PeriscopeError, match="between the scene plane"):
+        cfov_polygon(g, card(), torch.tensor([[0.4, 1.2, 0.2]]))
+    with pytest.raises(PeriscopeError, match="occluder"):
+        cfov_mask(g, "card", D11_POSE)
+
+
+def test_plot_cfov_draws_in_scene_metres():
+    matplotlib = pytest.importorskip("matplotlib")
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    g = d11_extended(5, 7)
+    fig, ax = plt.subplots()
+    ax.imshow(np.zeros((5, 7)), extent=scene_extent(g))
+    lines = plot_cfov(ax, g, cfov_polygon(g, card_with_bar(), D11_POSE)[0])
+    assert len(lines) == 1 and lines[0].get_linestyle() == "--"
+    assert ax.get_xlim() == (1.0, -0.4) and ax.get_ylim() == (0.0, 1.0)
+    with pytest.raises(PeriscopeError, match="polygon"):
+        plot_cfov(ax, g, np.zeros((3, 3)))
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------- D11 CRB maps
+
+
+@pytest.fixture(scope="module")
+def d11_map():
+    return crb_map(d11_extended(10, 10), card_with_bar(0.075), D11_POSE, quadrature=4)
+
+
+def test_d11_crb_inside_cfov_far_below_outside(d11_map):
+    s = d11_map.summary()[0]
+    assert s["n_in"] >= 20 and s["n_out"] >= 20
+    assert s["occluded_estimable_in"] == 1.0 and s["occluded_estimable_out"] == 0.0
+    assert s["occluded_median_out"] / s["occluded_median_in"] >= 1e6
+
+
+def test_d11_no_occluder_no_advantage(d11_map):
+    s = d11_map.summary()[0]
+    ratio = s["unoccluded_median_out"] / s["unoccluded_median_in"]
+    assert 1e-2 <= ratio <= 1e2
+    # huge everywhere: not estimable in float64 anywhere, at least 1e6 x the occluded CFOV bound
+    assert not bool(d11_map.result_free.estimable.any()) and bool(d11_map.result_free.ill_posed.all())
+    assert float(d11_map.result_free.variance_floor.min()) >= 1e6 * s["occluded_median_in"]
+    assert torch.isinf(d11_map.unoccluded).all()
+
+
+def test_d11_cfov_boundary_matches_crb_transition(d11_map):
+    crb_img = d11_map.result.image((10, 10), "variance_floor")[0]
+    inside = d11_map.cfov[0] > 0.5
+    threshold = math.sqrt(float(crb_img[inside].median()) * float(crb_img[~inside].median()))
+    low = crb_img < threshold
+    assert float((low == inside).double().mean()) >= 0.9
+    # and the polygon, evaluated at patch centres, agrees with the mask
+    poly = d11_map.polygon[0]
+    xs, zs = d11_extended(10, 10).scene.centres()
+    X, Z = np.meshgrid(xs.numpy(), zs.numpy())
+    e = np.roll(poly, -1, 0) - poly
+    cr = e[:, 0, None, None] * (Z[None] - poly[:, 1, None, None]) - e[:, 1, None, None] * (
+        X[None] - poly[:, 0, None, None]
+    )
+    in_poly = (cr > 0).all(0)
+    assert float((torch.from_numpy(in_poly) == inside).double().mean()) >= 0.9
+
+
+def test_d11_monitor_plane_is_all_inside_cfov():
+    g = Geometry(ScenePlane(x=(0.021, 0.429), z=(0.136, 0.4445), resolution=(7, 9)), D11_WALL)
+    assert bool((cfov_mask(g, card_with_bar(0.075), D11_POSE, samples=2) == 1).all())
+
+
+def test_cfov_polygon_per_part_and_batch():
+    g = d11_extended(5, 5)
+    pose = torch.tensor([[0.475, 0.570, 0.214], [0.40, 0.50, 0.15]], dtype=torch.float64)
+    hulls = cfov_polygon(g, card_with_bar(0.075), pose)
+    parts = cfov_polygon(g, card_with_bar(0.075), pose, per_part=True)
+    assert len(hulls) == 2 and len(parts) == 2 and all(len(p) == 2 for p in parts)
+    for hull, pp in zip(hulls, parts, strict=True):
+        # the hull of all parts contains every part's polygon, and its vertices are parts' vertices
+        allpts = np.concatenate(pp)
+        assert all(any(np.allclose(v, w) for w in allpts) for v in hull)
+    # clipped to the scene rectangle z >= 0 the hull equals the card's own region here
+    clipped = cfov_polygon(g, card_with_bar(0.075), pose[:1], clip=True)[0]
+    card_only = cfov_polygon(g, card(0.075), pose[:1], clip=True)[0]
+    np.testing.assert_allclose(np.sort(clipped, 0), np.sort(card_only, 0), atol=1e-12)

@@ -1,0 +1,534 @@
+"""Conditioning analysis: the computational field of view (CFOV) and the Cramér–Rao bound (paper Sec. 3).
+
+* **CFOV** -- the points of the hidden plane y = 0 from which the occluder casts a shadow that is
+  nonempty, falls at least partly in the camera FOV and does not cover all of it (paper Fig. 2).
+  :func:`cfov_mask` measures it per scene patch with exact hard visibility on a wall grid;
+  :func:`cfov_polygon` gives its boundary by projecting the FOV corners through the occluder's
+  vertices; :func:`plot_cfov` draws that boundary over a scene image.
+* **CRB** (eqs. 8-9) -- with white Gaussian noise of standard deviation ``sigma`` and a known
+  occluder, the variance of any unbiased estimate of scene pixel n is at least
+  ``sigma^2 [(A^T A)^{-1}]_nn``. :func:`crb` evaluates it stably from the SVD of A and says which
+  pixels float64 cannot resolve at all; :func:`crb_map` builds A with and without the occluder for
+  a geometry and returns both maps with the CFOV.
+
+Scene images follow :mod:`torchperiscope.geometry`: (B, h, w), row 0 = largest z, column 0 =
+largest x (the hidden plane as seen from the wall); units are metres.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+
+from ._checks import PeriscopeError, as_batch, check_finite, check_positive, check_shape
+from .geometry import Geometry, grid_quadrature
+from .occluders import Occluder, check_pose
+from .visibility import check_between, edge_lines, project
+
+__all__ = [
+    "cfov_mask",
+    "cfov_polygon",
+    "plot_cfov",
+    "scene_extent",
+    "crb",
+    "CRBResult",
+    "crb_map",
+    "CRBMap",
+]
+
+_CHUNK_ELEMENTS = 1 << 21  # (B, sources, F, K, W) elements per chunk in cfov_mask
+
+
+# ----------------------------------------------------------------------------------------------
+# Computational field of view
+# ----------------------------------------------------------------------------------------------
+
+
+def _posed_vertices(geometry: Geometry, occluder: Occluder, pose) -> torch.Tensor:
+    if not isinstance(geometry, Geometry):
+        raise PeriscopeError(f"geometry: expected a Geometry, got {type(geometry).__name__}")
+    if not isinstance(occluder, Occluder):
+        raise PeriscopeError(f"occluder: expected an Occluder, got {type(occluder).__name__}")
+    pose = check_pose(pose).to(torch.float64)
+    V = occluder.vertices(pose).detach()
+    check_between(V, geometry.depth)
+    return V
+
+
+def cfov_mask(
+    geometry: Geometry,
+    occluder: Occluder,
+    pose: torch.Tensor,
+    *,
+    samples: int = 4,
+    wall_resolution: tuple[int, int] | None = None,
+) -> torch.Tensor:
+    """Fraction of each scene patch inside the computational field of view.
+
+    A point source on y = 0 is in the CFOV when the occluder's hard shadow covers at least one and
+    not all of the wall samples of the camera FOV. Each patch is sampled at ``samples x samples``
+    sub-cell centres (as :func:`~torchperiscope.geometry.grid_quadrature`), so the result is a
+    multiple of ``1 / samples^2``.
+
+    Args:
+        geometry: scene plane (sets h, w) and wall (the FOV).
+        occluder: the occluder; pose: (B, 3) or (B, 6) poses, metres (radians).
+        samples: sources per patch and axis.
+        wall_resolution: (H, W) of the wall grid the shadow is tested on; defaults to the
+            geometry's wall resolution, i.e. the samples the transport matrix uses, so that a patch
+            is "in" exactly when its sources' columns differ from the unoccluded ones. A coarser
+            grid is cheaper but may miss thin parts (a bar's shadow narrower than a pixel).
+    Returns:
+        (B, h, w) float64 in [0, 1].
+
+    Example:
+        >>> from torchperiscope.geometry import Geometry, ScenePlane, Wall
+        >>> from torchperiscope.occluders import card
+        >>> g = Geometry(ScenePlane((-0.5, 1.5), (0.3, 1.5), (3, 5)), Wall(1.0, (0, 1), (0, 1), (21, 21)))
+        >>> cfov_mask(g, card(0.1), torch.tensor([[0.45, 0.5, 0.45]]), samples=2)[0]
+        tensor([[0., 0., 0., 0., 0.],
+                [0., 1., 1., 1., 0.],
+                [0., 1., 1., 1., 0.]], dtype=torch.float64)
+    """
+    V = _posed_vertices(geometry, occluder, pose)
+    if isinstance(samples, bool) or int(samples) != samples or samples < 1:
+        raise PeriscopeError(f"samples: expected a positive integer, got {samples!r}")
+    wall = (
+        geometry.wall
+        if wall_resolution is None
+        else replace(geometry.wall, resolution=tuple(wall_resolution))
+    )
+    src = grid_quadrature(geometry.scene, int(samples)).points.reshape(-1, 3)  # (N * S, 3)
+    B, F, K = V.shape[:3]
+    chunk = max(1, _CHUNK_ELEMENTS // (B * F * K * wall.resolution[1]))
+    partial = torch.cat(
+        [_partial_shadow(V, src[s0 : s0 + chunk], wall) for s0 in range(0, src.shape[0], chunk)], 1
+    )
+    h, w = geometry.scene.resolution
+    return partial.reshape(B, h * w, -1).to(torch.float64).mean(-1).reshape(B, h, w)
+
+
+def _partial_shadow(V: torch.Tensor, src: torch.Tensor, wall) -> torch.Tensor:
+    """(B, S) bool: the hard shadow of ``V`` from each source covers some but not all wall samples.
+
+    Exact on the wall grid (same edge lines and inclusive boundary as :func:`visibility` in hard
+    mode) but by columns: the samples of column i inside a convex shadow are an index interval,
+    found from the polygon's vertical slice at x_i, so the cost is O(W K) per part, not O(H W K).
+    """
+    H, W = wall.resolution
+    dz, dx = wall.pixel_size
+    xs, zs = wall.grid(V.dtype, V.device)
+    proj = project(V[:, None], src[None, :, None, :], wall.depth)  # (B, S, F, K, 2)
+    scale = torch.tensor([1 / dx, 1 / dz], dtype=V.dtype, device=V.device)
+    alpha, beta, gamma, edge_ok, face_ok = (t[..., None] for t in edge_lines(proj * scale))  # (B, S, F, K, 1)
+    u = xs / dx  # (W,) pixel units
+    r = alpha * u + gamma  # an edge admits (u, v) iff r + beta v <= 0
+    pos, neg = edge_ok & (beta > 0), edge_ok & (beta < 0)
+    bound = -r / torch.where(pos | neg, beta, torch.ones_like(beta))
+    v_hi = torch.where(pos, bound, math.inf).amin(3)  # (B, S, F, W)
+    v_lo = torch.where(neg, bound, -math.inf).amax(3)
+    feasible = (torch.where(edge_ok & (beta == 0), r <= 0, True).all(3) & face_ok) & (v_lo <= v_hi)
+    v0 = float(zs[0]) / dz  # sample j sits at v = v0 - j
+    a = torch.ceil(v0 - v_hi).clamp(min=0)
+    b = torch.floor(v0 - v_lo).clamp(max=H - 1)
+    hit = feasible & (a <= b)  # (B, S, F, W): column i holds shadowed samples a..b of part f
+    any_shadow = hit.flatten(2).any(-1)
+    a = torch.where(hit, a, -1.0)
+    b = torch.where(hit, b, -1.0)
+    a, order = torch.sort(a, dim=2)
+    reach = torch.cummax(torch.gather(b, 2, order), dim=2).values  # furthest row covered so far
+    gap = a[:, :, 1:] > reach[:, :, :-1] + 1
+    covered = (a[:, :, 0] <= 0) & ~gap.any(2) & (reach[:, :, -1] >= H - 1)  # (B, S, W)
+    return any_shadow & ~covered.all(-1)
+
+
+def _cross(o, a, b):
+    return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+
+def _convex_hull(points: np.ndarray) -> np.ndarray:
+    """Counter-clockwise convex hull (Andrew's monotone chain) of (P, 2) points, collinear points dropped."""
+    pts = np.unique(np.asarray(points, dtype=np.float64), axis=0)
+    if len(pts) <= 2:
+        return pts
+    scale = float(np.ptp(pts, axis=0).max()) or 1.0
+    tol = 1e-12 * scale * scale
+
+    def chain(seq):
+        out: list[np.ndarray] = []
+        for p in seq:
+            while len(out) >= 2 and _cross(out[-2], out[-1], p) <= tol:
+                out.pop()
+            out.append(p)
+        return out
+
+    lower, upper = chain(pts), chain(pts[::-1])
+    return np.asarray(lower[:-1] + upper[:-1])
+
+
+def _clip_rect(poly: np.ndarray, x: tuple[float, float], z: tuple[float, float]) -> np.ndarray:
+    """Sutherland–Hodgman clip of a convex (P, 2) polygon to the rectangle x x z."""
+    out = [tuple(p) for p in poly]
+    for axis, bound, keep_ge in ((0, x[0], True), (0, x[1], False), (1, z[0], True), (1, z[1], False)):
+        if not out:
+            break
+        src, out = out, []
+        for i, cur in enumerate(src):
+            prev = src[i - 1]
+            cin = cur[axis] >= bound if keep_ge else cur[axis] <= bound
+            pin = prev[axis] >= bound if keep_ge else prev[axis] <= bound
+            if cin != pin:
+                t = (bound - prev[axis]) / (cur[axis] - prev[axis])
+                out.append(tuple(prev[k] + t * (cur[k] - prev[k]) for k in range(2)))
+            if cin:
+                out.append(cur)
+    return _convex_hull(np.asarray(out)) if len(out) >= 3 else np.zeros((0, 2))
+
+
+def cfov_polygon(
+    geometry: Geometry,
+    occluder: Occluder,
+    pose: torch.Tensor,
+    *,
+    clip: bool = False,
+    per_part: bool = False,
+) -> list:
+    """Boundary of the CFOV on y = 0, found by projecting the camera FOV through the occluder (Fig. 2).
+
+    For a planar convex part with vertices ``o`` (0 < o_y < D), a source ``s`` sees part of the
+    part's shadow inside the FOV iff ``s`` lies in the convex hull of the points
+    ``p + (o - p) D / (D - o_y)`` over FOV corners ``p`` and vertices ``o`` (the line from a wall
+    point through an occluder point, continued to the scene plane; the set is convex because
+    convex combinations of such lines are again such lines).
+
+    Simplifications, on purpose: with several parts the hull of *all* parts' points is returned
+    (a superset of the union; exact when, as for the D11 card on its bar, the smaller parts'
+    regions stick out only below the floor or inside the larger one) unless ``per_part=True``;
+    and the (rare) region where the shadow covers the whole FOV, a hole for sources right behind
+    a large occluder close to the scene, is not cut out -- :func:`cfov_mask` does both exactly.
+
+    Args:
+        clip: clip each polygon to the scene rectangle (it may become empty, shape (0, 2)).
+        per_part: return one polygon per occluder part instead of their hull.
+    Returns:
+        A list over the pose batch of (P, 2) float64 arrays of (x, z) in metres, counter-clockwise,
+        not closed (or, with ``per_part``, of lists of such arrays).
+
+    Example:
+        >>> from torchperiscope.geometry import Geometry, ScenePlane, Wall
+        >>> from torchperiscope.occluders import card
+        >>> g = Geometry(ScenePlane((-0.5, 1.5), (0.3, 1.5), (3, 5)), Wall(1.0, (0, 1), (0, 1), (21, 21)))
+        >>> cfov_polygon(g, card(0.1), torch.tensor([[0.45, 0.5, 0.45]]))[0].round(6) + 0.0
+        array([[-0.1, -0.1],
+               [ 1.1, -0.1],
+               [ 1.1,  1.1],
+               [-0.1,  1.1]])
+    """
+    V = _posed_vertices(geometry, occluder, pose).numpy()
+    valid = occluder.valid.numpy()
+    D = geometry.depth
+    (x0, x1), (z0, z1) = geometry.wall.x, geometry.wall.z
+    corners = np.array([[x0, D, z0], [x1, D, z0], [x1, D, z1], [x0, D, z1]])
+    out = []
+    for b in range(V.shape[0]):
+        parts = []
+        for f in range(V.shape[1]):
+            o = V[b, f, valid[f]]  # (k, 3)
+            t = D / (D - o[:, 1])
+            s = corners[None] + (o[:, None] - corners[None]) * t[:, None, None]  # (k, 4, 3)
+            parts.append(s[..., [0, 2]].reshape(-1, 2))
+        polys = [_convex_hull(p) for p in parts] if per_part else [_convex_hull(np.concatenate(parts))]
+        if clip:
+            polys = [_clip_rect(p, geometry.scene.x, geometry.scene.z) for p in polys]
+        out.append(polys if per_part else polys[0])
+    return out
+
+
+def scene_extent(geometry: Geometry) -> tuple[float, float, float, float]:
+    """``imshow`` extent ``(x_max, x_min, z_min, z_max)`` of a scene image (column 0 = largest x,
+    row 0 = largest z, default ``origin='upper'``): data coordinates become metres, x increasing
+    to the left as the hidden plane is seen from the wall."""
+    (x0, x1), (z0, z1) = geometry.scene.x, geometry.scene.z
+    return (x1, x0, z0, z1)
+
+
+def plot_cfov(
+    ax,
+    geometry: Geometry,
+    polygon,
+    *,
+    color: str = "red",
+    linestyle: str = "--",
+    linewidth=1.5,
+    keep_limits: bool = True,
+    **kwargs,
+):
+    """Draw CFOV boundaries (red dashed) on an axis showing a scene image in metres.
+
+    Show the image with ``ax.imshow(img, extent=scene_extent(geometry))`` first. ``polygon`` is one
+    (P, 2) array of (x, z) or a list of them (e.g. ``cfov_polygon(...)[b]`` with ``per_part``).
+    With ``keep_limits`` the axis is limited to the scene rectangle (x inverted), so only the
+    boundary's part over the scene shows. Extra keyword arguments go to ``ax.plot``.
+    Returns the list of ``Line2D`` drawn.
+    """
+    polys = [polygon] if isinstance(polygon, np.ndarray) else list(polygon)
+    lines = []
+    for p in polys:
+        p = np.asarray(p, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] != 2:
+            raise PeriscopeError(f"polygon: expected (P, 2) arrays of (x, z), got shape {p.shape}")
+        if len(p) == 0:
+            continue
+        closed = np.concatenate([p, p[:1]])
+        lines += ax.plot(
+            closed[:, 0], closed[:, 1], color=color, linestyle=linestyle, linewidth=linewidth, **kwargs
+        )
+    if keep_limits:
+        x_max, x_min, z_min, z_max = scene_extent(geometry)
+        ax.set_xlim(x_max, x_min)
+        ax.set_ylim(z_min, z_max)
+    return lines
+
+
+# ----------------------------------------------------------------------------------------------
+# Cramér–Rao bound
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CRBResult:
+    """Per-pixel Cramér–Rao bounds of ``y = A f + noise`` (eq. 9) and the spectrum behind them.
+
+    Shapes are for a batched A (B, M, N); an unbatched A (M, N) drops the leading B.
+
+    Attributes:
+        variance: (B, N) ``sigma^2 [(A^T A)^{-1}]_nn``, float64; ``inf`` where not ``estimable``.
+        estimable: (B, N) bool: pixel n has (numerically) no weight in A's null space.
+        variance_floor: (B, N) finite-where-possible lower bound: ``variance`` where estimable,
+            else ``sigma^2 (sum_{k<r} V_nk^2 / s_k^2 + null_weight_n / (rtol s_1)^2)``; use it to
+            display "huge" entries (it is what the unresolved part is at least).
+        null_weight: (B, N) ``sum_{k>=r} V_nk^2`` over the numerically null right singular vectors.
+        singular_values: (B, min(M, N)) descending.
+        rank: (B,) numerical rank r (singular values > ``rtol * s_1``).
+        condition: (B,) ``s_1 / s_N`` as computed (``inf`` when M < N); a value above
+            ``1 / rtol`` only says "numerically singular" (then ``rank < N``).
+        ill_posed: (B,) bool, ``rank < N``.
+        sigma, rtol: the noise level and relative singular value cut-off used.
+    """
+
+    variance: torch.Tensor
+    estimable: torch.Tensor
+    variance_floor: torch.Tensor
+    null_weight: torch.Tensor
+    singular_values: torch.Tensor
+    rank: torch.Tensor
+    condition: torch.Tensor
+    ill_posed: torch.Tensor
+    sigma: float
+    rtol: float
+
+    def image(self, resolution: tuple[int, int], field: str = "variance") -> torch.Tensor:
+        """A per-pixel field (``variance``, ``variance_floor``, ``estimable``, ``null_weight``)
+        reshaped to (B, h, w) (row-major, the scene convention of :mod:`torchperiscope.geometry`)."""
+        if field not in ("variance", "variance_floor", "estimable", "null_weight"):
+            raise PeriscopeError(f"field: expected a per-pixel field name, got {field!r}")
+        x = getattr(self, field)
+        h, w = (int(v) for v in resolution)
+        if h * w != x.shape[-1]:
+            raise PeriscopeError(f"resolution: {h} x {w} does not hold N = {x.shape[-1]} pixels")
+        return x.reshape(*x.shape[:-1], h, w)
+
+    def __repr__(self) -> str:
+        v = self.variance
+        fin = v[torch.isfinite(v)]
+        rng = f"[{float(fin.min()):.3g}, {float(fin.max()):.3g}]" if fin.numel() else "none"
+        return (
+            f"CRBResult(shape={tuple(v.shape)}, sigma={self.sigma:g}, rank={self.rank.tolist()}, "
+            f"condition={[f'{c:.3g}' for c in self.condition.reshape(-1).tolist()]}, "
+            f"estimable={int(self.estimable.sum())}/{self.estimable.numel()}, finite range={rng})"
+        )
+
+
+def crb(
+    A: torch.Tensor, sigma: float = 1.0, *, rtol: float | None = None, null_tol: float = 1e-8
+) -> CRBResult:
+    """Cramér–Rao bound for every scene pixel, ``sigma^2 [(A^T A)^{-1}]_nn`` (paper eq. 9).
+
+    Computed in float64 from the SVD ``A = U S V^T`` as ``sigma^2 sum_k V_nk^2 / s_k^2`` (non-negative
+    by construction; ``A^T A`` is never formed, which would square the condition number).
+
+    Singular values at or below ``rtol * s_1`` carry no information in the input's precision. Pixels
+    with weight ``sum_{k>=r} V_nk^2 > null_tol`` on those directions cannot be estimated: their
+    ``variance`` is ``inf`` (and ``estimable`` False, ``ill_posed`` True) rather than a number made
+    of rounding errors. For the others the sum runs over the resolved ``k < r``, which equals the
+    exact value when A has full numerical rank and is otherwise a (still valid) lower bound.
+
+    Args:
+        A: (B, M, N) or (M, N) transport matrices (any real dtype; the default ``rtol`` follows
+            its precision). No gradients flow: this is an analysis tool.
+        sigma: noise standard deviation, in the units of ``A f``.
+        rtol: relative cut-off; default ``max(M, N) * eps(A.dtype)`` (NumPy's ``matrix_rank``).
+            Pass the relative accuracy of A when it is known to be worse.
+        null_tol: largest null-space weight still treated as zero (default ~ sqrt(eps)).
+
+    Example:
+        >>> A = torch.tensor([[1.0, 0.0], [0.0, 2.0], [0.0, 0.0]], dtype=torch.float64)
+        >>> crb(A, sigma=2.0).variance
+        tensor([4., 1.], dtype=torch.float64)
+    """
+    A, unbatched = as_batch(A, 3, "A")
+    if not isinstance(A, torch.Tensor) or A.ndim != 3:
+        raise PeriscopeError(
+            f"A: expected shape (B, M, N) or (M, N), got "
+            f"{tuple(A.shape) if isinstance(A, torch.Tensor) else type(A).__name__}"
+        )
+    b = check_shape(A, ["B", "M", "N"], "A")
+    if A.is_complex():
+        raise PeriscopeError("A: expected a real matrix, got a complex dtype")
+    if min(b.values()) < 1:
+        raise PeriscopeError(f"A: expected non-empty dimensions, got {tuple(A.shape)}")
+    check_finite(A, "A")
+    sigma = check_positive(sigma, "sigma")
+    B, M, N = b["B"], b["M"], b["N"]
+    eps = torch.finfo(A.dtype).eps if A.is_floating_point() else torch.finfo(torch.float64).eps
+    rtol = max(M, N) * eps if rtol is None else check_positive(rtol, "rtol")
+    if rtol >= 1:
+        raise PeriscopeError(f"rtol: expected a relative tolerance < 1, got {rtol!r}")
+    null_tol = check_positive(null_tol, "null_tol", strict=False)
+
+    A64 = A.detach().to(torch.float64)
+    if M >= N:
+        R = torch.linalg.qr(A64, mode="r").R  # (B, N, N): same singular values and V, cheaper SVD
+        _, S, Vh = torch.linalg.svd(R)
+    else:
+        _, S, Vh = torch.linalg.svd(A64, full_matrices=True)  # Vh (B, N, N) spans the null space too
+    S_full = torch.zeros(B, N, dtype=torch.float64, device=A.device)
+    S_full[:, : S.shape[-1]] = S
+    s1 = S_full[:, 0]
+    cut = rtol * s1
+    resolved = (S_full > cut[:, None]) & (S_full > 0)
+    V2 = Vh.transpose(-1, -2) ** 2  # (B, N, k): V_nk^2
+    inv_s2 = torch.where(resolved, 1.0 / torch.where(resolved, S_full, torch.ones_like(S_full)) ** 2, 0.0)
+    var_res = sigma**2 * (V2 * inv_s2[:, None, :]).sum(-1)
+    null_w = (V2 * (~resolved)[:, None, :].to(V2.dtype)).sum(-1)
+    estimable = null_w <= null_tol
+    inf = torch.full_like(var_res, math.inf)
+    variance = torch.where(estimable, var_res, inf)
+    cut2 = (cut**2)[:, None]
+    extra = torch.where(cut2 > 0, sigma**2 * null_w / torch.where(cut2 > 0, cut2, torch.ones_like(cut2)), inf)
+    floor = torch.where(estimable, var_res, var_res + extra)
+    s_min = S_full[:, -1]
+    condition = torch.where(
+        s_min > 0, s1 / torch.where(s_min > 0, s_min, torch.ones_like(s_min)), torch.full_like(s1, math.inf)
+    )
+    rank = resolved.sum(-1)
+    res = CRBResult(variance, estimable, floor, null_w, S, rank, condition, rank < N, sigma, float(rtol))
+    if unbatched:
+        res = CRBResult(
+            *(
+                getattr(res, k)[0]
+                for k in (
+                    "variance",
+                    "estimable",
+                    "variance_floor",
+                    "null_weight",
+                    "singular_values",
+                    "rank",
+                    "condition",
+                    "ill_posed",
+                )
+            ),
+            sigma,
+            float(rtol),
+        )
+    return res
+
+
+@dataclass(frozen=True)
+class CRBMap:
+    """CRB maps with and without the occluder, with the CFOV (from :func:`crb_map`).
+
+    Attributes:
+        occluded: (B, h, w) CRB with the occluder (``inf`` where not estimable).
+        unoccluded: (B, h, w) CRB without it (the same map repeated over the pose batch).
+        cfov: (B, h, w) CFOV fraction per patch (:func:`cfov_mask`).
+        polygon: per pose, the CFOV boundary (:func:`cfov_polygon`).
+        result, result_free: the full :class:`CRBResult` (batch B and 1).
+    """
+
+    occluded: torch.Tensor
+    unoccluded: torch.Tensor
+    cfov: torch.Tensor
+    polygon: list
+    result: CRBResult
+    result_free: CRBResult
+
+    def summary(self, threshold: float = 0.5) -> list[dict]:
+        """Per pose: medians of ``variance_floor`` inside (cfov > threshold) and outside the CFOV,
+        with and without the occluder, pixel counts and estimable fractions (plain floats; an
+        empty region gives NaN)."""
+        h, w = self.occluded.shape[-2:]
+        out = []
+        for b in range(self.occluded.shape[0]):
+            inside = self.cfov[b] > threshold
+            row = {"n_in": int(inside.sum()), "n_out": int((~inside).sum())}
+            for name, res, bb in (("occluded", self.result, b), ("unoccluded", self.result_free, 0)):
+                fl = res.image((h, w), "variance_floor")[bb]
+                est = res.image((h, w), "estimable")[bb]
+                for side, m in (("in", inside), ("out", ~inside)):
+                    row[f"{name}_median_{side}"] = float(fl[m].median()) if bool(m.any()) else math.nan
+                    row[f"{name}_estimable_{side}"] = (
+                        float(est[m].double().mean()) if bool(m.any()) else math.nan
+                    )
+            out.append(row)
+        return out
+
+
+def crb_map(
+    geometry: Geometry,
+    occluder: Occluder,
+    pose: torch.Tensor,
+    *,
+    quadrature=4,
+    sigma: float = 1.0,
+    emitter=(0.0, 0.0),
+    rtol: float | None = None,
+    null_tol: float = 1e-8,
+    cfov_samples: int = 4,
+) -> CRBMap:
+    """CRB maps of a geometry with and without the posed occluder, and its CFOV (paper Figs. 3-4).
+
+    Builds ``A`` with :func:`~torchperiscope.transport.transport_matrix` in float64 (hard
+    visibility; ``quadrature`` and ``emitter`` as there), then :func:`crb` on both.
+
+    Example:
+        >>> from torchperiscope.geometry import Geometry, ScenePlane, Wall
+        >>> from torchperiscope.occluders import card_with_bar
+        >>> wall = Wall(1.03, (0.521, 0.9582), (0.048, 0.4852), (21, 21))
+        >>> g = Geometry(ScenePlane((-0.4, 1.0), (0.0, 1.0), (5, 7)), wall)
+        >>> m = crb_map(g, card_with_bar(0.075), torch.tensor([[0.475, 0.570, 0.214]]), quadrature=2)
+        >>> s = m.summary()[0]
+        >>> s["occluded_median_out"] / s["occluded_median_in"] > 1e6
+        True
+    """
+    from .transport import transport_matrix
+
+    pose = check_pose(pose).to(torch.float64)
+    kw = dict(quadrature=quadrature, emitter=emitter, dtype=torch.float64)
+    A = transport_matrix(geometry, occluder, pose, **kw)
+    A0 = transport_matrix(geometry, None, None, **kw)
+    res = crb(A, sigma, rtol=rtol, null_tol=null_tol)
+    res0 = crb(A0, sigma, rtol=rtol, null_tol=null_tol)
+    hw = geometry.scene.resolution
+    B = pose.shape[0]
+    return CRBMap(
+        occluded=res.image(hw),
+        unoccluded=res0.image(hw).expand(B, *hw),
+        cfov=cfov_mask(geometry, occluder, pose, samples=cfov_samples),
+        polygon=cfov_polygon(geometry, occluder, pose),
+        result=res,
+        result_free=res0,
+    )

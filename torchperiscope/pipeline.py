@@ -1,0 +1,361 @@
+"""The main job: a photograph (loaded or simulated) in, a report out.
+
+Stages, run by :class:`~torchperiscope.runner.Runner` in a resumable run folder::
+
+    photo -> localize -> reconstruct -> refine -> evaluate -> report
+
+* ``photo``: :func:`~torchperiscope.camera.load_photo`, or :func:`~torchperiscope.simulate.simulate_photo`
+  when the config has a ``simulate`` section (a finer model than the inversion).
+* ``localize``: subspace-projection search inside ``occluder.search`` (skipped without one: the
+  configured ``occluder.position`` is taken as known).
+* ``reconstruct``: TV-FISTA on the differenced photo (eq. 11) at the occluder estimate.
+* ``refine``: joint occluder/scene refinement through the soft visibility (when searching).
+* ``evaluate``: least-squares and Tikhonov baselines, metrics against the ground truth when known,
+  CFOV, optional Cramér–Rao map.
+* ``report``: ``scene.npy`` / ``scene.png`` and figures; ``result.json`` holds
+  ``occluder_position`` (m, the mesh reference point), ``scene_path`` (float32 (C, h, w), row 0 =
+  largest z, column 0 = largest x), ``timings`` (s per stage) and ``metrics``.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ._checks import PeriscopeError
+from .config import Config
+from .geometry import Geometry, ScenePlane, Wall
+
+__all__ = ["run", "reconstruct", "simulate", "crb", "build_geometry", "build_occluder", "pose_tensor",
+           "load_scene_image"]
+
+
+# ---------------------------------------------------------------------------------------- building
+def build_geometry(cfg: Config, scene=None, wall=None) -> Geometry:
+    """The config's geometry, at the working resolutions unless ``scene`` / ``wall`` (rows, cols) given."""
+    return Geometry(ScenePlane(cfg.scene.x, cfg.scene.z, scene or cfg.scene.resolution),
+                    Wall(cfg.wall.depth, cfg.wall.x, cfg.wall.z, wall or cfg.photo.resolution))
+
+
+def build_occluder(cfg: Config):
+    from . import occluders
+
+    name = cfg.occluder.mesh
+    if name == "card":
+        return occluders.card(cfg.occluder.size)
+    if name == "card_with_bar":
+        return occluders.card_with_bar(cfg.occluder.size)
+    if name == "chair":
+        return occluders.chair(cfg.occluder.size)
+    return occluders.load_mesh(name)
+
+
+def pose_tensor(cfg: Config, position, dtype=torch.float64) -> torch.Tensor:
+    """(1, 3) translation, or (1, 6) with the configured axis-angle rotation."""
+    p = list(map(float, position)) + (list(cfg.occluder.rotation) if cfg.occluder.rotation else [])
+    return torch.tensor([p], dtype=dtype)
+
+
+def load_scene_image(source: str, resolution) -> torch.Tensor:
+    """A ground-truth scene (3, h, w), linear, in the scene convention (as seen from the wall):
+    ``builtin:NAME`` or an image file (8-bit images are sRGB-decoded), area-resampled."""
+    from .simulate import area_resample, builtin_scene
+
+    if source.startswith("builtin:"):
+        return builtin_scene(source.split(":", 1)[1], resolution)
+    from .camera import load_photo
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the 8-bit warning is about photos of the wall, not scenes
+        img = load_photo(source, dtype=torch.float64).image
+    return area_resample(img[None], resolution)[0]
+
+
+def _transport_kw(cfg: Config) -> dict:
+    return dict(quadrature=cfg.model.quadrature, emitter=cfg.model.emitter)
+
+
+def _device_dtype(cfg: Config):
+    return cfg.model.torch_device(), cfg.model.torch_dtype
+
+
+# ------------------------------------------------------------------------------------------ stages
+def _stage_photo(ctx) -> dict:
+    cfg: Config = ctx["cfg"]
+    if cfg.simulate is None:
+        from .camera import load_photo
+
+        p = load_photo(cfg.photo.path, resolution=cfg.photo.resolution, corners=cfg.photo.corners,
+                       white_balance=cfg.photo.white_balance, camera_matrix=cfg.photo.camera_matrix,
+                       saturation=cfg.photo.saturation)
+        if p.meta.get("warnings"):
+            for w in p.meta["warnings"]:
+                warnings.warn(f"{cfg.photo.path}: {w}", stacklevel=2)
+        return {"photo": p.image.float(), "valid": p.valid, "meta": _jsonable(p.meta)}
+    from .simulate import simulate_photo
+
+    s = cfg.simulate
+    gt = load_scene_image(s.scene, s.resolution)
+    truth = s.position or cfg.occluder.position
+    geom = build_geometry(cfg, scene=s.resolution)
+    sim = simulate_photo(gt[None], geom, build_occluder(cfg), pose_tensor(cfg, truth),
+                         photo_resolution=s.photo_resolution, quadrature=s.quadrature,
+                         emitter=s.emitter if s.emitter is not None else cfg.model.emitter, snr_db=s.snr_db,
+                         sbr=s.sbr, poisson_peak=s.poisson_peak, generator=torch.Generator().manual_seed(s.seed))
+    H, W = cfg.photo.resolution
+    return {"photo": sim.photo[0].float(), "valid": torch.ones(1, H, W, dtype=torch.bool), "truth_scene": gt.float(),
+            "true_position": list(map(float, truth)), "meta": _jsonable(sim.meta)}
+
+
+def _stage_localize(ctx) -> dict:
+    cfg: Config = ctx["cfg"]
+    if cfg.occluder.search is None:
+        return {"position": list(map(float, cfg.occluder.position)), "localized": False}
+    from .localization import localize
+
+    box = cfg.occluder.search
+    L = cfg.localize
+    res = localize(ctx["photo"]["photo"][None].double(), build_geometry(cfg), build_occluder(cfg),
+                   {"x": box.x, "y": box.y, "z": box.z}, valid=ctx["photo"]["valid"][None],
+                   wall_resolution=L.wall_resolution, quadrature=L.quadrature, grid=L.grid,
+                   refine_steps=L.refine_steps, rank=L.rank, emitter=cfg.model.emitter)
+    out = {"position": [float(v) for v in res.position[0]], "localized": True,
+           "score_contrast": float(res.contrast[0]) if getattr(res, "contrast", None) is not None else math.nan}
+    if getattr(res, "score_map", None) is not None:
+        out["score_map"] = torch.as_tensor(res.score_map[0]).float()
+        out["score_axes"] = [list(map(float, a)) for a in res.score_axes]
+    return out
+
+
+def _operator(cfg: Config, position, geom=None):
+    """The dense transport operator at the working resolutions for an occluder position."""
+    from .operators import Dense
+    from .transport import transport_matrix
+
+    device, dtype = _device_dtype(cfg)
+    geom = geom or build_geometry(cfg)
+    A = transport_matrix(geom, build_occluder(cfg), pose_tensor(cfg, position, dtype).to(device),
+                         dtype=dtype, device=device, **_transport_kw(cfg))
+    return Dense(A, geom.wall.resolution, geom.scene.resolution)
+
+
+def _solve(cfg: Config, photo, valid, position):
+    from .solvers import tv_fista
+
+    op = _operator(cfg, position)
+    S = cfg.solver
+    device, dtype = op.A.device, op.A.dtype
+    f, hist = tv_fista(op, photo[None].to(device=device, dtype=dtype), S.lam, weights=valid[None].to(device, dtype),
+                       differencing=S.differencing, upper=S.upper_bound, max_iter=S.iterations, tol=S.tol,
+                       monotone=S.monotone)
+    return f[0].float().cpu(), hist
+
+
+def _stage_reconstruct(ctx) -> dict:
+    cfg: Config = ctx["cfg"]
+    f, hist = _solve(cfg, ctx["photo"]["photo"], ctx["photo"]["valid"], ctx["localize"]["position"])
+    obj = torch.stack(hist.objective).double().mean((1, 2)) if hist.objective else torch.zeros(0)
+    return {"scene": f, "objective": obj, "iterations": hist.n_iter, "converged": bool(hist.converged)}
+
+
+def _stage_refine(ctx) -> dict:
+    cfg: Config = ctx["cfg"]
+    start = ctx["localize"]["position"]
+    if cfg.occluder.search is None or not cfg.refine.enabled:
+        return {"position": start, "scene": ctx["reconstruct"]["scene"], "refined": False}
+    from .localization import refine
+
+    R = cfg.refine
+    device, dtype = _device_dtype(cfg)
+    res = refine(ctx["photo"]["photo"][None].to(device, torch.float64), build_geometry(cfg), build_occluder(cfg),
+                 pose_tensor(cfg, start).to(device), scene=ctx["reconstruct"]["scene"][None].to(device, torch.float64),
+                 valid=ctx["photo"]["valid"][None].to(device), lam=cfg.solver.lam, iterations=R.iterations,
+                 widths=R.widths, lr=R.lr, quadrature=cfg.model.quadrature, emitter=cfg.model.emitter)
+    position = [float(v) for v in res.position[0, :3]]
+    f, _ = _solve(cfg, ctx["photo"]["photo"], ctx["photo"]["valid"], position)
+    out = {"position": position, "scene": f, "refined": True}
+    if getattr(res, "history", None) is not None and "loss" in res.history:
+        out["loss"] = torch.as_tensor(res.history["loss"]).double().flatten()
+        out["trajectory"] = torch.as_tensor(res.history["position"]).double().reshape(-1, 3)
+    return out
+
+
+def _stage_evaluate(ctx) -> dict:
+    cfg: Config = ctx["cfg"]
+    from .analysis import cfov_polygon
+    from .metrics import compare
+    from .simulate import area_resample
+    from .solvers import least_squares, select_lambda, tikhonov
+
+    geom = build_geometry(cfg)
+    position = ctx["refine"]["position"]
+    out: dict[str, Any] = {"metrics": {}}
+    out["cfov_polygon"] = torch.as_tensor(cfov_polygon(geom, build_occluder(cfg), pose_tensor(cfg, position))[0])
+    truth = ctx["photo"].get("truth_scene")
+    if truth is not None:
+        op = _operator(cfg, position)
+        gt = area_resample(torch.as_tensor(truth)[None].double(), geom.scene.resolution)
+        y = ctx["photo"]["photo"][None].to(op.A.dtype)
+        w = ctx["photo"]["valid"][None].to(op.A.dtype)
+        f = ctx["refine"]["scene"][None]
+        m = out["metrics"]
+        m.update(compare(f, gt))
+        m["localization_only"] = compare(ctx["reconstruct"]["scene"][None], gt)
+        ls = least_squares(op, y, w, cfg.solver.differencing)
+        m["least_squares"] = compare(ls, gt)
+        lam, tk, _ = select_lambda(lambda lam: tikhonov(op, y, lam, weights=w, differencing=cfg.solver.differencing),
+                                   gt.to(y.dtype))
+        m["tikhonov"] = {**compare(tk, gt), "lam": lam}
+        tp = ctx["photo"].get("true_position")
+        if tp is not None:
+            m["occluder_error_m"] = float(np.linalg.norm(np.subtract(position, tp)))
+            m["localization_error_m"] = float(np.linalg.norm(np.subtract(ctx["localize"]["position"], tp)))
+        out["truth_at_resolution"] = gt[0].float()
+        out["baselines"] = {"least_squares": ls[0].float(), "tikhonov": tk[0].float()}
+    if cfg.analysis.crb:
+        from .analysis import crb_map
+
+        g = build_geometry(cfg, scene=cfg.analysis.crb_resolution, wall=(63, 63))
+        cm = crb_map(g, build_occluder(cfg), pose_tensor(cfg, position), sigma=cfg.analysis.noise_sigma,
+                     **_transport_kw(cfg))
+        out["crb"] = {"occluded": cm.occluded[0].float(), "unoccluded": cm.unoccluded[0].float()}
+        out["crb_summary"] = _jsonable(cm.summary()[0])
+    return out
+
+
+def _stage_report(ctx) -> dict:
+    cfg: Config = ctx["cfg"]
+    from . import plotting
+    from .runner import atomic_open
+
+    run = ctx["run"]
+    geom = build_geometry(cfg)
+    scene = ctx["refine"]["scene"]
+    with atomic_open(run.root / "scene.npy", "wb") as fh:
+        np.save(fh, scene.numpy().astype(np.float32))
+    plotting.save_png(run.root / "scene.png", scene)
+    ev = ctx["evaluate"]
+    poly = ev["cfov_polygon"].numpy() if analysis_on(cfg) else None
+    figs = {"photo": plotting.figure_photo(ctx["photo"]["photo"], geom.wall, ctx["photo"]["valid"][0])}
+    scenes = {"reconstruction (TV)": scene}
+    if "truth_at_resolution" in ev:
+        scenes = {"ground truth": ev["truth_at_resolution"], **scenes,
+                  "least squares": ev["baselines"]["least_squares"], "Tikhonov (best λ)": ev["baselines"]["tikhonov"]}
+    figs["reconstruction"] = plotting.figure_reconstruction(scenes, geom, poly)
+    curves = {"reconstruct": ctx["reconstruct"]["objective"]}
+    figs["solver"] = plotting.figure_curves(curves)
+    if "loss" in ctx["refine"]:
+        figs["refine"] = plotting.figure_curves({"refinement loss": ctx["refine"]["loss"]}, xlabel="step", ylabel="loss")
+    if "score_map" in ctx["localize"]:
+        ax = ctx["localize"]["score_axes"]
+        sm = ctx["localize"]["score_map"].numpy()
+        ext = (ax[0][0], ax[0][-1], ax[1][0], ax[1][-1])
+        tp = ctx["photo"].get("true_position")
+        figs["score_map"] = plotting.figure_score_map(sm, ext, truth=tp[:2] if tp else None,
+                                                      estimate=ctx["localize"]["position"][:2])
+    if "crb" in ev:
+        g = build_geometry(cfg, scene=cfg.analysis.crb_resolution)
+        figs["crb"] = plotting.figure_crb({"CRB, occluder": ev["crb"]["occluded"],
+                                           "CRB, no occluder": ev["crb"]["unoccluded"]}, g, poly)
+    return {"figures": figs, "scene_path": str(run.root / "scene.npy")}
+
+
+def analysis_on(cfg: Config) -> bool:
+    return cfg.analysis.cfov
+
+
+def _summary(ctx) -> dict:
+    ev = ctx["evaluate"]
+    return {"occluder_position": ctx["refine"]["position"], "scene_path": ctx["report"]["scene_path"],
+            "scene_shape": list(ctx["refine"]["scene"].shape), "metrics": ev.get("metrics", {}),
+            "report": str(ctx["run"].root)}
+
+
+def _jsonable(v):
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, float | int | str | bool) or v is None:
+        return v if not (isinstance(v, float) and not math.isfinite(v)) else str(v)
+    if isinstance(v, np.generic):
+        return _jsonable(v.item())
+    return str(v)
+
+
+# -------------------------------------------------------------------------------------- entry points
+_STAGES = [
+    ("photo", _stage_photo, ("scene", "wall", "occluder", "photo", "model.emitter", "simulate")),
+    ("localize", _stage_localize, ("scene", "wall", "occluder", "photo", "model", "localize")),
+    ("reconstruct", _stage_reconstruct, ("scene", "model", "solver")),
+    ("refine", _stage_refine, ("model", "refine", "solver")),
+    ("evaluate", _stage_evaluate, ("analysis",)),
+    ("report", _stage_report, None),
+]
+
+
+def run(cfg: Config, out_dir: Path) -> dict:
+    """Run every stage of ``cfg`` into ``out_dir`` (resumable); returns ``result.json``'s content."""
+    from .runner import Runner, Stage
+
+    def wrap(fn):
+        def stage(ctx):
+            ctx["cfg"] = cfg
+            return fn(ctx)
+        return stage
+
+    stages = [Stage(name, wrap(fn), deps) for name, fn, deps in _STAGES]
+    return Runner(Path(out_dir), stages, cfg.to_dict(), summarize=_summary).run()
+
+
+def reconstruct(photo_path: Path, cfg: Config, out_dir: Path) -> dict:
+    """Recover from a photograph: ``run`` without simulation, ``photo.path`` = ``photo_path``."""
+    d = cfg.to_dict()
+    d["simulate"] = None
+    d["photo"]["path"] = str(photo_path)
+    return run(Config.from_dict(d), out_dir)
+
+
+def simulate(cfg: Config, scene_path: Path, out_path: Path) -> dict:
+    """Simulate a photo of ``cfg`` (its ``simulate`` section, scene from ``scene_path``) to ``.npy``
+    (H, W, 3) float32, linear, row 0 = top of the FOV, column 0 = smallest x."""
+    from .runner import atomic_open
+
+    d = cfg.to_dict()
+    d["simulate"] = {**(d.get("simulate") or {}), "scene": str(scene_path)}
+    c = Config.from_dict(d)
+    out = _stage_photo({"cfg": c})
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_open(out_path, "wb") as fh:
+        np.save(fh, out["photo"].permute(1, 2, 0).numpy().astype(np.float32))
+    return {"report": str(out_path), "photo_path": str(out_path), "meta": out["meta"]}
+
+
+def crb(cfg: Config, out_dir: Path) -> dict:
+    """Cramér–Rao maps (with and without the occluder) and CFOV at ``analysis.crb_resolution``."""
+    from . import plotting
+    from .analysis import crb_map
+    from .runner import atomic_open
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    g = build_geometry(cfg, scene=cfg.analysis.crb_resolution)
+    cm = crb_map(g, build_occluder(cfg), pose_tensor(cfg, cfg.occluder.position), sigma=cfg.analysis.noise_sigma,
+                 **_transport_kw(cfg))
+    fig = plotting.figure_crb({"CRB, occluder": cm.occluded[0], "CRB, no occluder": cm.unoccluded[0]}, g,
+                              cm.polygon[0])
+    fig.savefig(out_dir / "crb.png", dpi=120)
+    summary = _jsonable(cm.summary()[0])
+    with atomic_open(out_dir / "crb.npz", "wb") as fh:
+        np.savez(fh, occluded=cm.occluded[0].numpy(), unoccluded=cm.unoccluded[0].numpy(), cfov=cm.cfov[0].numpy())
+    import json
+
+    with atomic_open(out_dir / "result.json", "w") as fh:
+        json.dump({"crb": summary, "figure": str(out_dir / "crb.png")}, fh, indent=2)
+    return {"report": str(out_dir / "result.json"), "summary": summary}

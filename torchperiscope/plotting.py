@@ -1,0 +1,131 @@
+"""Figures for reports: photos, scenes (in metres, as seen from the wall), score maps, curves.
+
+Linear images are shown sRGB-encoded (colour-science) after scaling their 99.5th percentile to 1.
+Scenes are drawn with ``extent = (x_max, x_min, z_min, z_max)``: column 0 (largest x) on the left,
+as the hidden plane is seen from the wall, with axes in metres. matplotlib is imported lazily.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+__all__ = ["display", "show_photo", "show_scene", "figure_photo", "figure_reconstruction", "figure_curves",
+           "figure_score_map", "figure_crb", "save_png"]
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def display(img: torch.Tensor | np.ndarray, scale: float | None = None) -> np.ndarray:
+    """(3, h, w) linear RGB -> (h, w, 3) sRGB-encoded floats in [0, 1] for imshow."""
+    import colour
+
+    a = img.detach().cpu().double().numpy() if isinstance(img, torch.Tensor) else np.asarray(img, dtype=float)
+    a = np.moveaxis(a, 0, -1) if a.ndim == 3 else a
+    s = scale if scale is not None else float(np.percentile(a, 99.5)) or 1.0
+    return np.clip(colour.cctf_encoding(np.clip(a / s, 0, 1), function="sRGB"), 0, 1)
+
+
+def save_png(path, img: torch.Tensor, scale: float | None = None) -> None:
+    """Write a (3, h, w) linear image as an 8-bit sRGB PNG."""
+    plt = _plt()
+    plt.imsave(str(path), display(img, scale))
+
+
+def show_photo(ax, photo, wall, title="photo of the wall"):
+    ax.imshow(display(photo), extent=(wall.x[0], wall.x[1], wall.z[0], wall.z[1]))
+    ax.set(title=title, xlabel="x [m]", ylabel="z [m]")
+
+
+def show_scene(ax, scene, geometry, title="", scale=None, cfov_polygon=None):
+    """A scene (3, h, w) in metres (``analysis.scene_extent``), CFOV boundary dashed red when given."""
+    from .analysis import plot_cfov, scene_extent
+
+    ax.imshow(display(scene, scale), extent=scene_extent(geometry))
+    ax.set(title=title, xlabel="x [m] (seen from the wall)", ylabel="z [m]")
+    if cfov_polygon is not None:
+        plot_cfov(ax, geometry, cfov_polygon)
+
+
+def figure_photo(photo, wall, valid=None):
+    """The photo (left) and, when given, its validity mask (right)."""
+    plt = _plt()
+    n = 1 if valid is None else 2
+    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 4), squeeze=False)
+    show_photo(axes[0, 0], photo, wall)
+    if valid is not None:
+        axes[0, 1].imshow(np.asarray(valid, dtype=float).squeeze(), cmap="gray", vmin=0, vmax=1,
+                          extent=(wall.x[0], wall.x[1], wall.z[0], wall.z[1]))
+        axes[0, 1].set(title="valid pixels", xlabel="x [m]")
+    fig.tight_layout()
+    return fig
+
+
+def figure_reconstruction(scenes: dict, geometry, cfov_polygon=None):
+    """Side-by-side scenes ``{title: (3, h, w)}`` on ``geometry.scene``, CFOV boundary over each."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(scenes), figsize=(4.2 * len(scenes), 3.8), squeeze=False)
+    for ax, (title, img) in zip(axes[0], scenes.items()):
+        show_scene(ax, img, geometry, title, cfov_polygon=cfov_polygon)
+    fig.tight_layout()
+    return fig
+
+
+def figure_curves(curves: dict, xlabel="iteration", ylabel="objective", logy=True):
+    """Line plots ``{label: sequence}``."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for label, ys in curves.items():
+        ys = np.asarray(ys, dtype=float)
+        if ys.size:
+            ax.plot(np.arange(1, ys.size + 1), ys, label=label)
+    if logy:
+        ax.set_yscale("log")
+    ax.set(xlabel=xlabel, ylabel=ylabel)
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    return fig
+
+
+def figure_score_map(score: np.ndarray, extent, truth=None, estimate=None, labels=("x [m]", "y [m]")):
+    """A 2-D localization score slice with the truth (white +) and the estimate (red x)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(4.6, 4))
+    im = ax.imshow(np.asarray(score).T, origin="lower", extent=extent, aspect="auto", cmap="viridis")
+    if truth is not None:
+        ax.plot(*truth, "w+", ms=12, mew=2, label="truth")
+    if estimate is not None:
+        ax.plot(*estimate, "rx", ms=10, mew=2, label="estimate")
+    if truth is not None or estimate is not None:
+        ax.legend(loc="upper right")
+    ax.set(xlabel=labels[0], ylabel=labels[1], title="localization score")
+    fig.colorbar(im, ax=ax)
+    fig.tight_layout()
+    return fig
+
+
+def figure_crb(maps: dict, geometry, cfov_polygon=None):
+    """log10 CRB maps ``{title: (h, w)}`` on a shared colour scale, CFOV boundary dashed red."""
+    from .analysis import plot_cfov, scene_extent
+
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(maps), figsize=(4.4 * len(maps), 3.8), squeeze=False)
+    logs = {k: np.log10(np.clip(np.asarray(v, dtype=float), 1e-300, None)) for k, v in maps.items()}
+    finite = np.concatenate([v[np.isfinite(v)] for v in logs.values()])
+    vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (0, 1)
+    for ax, (title, v) in zip(axes[0], logs.items()):
+        im = ax.imshow(v, extent=scene_extent(geometry), vmin=vmin, vmax=vmax)
+        ax.set(title=title, xlabel="x [m] (seen from the wall)", ylabel="z [m]")
+        if cfov_polygon is not None:
+            plot_cfov(ax, geometry, cfov_polygon)
+        fig.colorbar(im, ax=ax, label="log10 CRB")
+    fig.tight_layout()
+    return fig
