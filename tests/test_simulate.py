@@ -4,7 +4,8 @@ import torch
 from _setups import d11, pose
 
 from torchperiscope.occluders import card
-from torchperiscope.simulate import add_noise, ambient_field, area_resample, bin_photo, builtin_scene, simulate_photo
+from torchperiscope.geometry import area_resample
+from torchperiscope.simulate import add_noise, ambient_field, bin_photo, builtin_scene, simulate_photo
 from torchperiscope.transport import render
 
 

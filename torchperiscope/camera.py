@@ -46,6 +46,7 @@ import numpy as np
 import torch
 
 from torchperiscope._checks import PeriscopeError, check_finite, check_shape
+from torchperiscope.geometry import area_matrix
 
 __all__ = ["Photo", "load_photo", "rectify", "bin_area", "RAW_SUFFIXES"]
 
@@ -214,8 +215,8 @@ def bin_area(
     h, w = _check_resolution(resolution, (dims["H"], dims["W"]))
     if (h, w) == (dims["H"], dims["W"]):
         return image, valid
-    rows = _area_matrix(dims["H"], h, image)
-    cols = _area_matrix(dims["W"], w, image)
+    rows = area_matrix(h, dims["H"], image.dtype, image.device)
+    cols = area_matrix(w, dims["W"], image.dtype, image.device)
     weight = valid.to(image.dtype)
     area = rows @ weight @ cols.T
     plain = rows @ image @ cols.T
@@ -235,15 +236,6 @@ def _check_resolution(resolution: Sequence[int], limit: tuple[int, int] | None =
         bound = "" if limit is None else f" at most the photo's size {limit}"
         raise PeriscopeError(f"resolution: expected 2 positive integers (H, W){bound}, got {resolution!r}")
     return resolution[0], resolution[1]
-
-
-def _area_matrix(n_in: int, n_out: int, like: torch.Tensor) -> torch.Tensor:
-    """(n_out, n_in) weights: overlap of output bin i with input pixel j over the bin width."""
-    scale = n_in / n_out
-    edges = torch.arange(n_out + 1, dtype=torch.float64) * scale
-    j = torch.arange(n_in, dtype=torch.float64)
-    overlap = (torch.minimum(edges[1:, None], j + 1) - torch.maximum(edges[:-1, None], j)).clamp_min(0.0)
-    return (overlap / scale).to(dtype=like.dtype, device=like.device)
 
 
 def _valid_or_ones(valid: torch.Tensor | None, h: int, w: int, device: torch.device) -> torch.Tensor:

@@ -17,7 +17,7 @@ import torch
 
 from ._checks import PeriscopeError, check_positive, check_range, check_shape
 
-__all__ = ["ScenePlane", "Wall", "Geometry", "Quadrature", "grid_quadrature"]
+__all__ = ["ScenePlane", "Wall", "Geometry", "Quadrature", "grid_quadrature", "area_matrix", "area_resample"]
 
 
 def _resolution(res, name: str) -> tuple[int, int]:
@@ -186,3 +186,24 @@ def grid_quadrature(scene: ScenePlane, q: int | tuple[int, int], dtype=torch.flo
     pts = torch.stack([X, torch.zeros_like(X), Z], dim=-1).reshape(h * w, qz * qx, 3)
     wts = torch.full((h * w, qz * qx), dz * dx / (qz * qx), dtype=dtype, device=device)
     return Quadrature(pts, wts, (qz, qx))
+
+
+def area_matrix(n_out: int, n_in: int, dtype=torch.float64, device=None) -> torch.Tensor:
+    """(n_out, n_in) exact area-averaging weights between two uniform grids of the same extent:
+    the fraction of output cell i covered by input cell j (rows sum to 1)."""
+    a = torch.arange(n_out + 1, dtype=torch.float64) / n_out
+    b = torch.arange(n_in + 1, dtype=torch.float64) / n_in
+    lo = torch.maximum(a[:-1, None], b[None, :-1])
+    hi = torch.minimum(a[1:, None], b[None, 1:])
+    return ((hi - lo).clamp_min(0) * n_out).to(dtype=dtype, device=device)
+
+
+def area_resample(image: torch.Tensor, resolution: tuple[int, int]) -> torch.Tensor:
+    """Exact area averaging of images (..., H0, W0) onto an (h, w) grid of the same extent (any
+    ratio, up or down): each output pixel is the mean of the input over its area."""
+    if not isinstance(image, torch.Tensor) or image.ndim < 2:
+        raise PeriscopeError(f"image: expected a tensor (..., H, W), got {getattr(image, 'shape', type(image))}")
+    h, w = _resolution(resolution, "resolution")
+    Rz = area_matrix(h, image.shape[-2], image.dtype, image.device)
+    Rx = area_matrix(w, image.shape[-1], image.dtype, image.device)
+    return Rz @ image @ Rx.T

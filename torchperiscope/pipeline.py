@@ -64,7 +64,8 @@ def pose_tensor(cfg: Config, position, dtype=torch.float64) -> torch.Tensor:
 def load_scene_image(source: str, resolution) -> torch.Tensor:
     """A ground-truth scene (3, h, w), linear, in the scene convention (as seen from the wall):
     ``builtin:NAME`` or an image file (8-bit images are sRGB-decoded), area-resampled."""
-    from .simulate import area_resample, builtin_scene
+    from .geometry import area_resample
+    from .simulate import builtin_scene
 
     if source.startswith("builtin:"):
         return builtin_scene(source.split(":", 1)[1], resolution)
@@ -189,7 +190,7 @@ def _stage_evaluate(ctx) -> dict:
     cfg: Config = ctx["cfg"]
     from .analysis import cfov_polygon
     from .metrics import compare
-    from .simulate import area_resample
+    from .geometry import area_resample
     from .solvers import least_squares, select_lambda, tikhonov
 
     geom = build_geometry(cfg)

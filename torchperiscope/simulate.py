@@ -15,30 +15,11 @@ from dataclasses import dataclass, field
 import torch
 
 from ._checks import PeriscopeError, check_finite, check_positive, check_shape
-from .geometry import Geometry
+from .geometry import Geometry, area_resample
 from .transport import render
 
-__all__ = ["area_resample", "bin_photo", "ambient_field", "add_noise", "simulate_photo", "SimulatedPhoto",
+__all__ = ["bin_photo", "ambient_field", "add_noise", "simulate_photo", "SimulatedPhoto",
            "builtin_scene", "BUILTIN_SCENES"]
-
-
-def _overlap(n_out: int, n_in: int, dtype, device) -> torch.Tensor:
-    """(n_out, n_in) matrix of the fraction of each output cell covered by each input cell."""
-    a = torch.arange(n_out + 1, dtype=torch.float64) / n_out
-    b = torch.arange(n_in + 1, dtype=torch.float64) / n_in
-    lo = torch.maximum(a[:-1, None], b[None, :-1])
-    hi = torch.minimum(a[1:, None], b[None, 1:])
-    return ((hi - lo).clamp_min(0) * n_out).to(dtype=dtype, device=device)
-
-
-def area_resample(image: torch.Tensor, resolution: tuple[int, int]) -> torch.Tensor:
-    """Exact area averaging of (B, C, H0, W0) images onto an (h, w) grid of the same extent
-    (any ratio; a pixel of the output is the mean of the input over its area)."""
-    check_shape(image, ["B", "C", "H", "W"], "image")
-    h, w = (int(r) for r in resolution)
-    Rz = _overlap(h, image.shape[-2], image.dtype, image.device)
-    Rx = _overlap(w, image.shape[-1], image.dtype, image.device)
-    return Rz @ image @ Rx.T
 
 
 def bin_photo(photo: torch.Tensor, resolution: tuple[int, int]) -> torch.Tensor:
