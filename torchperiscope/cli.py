@@ -102,6 +102,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             traceback.print_exc()
         print(f"{PROG}: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 1 if isinstance(e, OSError) else 2
+    except Exception as e:  # a bug or an unforeseen input: still one line (--debug for the traceback)
+        if args.debug:
+            traceback.print_exc()
+        print(f"{PROG}: error: internal {type(e).__name__}: {' '.join(str(e).split())} "
+              "(rerun with --debug for the traceback)", file=sys.stderr)
+        return 1
 
 
 def _quoted(value: Any) -> str:

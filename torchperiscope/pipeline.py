@@ -217,14 +217,14 @@ def _stage_evaluate(ctx) -> dict:
             m["occluder_error_m"] = float(np.linalg.norm(np.subtract(position, tp)))
             m["localization_error_m"] = float(np.linalg.norm(np.subtract(ctx["localize"]["position"], tp)))
         out["truth_at_resolution"] = gt[0].float()
-        out["baselines"] = {"least_squares": ls[0].float(), "tikhonov": tk[0].float()}
+        out["baseline_least_squares"], out["baseline_tikhonov"] = ls[0].float(), tk[0].float()
     if cfg.analysis.crb:
         from .analysis import crb_map
 
         g = build_geometry(cfg, scene=cfg.analysis.crb_resolution, wall=(63, 63))
         cm = crb_map(g, build_occluder(cfg), pose_tensor(cfg, position), sigma=cfg.analysis.noise_sigma,
                      **_transport_kw(cfg))
-        out["crb"] = {"occluded": cm.occluded[0].float(), "unoccluded": cm.unoccluded[0].float()}
+        out["crb_occluded"], out["crb_unoccluded"] = cm.occluded[0].float(), cm.unoccluded[0].float()
         out["crb_summary"] = _jsonable(cm.summary()[0])
     return out
 
@@ -246,7 +246,7 @@ def _stage_report(ctx) -> dict:
     scenes = {"reconstruction (TV)": scene}
     if "truth_at_resolution" in ev:
         scenes = {"ground truth": ev["truth_at_resolution"], **scenes,
-                  "least squares": ev["baselines"]["least_squares"], "Tikhonov (best λ)": ev["baselines"]["tikhonov"]}
+                  "least squares": ev["baseline_least_squares"], "Tikhonov (best λ)": ev["baseline_tikhonov"]}
     figs["reconstruction"] = plotting.figure_reconstruction(scenes, geom, poly)
     curves = {"reconstruct": ctx["reconstruct"]["objective"]}
     figs["solver"] = plotting.figure_curves(curves)
@@ -259,11 +259,11 @@ def _stage_report(ctx) -> dict:
         tp = ctx["photo"].get("true_position")
         figs["score_map"] = plotting.figure_score_map(sm, ext, truth=tp[:2] if tp else None,
                                                       estimate=ctx["localize"]["position"][:2])
-    if "crb" in ev:
+    if "crb_occluded" in ev:
         g = build_geometry(cfg, scene=cfg.analysis.crb_resolution)
-        figs["crb"] = plotting.figure_crb({"CRB, occluder": ev["crb"]["occluded"],
-                                           "CRB, no occluder": ev["crb"]["unoccluded"]}, g, poly)
-    return {"figures": figs, "scene_path": str(run.root / "scene.npy")}
+        figs["crb"] = plotting.figure_crb({"CRB, occluder": ev["crb_occluded"],
+                                           "CRB, no occluder": ev["crb_unoccluded"]}, g, poly)
+    return {**{f"figure_{k}": v for k, v in figs.items()}, "scene_path": str(run.root / "scene.npy")}
 
 
 def analysis_on(cfg: Config) -> bool:

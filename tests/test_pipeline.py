@@ -1,0 +1,140 @@
+"""The main job end to end on a tiny setup: result contract, resuming, bad input through the CLI."""
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from _setups import SHARED
+
+from torchperiscope import pipeline
+from torchperiscope.cli import main
+from torchperiscope.config import load_config
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+TINY = [
+    "scene.resolution=[9, 11]", "photo.resolution=[21, 21]", "simulate.resolution=[18, 22]",
+    "simulate.photo_resolution=[42, 42]", "simulate.quadrature=2", "model.quadrature=2",
+    "occluder.search=null", "solver.iterations=60", "model.device=cpu",
+]
+
+
+def tiny(out, extra=()):
+    return load_config(CONFIGS / "paper_synthetic.yaml", [*TINY, f"output.dir={out}", *extra])
+
+
+def test_run_writes_the_result_contract(tmp_path):
+    res = pipeline.run(tiny(tmp_path / "r"), tmp_path / "r")
+    on_disk = json.loads((tmp_path / "r" / "result.json").read_text())
+    for key in ("occluder_position", "scene_path", "timings", "metrics"):
+        assert key in on_disk and key in res
+    scene = np.load(on_disk["scene_path"])
+    assert scene.shape == (3, 9, 11) and scene.dtype == np.float32
+    assert np.allclose(on_disk["occluder_position"], [0.52, 0.57, 0.30])
+    m = on_disk["metrics"]
+    assert m["occluder_error_m"] == 0.0 and np.isfinite(m["psnr"]) and -1 <= m["ssim"] <= 1
+    assert m["si_psnr"] >= m["psnr"] - 1e-9
+    assert set(on_disk["timings"]) == {"photo", "localize", "reconstruct", "refine", "evaluate", "report"}
+    assert (tmp_path / "r" / "scene.png").exists() and list((tmp_path / "r" / "figures").glob("*.png"))
+
+
+def test_interrupted_run_resumes_without_recomputing(tmp_path, monkeypatch):
+    import torchperiscope.simulate as sim
+
+    calls = {"n": 0}
+    real = sim.simulate_photo
+
+    def counting(*a, **k):
+        calls["n"] += 1
+        return real(*a, **k)
+
+    monkeypatch.setattr(sim, "simulate_photo", counting)
+    real_stage = pipeline._stage_reconstruct
+
+    def broken(ctx):
+        raise KeyboardInterrupt  # as if the user pressed Ctrl-C during the reconstruction
+
+    monkeypatch.setattr(pipeline, "_STAGES", [(n, broken if n == "reconstruct" else f, d)
+                                              for n, f, d in pipeline._STAGES])
+    cfg = tiny(tmp_path / "r")
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.run(cfg, tmp_path / "r")
+    assert calls["n"] == 1 and not (tmp_path / "r" / "result.json").exists()
+    assert not list((tmp_path / "r" / "stages").glob("reconstruct*"))
+    monkeypatch.setattr(pipeline, "_STAGES", [(n, real_stage if n == "reconstruct" else f, d)
+                                              for n, f, d in pipeline._STAGES])
+    res = pipeline.run(cfg, tmp_path / "r")
+    assert calls["n"] == 1  # the simulated photo was reloaded, not recomputed
+    assert res["stages"]["photo"]["skipped"] and not res["stages"]["reconstruct"]["skipped"]
+    again = pipeline.run(cfg, tmp_path / "r")
+    assert all(s["skipped"] for s in again["stages"].values())
+
+
+def test_reconstruct_a_simulated_photo_file(tmp_path):
+    cfg = tiny(tmp_path / "r")
+    pipeline.simulate(cfg, Path("builtin:shapes"), tmp_path / "photo.npy")
+    photo = np.load(tmp_path / "photo.npy")
+    assert photo.shape == (21, 21, 3) and photo.dtype == np.float32
+    assert main(["reconstruct", str(tmp_path / "photo.npy"), "--config", str(CONFIGS / "paper_synthetic.yaml"),
+                 "--out", str(tmp_path / "rec"), *sum((["--set", t] for t in TINY), [])]) == 0
+    res = json.loads((tmp_path / "rec" / "result.json").read_text())
+    assert np.load(res["scene_path"]).shape == (3, 9, 11)
+    assert "psnr" not in res["metrics"]  # no ground truth for a photo file
+
+
+def _bad_inputs(tmp_path):
+    dng = SHARED / "data" / "Blackmagic.dng"
+    cases = {}
+    if dng.exists():
+        cut = tmp_path / "cut.dng"
+        cut.write_bytes(dng.read_bytes()[: 200_000])
+        cases["truncated RAW"] = (["reconstruct", str(cut)], "cut.dng")
+    (tmp_path / "junk.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"\x00" * 50)
+    cases["unreadable image"] = (["reconstruct", str(tmp_path / "junk.png")], "junk.png")
+    a = np.ones((21, 21, 3), np.float32)
+    a[3, 4, 1] = np.nan
+    np.save(tmp_path / "nan.npy", a)
+    cases["NaN array"] = (["reconstruct", str(tmp_path / "nan.npy")], "nan.npy")
+    np.save(tmp_path / "shape.npy", np.ones((21, 21, 5), np.float32))
+    cases["wrong-shape array"] = (["reconstruct", str(tmp_path / "shape.npy")], "shape.npy")
+    import tifffile
+
+    tifffile.imwrite(tmp_path / "sat.tif", np.full((42, 42, 3), 65535, np.uint16))
+    cases["all-saturated photo"] = (["reconstruct", str(tmp_path / "sat.tif")], "saturated")
+    cases["unknown key"] = (["run", str(CONFIGS / "paper_synthetic.yaml"), "--set", "solver.lamda=1"], "solver.lamda")
+    cases["impossible geometry"] = (["run", str(CONFIGS / "paper_synthetic.yaml"), "--set", "occluder.position=[0.5, 1.5, 0.3]"],
+                                    "occluder.position")
+    cases["missing mesh file"] = (["run", str(CONFIGS / "paper_synthetic.yaml"), "--set", "occluder.mesh=nope/chair.obj"],
+                                  "chair.obj")
+    return cases
+
+
+def test_bad_input_gives_one_line_and_no_result(tmp_path, capsys):
+    for label, (argv, named) in _bad_inputs(tmp_path).items():
+        out = tmp_path / ("out_" + label.replace(" ", "_"))
+        if argv[0] == "reconstruct":
+            argv = [*argv, "--config", str(CONFIGS / "paper_synthetic.yaml")]
+        code = main([*argv, "--out", str(out), *sum((["--set", t] for t in TINY), [])])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code != 0, label
+        errors = [line for line in err if line.startswith("torchperiscope: error:")]
+        assert len(errors) == 1 and err[-1] == errors[0], (label, err)  # progress lines may precede it
+        assert named in errors[0], (label, errors[0])
+        assert not (out / "result.json").exists(), label
+        shutil.rmtree(out, ignore_errors=True)
+
+
+def test_crb_command_writes_maps(tmp_path):
+    cfg = load_config(CONFIGS / "crb.yaml", ["analysis.crb_resolution=[5, 6]", "photo.resolution=[21, 21]"])
+    res = pipeline.crb(cfg, tmp_path)
+    assert (tmp_path / "crb.png").exists() and (tmp_path / "crb.npz").exists()
+    maps = np.load(tmp_path / "crb.npz")
+    assert maps["occluded"].shape == (5, 6) and bool(np.all(maps["occluded"] > 0))
+    assert res["summary"]
+
+
+def test_device_cpu_tensors():
+    cfg = tiny("unused")
+    assert cfg.model.torch_device() == torch.device("cpu")
