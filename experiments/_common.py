@@ -16,8 +16,10 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 def machine() -> str:
     """One line naming the machine the numbers were measured on."""
-    return (f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-            f"torch {torch.__version__} ({torch.get_num_threads()} threads)")
+    return (
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"torch {torch.__version__} ({torch.get_num_threads()} threads)"
+    )
 
 
 def median_time(fn, repeats: int = 5, warmup: int = 1) -> tuple[float, object]:
@@ -46,5 +48,9 @@ def print_table(rows: list[dict], cols: list[str], fmt: dict | None = None) -> N
     fmt = fmt or {}
     print(" | ".join(f"{c:>12}" for c in cols))
     for r in rows:
-        print(" | ".join(f"{format(r[c], fmt.get(c, '')):>12}" if not isinstance(r[c], str) else f"{r[c]:>12}"
-                         for c in cols))
+        print(
+            " | ".join(
+                f"{format(r[c], fmt.get(c, '')):>12}" if not isinstance(r[c], str) else f"{r[c]:>12}"
+                for c in cols
+            )
+        )

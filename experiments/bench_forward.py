@@ -22,7 +22,10 @@ from torchperiscope.geometry import Geometry, ScenePlane, Wall
 from torchperiscope.occluders import card_with_bar
 from torchperiscope.transport import transport_matrix
 
-G = Geometry(ScenePlane((0.021, 0.429), (0.136, 0.4445), (29, 36)), Wall(1.03, (0.521, 0.9582), (0.048, 0.4852), (126, 126)))
+G = Geometry(
+    ScenePlane((0.021, 0.429), (0.136, 0.4445), (29, 36)),
+    Wall(1.03, (0.521, 0.9582), (0.048, 0.4852), (126, 126)),
+)
 POSE = [[0.475, 0.570, 0.214]]
 
 
@@ -66,12 +69,14 @@ def main():
     rows = []
     for dtype in (torch.float32, torch.float64):
         pose = torch.tensor(POSE, dtype=dtype)
-        t_hard, A = median_time(lambda: transport_matrix(G, card_with_bar(), pose, quadrature=6), reps)
+        t_hard, A = median_time(
+            lambda pose=pose: transport_matrix(G, card_with_bar(), pose, quadrature=6), reps
+        )
         f = torch.rand(1, G.N, 1, dtype=dtype, generator=torch.Generator().manual_seed(0))
         y = A @ f
         pose0 = pose + torch.tensor([[0.003, -0.004, 0.002]], dtype=dtype)
 
-        def soft_fb():
+        def soft_fb(pose0=pose0, f=f, y=y):
             th = pose0.clone().requires_grad_(True)
             A2 = transport_matrix(G, card_with_bar(), th, quadrature=6, visibility="soft", width=1.0)
             (0.5 * ((A2 @ f - y) ** 2).sum()).backward()
@@ -81,19 +86,32 @@ def main():
         rows.append(dict(dtype=str(dtype).split(".")[1], hard_s=t_hard, soft_fb_s=t_soft))
     sec, peak, size = peak_memory(6, "float32")
     sec_g, peak_g, _ = peak_memory(6, "float32", pose6=True)
-    results.update(dict(timings=rows, hard_build_fresh_process_s=sec, peak_mb=peak, A_mb=size,
-                        peak_over_A=peak / size, general_path_s=sec_g, general_peak_mb=peak_g))
+    results.update(
+        dict(
+            timings=rows,
+            hard_build_fresh_process_s=sec,
+            peak_mb=peak,
+            A_mb=size,
+            peak_over_A=peak / size,
+            general_path_s=sec_g,
+            general_peak_mb=peak_g,
+        )
+    )
     print(f"machine: {machine()}")
     print_table(rows, ["dtype", "hard_s", "soft_fb_s"], {"hard_s": ".3f", "soft_fb_s": ".3f"})
-    print(f"hard A float32 in a fresh process: {sec:.3f} s, peak memory {peak:.0f} MB above baseline "
-          f"= {peak / size:.2f} x the size of A ({size:.0f} MB)")
+    print(
+        f"hard A float32 in a fresh process: {sec:.3f} s, peak memory {peak:.0f} MB above baseline "
+        f"= {peak / size:.2f} x the size of A ({size:.0f} MB)"
+    )
     print(f"general (any mesh) path on the same problem: {sec_g:.2f} s, peak {peak_g:.0f} MB")
 
     qmax, qref = (4, 8) if args.quick else (8, 16)
     ref = transport_matrix(G, card_with_bar(), torch.tensor(POSE, dtype=torch.float64), quadrature=qref)
     table = []
     for q in range(1, qmax + 1):
-        t, A = median_time(lambda q=q: transport_matrix(G, card_with_bar(), torch.tensor(POSE), quadrature=q), reps)
+        t, A = median_time(
+            lambda q=q: transport_matrix(G, card_with_bar(), torch.tensor(POSE), quadrature=q), reps
+        )
         err = float((A.double() - ref).norm() / ref.norm())
         table.append(dict(q=q, seconds=t, rel_error=err))
     results["speed_vs_error"] = table

@@ -34,7 +34,9 @@ def test_chair_has_twelve_plates_with_seat_at_reference():
 
 
 def test_rotation_is_orthonormal_and_differentiable():
-    r = torch.tensor([[0.3, -0.2, 0.5], [0.0, 0.0, 0.0], [1e-6, 0.0, 0.0]], dtype=torch.float64, requires_grad=True)
+    r = torch.tensor(
+        [[0.3, -0.2, 0.5], [0.0, 0.0, 0.0], [1e-6, 0.0, 0.0]], dtype=torch.float64, requires_grad=True
+    )
     R = axis_angle_to_matrix(r)
     eye = torch.eye(3, dtype=torch.float64).expand(3, 3, 3)
     torch.testing.assert_close(R @ R.transpose(1, 2), eye)
@@ -42,8 +44,9 @@ def test_rotation_is_orthonormal_and_differentiable():
     assert torch.autograd.gradcheck(axis_angle_to_matrix, (r,))
     # a quarter turn about z maps x to y
     Rz = axis_angle_to_matrix(torch.tensor([[0, 0, np.pi / 2]], dtype=torch.float64))[0]
-    torch.testing.assert_close(Rz @ torch.tensor([1.0, 0, 0], dtype=torch.float64),
-                               torch.tensor([0.0, 1, 0], dtype=torch.float64))
+    torch.testing.assert_close(
+        Rz @ torch.tensor([1.0, 0, 0], dtype=torch.float64), torch.tensor([0.0, 1, 0], dtype=torch.float64)
+    )
 
 
 def test_pose_rotation_about_reference_point():

@@ -15,9 +15,15 @@ from torchperiscope.config import load_config
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 TINY = [
-    "scene.resolution=[9, 11]", "photo.resolution=[21, 21]", "simulate.resolution=[18, 22]",
-    "simulate.photo_resolution=[42, 42]", "simulate.quadrature=2", "model.quadrature=2",
-    "occluder.search=null", "solver.iterations=60", "model.device=cpu",
+    "scene.resolution=[9, 11]",
+    "photo.resolution=[21, 21]",
+    "simulate.resolution=[18, 22]",
+    "simulate.photo_resolution=[42, 42]",
+    "simulate.quadrature=2",
+    "model.quadrature=2",
+    "occluder.search=null",
+    "solver.iterations=60",
+    "model.device=cpu",
 ]
 
 
@@ -56,15 +62,17 @@ def test_interrupted_run_resumes_without_recomputing(tmp_path, monkeypatch):
     def broken(ctx):
         raise KeyboardInterrupt  # as if the user pressed Ctrl-C during the reconstruction
 
-    monkeypatch.setattr(pipeline, "_STAGES", [(n, broken if n == "reconstruct" else f, d)
-                                              for n, f, d in pipeline._STAGES])
+    monkeypatch.setattr(
+        pipeline, "_STAGES", [(n, broken if n == "reconstruct" else f, d) for n, f, d in pipeline._STAGES]
+    )
     cfg = tiny(tmp_path / "r")
     with pytest.raises(KeyboardInterrupt):
         pipeline.run(cfg, tmp_path / "r")
     assert calls["n"] == 1 and not (tmp_path / "r" / "result.json").exists()
     assert not list((tmp_path / "r" / "stages").glob("reconstruct*"))
-    monkeypatch.setattr(pipeline, "_STAGES", [(n, real_stage if n == "reconstruct" else f, d)
-                                              for n, f, d in pipeline._STAGES])
+    monkeypatch.setattr(
+        pipeline, "_STAGES", [(n, real_stage if n == "reconstruct" else f, d) for n, f, d in pipeline._STAGES]
+    )
     res = pipeline.run(cfg, tmp_path / "r")
     assert calls["n"] == 1  # the simulated photo was reloaded, not recomputed
     assert res["stages"]["photo"]["skipped"] and not res["stages"]["reconstruct"]["skipped"]
@@ -77,8 +85,20 @@ def test_reconstruct_a_simulated_photo_file(tmp_path):
     pipeline.simulate(cfg, Path("builtin:shapes"), tmp_path / "photo.npy")
     photo = np.load(tmp_path / "photo.npy")
     assert photo.shape == (21, 21, 3) and photo.dtype == np.float32
-    assert main(["reconstruct", str(tmp_path / "photo.npy"), "--config", str(CONFIGS / "paper_synthetic.yaml"),
-                 "--out", str(tmp_path / "rec"), *sum((["--set", t] for t in TINY), [])]) == 0
+    assert (
+        main(
+            [
+                "reconstruct",
+                str(tmp_path / "photo.npy"),
+                "--config",
+                str(CONFIGS / "paper_synthetic.yaml"),
+                "--out",
+                str(tmp_path / "rec"),
+                *sum((["--set", t] for t in TINY), []),
+            ]
+        )
+        == 0
+    )
     res = json.loads((tmp_path / "rec" / "result.json").read_text())
     assert np.load(res["scene_path"]).shape == (3, 9, 11)
     assert "psnr" not in res["metrics"]  # no ground truth for a photo file
@@ -89,7 +109,7 @@ def _bad_inputs(tmp_path):
     cases = {}
     if dng.exists():
         cut = tmp_path / "cut.dng"
-        cut.write_bytes(dng.read_bytes()[: 200_000])
+        cut.write_bytes(dng.read_bytes()[:200_000])
         cases["truncated RAW"] = (["reconstruct", str(cut)], "cut.dng")
     (tmp_path / "junk.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"\x00" * 50)
     cases["unreadable image"] = (["reconstruct", str(tmp_path / "junk.png")], "junk.png")
@@ -103,11 +123,18 @@ def _bad_inputs(tmp_path):
 
     tifffile.imwrite(tmp_path / "sat.tif", np.full((42, 42, 3), 65535, np.uint16))
     cases["all-saturated photo"] = (["reconstruct", str(tmp_path / "sat.tif")], "saturated")
-    cases["unknown key"] = (["run", str(CONFIGS / "paper_synthetic.yaml"), "--set", "solver.lamda=1"], "solver.lamda")
-    cases["impossible geometry"] = (["run", str(CONFIGS / "paper_synthetic.yaml"), "--set", "occluder.position=[0.5, 1.5, 0.3]"],
-                                    "occluder.position")
-    cases["missing mesh file"] = (["run", str(CONFIGS / "paper_synthetic.yaml"), "--set", "occluder.mesh=nope/chair.obj"],
-                                  "chair.obj")
+    cases["unknown key"] = (
+        ["run", str(CONFIGS / "paper_synthetic.yaml"), "--set", "solver.lamda=1"],
+        "solver.lamda",
+    )
+    cases["impossible geometry"] = (
+        ["run", str(CONFIGS / "paper_synthetic.yaml"), "--set", "occluder.position=[0.5, 1.5, 0.3]"],
+        "occluder.position",
+    )
+    cases["missing mesh file"] = (
+        ["run", str(CONFIGS / "paper_synthetic.yaml"), "--set", "occluder.mesh=nope/chair.obj"],
+        "chair.obj",
+    )
     return cases
 
 

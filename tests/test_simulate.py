@@ -3,8 +3,8 @@
 import torch
 from _setups import d11, pose
 
-from torchperiscope.occluders import card
 from torchperiscope.geometry import area_resample
+from torchperiscope.occluders import card
 from torchperiscope.simulate import add_noise, ambient_field, bin_photo, builtin_scene, simulate_photo
 from torchperiscope.transport import render
 
@@ -41,8 +41,17 @@ def test_simulation_hits_sbr_and_snr_and_converges_to_the_model():
     g = d11((9, 11), (21, 21))
     gt = builtin_scene("shapes", (18, 22))[None]
     p = pose(0.5, 0.57, 0.3)
-    sim = simulate_photo(gt, g, card(0.05), p, photo_resolution=(63, 63), quadrature=4, snr_db=40, sbr=0.5,
-                         generator=torch.Generator().manual_seed(1))
+    sim = simulate_photo(
+        gt,
+        g,
+        card(0.05),
+        p,
+        photo_resolution=(63, 63),
+        quadrature=4,
+        snr_db=40,
+        sbr=0.5,
+        generator=torch.Generator().manual_seed(1),
+    )
     sbr = sim.clean.mean() / sim.ambient.mean()
     assert abs(float(sbr) - 0.5) < 1e-9
     noise = sim.photo - sim.clean - sim.ambient

@@ -12,12 +12,20 @@ from hypothesis import strategies as st
 from torchperiscope._checks import PeriscopeError
 from torchperiscope.geometry import Geometry, Quadrature, ScenePlane, Wall, grid_quadrature
 from torchperiscope.occluders import card, card_with_bar, chair
-from torchperiscope.transport import Transport, expsum_inverse_square, render, render_adjoint, transport_matrix
+from torchperiscope.transport import (
+    Transport,
+    expsum_inverse_square,
+    render,
+    render_adjoint,
+    transport_matrix,
+)
 
 REF = SHARED / "reference" / "transport"
 
 
-@pytest.mark.parametrize("fname,occ", [("d11_card_bar_n63_nd2.npz", card_with_bar), ("chair_n63_nd2.npz", chair)])
+@pytest.mark.parametrize(
+    "fname,occ", [("d11_card_bar_n63_nd2.npz", card_with_bar), ("chair_n63_nd2.npz", chair)]
+)
 @pytest.mark.parametrize("separable", [True, False])
 def test_matches_reference_matrices(fname, occ, separable):
     if not (REF / fname).exists():
@@ -25,7 +33,9 @@ def test_matches_reference_matrices(fname, occ, separable):
     d = np.load(REF / fname)
     meta = json.loads(str(d["meta"]))
     (x0, z0), s, n = meta["fov_lower_left_xz"], meta["fov_size"], meta["n"]
-    g = Geometry(ScenePlane((0.016, 0.429), (0.133, 0.4445), (29, 36)), Wall(1.03, (x0, x0 + s), (z0, z0 + s), (n, n)))
+    g = Geometry(
+        ScenePlane((0.016, 0.429), (0.133, 0.4445), (29, 36)), Wall(1.03, (x0, x0 + s), (z0, z0 + s), (n, n))
+    )
     r, c = np.meshgrid(np.arange(29), np.arange(36), indexing="ij")
     pts = torch.from_numpy(d["light_points"])[(c * 29 + r).reshape(-1)]  # file column j = c * 29 + r
     if separable:  # the file's 2 x 2 sources are x-major; reorder z-major to declare the grid
@@ -65,14 +75,16 @@ def test_unoccluded_column_is_closed_form_irradiance():
 
 def test_shadow_lands_by_similar_triangles():
     """One source, a card: the dark wall pixels are the card scaled by D / y_card from the source."""
-    g = Geometry(ScenePlane((0.20, 0.22), (0.20, 0.22), (1, 1)), Wall(1.0, (0.0, 1.0), (0.0, 1.0), (101, 101)))
+    g = Geometry(
+        ScenePlane((0.20, 0.22), (0.20, 0.22), (1, 1)), Wall(1.0, (0.0, 1.0), (0.0, 1.0), (101, 101))
+    )
     quad = Quadrature.from_points(torch.tensor([[[0.21, 0.0, 0.21]]], dtype=torch.float64))
     A = transport_matrix(g, card(0.1), pose(0.3, 0.5, 0.3), quadrature=quad)[0, :, 0].reshape(101, 101)
     xs, zs = g.wall.grid()
     # similar triangles: wall coordinate = s + (c - s) * D / y_c, with D / y_c = 2
     lo_x, hi_x = 0.21 + (0.3 - 0.21) * 2, 0.21 + (0.4 - 0.21) * 2
     lo_z, hi_z = 0.21 + (0.3 - 0.21) * 2, 0.21 + (0.4 - 0.21) * 2
-    dark = (A == 0)
+    dark = A == 0
     expect = ((zs >= lo_z) & (zs <= hi_z))[:, None] & ((xs >= lo_x) & (xs <= hi_x))[None, :]
     assert int(expect.sum()) == 21 * 21  # 0.2 m at 0.0099 m pixels
     assert torch.equal(dark, expect)
@@ -94,7 +106,9 @@ def test_mirror_symmetric_setup_gives_mirror_symmetric_A(soft):
     kw = dict(quadrature=3, visibility="soft" if soft else "hard", width=0.7)
     A = transport_matrix(g, card(0.1), pose(0.45, 0.5, 0.2), **kw)[0].reshape(11, 13, 5, 7)
     torch.testing.assert_close(A, A.flip(1).flip(3), rtol=1e-9, atol=1e-12)
-    B = transport_matrix(g, card(0.1), pose(0.45, 0.5, 0.2, 0.0, 0.0, 0.0), **kw)[0].reshape(11, 13, 5, 7)  # general path
+    B = transport_matrix(g, card(0.1), pose(0.45, 0.5, 0.2, 0.0, 0.0, 0.0), **kw)[0].reshape(
+        11, 13, 5, 7
+    )  # general path
     torch.testing.assert_close(B, B.flip(1).flip(3), rtol=1e-9, atol=1e-12)
 
 
@@ -113,14 +127,18 @@ def test_soft_tends_to_hard():
     g = d11((5, 5), (21, 19))
     p = pose(0.4712, 0.5533, 0.2011)  # generic: no pixel centre on an edge
     hard = transport_matrix(g, card(0.06), p, quadrature=2)
-    errs = [float((transport_matrix(g, card(0.06), p, quadrature=2, visibility="soft", width=w) - hard).norm())
-            for w in (1.0, 0.1, 0.01, 0.001)]
+    errs = [
+        float((transport_matrix(g, card(0.06), p, quadrature=2, visibility="soft", width=w) - hard).norm())
+        for w in (1.0, 0.1, 0.01, 0.001)
+    ]
     # only (source, pixel) pairs within ~width of an edge differ: the Frobenius error falls like sqrt(width)
     assert errs[0] > errs[1] > errs[2] > errs[3]
     assert errs[3] < 3e-3 * float(hard.norm()) and errs[0] / errs[3] > 0.3 * 1000**0.5
 
 
-@pytest.mark.parametrize("occ,p", [(card(0.06), [0.47, 0.55, 0.2]), (chair(0.06), [0.47, 0.55, 0.2, 0.05, -0.1, 0.2])])
+@pytest.mark.parametrize(
+    "occ,p", [(card(0.06), [0.47, 0.55, 0.2]), (chair(0.06), [0.47, 0.55, 0.2, 0.05, -0.1, 0.2])]
+)
 def test_gradcheck_soft_transport(occ, p):
     g = d11((3, 2), (5, 4))
     theta = torch.tensor([p], dtype=torch.float64, requires_grad=True)
@@ -142,7 +160,9 @@ def test_gradient_matches_finite_differences_at_realistic_size(gen):
     th = theta0.clone().requires_grad_(True)
     (grad,) = torch.autograd.grad(loss(th), th)
     h = 1e-6
-    fd = torch.stack([(loss(theta0 + h * e) - loss(theta0 - h * e)) / (2 * h) for e in torch.eye(3, dtype=torch.float64)])
+    fd = torch.stack(
+        [(loss(theta0 + h * e) - loss(theta0 - h * e)) / (2 * h) for e in torch.eye(3, dtype=torch.float64)]
+    )
     torch.testing.assert_close(grad[0], fd, rtol=1e-4, atol=1e-4 * float(fd.abs().max()))
 
 
@@ -189,7 +209,7 @@ def test_batched_poses_equal_looped():
     P = torch.tensor([[0.45, 0.55, 0.2], [0.5, 0.6, 0.25], [0.42, 0.5, 0.18]], dtype=torch.float64)
     A = transport_matrix(g, card_with_bar(), P, quadrature=2)
     for b in range(3):
-        torch.testing.assert_close(A[b], transport_matrix(g, card_with_bar(), P[b:b + 1], quadrature=2)[0])
+        torch.testing.assert_close(A[b], transport_matrix(g, card_with_bar(), P[b : b + 1], quadrature=2)[0])
 
 
 def test_emitter_profile_multiplies_by_cosines():
@@ -209,9 +229,16 @@ def test_emitter_profile_multiplies_by_cosines():
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     depth=st.floats(0.3, 3.0),
-    sx=st.floats(-1, 1), sw=st.floats(0.05, 1.0), wx=st.floats(-1, 1), ww=st.floats(0.05, 1.0),
-    fy=st.floats(0.05, 0.95), size=st.floats(0.005, 0.3), fx=st.floats(-1, 1), fz=st.floats(-0.5, 1),
-    rot=st.lists(st.floats(-3, 3), min_size=3, max_size=3), width=st.floats(0.05, 5),
+    sx=st.floats(-1, 1),
+    sw=st.floats(0.05, 1.0),
+    wx=st.floats(-1, 1),
+    ww=st.floats(0.05, 1.0),
+    fy=st.floats(0.05, 0.95),
+    size=st.floats(0.005, 0.3),
+    fx=st.floats(-1, 1),
+    fz=st.floats(-0.5, 1),
+    rot=st.lists(st.floats(-3, 3), min_size=3, max_size=3),
+    width=st.floats(0.05, 5),
 )
 def test_no_nan_for_random_valid_setups(depth, sx, sw, wx, ww, fy, size, fx, fz, rot, width):
     g = Geometry(ScenePlane((sx, sx + sw), (0.0, sw), (3, 4)), Wall(depth, (wx, wx + ww), (0.0, ww), (6, 5)))
@@ -223,8 +250,10 @@ def test_no_nan_for_random_valid_setups(depth, sx, sw, wx, ww, fy, size, fx, fz,
         y = depth / 2
         if not margin < y:
             return
-    for p in (torch.tensor([[fx, y, fz]], dtype=torch.float64),
-              torch.tensor([[fx, y, fz, *rot]], dtype=torch.float64)):
+    for p in (
+        torch.tensor([[fx, y, fz]], dtype=torch.float64),
+        torch.tensor([[fx, y, fz, *rot]], dtype=torch.float64),
+    ):
         p.requires_grad_(True)
         try:
             A = transport_matrix(g, occ, p, quadrature=2, visibility="soft", width=width)
@@ -258,7 +287,10 @@ def test_transport_module_matches_functional(gen):
         (lambda: ScenePlane((0, 1), (0, 1), (0, 3)), "scene.resolution"),
         (lambda: transport_matrix(d11(), card(0.05), pose(0.5, 0.5, 0.2), visibility="fuzzy"), "visibility"),
         (lambda: transport_matrix(d11(), card(0.05), pose(0.5, 0.5, 0.2), emitter=(-1, 0)), "emitter"),
-        (lambda: render(torch.zeros(1, 3, 4, 4), d11(), card(0.05), pose(0.5, 0.5, 0.2)), r"scene: expected shape"),
+        (
+            lambda: render(torch.zeros(1, 3, 4, 4), d11(), card(0.05), pose(0.5, 0.5, 0.2)),
+            r"scene: expected shape",
+        ),
         (lambda: render(torch.full((1, 1, 7, 9), float("inf")), d11(), None, None), "scene: expected finite"),
         (lambda: card(0.0), "occluder.size"),
     ],

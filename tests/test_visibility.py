@@ -18,7 +18,9 @@ def _vis(V, S, **kw):
 
 
 def _square(x0, z0, s, y=0.5):
-    return torch.tensor([[[[x0, y, z0], [x0 + s, y, z0], [x0 + s, y, z0 + s], [x0, y, z0 + s]]]], dtype=torch.float64)
+    return torch.tensor(
+        [[[[x0, y, z0], [x0 + s, y, z0], [x0 + s, y, z0 + s], [x0, y, z0 + s]]]], dtype=torch.float64
+    )
 
 
 def test_hard_mask_counts_pixel_centres_inside():
@@ -33,12 +35,25 @@ def test_hard_mask_counts_pixel_centres_inside():
     "V,label",
     [
         (_square(0.125, 0.125, 0.1), "projected vertices on pixel centres"),  # corners project to 0.25, 0.45
-        (torch.tensor([[[[0.2, 0.5, 0.2], [0.2, 0.5, 0.2], [0.3, 0.5, 0.3], [0.3, 0.5, 0.2]]]], dtype=torch.float64),
-         "coincident vertices"),
-        (torch.tensor([[[[0.2, 0.5, 0.2], [0.25, 0.5, 0.25], [0.3, 0.5, 0.3], [0.3, 0.5, 0.3]]]], dtype=torch.float64),
-         "degenerate (collinear) face"),
-        (torch.tensor([[[[0.2, 0.3, 0.0], [0.3, 0.6, 0.0], [0.3, 0.6, 0.2], [0.2, 0.3, 0.2]]]], dtype=torch.float64),
-         "source in the face's plane"),
+        (
+            torch.tensor(
+                [[[[0.2, 0.5, 0.2], [0.2, 0.5, 0.2], [0.3, 0.5, 0.3], [0.3, 0.5, 0.2]]]], dtype=torch.float64
+            ),
+            "coincident vertices",
+        ),
+        (
+            torch.tensor(
+                [[[[0.2, 0.5, 0.2], [0.25, 0.5, 0.25], [0.3, 0.5, 0.3], [0.3, 0.5, 0.3]]]],
+                dtype=torch.float64,
+            ),
+            "degenerate (collinear) face",
+        ),
+        (
+            torch.tensor(
+                [[[[0.2, 0.3, 0.0], [0.3, 0.6, 0.0], [0.3, 0.6, 0.2], [0.2, 0.3, 0.2]]]], dtype=torch.float64
+            ),
+            "source in the face's plane",
+        ),
     ],
 )
 @pytest.mark.parametrize("mode", ["hard", "soft"])
@@ -55,7 +70,9 @@ def test_edge_cases_are_finite(V, label, mode):
 
 def test_source_in_face_plane_casts_no_area_shadow():
     # the plane x = 0.5 - 0.5 z/... contains the source (0, 0, 0): vertices on the line x = y * 0.5/0.5
-    V = torch.tensor([[[[0.25, 0.25, 0.1], [0.5, 0.5, 0.1], [0.5, 0.5, 0.3], [0.25, 0.25, 0.3]]]], dtype=torch.float64)
+    V = torch.tensor(
+        [[[[0.25, 0.25, 0.1], [0.5, 0.5, 0.1], [0.5, 0.5, 0.3], [0.25, 0.25, 0.3]]]], dtype=torch.float64
+    )
     v = _vis(V, torch.tensor([[0.0, 0.0, 0.0]], dtype=torch.float64), mode="hard")
     assert bool((v == 1).all())
 
@@ -64,11 +81,15 @@ def test_merged_mesh_has_no_soft_seam(tmp_path):
     """A card read as two triangles is merged into one polygon: no internal soft edge at the diagonal,
     unlike the same two triangles kept apart."""
     verts = [[0.2, 0.5, 0.2], [0.4, 0.5, 0.2], [0.4, 0.5, 0.4], [0.2, 0.5, 0.4]]
-    (tmp_path / "card.obj").write_text("".join("v {} {} {}\n".format(*v) for v in verts) + "f 1 2 3\nf 1 3 4\n")
+    (tmp_path / "card.obj").write_text(
+        "".join("v {} {} {}\n".format(*v) for v in verts) + "f 1 2 3\nf 1 3 4\n"
+    )
     src = torch.tensor([[0.0, 0.0, 0.0]], dtype=torch.float64)
     zero = torch.zeros(1, 3, dtype=torch.float64)
     merged = _vis(load_mesh(tmp_path / "card.obj").vertices(zero), src, mode="soft", width=0.3)
-    split = _vis(from_polygons([verts[:3], [verts[0], verts[2], verts[3]]]).vertices(zero), src, mode="soft", width=0.3)
+    split = _vis(
+        from_polygons([verts[:3], [verts[0], verts[2], verts[3]]]).vertices(zero), src, mode="soft", width=0.3
+    )
     inside = merged[0, 0][(ZS > 0.52) & (ZS < 0.68)][:, (XS > 0.52) & (XS < 0.68)]  # shadow is [0.4, 0.8]^2
     assert float(inside.max()) < 0.02  # only the outer edges, 1.5 px away: 2 sigmoid(-5)
     assert float(split[0, 0][(ZS > 0.52) & (ZS < 0.68)][:, (XS > 0.52) & (XS < 0.68)].max()) > 0.1

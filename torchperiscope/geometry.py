@@ -25,14 +25,14 @@ def _resolution(res, name: str) -> tuple[int, int]:
         r = tuple(int(v) for v in res)
     except (TypeError, ValueError):
         raise PeriscopeError(f"{name}: expected [rows, columns] of positive integers, got {res!r}") from None
-    if len(r) != 2 or min(r) < 1 or any(float(a) != float(b) for a, b in zip(r, res)):
+    if len(r) != 2 or min(r) < 1 or any(float(a) != float(b) for a, b in zip(r, res, strict=False)):
         raise PeriscopeError(f"{name}: expected [rows, columns] of positive integers, got {res!r}")
     return r
 
 
 @dataclass(frozen=True)
 class ScenePlane:
-    """The hidden rectangle ``x in [x0, x1], z in [z0, z1]`` of the plane y = 0, split in ``h x w`` patches."""
+    """The hidden rectangle ``x in [x0, x1], z in [z0, z1]`` of the plane y = 0, in ``h x w`` patches."""
 
     x: tuple[float, float]
     z: tuple[float, float]
@@ -144,15 +144,20 @@ class Quadrature:
         if bool((self.weights < 0).any()):
             raise PeriscopeError("quadrature.weights: expected non-negative weights")
         if self.grid_shape is not None and math.prod(self.grid_shape) != b["S"]:
-            raise PeriscopeError(f"quadrature.grid_shape: {self.grid_shape} does not hold S = {b['S']} sources")
+            raise PeriscopeError(
+                f"quadrature.grid_shape: {self.grid_shape} does not hold S = {b['S']} sources"
+            )
 
     @property
     def n_sources(self) -> int:
         return self.points.shape[0] * self.points.shape[1]
 
     def to(self, dtype=None, device=None) -> Quadrature:
-        return Quadrature(self.points.to(dtype=dtype, device=device),
-                          self.weights.to(dtype=dtype, device=device), self.grid_shape)
+        return Quadrature(
+            self.points.to(dtype=dtype, device=device),
+            self.weights.to(dtype=dtype, device=device),
+            self.grid_shape,
+        )
 
     @classmethod
     def from_points(cls, points: torch.Tensor, weights: torch.Tensor | None = None) -> Quadrature:
@@ -164,7 +169,9 @@ class Quadrature:
         return cls(points, torch.as_tensor(weights, dtype=points.dtype, device=points.device))
 
 
-def grid_quadrature(scene: ScenePlane, q: int | tuple[int, int], dtype=torch.float64, device=None) -> Quadrature:
+def grid_quadrature(
+    scene: ScenePlane, q: int | tuple[int, int], dtype=torch.float64, device=None
+) -> Quadrature:
     """Midpoint rule: ``qz x qx`` sources at the centres of equal sub-cells of every patch.
 
     Weights are ``patch area / (qz qx)`` (m^2), so a transport column approximates the integral of
@@ -179,8 +186,8 @@ def grid_quadrature(scene: ScenePlane, q: int | tuple[int, int], dtype=torch.flo
     ox = (torch.arange(qx, dtype=dtype, device=device) + 0.5) / qx * dx - dx / 2
     oz = (torch.arange(qz, dtype=dtype, device=device) + 0.5) / qz * dz - dz / 2
     # sources of patch (r, c): x = xs[c] - ox[i], z = zs[r] - oz[j] (descending, like the patches)
-    px = (xs[:, None] - ox[None, :])  # (w, qx)
-    pz = (zs[:, None] - oz[None, :])  # (h, qz)
+    px = xs[:, None] - ox[None, :]  # (w, qx)
+    pz = zs[:, None] - oz[None, :]  # (h, qz)
     X = px[None, :, None, :].expand(h, w, qz, qx)
     Z = pz[:, None, :, None].expand(h, w, qz, qx)
     pts = torch.stack([X, torch.zeros_like(X), Z], dim=-1).reshape(h * w, qz * qx, 3)
@@ -202,7 +209,9 @@ def area_resample(image: torch.Tensor, resolution: tuple[int, int]) -> torch.Ten
     """Exact area averaging of images (..., H0, W0) onto an (h, w) grid of the same extent (any
     ratio, up or down): each output pixel is the mean of the input over its area."""
     if not isinstance(image, torch.Tensor) or image.ndim < 2:
-        raise PeriscopeError(f"image: expected a tensor (..., H, W), got {getattr(image, 'shape', type(image))}")
+        raise PeriscopeError(
+            f"image: expected a tensor (..., H, W), got {getattr(image, 'shape', type(image))}"
+        )
     h, w = _resolution(resolution, "resolution")
     Rz = area_matrix(h, image.shape[-2], image.dtype, image.device)
     Rx = area_matrix(w, image.shape[-1], image.dtype, image.device)

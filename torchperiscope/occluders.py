@@ -83,7 +83,9 @@ class Occluder:
         V = V + pose[:, None, None, :3]
         floor = self.floor.to(pose.device)
         if bool(floor.any()):
-            V = torch.cat([V[..., :2], torch.where(floor, torch.zeros_like(V[..., 2]), V[..., 2])[..., None]], -1)
+            V = torch.cat(
+                [V[..., :2], torch.where(floor, torch.zeros_like(V[..., 2]), V[..., 2])[..., None]], -1
+            )
         return V
 
     def to_trimesh(self, pose: torch.Tensor | None = None):
@@ -147,7 +149,7 @@ def from_polygons(polygons, floor=None, name: str = "mesh") -> Occluder:
         raise PeriscopeError("occluder: the mesh has no faces")
     floor = floor if floor is not None else [[False] * len(p) for p in polys]
     out, flags = [], []
-    for p, fl in zip(polys, floor):
+    for p, fl in zip(polys, floor, strict=True):
         if p.ndim != 2 or p.shape[1] != 3 or len(p) < 3:
             raise PeriscopeError(f"occluder: each polygon must be (k >= 3, 3), got {p.shape}")
         order = _convex_order(p)

@@ -27,19 +27,28 @@ from typing import Any
 import numpy as np
 import torch
 
-from ._checks import PeriscopeError
 from .config import Config
 from .geometry import Geometry, ScenePlane, Wall
 
-__all__ = ["run", "reconstruct", "simulate", "crb", "build_geometry", "build_occluder", "pose_tensor",
-           "load_scene_image"]
+__all__ = [
+    "run",
+    "reconstruct",
+    "simulate",
+    "crb",
+    "build_geometry",
+    "build_occluder",
+    "pose_tensor",
+    "load_scene_image",
+]
 
 
 # ---------------------------------------------------------------------------------------- building
 def build_geometry(cfg: Config, scene=None, wall=None) -> Geometry:
     """The config's geometry, at the working resolutions unless ``scene`` / ``wall`` (rows, cols) given."""
-    return Geometry(ScenePlane(cfg.scene.x, cfg.scene.z, scene or cfg.scene.resolution),
-                    Wall(cfg.wall.depth, cfg.wall.x, cfg.wall.z, wall or cfg.photo.resolution))
+    return Geometry(
+        ScenePlane(cfg.scene.x, cfg.scene.z, scene or cfg.scene.resolution),
+        Wall(cfg.wall.depth, cfg.wall.x, cfg.wall.z, wall or cfg.photo.resolution),
+    )
 
 
 def build_occluder(cfg: Config):
@@ -91,9 +100,14 @@ def _stage_photo(ctx) -> dict:
     if cfg.simulate is None:
         from .camera import load_photo
 
-        p = load_photo(cfg.photo.path, resolution=cfg.photo.resolution, corners=cfg.photo.corners,
-                       white_balance=cfg.photo.white_balance, camera_matrix=cfg.photo.camera_matrix,
-                       saturation=cfg.photo.saturation)
+        p = load_photo(
+            cfg.photo.path,
+            resolution=cfg.photo.resolution,
+            corners=cfg.photo.corners,
+            white_balance=cfg.photo.white_balance,
+            camera_matrix=cfg.photo.camera_matrix,
+            saturation=cfg.photo.saturation,
+        )
         if p.meta.get("warnings"):
             for w in p.meta["warnings"]:
                 warnings.warn(f"{cfg.photo.path}: {w}", stacklevel=2)
@@ -104,13 +118,27 @@ def _stage_photo(ctx) -> dict:
     gt = load_scene_image(s.scene, s.resolution)
     truth = s.position or cfg.occluder.position
     geom = build_geometry(cfg, scene=s.resolution)
-    sim = simulate_photo(gt[None], geom, build_occluder(cfg), pose_tensor(cfg, truth),
-                         photo_resolution=s.photo_resolution, quadrature=s.quadrature,
-                         emitter=s.emitter if s.emitter is not None else cfg.model.emitter, snr_db=s.snr_db,
-                         sbr=s.sbr, poisson_peak=s.poisson_peak, generator=torch.Generator().manual_seed(s.seed))
+    sim = simulate_photo(
+        gt[None],
+        geom,
+        build_occluder(cfg),
+        pose_tensor(cfg, truth),
+        photo_resolution=s.photo_resolution,
+        quadrature=s.quadrature,
+        emitter=s.emitter if s.emitter is not None else cfg.model.emitter,
+        snr_db=s.snr_db,
+        sbr=s.sbr,
+        poisson_peak=s.poisson_peak,
+        generator=torch.Generator().manual_seed(s.seed),
+    )
     H, W = cfg.photo.resolution
-    return {"photo": sim.photo[0].float(), "valid": torch.ones(1, H, W, dtype=torch.bool), "truth_scene": gt.float(),
-            "true_position": list(map(float, truth)), "meta": _jsonable(sim.meta)}
+    return {
+        "photo": sim.photo[0].float(),
+        "valid": torch.ones(1, H, W, dtype=torch.bool),
+        "truth_scene": gt.float(),
+        "true_position": list(map(float, truth)),
+        "meta": _jsonable(sim.meta),
+    }
 
 
 def _stage_localize(ctx) -> dict:
@@ -121,12 +149,24 @@ def _stage_localize(ctx) -> dict:
 
     box = cfg.occluder.search
     L = cfg.localize
-    res = localize(ctx["photo"]["photo"][None].double(), build_geometry(cfg), build_occluder(cfg),
-                   {"x": box.x, "y": box.y, "z": box.z}, valid=ctx["photo"]["valid"][None],
-                   wall_resolution=L.wall_resolution, quadrature=L.quadrature, grid=L.grid,
-                   refine_steps=L.refine_steps, rank=L.rank, emitter=cfg.model.emitter)
-    out = {"position": [float(v) for v in res.position[0]], "localized": True,
-           "score_contrast": float(res.contrast[0]) if getattr(res, "contrast", None) is not None else math.nan}
+    res = localize(
+        ctx["photo"]["photo"][None].double(),
+        build_geometry(cfg),
+        build_occluder(cfg),
+        {"x": box.x, "y": box.y, "z": box.z},
+        valid=ctx["photo"]["valid"][None],
+        wall_resolution=L.wall_resolution,
+        quadrature=L.quadrature,
+        grid=L.grid,
+        refine_steps=L.refine_steps,
+        rank=L.rank,
+        emitter=cfg.model.emitter,
+    )
+    out = {
+        "position": [float(v) for v in res.position[0]],
+        "localized": True,
+        "score_contrast": float(res.contrast[0]) if getattr(res, "contrast", None) is not None else math.nan,
+    }
     if getattr(res, "score_map", None) is not None:
         out["score_map"] = torch.as_tensor(res.score_map[0]).float()
         out["score_axes"] = [list(map(float, a)) for a in res.score_axes]
@@ -140,8 +180,14 @@ def _operator(cfg: Config, position, geom=None):
 
     device, dtype = _device_dtype(cfg)
     geom = geom or build_geometry(cfg)
-    A = transport_matrix(geom, build_occluder(cfg), pose_tensor(cfg, position, dtype).to(device),
-                         dtype=dtype, device=device, **_transport_kw(cfg))
+    A = transport_matrix(
+        geom,
+        build_occluder(cfg),
+        pose_tensor(cfg, position, dtype).to(device),
+        dtype=dtype,
+        device=device,
+        **_transport_kw(cfg),
+    )
     return Dense(A, geom.wall.resolution, geom.scene.resolution)
 
 
@@ -151,9 +197,17 @@ def _solve(cfg: Config, photo, valid, position):
     op = _operator(cfg, position)
     S = cfg.solver
     device, dtype = op.A.device, op.A.dtype
-    f, hist = tv_fista(op, photo[None].to(device=device, dtype=dtype), S.lam, weights=valid[None].to(device, dtype),
-                       differencing=S.differencing, upper=S.upper_bound, max_iter=S.iterations, tol=S.tol,
-                       monotone=S.monotone)
+    f, hist = tv_fista(
+        op,
+        photo[None].to(device=device, dtype=dtype),
+        S.lam,
+        weights=valid[None].to(device, dtype),
+        differencing=S.differencing,
+        upper=S.upper_bound,
+        max_iter=S.iterations,
+        tol=S.tol,
+        monotone=S.monotone,
+    )
     return f[0].float().cpu(), hist
 
 
@@ -173,10 +227,20 @@ def _stage_refine(ctx) -> dict:
 
     R = cfg.refine
     device, dtype = _device_dtype(cfg)
-    res = refine(ctx["photo"]["photo"][None].to(device, torch.float64), build_geometry(cfg), build_occluder(cfg),
-                 pose_tensor(cfg, start).to(device), scene=ctx["reconstruct"]["scene"][None].to(device, torch.float64),
-                 valid=ctx["photo"]["valid"][None].to(device), lam=cfg.solver.lam, iterations=R.iterations,
-                 widths=R.widths, lr=R.lr, quadrature=cfg.model.quadrature, emitter=cfg.model.emitter)
+    res = refine(
+        ctx["photo"]["photo"][None].to(device, torch.float64),
+        build_geometry(cfg),
+        build_occluder(cfg),
+        pose_tensor(cfg, start).to(device),
+        scene=ctx["reconstruct"]["scene"][None].to(device, torch.float64),
+        valid=ctx["photo"]["valid"][None].to(device),
+        lam=cfg.solver.lam,
+        iterations=R.iterations,
+        widths=R.widths,
+        lr=R.lr,
+        quadrature=cfg.model.quadrature,
+        emitter=cfg.model.emitter,
+    )
     position = [float(v) for v in res.position[0, :3]]
     f, _ = _solve(cfg, ctx["photo"]["photo"], ctx["photo"]["valid"], position)
     out = {"position": position, "scene": f, "refined": True}
@@ -189,14 +253,16 @@ def _stage_refine(ctx) -> dict:
 def _stage_evaluate(ctx) -> dict:
     cfg: Config = ctx["cfg"]
     from .analysis import cfov_polygon
-    from .metrics import compare
     from .geometry import area_resample
+    from .metrics import compare
     from .solvers import least_squares, select_lambda, tikhonov
 
     geom = build_geometry(cfg)
     position = ctx["refine"]["position"]
     out: dict[str, Any] = {"metrics": {}}
-    out["cfov_polygon"] = torch.as_tensor(cfov_polygon(geom, build_occluder(cfg), pose_tensor(cfg, position))[0])
+    out["cfov_polygon"] = torch.as_tensor(
+        cfov_polygon(geom, build_occluder(cfg), pose_tensor(cfg, position))[0]
+    )
     truth = ctx["photo"].get("truth_scene")
     if truth is not None:
         op = _operator(cfg, position)
@@ -209,8 +275,9 @@ def _stage_evaluate(ctx) -> dict:
         m["localization_only"] = compare(ctx["reconstruct"]["scene"][None], gt)
         ls = least_squares(op, y, w, cfg.solver.differencing)
         m["least_squares"] = compare(ls, gt)
-        lam, tk, _ = select_lambda(lambda lam: tikhonov(op, y, lam, weights=w, differencing=cfg.solver.differencing),
-                                   gt.to(y.dtype))
+        lam, tk, _ = select_lambda(
+            lambda lam: tikhonov(op, y, lam, weights=w, differencing=cfg.solver.differencing), gt.to(y.dtype)
+        )
         m["tikhonov"] = {**compare(tk, gt), "lam": lam}
         tp = ctx["photo"].get("true_position")
         if tp is not None:
@@ -222,8 +289,13 @@ def _stage_evaluate(ctx) -> dict:
         from .analysis import crb_map
 
         g = build_geometry(cfg, scene=cfg.analysis.crb_resolution, wall=(63, 63))
-        cm = crb_map(g, build_occluder(cfg), pose_tensor(cfg, position), sigma=cfg.analysis.noise_sigma,
-                     **_transport_kw(cfg))
+        cm = crb_map(
+            g,
+            build_occluder(cfg),
+            pose_tensor(cfg, position),
+            sigma=cfg.analysis.noise_sigma,
+            **_transport_kw(cfg),
+        )
         out["crb_occluded"], out["crb_unoccluded"] = cm.occluded[0].float(), cm.unoccluded[0].float()
         out["crb_summary"] = _jsonable(cm.summary()[0])
     return out
@@ -245,24 +317,32 @@ def _stage_report(ctx) -> dict:
     figs = {"photo": plotting.figure_photo(ctx["photo"]["photo"], geom.wall, ctx["photo"]["valid"][0])}
     scenes = {"reconstruction (TV)": scene}
     if "truth_at_resolution" in ev:
-        scenes = {"ground truth": ev["truth_at_resolution"], **scenes,
-                  "least squares": ev["baseline_least_squares"], "Tikhonov (best λ)": ev["baseline_tikhonov"]}
+        scenes = {
+            "ground truth": ev["truth_at_resolution"],
+            **scenes,
+            "least squares": ev["baseline_least_squares"],
+            "Tikhonov (best λ)": ev["baseline_tikhonov"],
+        }
     figs["reconstruction"] = plotting.figure_reconstruction(scenes, geom, poly)
     curves = {"reconstruct": ctx["reconstruct"]["objective"]}
     figs["solver"] = plotting.figure_curves(curves)
     if "loss" in ctx["refine"]:
-        figs["refine"] = plotting.figure_curves({"refinement loss": ctx["refine"]["loss"]}, xlabel="step", ylabel="loss")
+        figs["refine"] = plotting.figure_curves(
+            {"refinement loss": ctx["refine"]["loss"]}, xlabel="step", ylabel="loss"
+        )
     if "score_map" in ctx["localize"]:
         ax = ctx["localize"]["score_axes"]
         sm = ctx["localize"]["score_map"].numpy()
         ext = (ax[0][0], ax[0][-1], ax[1][0], ax[1][-1])
         tp = ctx["photo"].get("true_position")
-        figs["score_map"] = plotting.figure_score_map(sm, ext, truth=tp[:2] if tp else None,
-                                                      estimate=ctx["localize"]["position"][:2])
+        figs["score_map"] = plotting.figure_score_map(
+            sm, ext, truth=tp[:2] if tp else None, estimate=ctx["localize"]["position"][:2]
+        )
     if "crb_occluded" in ev:
         g = build_geometry(cfg, scene=cfg.analysis.crb_resolution)
-        figs["crb"] = plotting.figure_crb({"CRB, occluder": ev["crb_occluded"],
-                                           "CRB, no occluder": ev["crb_unoccluded"]}, g, poly)
+        figs["crb"] = plotting.figure_crb(
+            {"CRB, occluder": ev["crb_occluded"], "CRB, no occluder": ev["crb_unoccluded"]}, g, poly
+        )
     return {**{f"figure_{k}": v for k, v in figs.items()}, "scene_path": str(run.root / "scene.npy")}
 
 
@@ -272,9 +352,13 @@ def analysis_on(cfg: Config) -> bool:
 
 def _summary(ctx) -> dict:
     ev = ctx["evaluate"]
-    return {"occluder_position": ctx["refine"]["position"], "scene_path": ctx["report"]["scene_path"],
-            "scene_shape": list(ctx["refine"]["scene"].shape), "metrics": ev.get("metrics", {}),
-            "report": str(ctx["run"].root)}
+    return {
+        "occluder_position": ctx["refine"]["position"],
+        "scene_path": ctx["report"]["scene_path"],
+        "scene_shape": list(ctx["refine"]["scene"].shape),
+        "metrics": ev.get("metrics", {}),
+        "report": str(ctx["run"].root),
+    }
 
 
 def _jsonable(v):
@@ -308,6 +392,7 @@ def run(cfg: Config, out_dir: Path) -> dict:
         def stage(ctx):
             ctx["cfg"] = cfg
             return fn(ctx)
+
         return stage
 
     stages = [Stage(name, wrap(fn), deps) for name, fn, deps in _STAGES]
@@ -347,14 +432,22 @@ def crb(cfg: Config, out_dir: Path) -> dict:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     g = build_geometry(cfg, scene=cfg.analysis.crb_resolution)
-    cm = crb_map(g, build_occluder(cfg), pose_tensor(cfg, cfg.occluder.position), sigma=cfg.analysis.noise_sigma,
-                 **_transport_kw(cfg))
-    fig = plotting.figure_crb({"CRB, occluder": cm.occluded[0], "CRB, no occluder": cm.unoccluded[0]}, g,
-                              cm.polygon[0])
+    cm = crb_map(
+        g,
+        build_occluder(cfg),
+        pose_tensor(cfg, cfg.occluder.position),
+        sigma=cfg.analysis.noise_sigma,
+        **_transport_kw(cfg),
+    )
+    fig = plotting.figure_crb(
+        {"CRB, occluder": cm.occluded[0], "CRB, no occluder": cm.unoccluded[0]}, g, cm.polygon[0]
+    )
     fig.savefig(out_dir / "crb.png", dpi=120)
     summary = _jsonable(cm.summary()[0])
     with atomic_open(out_dir / "crb.npz", "wb") as fh:
-        np.savez(fh, occluded=cm.occluded[0].numpy(), unoccluded=cm.unoccluded[0].numpy(), cfov=cm.cfov[0].numpy())
+        np.savez(
+            fh, occluded=cm.occluded[0].numpy(), unoccluded=cm.unoccluded[0].numpy(), cfov=cm.cfov[0].numpy()
+        )
     import json
 
     with atomic_open(out_dir / "result.json", "w") as fh:

@@ -10,8 +10,17 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["display", "show_photo", "show_scene", "figure_photo", "figure_reconstruction", "figure_curves",
-           "figure_score_map", "figure_crb", "save_png"]
+__all__ = [
+    "display",
+    "show_photo",
+    "show_scene",
+    "figure_photo",
+    "figure_reconstruction",
+    "figure_curves",
+    "figure_score_map",
+    "figure_crb",
+    "save_png",
+]
 
 
 def _plt():
@@ -61,8 +70,13 @@ def figure_photo(photo, wall, valid=None):
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 4), squeeze=False)
     show_photo(axes[0, 0], photo, wall)
     if valid is not None:
-        axes[0, 1].imshow(np.asarray(valid, dtype=float).squeeze(), cmap="gray", vmin=0, vmax=1,
-                          extent=(wall.x[0], wall.x[1], wall.z[0], wall.z[1]))
+        axes[0, 1].imshow(
+            np.asarray(valid, dtype=float).squeeze(),
+            cmap="gray",
+            vmin=0,
+            vmax=1,
+            extent=(wall.x[0], wall.x[1], wall.z[0], wall.z[1]),
+        )
         axes[0, 1].set(title="valid pixels", xlabel="x [m]")
     fig.tight_layout()
     return fig
@@ -72,7 +86,7 @@ def figure_reconstruction(scenes: dict, geometry, cfov_polygon=None):
     """Side-by-side scenes ``{title: (3, h, w)}`` on ``geometry.scene``, CFOV boundary over each."""
     plt = _plt()
     fig, axes = plt.subplots(1, len(scenes), figsize=(4.2 * len(scenes), 3.8), squeeze=False)
-    for ax, (title, img) in zip(axes[0], scenes.items()):
+    for ax, (title, img) in zip(axes[0], scenes.items(), strict=True):
         show_scene(ax, img, geometry, title, cfov_polygon=cfov_polygon)
     fig.tight_layout()
     return fig
@@ -121,7 +135,7 @@ def figure_crb(maps: dict, geometry, cfov_polygon=None):
     logs = {k: np.log10(np.clip(np.asarray(v, dtype=float), 1e-300, None)) for k, v in maps.items()}
     finite = np.concatenate([v[np.isfinite(v)] for v in logs.values()])
     vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (0, 1)
-    for ax, (title, v) in zip(axes[0], logs.items()):
+    for ax, (title, v) in zip(axes[0], logs.items(), strict=True):
         im = ax.imshow(v, extent=scene_extent(geometry), vmin=vmin, vmax=vmax)
         ax.set(title=title, xlabel="x [m] (seen from the wall)", ylabel="z [m]")
         if cfov_polygon is not None:

@@ -18,8 +18,15 @@ from ._checks import PeriscopeError, check_finite, check_positive, check_shape
 from .geometry import Geometry, area_resample
 from .transport import render
 
-__all__ = ["bin_photo", "ambient_field", "add_noise", "simulate_photo", "SimulatedPhoto",
-           "builtin_scene", "BUILTIN_SCENES"]
+__all__ = [
+    "bin_photo",
+    "ambient_field",
+    "add_noise",
+    "simulate_photo",
+    "SimulatedPhoto",
+    "builtin_scene",
+    "BUILTIN_SCENES",
+]
 
 
 def bin_photo(photo: torch.Tensor, resolution: tuple[int, int]) -> torch.Tensor:
@@ -31,15 +38,18 @@ def bin_photo(photo: torch.Tensor, resolution: tuple[int, int]) -> torch.Tensor:
     return area_resample(photo, resolution)
 
 
-def ambient_field(shape, generator: torch.Generator | None = None, dtype=torch.float64, variation: float = 0.3):
+def ambient_field(
+    shape, generator: torch.Generator | None = None, dtype=torch.float64, variation: float = 0.3
+):
     """A smooth positive ambient field of mean 1, shape (B, C, H, W): a random low-order (degree 2)
     polynomial across the wall with relative peak-to-peak ``variation`` (light from outside the
     CFOV varies slowly across the wall)."""
     B, C, H, W = shape
     z = torch.linspace(-1, 1, H, dtype=dtype)[:, None]
     x = torch.linspace(-1, 1, W, dtype=dtype)[None, :]
-    basis = torch.stack([x.expand(H, W), z.expand(H, W), (x * x).expand(H, W) - 1 / 3,
-                         (z * z).expand(H, W) - 1 / 3, x * z])  # (5, H, W), zero-mean-ish
+    basis = torch.stack(
+        [x.expand(H, W), z.expand(H, W), (x * x).expand(H, W) - 1 / 3, (z * z).expand(H, W) - 1 / 3, x * z]
+    )  # (5, H, W), zero-mean-ish
     coef = torch.rand(B, C, 5, generator=generator, dtype=dtype) * 2 - 1
     field_ = torch.einsum("bck,khw->bchw", coef, basis)
     span = (field_.amax((-2, -1), keepdim=True) - field_.amin((-2, -1), keepdim=True)).clamp_min(1e-12)
@@ -47,8 +57,12 @@ def ambient_field(shape, generator: torch.Generator | None = None, dtype=torch.f
     return field_ / field_.mean((-2, -1), keepdim=True)
 
 
-def add_noise(photo: torch.Tensor, snr_db: float | None, generator: torch.Generator | None = None,
-              poisson_peak: float | None = None) -> tuple[torch.Tensor, float]:
+def add_noise(
+    photo: torch.Tensor,
+    snr_db: float | None,
+    generator: torch.Generator | None = None,
+    poisson_peak: float | None = None,
+) -> tuple[torch.Tensor, float]:
     """Noisy photos and the Gaussian sigma used.
 
     SNR (dB) = 10 log10(mean(photo^2) / sigma^2) per photo, for additive white Gaussian noise.
@@ -64,7 +78,9 @@ def add_noise(photo: torch.Tensor, snr_db: float | None, generator: torch.Genera
     if snr_db is not None:
         power = (photo * photo).mean()
         sigma = float(torch.sqrt(power / 10 ** (float(snr_db) / 10)))
-        out = out + sigma * torch.randn(photo.shape, generator=generator, dtype=photo.dtype, device=photo.device)
+        out = out + sigma * torch.randn(
+            photo.shape, generator=generator, dtype=photo.dtype, device=photo.device
+        )
     return out, sigma
 
 
@@ -111,7 +127,9 @@ def simulate_photo(
     Hf, Wf = fine.wall.resolution
     H, W = geometry.wall.resolution
     if Hf < H or Wf < W:
-        raise PeriscopeError(f"photo_resolution: expected at least the working resolution {(H, W)}, got {(Hf, Wf)}")
+        raise PeriscopeError(
+            f"photo_resolution: expected at least the working resolution {(H, W)}, got {(Hf, Wf)}"
+        )
     raw = render(scene.to(dtype), fine, occluder, pose, quadrature=quadrature, emitter=emitter, dtype=dtype)
     clean = bin_photo(raw, (H, W))
     amb = torch.zeros_like(clean)
@@ -120,8 +138,16 @@ def simulate_photo(
         level = clean.mean((-2, -1), keepdim=True).mean(1, keepdim=True) / float(sbr)
         amb = level * ambient_field(clean.shape, generator, dtype)
     photo, sigma = add_noise(clean + amb, snr_db, generator, poisson_peak)
-    meta = dict(photo_resolution=(Hf, Wf), quadrature=quadrature, emitter=tuple(emitter), snr_db=snr_db, sbr=sbr,
-                poisson_peak=poisson_peak, sigma=sigma, scene_resolution=tuple(scene.shape[-2:]))
+    meta = dict(
+        photo_resolution=(Hf, Wf),
+        quadrature=quadrature,
+        emitter=tuple(emitter),
+        snr_db=snr_db,
+        sbr=sbr,
+        poisson_peak=poisson_peak,
+        sigma=sigma,
+        scene_resolution=tuple(scene.shape[-2:]),
+    )
     return SimulatedPhoto(photo, clean, amb, sigma, meta)
 
 
@@ -131,15 +157,22 @@ def _disk(zz, xx, cz, cx, r):
 
 def _shapes(h: int, w: int) -> torch.Tensor:
     """Coloured shapes on a dark background, like the published card scenes."""
-    zz, xx = torch.meshgrid(torch.linspace(0, 1, h, dtype=torch.float64),
-                            torch.linspace(0, 1, w, dtype=torch.float64), indexing="ij")
+    zz, xx = torch.meshgrid(
+        torch.linspace(0, 1, h, dtype=torch.float64),
+        torch.linspace(0, 1, w, dtype=torch.float64),
+        indexing="ij",
+    )
     img = torch.full((3, h, w), 0.05, dtype=torch.float64)
-    colours = [((1.0, 0.15, 0.1), _disk(zz, xx, 0.3, 0.28, 0.17)),
-               ((0.1, 0.9, 0.2), ((zz - 0.68).abs() < 0.16).double() * ((xx - 0.3).abs() < 0.16).double()),
-               ((0.15, 0.3, 1.0), ((zz > 0.52) & (zz < 0.9) & (xx > 0.55) & (xx < 0.9)
-                                  & ((xx - 0.55) > (0.9 - zz) * 0.9)).double()),
-               ((1.0, 0.9, 0.2), _disk(zz, xx, 0.25, 0.75, 0.12)),
-               ((0.9, 0.9, 0.9), ((zz - 0.47).abs() < 0.03).double() * ((xx - 0.5).abs() < 0.45).double())]
+    colours = [
+        ((1.0, 0.15, 0.1), _disk(zz, xx, 0.3, 0.28, 0.17)),
+        ((0.1, 0.9, 0.2), ((zz - 0.68).abs() < 0.16).double() * ((xx - 0.3).abs() < 0.16).double()),
+        (
+            (0.15, 0.3, 1.0),
+            ((zz > 0.52) & (zz < 0.9) & (xx > 0.55) & (xx < 0.9) & ((xx - 0.55) > (0.9 - zz) * 0.9)).double(),
+        ),
+        ((1.0, 0.9, 0.2), _disk(zz, xx, 0.25, 0.75, 0.12)),
+        ((0.9, 0.9, 0.9), ((zz - 0.47).abs() < 0.03).double() * ((xx - 0.5).abs() < 0.45).double()),
+    ]
     for rgb, mask in colours:
         img = img * (1 - mask) + torch.tensor(rgb, dtype=torch.float64)[:, None, None] * mask
     return img
@@ -147,9 +180,12 @@ def _shapes(h: int, w: int) -> torch.Tensor:
 
 def _gradient_rings(h: int, w: int) -> torch.Tensor:
     """Smooth colour gradients with rings: a scene with both smooth and sharp content."""
-    zz, xx = torch.meshgrid(torch.linspace(-1, 1, h, dtype=torch.float64),
-                            torch.linspace(-1, 1, w, dtype=torch.float64), indexing="ij")
-    r = torch.sqrt(zz ** 2 + xx ** 2)
+    zz, xx = torch.meshgrid(
+        torch.linspace(-1, 1, h, dtype=torch.float64),
+        torch.linspace(-1, 1, w, dtype=torch.float64),
+        indexing="ij",
+    )
+    r = torch.sqrt(zz**2 + xx**2)
     ring = (torch.cos(8 * math.pi * r) > 0.3).double() * (r < 0.8).double()
     return torch.stack([0.5 + 0.5 * xx, 0.5 + 0.5 * zz, 0.3 + 0.7 * ring]).clamp(0, 1)
 

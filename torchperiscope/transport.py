@@ -79,8 +79,10 @@ def _grid_axes(quad: Quadrature, h: int, w: int):
     qz, qx = quad.grid_shape
     P = quad.points.reshape(h, w, qz, qx, 3)
     SX, SZ = P[0, :, 0, :, 0], P[:, 0, :, 0, 2]
-    if not (torch.equal(P[..., 0], SX[None, :, None, :].expand_as(P[..., 0]))
-            and torch.equal(P[..., 2], SZ[:, None, :, None].expand_as(P[..., 2]))):
+    if not (
+        torch.equal(P[..., 0], SX[None, :, None, :].expand_as(P[..., 0]))
+        and torch.equal(P[..., 2], SZ[:, None, :, None].expand_as(P[..., 2]))
+    ):
         return None
     wts = quad.weights
     if not bool((wts == wts[:, :1]).all()):
@@ -117,15 +119,21 @@ def _setup(geometry, quadrature, wall, emitter, dtype, device) -> _Setup:
         xs, zs = (torch.as_tensor(t, dtype=dtype, device=device) for t in wall)
         check_shape(xs, [geometry.wall.resolution[1]], "wall x samples")
         check_shape(zs, [geometry.wall.resolution[0]], "wall z samples")
-        pixel = (float((zs[0] - zs[-1]).abs()) / max(len(zs) - 1, 1),
-                 float((xs[-1] - xs[0]).abs()) / max(len(xs) - 1, 1))
+        pixel = (
+            float((zs[0] - zs[-1]).abs()) / max(len(zs) - 1, 1),
+            float((xs[-1] - xs[0]).abs()) / max(len(xs) - 1, 1),
+        )
     axes = _grid_axes(quad, *geometry.scene.resolution)
     es = None
     if axes is not None:
-        D2 = geometry.depth ** 2
-        dxm = max(abs(float(xs.max() - quad.points[..., 0].min())), abs(float(xs.min() - quad.points[..., 0].max())))
-        dzm = max(abs(float(zs.max() - quad.points[..., 2].min())), abs(float(zs.min() - quad.points[..., 2].max())))
-        t, c = expsum_inverse_square(round(1 + (dxm ** 2 + dzm ** 2) / D2 + 1e-3, 3))
+        D2 = geometry.depth**2
+        dxm = max(
+            abs(float(xs.max() - quad.points[..., 0].min())), abs(float(xs.min() - quad.points[..., 0].max()))
+        )
+        dzm = max(
+            abs(float(zs.max() - quad.points[..., 2].min())), abs(float(zs.min() - quad.points[..., 2].max()))
+        )
+        t, c = expsum_inverse_square(round(1 + (dxm**2 + dzm**2) / D2 + 1e-3, 3))
         es = (torch.as_tensor(t, dtype=dtype, device=device), torch.as_tensor(c, dtype=dtype, device=device))
     return _Setup(geometry, quad, xs, zs, pixel, _check_emitter(emitter), axes, es)
 
@@ -157,7 +165,7 @@ def _step(d: torch.Tensor, mode: str, width: float) -> torch.Tensor:
 def _separable_factors(setup: _Setup, occluder, V, mode, width):
     """Factors ``Fz`` (B, L, H, h) and ``Ex`` (B, L, W, w) with ``A[b] = sum_L Fz[b, L] (x) Ex[b, L]``."""
     g = setup.geometry
-    D, D2 = g.depth, g.depth ** 2
+    D, D2 = g.depth, g.depth**2
     SX, SZ, wn = setup.axes
     t, c = setup.expsum
     ph, pv = setup.emitter
@@ -190,8 +198,12 @@ def _separable_factors(setup: _Setup, occluder, V, mode, width):
         ez1 = (sz + (z1 * m)[..., None, None]) / dzp
         u = (setup.xs / dxp)[None, None, :, None, None]  # (1, 1, W, 1, 1)
         v = (setup.zs / dzp)[None, None, :, None, None]
-        X = _step(u - ex0[:, :, None], mode, width) * _step(ex1[:, :, None] - u, mode, width)  # (B, F, W, w, qx)
-        Z = _step(v - ez0[:, :, None], mode, width) * _step(ez1[:, :, None] - v, mode, width)  # (B, F, H, h, qz)
+        X = _step(u - ex0[:, :, None], mode, width) * _step(
+            ex1[:, :, None] - u, mode, width
+        )  # (B, F, W, w, qx)
+        Z = _step(v - ez0[:, :, None], mode, width) * _step(
+            ez1[:, :, None] - v, mode, width
+        )  # (B, F, H, h, qz)
         F = X.shape[1]
         for k in range(1, F + 1):
             for sub in combinations(range(F), k):
@@ -212,14 +224,14 @@ def _free_direct(setup: _Setup) -> torch.Tensor:
     out = []
     step = max(1, _MAX_ELEMENTS // (P.shape[1] * H * W))
     for n0 in range(0, P.shape[0], step):
-        k = _kernel(setup, P[n0:n0 + step], setup.xs[None, None, None, :], setup.zs[None, None, :, None])
-        out.append((k * wts[n0:n0 + step, :, None, None]).sum(1).reshape(-1, H * W))
+        k = _kernel(setup, P[n0 : n0 + step], setup.xs[None, None, None, :], setup.zs[None, None, :, None])
+        out.append((k * wts[n0 : n0 + step, :, None, None]).sum(1).reshape(-1, H * W))
     return torch.cat(out, 0).T
 
 
 def _kernel(setup: _Setup, S: torch.Tensor, px: torch.Tensor, pz: torch.Tensor) -> torch.Tensor:
     """``D^2 / r^4 * emitter`` for sources S (..., 3) and wall points (px, pz) broadcast after them."""
-    D2 = setup.geometry.depth ** 2
+    D2 = setup.geometry.depth**2
     dx2 = (px - S[..., 0, None, None]) ** 2
     dz2 = (pz - S[..., 2, None, None]) ** 2
     r2 = D2 + dx2 + dz2
@@ -256,7 +268,12 @@ def _shadow_general(setup: _Setup, V: torch.Tensor, mode: str, width: float, f=N
         ib = torch.ceil(fi.amax(-1) + pad).clamp(0, W - 1).long()
         ja = torch.floor(fj.amin(-1) - pad).clamp(0, H - 1).long()
         jb = torch.ceil(fj.amax(-1) + pad).clamp(0, H - 1).long()
-        empty = (fi.amax(-1) + pad < 0) | (fi.amin(-1) - pad > W - 1) | (fj.amax(-1) + pad < 0) | (fj.amin(-1) - pad > H - 1)
+        empty = (
+            (fi.amax(-1) + pad < 0)
+            | (fi.amin(-1) - pad > W - 1)
+            | (fj.amax(-1) + pad < 0)
+            | (fj.amin(-1) - pad > H - 1)
+        )
         Bw, Bh = int((ib - ia + 1).max()), int((jb - ja + 1).max())
     C = 1 if f is None else f.shape[1]
     out = torch.zeros(B * (N if f is None else C) * H * W, dtype=V.dtype, device=V.device)
@@ -351,7 +368,8 @@ def transport_matrix(
     Example:
         >>> from torchperiscope.geometry import Geometry, ScenePlane, Wall
         >>> from torchperiscope.occluders import card
-        >>> g = Geometry(ScenePlane((0.02, 0.43), (0.14, 0.44), (9, 11)), Wall(1.03, (0.52, 0.96), (0.05, 0.49), (13, 15)))
+        >>> g = Geometry(ScenePlane((0.02, 0.43), (0.14, 0.44), (9, 11)),
+        ...              Wall(1.03, (0.52, 0.96), (0.05, 0.49), (13, 15)))
         >>> transport_matrix(g, card(0.05), torch.tensor([[0.52, 0.57, 0.30]])).shape
         torch.Size([1, 195, 99])
     """
@@ -363,8 +381,10 @@ def transport_matrix(
 
 
 def _separable(setup: _Setup, occluder, pose) -> bool:
-    return (setup.axes is not None and (occluder is None or (pose.shape[1] == 3 and occluder.n_faces <= 4
-                                                               and occluder.is_axis_aligned_rectangles())))
+    return setup.axes is not None and (
+        occluder is None
+        or (pose.shape[1] == 3 and occluder.n_faces <= 4 and occluder.is_axis_aligned_rectangles())
+    )
 
 
 def _matrix(setup, occluder, pose, V, mode, width) -> torch.Tensor:
@@ -378,8 +398,8 @@ def _matrix(setup, occluder, pose, V, mode, width) -> torch.Tensor:
         Fp, Ex = Fz.permute(0, 2, 3, 1), Ex.reshape(B, L, W * w)
         step = max(1, H // 8)  # blocks of wall rows: the transposed temporary stays ~1/8 of A
         for i0 in range(0, H, step):
-            blk = torch.bmm(Fp[:, i0:i0 + step].reshape(B, -1, L), Ex).reshape(B, -1, h, W, w)
-            A[:, i0:i0 + step] = blk.permute(0, 1, 3, 2, 4)
+            blk = torch.bmm(Fp[:, i0 : i0 + step].reshape(B, -1, L), Ex).reshape(B, -1, h, W, w)
+            A[:, i0 : i0 + step] = blk.permute(0, 1, 3, 2, 4)
         return A.reshape(B, H * W, h * w).clamp_min_(0)
     free = _free(setup)
     if V is None:
@@ -414,7 +434,7 @@ def _apply(setup, occluder, pose, V, mode, width, x, adjoint: bool):
             Fz, Ex = Fz.expand(x.shape[0], -1, -1, -1), Ex.expand(x.shape[0], -1, -1, -1)
         out = 0
         for l0 in range(0, Fz.shape[1], 32):  # chunks over terms bound the intermediate's size
-            F_, E_ = Fz[:, l0:l0 + 32], Ex[:, l0:l0 + 32]
+            F_, E_ = Fz[:, l0 : l0 + 32], Ex[:, l0 : l0 + 32]
             eq = "blar,bkax,blxc->bkrc" if adjoint else "blar,bkrc,blxc->bkax"
             out = out + torch.einsum(eq, F_, x, E_)
         return out
@@ -451,8 +471,21 @@ def render_adjoint(photo: torch.Tensor, geometry: Geometry, occluder, pose, **kw
     return _render(photo, geometry, occluder, pose, adjoint=True, **kwargs)
 
 
-def _render(x, geometry, occluder, pose, *, adjoint, quadrature=4, wall=None, visibility="hard", width=1.0,
-            emitter=(0.0, 0.0), dtype=None, device=None):
+def _render(
+    x,
+    geometry,
+    occluder,
+    pose,
+    *,
+    adjoint,
+    quadrature=4,
+    wall=None,
+    visibility="hard",
+    width=1.0,
+    emitter=(0.0, 0.0),
+    dtype=None,
+    device=None,
+):
     width = _check_mode(visibility, width)
     dtype = dtype or (x.dtype if x.is_floating_point() else torch.get_default_dtype())
     device = device or x.device
@@ -472,9 +505,19 @@ class Transport(nn.Module):
     Pose-independent quantities (sources, wall samples, exponential sum) are built once.
     """
 
-    def __init__(self, geometry: Geometry, occluder: Occluder | None, *, quadrature=4, wall=None,
-                 visibility: str = "hard", width: float = 1.0, emitter=(0.0, 0.0), dtype=torch.float32,
-                 device=None):
+    def __init__(
+        self,
+        geometry: Geometry,
+        occluder: Occluder | None,
+        *,
+        quadrature=4,
+        wall=None,
+        visibility: str = "hard",
+        width: float = 1.0,
+        emitter=(0.0, 0.0),
+        dtype=torch.float32,
+        device=None,
+    ):
         super().__init__()
         self.geometry, self.occluder = geometry, occluder
         self.visibility, self.width = visibility, _check_mode(visibility, width)
@@ -484,9 +527,11 @@ class Transport(nn.Module):
     def extra_repr(self) -> str:
         g = self.geometry
         q = self._setup.quad
-        return (f"wall={g.wall.resolution}, scene={g.scene.resolution}, sources/patch={q.points.shape[1]}, "
-                f"occluder={getattr(self.occluder, 'name', None)}, visibility={self.visibility}, "
-                f"width={self.width}, emitter={self._setup.emitter}, dtype={self.dtype}")
+        return (
+            f"wall={g.wall.resolution}, scene={g.scene.resolution}, sources/patch={q.points.shape[1]}, "
+            f"occluder={getattr(self.occluder, 'name', None)}, visibility={self.visibility}, "
+            f"width={self.width}, emitter={self._setup.emitter}, dtype={self.dtype}"
+        )
 
     def _pose(self, pose):
         return _posed(self.occluder, pose, self._setup, self.dtype, self._setup.xs.device)
@@ -500,10 +545,14 @@ class Transport(nn.Module):
         pose, V = self._pose(pose)
         _scene_pose(scene, pose)
         check_shape(scene, ["B", "C", *self.geometry.scene.resolution], "scene")
-        return _apply(self._setup, self.occluder, pose, V, self.visibility, self.width, scene.to(self.dtype), False)
+        return _apply(
+            self._setup, self.occluder, pose, V, self.visibility, self.width, scene.to(self.dtype), False
+        )
 
     def adjoint(self, photo: torch.Tensor, pose=None) -> torch.Tensor:
         pose, V = self._pose(pose)
         _scene_pose(photo, pose, "photo")
         check_shape(photo, ["B", "C", *self.geometry.wall.resolution], "photo")
-        return _apply(self._setup, self.occluder, pose, V, self.visibility, self.width, photo.to(self.dtype), True)
+        return _apply(
+            self._setup, self.occluder, pose, V, self.visibility, self.width, photo.to(self.dtype), True
+        )
