@@ -30,7 +30,9 @@ def _blur(x: torch.Tensor, transpose: bool = False) -> torch.Tensor:
     k = torch.tensor([[1.0, 2.0, 0.0], [0.5, 3.0, -1.0], [0.0, 1.0, 0.25]], dtype=x.dtype).view(1, 1, 3, 3)
     lead = x.shape[:-2]
     x4 = x.reshape(-1, 1, *x.shape[-2:])
-    out = (torch.nn.functional.conv_transpose2d if transpose else torch.nn.functional.conv2d)(x4, k, padding=1)
+    out = (torch.nn.functional.conv_transpose2d if transpose else torch.nn.functional.conv2d)(
+        x4, k, padding=1
+    )
     return out.reshape(*lead, *out.shape[-2:])
 
 
@@ -154,7 +156,9 @@ def test_grad2d_values_and_div_adjoint(gen):
     g = grad2d(x)
     torch.testing.assert_close(g[0, 1], torch.tensor([7.0, 9.0, 0.0], dtype=F64))  # x[1, c + 1] - x[1, c]
     torch.testing.assert_close(g[1, :, 0], torch.tensor([9.0, 27.0, 45.0, 0.0], dtype=F64))  # next row
-    assert torch.equal(g[0, :, -1], torch.zeros(4, dtype=F64)) and torch.equal(g[1, -1], torch.zeros(3, dtype=F64))
+    assert torch.equal(g[0, :, -1], torch.zeros(4, dtype=F64)) and torch.equal(
+        g[1, -1], torch.zeros(3, dtype=F64)
+    )
     f, p = _rand(gen, B, C, h, w), _rand(gen, B, C, 2, h, w)
     lhs, rhs = (grad2d(f) * p).sum(), -(f * div2d(p)).sum()
     assert abs(float(lhs - rhs)) <= 1e-10 * float(grad2d(f).norm() * p.norm())
@@ -196,7 +200,8 @@ def test_dense_matches_flattening_convention(gen):
 
 
 def test_sqnorm_is_differentiable_wrt_the_matrix(gen):
-    A = _rand(gen, H * W, h * w).requires_grad_(True)
+    # positive, like a transport matrix: a clear eigengap, so the eigenvector converges too
+    A = _rand(gen, H * W, h * w).abs().requires_grad_(True)
     V = _rand(gen, H * W, h * w)
     (grad,) = torch.autograd.grad(Dense(A, (H, W), (h, w)).sqnorm(rtol=1e-14, max_iter=5000), A)
     eps = 1e-6

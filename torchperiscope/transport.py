@@ -259,7 +259,7 @@ def _shadow_general(setup: _Setup, V: torch.Tensor, mode: str, width: float, f=N
     x0p, z0p = float(setup.xs[0]) / dxp, float(setup.zs[0]) / dzp  # pixel coords of sample (0, 0)
     sx = 1.0 if float(setup.xs[-1] - setup.xs[0]) >= 0 else -1.0  # index direction along x
     sz = 1.0 if float(setup.zs[-1] - setup.zs[0]) >= 0 else -1.0
-    pad = 0.0 if mode == "hard" else 16.0 * width
+    pad = 0.0 if mode == "hard" else 16.0 * width  # sigmoid(-16) = 1e-7: the tails past it are dropped
     with torch.no_grad():  # windows: index ranges of each (b, n) patch's shadows, padded for soft tails
         proj = project(V.detach()[:, None, None], P[None, :, :, None], g.depth) * scale
         fi = sx * (proj[..., 0].flatten(2) - x0p)  # (B, N, S*F*K) fractional column index

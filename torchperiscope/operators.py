@@ -1,0 +1,442 @@
+"""Linear operators on batched images: one small abstraction used by every solver.
+
+An operator maps tensors of shape ``(*lead, *in_shape)`` to ``(*lead, *out_shape)``. The leading
+dims broadcast right-aligned against the operator's own ``batch_shape``, which is ``()`` (shared by
+every photo and channel) or ``(B | 1, C | 1)`` (varies per photo and/or colour channel), so images
+are ``(B, C, h, w)`` as everywhere in torchperiscope. Operators are plain Python objects holding
+tensors (no ``nn.Module``): they are rebuilt cheaply, e.g. once per occluder pose, and autograd flows
+through the tensors they hold, so ``Dense(A(theta), ...)`` passes gradients to ``theta``.
+
+Algebra: :meth:`LinearOperator.apply`, :meth:`~LinearOperator.adjoint`, :meth:`~LinearOperator.gram`
+(``A^T A x``), :meth:`~LinearOperator.sqnorm` (largest eigenvalue of ``A^T A``), ``A @ B``
+(composition), :meth:`~LinearOperator.gram_matrix` (the explicit ``N x N`` matrix ``A^T A``, cheap
+per iteration when ``N << M``).
+
+Example:
+    >>> import torch
+    >>> gen = torch.Generator().manual_seed(0)
+    >>> A = torch.rand(13 * 11, 7 * 5, generator=gen, dtype=torch.float64)  # wall 13 x 11, scene 7 x 5
+    >>> op = Differencing(13, 11) @ Dense(A, (13, 11), (7, 5))
+    >>> op.apply(torch.rand(2, 3, 7, 5, generator=gen, dtype=torch.float64)).shape
+    torch.Size([2, 3, 2, 13, 11])
+    >>> bool(op.sqnorm() <= torch.linalg.eigvalsh(op.gram_matrix()).max() * (1 + 1e-9))
+    True
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+import torch
+
+from torchperiscope._checks import PeriscopeError, check_finite
+
+__all__ = [
+    "LinearOperator",
+    "Dense",
+    "MatrixFree",
+    "Differencing",
+    "Weighted",
+    "Composition",
+    "compose",
+    "grad2d",
+    "div2d",
+    "edge_weights",
+]
+
+_CHUNK_ELEMENTS = 2**23  # per-chunk budget (elements) of the intermediates in gram_matrix
+
+
+def grad2d(x: torch.Tensor) -> torch.Tensor:
+    """Forward differences of ``x`` (..., H, W) -> (..., 2, H, W), Neumann boundary.
+
+    Component 0 is ``x[..., r, c + 1] - x[..., r, c]`` (towards +x), component 1 is
+    ``x[..., r + 1, c] - x[..., r, c]`` (towards the next row, i.e. downwards, -z). The last column
+    of component 0 and the last row of component 1 have no neighbour and are zero.
+    """
+    g = x.new_zeros(*x.shape[:-2], 2, *x.shape[-2:])
+    g[..., 0, :, :-1] = x[..., :, 1:] - x[..., :, :-1]
+    g[..., 1, :-1, :] = x[..., 1:, :] - x[..., :-1, :]
+    return g
+
+
+def div2d(p: torch.Tensor) -> torch.Tensor:
+    """Discrete divergence (..., 2, H, W) -> (..., H, W), the negative adjoint of :func:`grad2d`.
+
+    Entries of ``p`` in the zeroed last column (component 0) / last row (component 1) are ignored.
+    """
+    px, pz = p[..., 0, :, :-1], p[..., 1, :-1, :]
+    div = torch.nn.functional.pad(px, (0, 1))  # div[r, c] = px[r, c] - px[r, c-1] + pz[r, c] - pz[r-1, c]
+    div[..., :, 1:] -= px
+    div[..., :-1, :] += pz
+    div[..., 1:, :] -= pz
+    return div
+
+
+def edge_weights(w: torch.Tensor) -> torch.Tensor:
+    """Per-pixel weights (..., H, W) -> weights of the differences of :func:`grad2d` (..., 2, H, W).
+
+    A difference gets the product of its two pixels' weights: with a 0/1 validity mask, a
+    difference counts iff both pixels are valid, so an excluded (e.g. saturated) pixel removes every
+    difference it takes part in instead of being fitted as zero. The zeroed last column/row get 0.
+    """
+    wx = torch.nn.functional.pad(w[..., :, 1:] * w[..., :, :-1], (0, 1))
+    wz = torch.nn.functional.pad(w[..., 1:, :] * w[..., :-1, :], (0, 0, 0, 1))
+    return torch.stack((wx, wz), dim=-3)
+
+
+def _batch_shape(shape: Sequence[int], name: str) -> tuple[int, ...]:
+    shape = tuple(int(s) for s in shape)
+    if len(shape) not in (0, 2):
+        raise PeriscopeError(f"{name}: expected a batch shape () or (B | 1, C | 1), got {shape}")
+    return shape
+
+
+class LinearOperator:
+    """A linear map from ``(*lead, *in_shape)`` to ``(*lead, *out_shape)`` (see the module docs).
+
+    Subclasses implement :meth:`apply` and :meth:`adjoint` (and :meth:`to` when they hold tensors);
+    everything else derives from those. ``dtype``/``device`` are those of the held tensors (``None``
+    for operators that hold none and follow their input).
+    """
+
+    def __init__(
+        self,
+        in_shape: Sequence[int],
+        out_shape: Sequence[int],
+        batch_shape: Sequence[int] = (),
+        dtype: torch.dtype | None = None,
+        device: torch.device | None = None,
+    ):
+        self.in_shape = tuple(int(s) for s in in_shape)
+        self.out_shape = tuple(int(s) for s in out_shape)
+        self.batch_shape = _batch_shape(batch_shape, "batch_shape")
+        self.dtype = dtype
+        self.device = device
+
+    @property
+    def in_size(self) -> int:
+        return math.prod(self.in_shape)
+
+    @property
+    def out_size(self) -> int:
+        return math.prod(self.out_shape)
+
+    def apply(self, x: torch.Tensor) -> torch.Tensor:
+        """``A x``: (*lead, *in_shape) -> (*lead, *out_shape)."""
+        raise NotImplementedError
+
+    def adjoint(self, y: torch.Tensor) -> torch.Tensor:
+        """``A^T y``: (*lead, *out_shape) -> (*lead, *in_shape)."""
+        raise NotImplementedError
+
+    def gram(self, x: torch.Tensor) -> torch.Tensor:
+        """``A^T A x``: (*lead, *in_shape) -> (*lead, *in_shape)."""
+        return self.adjoint(self.apply(x))
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return self.apply(x)
+
+    def __matmul__(self, other: LinearOperator) -> Composition:
+        return Composition(self, other)
+
+    def to(
+        self, dtype: torch.dtype | None = None, device: torch.device | str | None = None
+    ) -> LinearOperator:
+        """The same operator with its tensors cast (a no-op for operators holding none)."""
+        return self
+
+    def _check_in(self, x: torch.Tensor, name: str = "x") -> None:
+        k = len(self.in_shape)
+        if not isinstance(x, torch.Tensor) or x.ndim < k or tuple(x.shape[x.ndim - k :]) != self.in_shape:
+            got = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
+            raise PeriscopeError(
+                f"{name}: expected shape (..., {', '.join(map(str, self.in_shape))}), got {got}"
+            )
+
+    def _check_out(self, y: torch.Tensor, name: str = "y") -> None:
+        k = len(self.out_shape)
+        if not isinstance(y, torch.Tensor) or y.ndim < k or tuple(y.shape[y.ndim - k :]) != self.out_shape:
+            got = tuple(y.shape) if isinstance(y, torch.Tensor) else type(y).__name__
+            raise PeriscopeError(
+                f"{name}: expected shape (..., {', '.join(map(str, self.out_shape))}), got {got}"
+            )
+
+    def sqnorm(
+        self, *, rtol: float = 1e-6, max_iter: int = 1000, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """Largest eigenvalue of ``A^T A`` (= ||A||_2^2), float64, shape ``batch_shape``.
+
+        Block power iteration (subspace iteration with Rayleigh-Ritz) on 4 vectors, in float64 (the
+        operator is cast with :meth:`to`), from one random start shared by the batch items. Each
+        item stops when its top Ritz value changes by at most ``rtol`` relative, so an item's value
+        does not depend on the rest of the batch. A block rather than a single vector: one vector
+        with little weight on the top eigenvector stalls at the second eigenvalue, and the relative
+        change cannot tell (the block converges like ``(lambda_5 / lambda_1)^2`` per step, at
+        little extra cost for a matrix). Power iteration approaches the eigenvalue from below:
+        divide step sizes by a margin (e.g. ``1.05 * L``). The final Rayleigh quotient is evaluated
+        with autograd on, so the result is differentiable with respect to the operator's tensors
+        (derivative of a simple top eigenvalue).
+        """
+        op = self.to(torch.float64)
+        device = self.device if self.device is not None else torch.device("cpu")
+        gen = generator if generator is not None else torch.Generator().manual_seed(0)
+        n, bs, k = self.in_size, self.batch_shape, min(4, self.in_size)
+        per_item = (*bs, *(1,) * len(self.in_shape))  # broadcasts a (*bs) mask over (k, *bs, *in_shape)
+
+        def flat(X):  # (k, *bs, *in_shape) -> (*bs, k, n)
+            return X.reshape(k, *bs, n).movedim(0, -2)
+
+        def orth(X):  # orthonormal basis of the block's span, same layout
+            Q = torch.linalg.qr(flat(X).mT).Q.mT
+            return Q.movedim(-2, 0).reshape(k, *bs, *self.in_shape)
+
+        def ritz(X):  # top Ritz value and vector of span(X): (*bs), (*bs, *in_shape)
+            val, vec = torch.linalg.eigh(flat(X) @ flat(op.gram(X)).mT)
+            top = (vec[..., -1:].mT @ flat(X)).squeeze(-2)
+            return val[..., -1], top.reshape(*bs, *self.in_shape)
+
+        X = torch.randn(k, *(1,) * len(bs), *self.in_shape, generator=gen, dtype=torch.float64)
+        X = orth(X.to(device).expand(k, *bs, *self.in_shape))
+        lam = torch.zeros(bs, dtype=torch.float64, device=device)
+        done = torch.zeros(bs, dtype=torch.bool, device=device)
+        with torch.no_grad():
+            for _ in range(max_iter):
+                GX = op.gram(X)
+                val = torch.linalg.eigvalsh(flat(X) @ flat(GX).mT)[..., -1]
+                done_new = done | ((val - lam).abs() <= rtol * val.abs())
+                lam = torch.where(done, lam, val)
+                X = torch.where(done_new.reshape(per_item), X, orth(GX))
+                done = done_new
+                if bool(done.all()):
+                    break
+            v = ritz(X)[1]
+        return op.apply(v).square().sum(tuple(range(-len(self.out_shape), 0))).expand(bs)
+
+    def _apply_basis(self, start: int, stop: int, nb: int) -> torch.Tensor:
+        """``A e_j`` for ``start <= j < stop``: (stop - start, *batch, *out_shape), ``nb`` batch dims."""
+        dtype = self.dtype if self.dtype is not None else torch.float64
+        e = torch.zeros(stop - start, self.in_size, dtype=dtype, device=self.device)
+        e[:, start:stop].fill_diagonal_(1)
+        return self.apply(e.reshape(stop - start, *(1,) * nb, *self.in_shape))
+
+    def _adjoint_tail(self, y: torch.Tensor, start: int) -> torch.Tensor:
+        """Entries ``start:`` of the flattened ``A^T y``: (*lead, N - start)."""
+        g = self.adjoint(y)
+        return g.reshape(*g.shape[: g.ndim - len(self.in_shape)], -1)[..., start:]
+
+    def gram_matrix(self, *, chunk: int | None = None) -> torch.Tensor:
+        """The explicit Gram matrix ``A^T A``: (*batch_shape, N, N) with ``N = prod(in_shape)``.
+
+        Built from ``A^T (A e_j)`` over chunks of ``chunk`` unit vectors (default: bounded memory),
+        lower block triangle only, then mirrored. For a :class:`Dense` factor the columns ``A e_j``
+        are read off and only the needed rows of ``A^T`` multiply, so the cost is half an
+        ``N x M x N`` product. Entry ``[..., i, j]`` is ``(A^T A e_j)_i`` (in-shape flattened
+        row-major).
+        """
+        n, nb, bs = self.in_size, len(self.batch_shape), self.batch_shape
+        if chunk is None:
+            per = max(self.in_size, self.out_size) * 2 * max(1, math.prod(bs))
+            chunk = max(1, min(n, _CHUNK_ELEMENTS // per))
+        G = None
+        for start in range(0, n, chunk):
+            stop = min(n, start + chunk)
+            tail = self._adjoint_tail(self._apply_basis(start, stop, nb), start)  # (k, *bs?, n - start)
+            tail = tail.expand(stop - start, *bs, n - start).movedim(0, -1)
+            if G is None:
+                G = tail.new_zeros(*bs, n, n)
+            G[..., start:, start:stop] = tail
+        return G.tril() + G.tril(-1).mT
+
+    def __repr__(self) -> str:
+        batch = f", batch_shape={self.batch_shape}" if self.batch_shape else ""
+        return f"{type(self).__name__}(in_shape={self.in_shape}, out_shape={self.out_shape}{batch})"
+
+
+class Dense(LinearOperator):
+    """An explicit transport matrix acting on scenes (B, C, h, w) -> photos (B, C, H, W).
+
+    ``A`` is (M, N) (shared by the batch), (B, M, N) (one per photo, shared by the channels) or
+    (B, C, M, N) (per photo and channel), with ``M = H * W`` and ``N = h * w`` flattened row-major:
+    ``photo.flatten(-2) = A @ scene.flatten(-2)``. The input's dtype must match ``A``'s (use
+    :meth:`to`).
+    """
+
+    def __init__(self, A: torch.Tensor, wall_shape: Sequence[int], scene_shape: Sequence[int]):
+        if not isinstance(A, torch.Tensor) or A.ndim not in (2, 3, 4):
+            got = tuple(A.shape) if isinstance(A, torch.Tensor) else type(A).__name__
+            raise PeriscopeError(f"A: expected shape (M, N), (B, M, N) or (B, C, M, N), got {got}")
+        wall_shape, scene_shape = tuple(wall_shape), tuple(scene_shape)
+        M, N = math.prod(wall_shape), math.prod(scene_shape)
+        if A.shape[-2:] != (M, N):
+            raise PeriscopeError(
+                f"A: expected (..., M, N) = (..., {M}, {N}) for wall {wall_shape} and scene {scene_shape}, "
+                f"got {tuple(A.shape)}"
+            )
+        check_finite(A.detach(), "A")
+        batch = {2: (), 3: (A.shape[0], 1), 4: tuple(A.shape[:2])}[A.ndim]
+        super().__init__(scene_shape, wall_shape, batch, A.dtype, A.device)
+        self.A = A
+
+    def apply(self, x: torch.Tensor) -> torch.Tensor:
+        self._check_in(x)
+        xf = x.reshape(*x.shape[: x.ndim - len(self.in_shape)], -1)
+        out = (self.A @ xf.unsqueeze(-1)).squeeze(-1) if self.A.ndim == 4 else xf @ self.A.mT
+        return out.reshape(*out.shape[:-1], *self.out_shape)
+
+    def adjoint(self, y: torch.Tensor) -> torch.Tensor:
+        self._check_out(y)
+        yf = y.reshape(*y.shape[: y.ndim - len(self.out_shape)], -1)
+        out = (yf.unsqueeze(-2) @ self.A).squeeze(-2) if self.A.ndim == 4 else yf @ self.A
+        return out.reshape(*out.shape[:-1], *self.in_shape)
+
+    def _adjoint_tail(self, y: torch.Tensor, start: int) -> torch.Tensor:
+        yf = y.reshape(*y.shape[: y.ndim - len(self.out_shape)], -1)
+        At = self.A[..., start:]
+        return (yf.unsqueeze(-2) @ At).squeeze(-2) if self.A.ndim == 4 else yf @ At
+
+    def _apply_basis(self, start: int, stop: int, nb: int) -> torch.Tensor:
+        cols = self.A[..., start:stop].movedim(-1, 0)  # the columns themselves: (k, *A_batch, M)
+        batch = self.batch_shape if self.batch_shape else (1,) * nb
+        return cols.reshape(stop - start, *batch, *self.out_shape)
+
+    def to(self, dtype=None, device=None) -> Dense:
+        return Dense(self.A.to(dtype=dtype, device=device), self.out_shape, self.in_shape)
+
+
+class MatrixFree(LinearOperator):
+    """A linear operator from callables, e.g. a matrix-free render.
+
+    ``forward_fn`` maps (*lead, *in_shape) -> (*lead, *out_shape) and must be linear; ``adjoint_fn``
+    maps back. With ``adjoint_fn=None`` the adjoint is the vector-Jacobian product of
+    ``forward_fn`` (exact for a linear map, and itself differentiable). The callables take dtype and
+    device from their input; :meth:`to` returns the operator unchanged.
+    """
+
+    def __init__(
+        self,
+        forward_fn: Callable[[torch.Tensor], torch.Tensor],
+        adjoint_fn: Callable[[torch.Tensor], torch.Tensor] | None,
+        in_shape: Sequence[int],
+        out_shape: Sequence[int],
+        *,
+        batch_shape: Sequence[int] = (),
+        dtype: torch.dtype | None = None,
+        device: torch.device | None = None,
+    ):
+        super().__init__(in_shape, out_shape, batch_shape, dtype, device)
+        self.forward_fn = forward_fn
+        self.adjoint_fn = adjoint_fn
+
+    def apply(self, x: torch.Tensor) -> torch.Tensor:
+        self._check_in(x)
+        return self.forward_fn(x)
+
+    def adjoint(self, y: torch.Tensor) -> torch.Tensor:
+        self._check_out(y)
+        if self.adjoint_fn is not None:
+            return self.adjoint_fn(y)
+        lead = y.shape[: y.ndim - len(self.out_shape)]
+        x = torch.zeros(*lead, *self.in_shape, dtype=y.dtype, device=y.device)
+        out, vjp = torch.func.vjp(self.forward_fn, x)
+        return vjp(y.expand_as(out))[0]
+
+
+class Differencing(LinearOperator):
+    """The differencing matrix D of eq. 11 on an (H, W) grid: (..., H, W) -> (..., 2, H, W).
+
+    Horizontal and vertical neighbour differences (:func:`grad2d`): component 0 towards the next
+    column, component 1 towards the next row; the last column of component 0 and the last row of
+    component 1 have no neighbour and are zero. ``D`` cancels a slowly varying background;
+    ``||D||^2 < 8``. The same operator is the gradient of the scene TV.
+    """
+
+    def __init__(self, H: int, W: int):
+        super().__init__((H, W), (2, H, W))
+
+    def apply(self, x: torch.Tensor) -> torch.Tensor:
+        self._check_in(x)
+        return grad2d(x)
+
+    def adjoint(self, y: torch.Tensor) -> torch.Tensor:
+        self._check_out(y)
+        return -div2d(y)
+
+
+class Weighted(LinearOperator):
+    """Per-entry weights: ``x -> w * x``, self-adjoint.
+
+    ``w`` is (B | 1, C | 1, *shape), non-negative and finite, acting on (B, C, *shape); weight 0
+    excludes an entry (invalid or saturated pixel) from a fit instead of fitting it. For the
+    differenced data of eq. 11 use :func:`edge_weights` to turn pixel weights into difference
+    weights.
+    """
+
+    def __init__(self, w: torch.Tensor):
+        if not isinstance(w, torch.Tensor) or w.ndim < 3:
+            got = tuple(w.shape) if isinstance(w, torch.Tensor) else type(w).__name__
+            raise PeriscopeError(f"w: expected shape (B | 1, C | 1, *shape), got {got}")
+        check_finite(w.detach(), "w")
+        if bool((w < 0).any()):
+            raise PeriscopeError(f"w: expected non-negative weights, found {int((w < 0).sum())} negative")
+        super().__init__(w.shape[2:], w.shape[2:], w.shape[:2], w.dtype, w.device)
+        self.w = w
+
+    def apply(self, x: torch.Tensor) -> torch.Tensor:
+        self._check_in(x)
+        return x * self.w
+
+    def adjoint(self, y: torch.Tensor) -> torch.Tensor:
+        self._check_out(y)
+        return y * self.w
+
+    def to(self, dtype=None, device=None) -> Weighted:
+        return Weighted(self.w.to(dtype=dtype, device=device))
+
+
+class Composition(LinearOperator):
+    """``outer @ inner``: ``x -> outer(inner(x))``; ``inner.out_shape`` must equal ``outer.in_shape``."""
+
+    def __init__(self, outer: LinearOperator, inner: LinearOperator):
+        for name, op in (("outer", outer), ("inner", inner)):
+            if not isinstance(op, LinearOperator):
+                raise PeriscopeError(f"{name}: expected a LinearOperator, got {type(op).__name__}")
+        if inner.out_shape != outer.in_shape:
+            raise PeriscopeError(
+                f"inner: expected out_shape {outer.in_shape} to match the outer operator's in_shape, "
+                f"got {inner.out_shape}"
+            )
+        batch = torch.broadcast_shapes(outer.batch_shape, inner.batch_shape)
+        dtype = outer.dtype if outer.dtype is not None else inner.dtype
+        device = outer.device if outer.device is not None else inner.device
+        super().__init__(inner.in_shape, outer.out_shape, batch, dtype, device)
+        self.outer, self.inner = outer, inner
+
+    def apply(self, x: torch.Tensor) -> torch.Tensor:
+        return self.outer.apply(self.inner.apply(x))
+
+    def adjoint(self, y: torch.Tensor) -> torch.Tensor:
+        return self.inner.adjoint(self.outer.adjoint(y))
+
+    def _apply_basis(self, start: int, stop: int, nb: int) -> torch.Tensor:
+        return self.outer.apply(self.inner._apply_basis(start, stop, nb))
+
+    def _adjoint_tail(self, y: torch.Tensor, start: int) -> torch.Tensor:
+        return self.inner._adjoint_tail(self.outer.adjoint(y), start)
+
+    def to(self, dtype=None, device=None) -> Composition:
+        return Composition(self.outer.to(dtype, device), self.inner.to(dtype, device))
+
+    def __repr__(self) -> str:
+        return f"{self.outer!r} @ {self.inner!r}"
+
+
+def compose(*ops: LinearOperator) -> LinearOperator:
+    """``compose(A, B, C) = A @ B @ C`` (``C`` applied first)."""
+    if not ops:
+        raise PeriscopeError("ops: expected at least one LinearOperator, got none")
+    out = ops[-1]
+    for op in reversed(ops[:-1]):
+        out = Composition(op, out)
+    return out

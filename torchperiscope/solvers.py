@@ -1,0 +1,689 @@
+"""Hidden-scene recovery: TV-regularized least squares on differenced photos (eq. 11) and baselines.
+
+Problem (per photo ``b`` and colour channel ``c``, all solved at once as one (B, C) stack)::
+
+    f = argmin_{lower <= f <= upper}  1/2 ||W (D A f - D y)||^2 + lam_eff * TV(f)
+
+with ``A`` the transport operator (scenes (B, C, h, w) -> photos (B, C, H, W)), ``D`` the wall
+differencing (:class:`~torchperiscope.operators.Differencing`, cancels a slowly varying
+background), ``W`` the weights of the differences (:func:`~torchperiscope.operators.edge_weights` of
+the pixel weights; a difference counts iff both its pixels are valid). Without differencing the
+data term is ``1/2 ||W (A f - y)||^2`` with the pixel weights.
+
+**TV.** Isotropic, forward differences, Neumann boundary: ``TV(f) = sum_{r,c} sqrt(dx^2 + dz^2)``
+with ``dx = f[r, c+1] - f[r, c]``, ``dz = f[r+1, c] - f[r, c]`` (zero past the last column/row), in
+scene units per pixel, unnormalized (:func:`tv_norm`).
+
+**Lambda normalization.** With ``z = W D y`` the differenced data and ``1`` the uniform unit scene,
+
+    f_scale = ||z|| / ||W D A 1||            (level of a uniform scene explaining the data)
+    lam_eff = lam * ||z||^2 / (f_scale * sqrt(h * w)) = lam * ||z|| * ||W D A 1|| / sqrt(h * w)
+
+so the objective divided by ``||z||^2`` reads ``1/2 ||W D (A f - y)||^2 / ||z||^2 + lam * R(f)``
+with ``R(f) = TV(f) / (f_scale * sqrt(h * w))``. **Meaning of lam:** the weight, relative to the
+misfit of the empty scene (1/2 at ``f = 0``), of a normalized TV in which one straight edge across
+a square scene with a jump of ``f_scale`` counts 1. Consequences, all exact: ``y -> alpha * y``
+gives ``f -> alpha * f`` (exposure), ``A -> c * A`` gives ``f -> f / c``, ``W -> beta * W`` leaves
+``f`` unchanged, and since the discrete TV of a given physical scene grows like ``sqrt(h * w)``
+the same ``lam`` means the same regularization at any scene resolution (measured on one simulated
+card-occluder photo of a 100 x 100 scene, reconstructed at 20 x 20, 25 x 25 and 50 x 50: the
+PSNR-best ``lam`` on a quarter-decade grid was 10^-2.5, 10^-2.75, 10^-2.75). ``lam_eff`` does not
+depend on the step size or on an estimate of ``||A||``, so fixed steps, backtracking, the Gram path
+and learned steps all solve the same problem; each (photo, channel) gets its own ``lam_eff``.
+(The alternative of a fixed per-step prox threshold ``lam * f_scale``, i.e. ``lam_eff = lam * L *
+f_scale``, ties the problem to the estimate of ``L = ||W D A||^2``, which falls faster than
+``1 / sqrt(h w)``; on the same photo its best ``lam`` drifted by 2x over those resolutions.)
+Typical values: 1e-3 to 1e-2.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from functools import partial
+
+import torch
+from torch import nn
+
+from torchperiscope._checks import PeriscopeError, check_finite, check_positive, check_shape
+from torchperiscope.operators import (
+    Composition,
+    Dense,
+    Differencing,
+    LinearOperator,
+    Weighted,
+    div2d,
+    edge_weights,
+    grad2d,
+)
+
+__all__ = [
+    "tv_norm",
+    "prox_tv",
+    "History",
+    "tv_fista",
+    "least_squares",
+    "tikhonov",
+    "select_lambda",
+    "UnrolledTVFISTA",
+]
+
+_MARGIN = 1.05  # safe step 1 / (margin * L): power iteration underestimates L
+_GRAM_SPEEDUP = 32  # building an explicit Gram (BLAS-3) ~ N / 32 memory-bound iterations (CPU)
+
+
+def tv_norm(f: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """Isotropic TV of ``f`` (..., h, w) -> (...): ``sum sqrt(dx^2 + dz^2)`` (see module docs).
+
+    ``dtype``: accumulate the sum in this dtype (e.g. float64 for objective values). Its gradient
+    is 0 (a subgradient) where ``f`` is locally flat, not NaN.
+    """
+    sq = grad2d(f).square().sum(-3)  # (vector_norm over dim -3 is ~100x slower on CPU)
+    mag = torch.where(sq > 0, sq.clamp_min(torch.finfo(sq.dtype).tiny).sqrt(), 0.0)
+    return mag.sum((-2, -1), dtype=dtype)
+
+
+def _box(x: torch.Tensor, lower: float | None, upper: float | None) -> torch.Tensor:
+    return x if lower is None and upper is None else x.clamp(lower, upper)
+
+
+def _check_box(lower: float | None, upper: float | None) -> None:
+    for name, v in (("lower", lower), ("upper", upper)):
+        if v is not None and not math.isfinite(float(v)):
+            raise PeriscopeError(f"{name}: expected a finite number or None, got {v!r}")
+    if lower is not None and upper is not None and not float(lower) < float(upper):
+        raise PeriscopeError(f"upper: expected upper > lower = {lower}, got {upper}")
+
+
+def prox_tv(
+    v: torch.Tensor,
+    t: float | torch.Tensor,
+    lower: float | None = 0.0,
+    upper: float | None = None,
+    n_iter: int = 50,
+    dual: torch.Tensor | None = None,
+    tol: float | torch.Tensor = 0.0,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Box-constrained TV prox: ``argmin_{lower <= u <= upper} 1/2 ||u - v||^2 + t TV(u)``.
+
+    Beck–Teboulle fast gradient projection (FGP) on the dual ``p`` (``|p_rc| <= 1``) with step
+    ``1 / (8 t)`` (``||grad2d||^2 < 8``) and the box folded into the primal map
+    ``u(p) = clip(v + t div p)``. Differentiable (unrolled; safe at ``p = 0``) when ``tol = 0``.
+
+    Args:
+        v: (..., h, w), e.g. (B, C, h, w).
+        t: threshold >= 0, a float or a tensor broadcastable to ``v.shape[:-2]`` (one per image).
+        lower, upper: box bounds (``None``: unbounded).
+        n_iter: FGP iterations.
+        dual: (..., 2, h, w) warm start (the returned dual of a previous call), default zeros.
+        tol: per-image early stop (a float or a tensor broadcastable to ``v.shape[:-2]``): an image
+            stops once its primal iterate changes by at most ``tol`` relative in one iteration; the
+            others go on, so an image's result does not depend on the rest of the batch.
+
+    Returns:
+        ``(u, dual)``, shapes of ``v`` and (..., 2, h, w).
+    """
+    if not isinstance(v, torch.Tensor) or v.ndim < 2:
+        raise PeriscopeError(f"v: expected shape (..., h, w), got {getattr(v, 'shape', type(v).__name__)}")
+    _check_box(lower, upper)
+    t = torch.as_tensor(t, dtype=v.dtype, device=v.device)
+    if not bool(torch.isfinite(t).all()) or bool((t < 0).any()):
+        raise PeriscopeError(f"t: expected finite thresholds >= 0, got {t.detach().flatten()[:4].tolist()}")
+    p = torch.zeros(*v.shape[:-2], 2, *v.shape[-2:], dtype=v.dtype, device=v.device) if dual is None else dual
+    if p.shape[-3:] != (2, *v.shape[-2:]):
+        raise PeriscopeError(
+            f"dual: expected shape (..., 2, {v.shape[-2]}, {v.shape[-1]}), got {tuple(p.shape)}"
+        )
+    t_u = t[..., None, None]
+    inv = (t_u > 0) / (8 * t_u + (t_u == 0))  # 1 / (8 t), 0 where t == 0 (gradient-safe)
+    inv = inv[..., None, :, :]
+    tol = torch.as_tensor(tol, dtype=v.dtype, device=v.device)
+    early = bool((tol > 0).any())
+    active = torch.ones(v.shape[:-2], dtype=torch.bool, device=v.device)
+    r, tk, u_prev = p, 1.0, None
+    for _ in range(n_iter):
+        u = _box(torch.addcmul(v, t_u, div2d(r)), lower, upper)
+        if early and u_prev is not None:
+            change = torch.linalg.vector_norm((u - u_prev).flatten(-2), dim=-1)
+            active = active & (change > tol * torch.linalg.vector_norm(u.flatten(-2), dim=-1))
+            if not bool(active.any()):
+                break
+        u_prev = u
+        q = torch.addcmul(r, inv, grad2d(u))
+        p_new = q * torch.rsqrt((q * q).sum(-3, keepdim=True).clamp_min(1))  # onto |p| <= 1
+        tk_new = (1 + math.sqrt(1 + 4 * tk * tk)) / 2
+        r_new = torch.add(p_new, p_new - p, alpha=(tk - 1) / tk_new)
+        if early:  # stopped images keep their dual
+            keep = active[..., None, None, None]
+            p_new, r_new = torch.where(keep, p_new, p), torch.where(keep, r_new, r)
+        p, r, tk = p_new, r_new, tk_new
+    return _box(torch.addcmul(v, t_u, div2d(p)), lower, upper), p
+
+
+@dataclass
+class _Problem:
+    """The assembled data term ``g(f) = 1/2 ||K f - z||^2`` of one (B, C) stack (internal).
+
+    ``forward(f)`` returns ``u = K f`` (plain path) or ``u = K^T K f`` (Gram path); everything else
+    is computed from ``u``, which is linear in ``f``, so extrapolated points need no extra product.
+    """
+
+    K: LinearOperator
+    z: torch.Tensor  # (B, C, *K.out_shape)
+    lam_eff: torch.Tensor  # (B, C), dtype of y
+    k1sq: torch.Tensor  # (B, C) float64: ||K 1||^2 / N, Rayleigh quotient of the uniform scene
+    Q: Dense | None = None  # K^T K (Gram path)
+    b: torch.Tensor | None = None  # K^T z (Gram path)
+    zz: torch.Tensor | None = None  # ||z||^2 per item, float64 (Gram path)
+
+    def forward(self, f: torch.Tensor) -> torch.Tensor:
+        return self.Q.apply(f) if self.Q is not None else self.K.apply(f)
+
+    def grad(self, u: torch.Tensor) -> torch.Tensor:
+        return u - self.b if self.Q is not None else self.K.adjoint(u - self.z)
+
+    def data(self, f: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """``g(f)`` per item, accumulated in float64: (B, C)."""
+        if self.Q is not None:
+            return (f * (0.5 * u - self.b)).flatten(2).sum(-1, dtype=torch.float64) + 0.5 * self.zz
+        return 0.5 * (u - self.z).square().flatten(2).sum(-1, dtype=torch.float64)
+
+    def quad(
+        self, d: torch.Tensor, du: torch.Tensor, u_ref: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``||K d||^2`` per item from ``du = forward(d)`` and a bound on its rounding error."""
+        eps = 32 * torch.finfo(du.dtype).eps
+        scale = torch.linalg.vector_norm(u_ref.double().flatten(2), dim=-1)
+        if self.Q is not None:
+            d64 = d.double().flatten(2)
+            return (d64 * du.double().flatten(2)).sum(-1), eps * scale * torch.linalg.vector_norm(d64, dim=-1)
+        du64 = du.double().flatten(2)
+        return du64.square().sum(-1), eps * scale * torch.linalg.vector_norm(du64, dim=-1)
+
+    def lipschitz(self, rtol: float = 1e-4) -> torch.Tensor:
+        """``L = ||K||^2`` per item (power iteration, float64), (B, C).
+
+        Block power iteration (:meth:`~torchperiscope.operators.LinearOperator.sqnorm`) stopped at a
+        relative change <= ``rtol`` underestimates by about ``rtol / (1 - r^2)``, ``r`` the ratio of
+        the 5th to the 1st eigenvalue: 1e-4 stays far inside the 1.05 margin of the step.
+        """
+        # Q = K^T K is symmetric PSD: lambda_max(Q) = sqrt(lambda_max(Q^T Q))
+        L = self.Q.sqnorm(rtol=rtol).sqrt() if self.Q is not None else self.K.sqnorm(rtol=rtol)
+        return L.expand(self.lam_eff.shape)
+
+
+def _is_explicit(op: LinearOperator) -> bool:
+    """True when ``op`` is Dense factors and cheap diagonal/stencil factors (Gram by one BLAS-3 product)."""
+    if isinstance(op, Composition):
+        return _is_explicit(op.outer) and _is_explicit(op.inner)
+    return isinstance(op, (Dense, Weighted, Differencing))
+
+
+def _squeeze_gram(G: torch.Tensor) -> torch.Tensor:
+    """(*batch, N, N) from ``gram_matrix`` -> the Dense layout (N, N), (B, N, N) or (B, C, N, N)."""
+    if G.ndim == 4 and G.shape[1] == 1:
+        G = G[:, 0]
+    return G[0] if G.ndim == 3 and G.shape[0] == 1 else G
+
+
+def _build(
+    A_op: LinearOperator,
+    y: torch.Tensor,
+    lam: float | torch.Tensor,
+    weights: torch.Tensor | None,
+    differencing: bool,
+    gram: bool | str,
+    n_iter: int,
+) -> _Problem:
+    """Validate inputs and assemble ``K = W D A``, its data ``z`` and ``lam_eff`` (see module docs)."""
+    if not isinstance(A_op, LinearOperator) or len(A_op.in_shape) != 2 or len(A_op.out_shape) != 2:
+        raise PeriscopeError(
+            f"A_op: expected a LinearOperator from scenes (h, w) to photos (H, W), got {A_op!r}"
+        )
+    H, W = A_op.out_shape
+    h, w = A_op.in_shape
+    check_shape(y, ["B", "C", H, W], "y")
+    check_finite(y, "y")
+    B, C = y.shape[:2]
+    if A_op.batch_shape and any(a not in (1, n) for a, n in zip(A_op.batch_shape, (B, C), strict=True)):
+        raise PeriscopeError(
+            f"A_op: expected a batch shape compatible with (B, C) = ({B}, {C}) of y, got {A_op.batch_shape}"
+        )
+    if gram not in (True, False, "auto"):
+        raise PeriscopeError(f"gram: expected True, False or 'auto', got {gram!r}")
+    if isinstance(lam, torch.Tensor):
+        if lam.numel() != 1 or not bool(torch.isfinite(lam)) or bool(lam < 0):
+            raise PeriscopeError(f"lam: expected a finite number >= 0, got {lam}")
+    else:
+        check_positive(lam, "lam", strict=False)
+    K, z = A_op, y
+    if differencing:
+        D = Differencing(H, W)
+        K, z = D @ K, D.apply(y)
+    if weights is not None:
+        check_shape(weights, ["*", "*", H, W], "weights")
+        if weights.shape[0] not in (1, B) or weights.shape[1] not in (1, C):
+            raise PeriscopeError(
+                f"weights: expected shape (1 | {B}, 1 | {C}, {H}, {W}), got {tuple(weights.shape)}"
+            )
+        check_finite(weights, "weights")
+        if bool((weights < 0).any()):
+            raise PeriscopeError(
+                f"weights: expected non-negative weights, found {int((weights < 0).sum())} negative"
+            )
+        wk = (edge_weights(weights) if differencing else weights).to(y.dtype)
+        empty = (wk.flatten(2) == 0).all(-1)
+        if bool(empty.any()):
+            b, c = (int(i) for i in empty.nonzero()[0])
+            what = "every pair of neighbouring pixels" if differencing else "every pixel"
+            raise PeriscopeError(f"weights: exclude {what} (all weights zero) for photo {b}, channel {c}")
+        K, z = Weighted(wk) @ K, wk * z
+    z = z.expand(B, C, *K.out_shape)
+    ones = torch.ones(1, 1, h, w, dtype=y.dtype, device=y.device)
+    k1 = torch.linalg.vector_norm(K.apply(ones).double().flatten(-len(K.out_shape)), dim=-1).expand(B, C)
+    if bool((k1 == 0).any()):
+        raise PeriscopeError(
+            "A_op: a uniform scene gives zero (weighted, differenced) data, so lam cannot be normalized"
+        )
+    zn = torch.linalg.vector_norm(z.double().flatten(2), dim=-1)
+    lam_eff = (lam * zn * k1 / math.sqrt(h * w)).to(y.dtype)
+    prob = _Problem(K, z, lam_eff, k1.square() / (h * w))
+    N, M = h * w, K.out_size
+    n_gram = math.prod(K.batch_shape)
+    if gram == "auto":  # cost of building the Gram(s), in plain iterations (2 applications per image)
+        build = n_gram * N / (_GRAM_SPEEDUP if _is_explicit(K) else 2 * B * C)
+        gram = 2 * N <= M and build <= n_iter
+    if gram:
+        prob.Q = Dense(_squeeze_gram(K.gram_matrix()), (h, w), (h, w))
+        prob.b = K.adjoint(z)
+        prob.zz = zn.square()
+    return prob
+
+
+@dataclass
+class History:
+    """What :func:`tv_fista` did, one entry per iteration.
+
+    Attributes:
+        objective: full objective (data + ``lam_eff`` TV) after each iteration, (B, C) float64.
+        step: step size used, (B, C) float64.
+        rel_change: ``max ||T(y) - y|| / ||y||`` over the stack, ``T`` the forward-backward step
+            at the extrapolated point ``y``; zero exactly at a minimizer.
+        time: seconds per iteration (excluding the callback).
+        lam_eff: the effective TV weight, (B, C).
+        setup_time: seconds spent before the first iteration (validation, Gram, ``L``).
+        gram: whether the Gram path was used.
+        converged: stopped because ``rel_change <= tol``.
+    """
+
+    objective: list[torch.Tensor] = field(default_factory=list)
+    step: list[torch.Tensor] = field(default_factory=list)
+    rel_change: list[float] = field(default_factory=list)
+    time: list[float] = field(default_factory=list)
+    lam_eff: torch.Tensor | None = None
+    setup_time: float = 0.0
+    gram: bool = False
+    converged: bool = False
+
+    @property
+    def n_iter(self) -> int:
+        return len(self.time)
+
+
+def tv_fista(
+    A_op: LinearOperator,
+    y: torch.Tensor,
+    lam: float,
+    *,
+    weights: torch.Tensor | None = None,
+    differencing: bool = True,
+    lower: float | None = 0.0,
+    upper: float | None = None,
+    max_iter: int = 500,
+    tol: float = 1e-5,
+    monotone: bool = False,
+    accelerate: bool = True,
+    step: float | str | None = None,
+    inner_iter: int = 100,
+    inner_tol: float = 0.01,
+    callback: Callable[[int, torch.Tensor, History], bool | None] | None = None,
+    x0: torch.Tensor | None = None,
+    gram: bool | str = "auto",
+) -> tuple[torch.Tensor, History]:
+    """Solve eq. 11 (see the module docs for the objective and the meaning of ``lam``) by FISTA.
+
+    All photos and colour channels are iterated together. The TV prox is :func:`prox_tv` with
+    ``inner_iter`` FGP iterations, its dual warm-started across outer iterations. Not
+    differentiable (runs under ``torch.no_grad``); see :class:`UnrolledTVFISTA`.
+
+    Args:
+        A_op: transport operator, scenes (B, C, h, w) -> photos (B, C, H, W), batch shape ``()`` or
+            compatible with (B, C).
+        y: photos (B, C, H, W), linear RGB, finite.
+        lam: normalized TV weight >= 0.
+        weights: pixel weights (1 | B, 1 | C, H, W) >= 0; 0 excludes a pixel (with differencing,
+            every difference it is part of).
+        differencing: fit ``D A f`` to ``D y`` (eq. 11) rather than ``A f`` to ``y``.
+        lower, upper: box on ``f`` (default non-negative).
+        max_iter, tol: stop after ``max_iter`` iterations or when ``rel_change <= tol``.
+        monotone: MFISTA (Beck & Teboulle 2009): the objective never increases.
+        accelerate: ``False`` gives plain ISTA (the baseline).
+        step: ``None``: ``1 / (1.05 L)`` with ``L = ||W D A||^2`` by power iteration; a float: that
+            fixed step; ``"backtracking"``: Beck–Teboulle backtracking (``L`` doubled until the
+            quadratic upper bound holds, per photo and channel, from the uniform scene's Rayleigh
+            quotient).
+        inner_iter, inner_tol: the TV prox of each photo and channel stops after ``inner_iter`` FGP
+            iterations, or earlier once its iterate changes by at most ``inner_tol`` times that
+            item's previous ``rel_change`` (relative): the prox gets more accurate as FISTA
+            converges, which FISTA with an inexact prox needs (a fixed 10 or 30 FGP iterations
+            left objective gaps of 1e-3 and 1e-5 on a 50 x 50 scene). ``inner_tol=0`` runs
+            ``inner_iter`` iterations every time.
+        callback: ``callback(it, f, history)`` after each iteration; a truthy return stops.
+        x0: starting scene (B, C, h, w); default zeros.
+        gram: use the precomputed ``K^T K`` (N x N) and ``K^T z`` so an iteration costs O(N^2)
+            instead of O(M N). ``"auto"``: when ``N <= M / 2`` and building it is estimated cheaper
+            than ``max_iter`` plain iterations (for an explicit matrix, building costs about
+            ``N / 32`` iterations per distinct Gram; for a matrix-free operator ``N`` applications).
+
+    Returns:
+        ``(f, history)``: the scene (B, C, h, w) in ``y``'s dtype and a :class:`History`.
+
+    Raises:
+        PeriscopeError: bad input (naming the argument), or a non-finite objective during the
+        iterations (e.g. a fixed ``step`` that is too large).
+
+    Example:
+        >>> from torchperiscope.operators import Dense
+        >>> gen = torch.Generator().manual_seed(0)
+        >>> op = Dense(torch.rand(13 * 11, 7 * 5, generator=gen, dtype=torch.float64), (13, 11), (7, 5))
+        >>> y = op.apply(torch.rand(2, 3, 7, 5, generator=gen, dtype=torch.float64)) + 0.5  # + background
+        >>> f, hist = tv_fista(op, y, 1e-3)
+        >>> f.shape, hist.gram, hist.converged
+        (torch.Size([2, 3, 7, 5]), True, True)
+    """
+    if not isinstance(max_iter, int) or max_iter < 1:
+        raise PeriscopeError(f"max_iter: expected an integer >= 1, got {max_iter!r}")
+    if not isinstance(inner_iter, int) or inner_iter < 1:
+        raise PeriscopeError(f"inner_iter: expected an integer >= 1, got {inner_iter!r}")
+    check_positive(inner_tol, "inner_tol", strict=False)
+    check_positive(tol, "tol", strict=False)
+    _check_box(lower, upper)
+    backtrack = step == "backtracking"
+    if not (step is None or backtrack or isinstance(step, (int, float))):
+        raise PeriscopeError(f"step: expected None, a positive number or 'backtracking', got {step!r}")
+    if isinstance(step, (int, float)):
+        check_positive(step, "step")
+    if callback is not None and not callable(callback):
+        raise PeriscopeError(f"callback: expected a callable or None, got {type(callback).__name__}")
+    with torch.no_grad():
+        t_setup = time.perf_counter()
+        prob = _build(A_op, y, lam, weights, differencing, gram, max_iter)
+        B, C = y.shape[:2]
+        if x0 is None:
+            f = torch.zeros(B, C, *A_op.in_shape, dtype=y.dtype, device=y.device)
+        else:
+            check_shape(x0, [B, C, *A_op.in_shape], "x0")
+            check_finite(x0, "x0")
+            f = x0.to(y.dtype)
+        if backtrack:
+            Lk = prob.k1sq.clone()
+        elif step is None:
+            Lk = _MARGIN * prob.lipschitz()
+        else:
+            Lk = torch.full((B, C), 1 / float(step), dtype=torch.float64, device=y.device)
+        lam_eff = prob.lam_eff
+        lam64 = lam_eff.double()
+        u_f = prob.forward(f)
+        obj_f = prob.data(f, u_f) + lam64 * tv_norm(f, torch.float64)
+        y_, u_y = f, u_f
+        tk, dual = 1.0, None
+        rel_item = torch.ones(B, C, dtype=y.dtype, device=y.device)  # per-item rel_change of the last step
+        hist = History(lam_eff=lam_eff, gram=prob.Q is not None)
+        hist.setup_time = time.perf_counter() - t_setup
+        for it in range(max_iter):
+            t_iter = time.perf_counter()
+            g = prob.grad(u_y)
+            while True:
+                s = (1 / Lk).to(y.dtype)
+                v = y_ - s[..., None, None] * g
+                z, dual_z = prox_tv(v, s * lam_eff, lower, upper, inner_iter, dual, inner_tol * rel_item)
+                u_z = prob.forward(z)
+                if not backtrack:
+                    break
+                d = z - y_
+                q, err = prob.quad(d, u_z - u_y, u_z)
+                ok = q <= Lk * d.double().flatten(2).square().sum(-1) + err
+                if bool(ok.all()):
+                    break
+                Lk = torch.where(ok, Lk, 2 * Lk)
+            dual = dual_z
+            obj_z = prob.data(z, u_z) + lam64 * tv_norm(z, torch.float64)
+            if not bool(torch.isfinite(obj_z).all()):
+                raise PeriscopeError(
+                    f"tv_fista: the objective became non-finite at iteration {it} (step too large, or "
+                    "non-finite values from A_op)"
+                )
+            ny = torch.linalg.vector_norm(y_.flatten(2), dim=-1)
+            nz = torch.linalg.vector_norm(z.flatten(2), dim=-1)
+            dz = torch.linalg.vector_norm((z - y_).flatten(2), dim=-1)
+            rel_item = dz / torch.maximum(ny, nz).clamp_min(torch.finfo(y.dtype).tiny)
+            rel = float(rel_item.max())
+            if monotone:
+                keep = obj_z <= obj_f
+                f_new, obj_new = torch.where(keep[..., None, None], z, f), torch.where(keep, obj_z, obj_f)
+                ku = keep.reshape(B, C, *(1,) * (u_z.ndim - 2))
+                u_new = torch.where(ku, u_z, u_f)
+            else:
+                f_new, u_new, obj_new = z, u_z, obj_z
+            if accelerate:
+                tk_new = (1 + math.sqrt(1 + 4 * tk * tk)) / 2
+                a, c = tk / tk_new, (tk - 1) / tk_new
+                y_ = f_new + a * (z - f_new) + c * (f_new - f)
+                u_y = u_new + a * (u_z - u_new) + c * (u_new - u_f)
+                tk = tk_new
+            else:
+                y_, u_y = f_new, u_new
+            f, u_f, obj_f = f_new, u_new, obj_new
+            hist.time.append(time.perf_counter() - t_iter)
+            hist.objective.append(obj_f)
+            hist.step.append(1 / Lk)
+            hist.rel_change.append(rel)
+            if callback is not None and callback(it, f, hist):
+                break
+            if rel <= tol:
+                hist.converged = True
+                break
+    return f, hist
+
+
+def _normal_solve(
+    A_op: LinearOperator, y: torch.Tensor, lam: float, weights: torch.Tensor | None, differencing: bool
+) -> torch.Tensor:
+    """``(K^T K + mu I) f = K^T z`` in float64, ``mu = lam * trace(K^T K) / N``; lstsq if singular."""
+    check_positive(lam, "lam", strict=False)
+    prob = _build(A_op.to(torch.float64), y.double(), 0.0, weights, differencing, False, 1)
+    G = prob.K.gram_matrix()  # (*batch, N, N), batch () or (B | 1, C | 1): broadcasts against (B, C)
+    N = G.shape[-1]
+    eye = torch.eye(N, dtype=G.dtype, device=G.device)
+    G = G + (lam * G.diagonal(dim1=-2, dim2=-1).sum(-1) / N)[..., None, None] * eye
+    rhs = prob.K.adjoint(prob.z).flatten(2).unsqueeze(-1)
+    chol, info = torch.linalg.cholesky_ex(G)
+    if bool((info == 0).all()):
+        f = torch.cholesky_solve(rhs, chol)
+    else:
+        Gb = G.expand(*rhs.shape[:-2], N, N)
+        f = torch.linalg.lstsq(Gb, rhs, driver="gelsd" if G.device.type == "cpu" else None).solution
+    return f.squeeze(-1).reshape(*y.shape[:2], *A_op.in_shape).to(y.dtype)
+
+
+def least_squares(
+    A_op: LinearOperator,
+    y: torch.Tensor,
+    weights: torch.Tensor | None = None,
+    differencing: bool = True,
+) -> torch.Tensor:
+    """Unconstrained ``argmin 1/2 ||W D (A f - y)||^2`` (eq. 11 with ``lam = 0``), (B, C, h, w).
+
+    Closed form from the N x N Gram in float64 (Cholesky; minimum-norm ``lstsq`` when singular).
+    ``differencing=False`` gives the pseudo-inverse estimate ``A^+ y`` of §4.2.
+    """
+    return _normal_solve(A_op, y, 0.0, weights, differencing)
+
+
+def tikhonov(
+    A_op: LinearOperator,
+    y: torch.Tensor,
+    lam: float,
+    *,
+    weights: torch.Tensor | None = None,
+    differencing: bool = True,
+) -> torch.Tensor:
+    """``argmin 1/2 ||W D (A f - y)||^2 + mu/2 ||f||^2`` with ``mu = lam * trace(K^T K) / N``.
+
+    ``K = W D A``; ``lam`` is relative to the mean eigenvalue of ``K^T K`` (exposure- and
+    scale-invariant). Closed form in float64, (B, C, h, w) in ``y``'s dtype; no box.
+    """
+    return _normal_solve(A_op, y, lam, weights, differencing)
+
+
+def select_lambda(
+    solve: Callable[[float], torch.Tensor],
+    truth: torch.Tensor,
+    lams: Sequence[float] | None = None,
+) -> tuple[float, torch.Tensor, list[float]]:
+    """Pick the ``lam`` of a log grid whose ``solve(lam)`` is closest to ``truth`` (for reports).
+
+    Args:
+        solve: ``lam -> f`` (B, C, h, w), e.g. ``lambda lam: tikhonov(A, y, lam)``.
+        truth: ground-truth scene, shape of ``f``.
+        lams: grid, default ``10 ** (-6, -5.5, ..., 1)``.
+
+    Returns:
+        ``(best_lam, best_f, mse)``: mean squared errors over the grid (min MSE = max PSNR).
+    """
+    grid = [10.0**e for e in torch.arange(-6, 1.01, 0.5).tolist()] if lams is None else list(lams)
+    if not grid:
+        raise PeriscopeError("lams: expected a non-empty grid, got []")
+    best, mse = None, []
+    for lam in grid:
+        f = solve(lam)
+        if f.shape != truth.shape:
+            raise PeriscopeError(
+                f"truth: expected the shape {tuple(f.shape)} of the solutions, got {tuple(truth.shape)}"
+            )
+        mse.append(float((f.double() - truth.double()).square().mean()))
+        if best is None or mse[-1] < best[2]:
+            best = (lam, f, mse[-1])
+    return best[0], best[1], mse
+
+
+class UnrolledTVFISTA(nn.Module):
+    """``n_iter`` FISTA iterations on eq. 11 as a differentiable network.
+
+    Gradients flow to the photo, to the tensors inside ``A_op`` (e.g. ``Dense(A(theta))``) and to
+    ``lam``; the problem and the normalization of ``lam`` are those of :func:`tv_fista`. The TV prox
+    is unrolled with ``inner_iter`` FGP iterations, its dual warm-started across iterations.
+
+    Args:
+        n_iter: unrolled FISTA iterations.
+        lam: initial normalized TV weight (> 0); learnable (log-parametrized) if ``learn_lam``.
+        learn_step: learn one positive step per iteration, ``exp(rho_k) / (1.05 L)`` with
+            ``rho_k = 0`` at initialization (``L = ||W D A||^2`` per forward, by power iteration,
+            differentiable).
+        inner_iter: FGP iterations per prox.
+        differencing, lower, upper: as in :func:`tv_fista`.
+        checkpoint: recompute each iteration in backward (``torch.utils.checkpoint``), so memory
+            does not grow with ``n_iter``.
+        gram: as in :func:`tv_fista` (``"auto"`` judged against ``n_iter``).
+        sqnorm_rtol: relative tolerance of the power iteration for ``L``.
+
+    Shapes: ``forward(A_op, y, weights=None, x0=None)``: photos (B, C, H, W) -> scenes (B, C, h, w).
+    """
+
+    def __init__(
+        self,
+        n_iter: int = 20,
+        lam: float = 1e-2,
+        *,
+        learn_lam: bool = False,
+        learn_step: bool = False,
+        inner_iter: int = 5,
+        differencing: bool = True,
+        lower: float | None = 0.0,
+        upper: float | None = None,
+        checkpoint: bool = False,
+        gram: bool | str = False,
+        sqnorm_rtol: float = 1e-4,
+    ):
+        super().__init__()
+        if not isinstance(n_iter, int) or n_iter < 1:
+            raise PeriscopeError(f"n_iter: expected an integer >= 1, got {n_iter!r}")
+        check_positive(lam, "lam")
+        _check_box(lower, upper)
+        log_lam = torch.tensor(math.log(lam), dtype=torch.float64)
+        if learn_lam:
+            self.log_lam = nn.Parameter(log_lam)
+        else:
+            self.register_buffer("log_lam", log_lam)
+        self.log_step = nn.Parameter(torch.zeros(n_iter, dtype=torch.float64)) if learn_step else None
+        self.n_iter, self.inner_iter = n_iter, inner_iter
+        self.differencing, self.lower, self.upper = differencing, lower, upper
+        self.checkpoint, self.gram, self.sqnorm_rtol = checkpoint, gram, sqnorm_rtol
+
+    def _step(
+        self,
+        prob: _Problem,
+        f: torch.Tensor,
+        f_prev: torch.Tensor,
+        dual: torch.Tensor,
+        s: torch.Tensor,
+        c: float,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        y_ = f + c * (f - f_prev)
+        g = prob.grad(prob.forward(y_))
+        z, dual = prox_tv(
+            y_ - s[..., None, None] * g, s * prob.lam_eff, self.lower, self.upper, self.inner_iter, dual
+        )
+        return z, f, dual
+
+    def forward(
+        self,
+        A_op: LinearOperator,
+        y: torch.Tensor,
+        weights: torch.Tensor | None = None,
+        x0: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        lam = self.log_lam.exp().to(y.dtype)
+        prob = _build(A_op, y, lam, weights, self.differencing, self.gram, self.n_iter)
+        s0 = (1 / (_MARGIN * prob.lipschitz(self.sqnorm_rtol))).to(y.dtype)
+        B, C = y.shape[:2]
+        if x0 is None:
+            f = torch.zeros(B, C, *A_op.in_shape, dtype=y.dtype, device=y.device)
+        else:
+            check_shape(x0, [B, C, *A_op.in_shape], "x0")
+            f = x0.to(y.dtype)
+        f_prev = f
+        dual = torch.zeros(B, C, 2, *A_op.in_shape, dtype=y.dtype, device=y.device)
+        step = partial(self._step, prob)
+        tk, c = 1.0, 0.0  # FISTA: y_k = f_k + (t_{k-1} - 1) / t_k (f_k - f_{k-1}), t_0 = 1
+        for k in range(self.n_iter):
+            s = s0 if self.log_step is None else s0 * self.log_step[k].exp().to(y.dtype)
+            if self.checkpoint and torch.is_grad_enabled():
+                f, f_prev, dual = torch.utils.checkpoint.checkpoint(
+                    step, f, f_prev, dual, s, c, use_reentrant=False
+                )
+            else:
+                f, f_prev, dual = step(f, f_prev, dual, s, c)
+            tk_new = (1 + math.sqrt(1 + 4 * tk * tk)) / 2
+            tk, c = tk_new, (tk - 1) / tk_new
+        return f
+
+    def extra_repr(self) -> str:
+        return (
+            f"n_iter={self.n_iter}, lam={float(self.log_lam.exp()):.3g}, "
+            f"learn_step={self.log_step is not None}, inner_iter={self.inner_iter}, "
+            f"differencing={self.differencing}, box=({self.lower}, {self.upper}), "
+            f"checkpoint={self.checkpoint}"
+        )
