@@ -16,7 +16,8 @@ occluder:
   size: 0.05
   position: [0.52, 0.57, 0.30]    # the true pose, also the simulation's (simulate.position: null)
   rotation: null
-  search: {x: [0.47, 0.57], y: [0.52, 0.62], z: [0.25, 0.35]}   # 0.1 m wide around the truth
+  # search: {x: [0.47, 0.57], y: [0.52, 0.62], z: [0.25, 0.35]}   # localization is not merged yet (issue 4):
+  #   the occluder is taken as known at `position` until it lands
 photo:
   path: null                      # simulated
   resolution: [126, 126]

@@ -37,8 +37,10 @@ def test_shipped_config_values():
     assert (chair.occluder.mesh, chair.occluder.position) == ("chair", (0.52, 0.60, 0.23))
     syn = load_config(CONFIGS / "paper_synthetic.yaml")
     assert (syn.occluder.mesh, syn.occluder.size, syn.occluder.position) == ("card", 0.05, (0.52, 0.57, 0.30))
-    assert syn.scene.resolution == (50, 50) and syn.occluder.search.x == (0.47, 0.57)
-    assert [b[1] - b[0] for b in (syn.occluder.search.x, syn.occluder.search.y, syn.occluder.search.z)] == (
+    # the occluder is known until localization lands (issue 4); the search box stays in the file as a comment
+    assert syn.scene.resolution == (50, 50) and syn.occluder.search is None
+    box = load_config(CONFIGS / "paper_synthetic.yaml", ["occluder.search={x: [0.47, 0.57], y: [0.52, 0.62], z: [0.25, 0.35]}"])
+    assert [b[1] - b[0] for b in (box.occluder.search.x, box.occluder.search.y, box.occluder.search.z)] == (
         pytest.approx([0.1, 0.1, 0.1])
     )
     sim = syn.simulate

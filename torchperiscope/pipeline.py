@@ -42,6 +42,9 @@ __all__ = [
 ]
 
 
+TIKHONOV_GRID = [1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0]  # reports pick the best of these against the truth
+
+
 # ---------------------------------------------------------------------------------------- building
 def build_geometry(cfg: Config, scene=None, wall=None) -> Geometry:
     """The config's geometry, at the working resolutions unless ``scene`` / ``wall`` (rows, cols) given."""
@@ -141,11 +144,22 @@ def _stage_photo(ctx) -> dict:
     }
 
 
+def _localization():
+    try:
+        from . import localization
+    except ImportError:
+        raise PeriscopeError(
+            "occluder.search: occluder localization is not part of this version yet; remove occluder.search "
+            "(set it to null) to reconstruct with occluder.position as the known pose"
+        ) from None
+    return localization
+
+
 def _stage_localize(ctx) -> dict:
     cfg: Config = ctx["cfg"]
     if cfg.occluder.search is None:
         return {"position": list(map(float, cfg.occluder.position)), "localized": False}
-    from .localization import localize
+    localize = _localization().localize
 
     box = cfg.occluder.search
     L = cfg.localize
@@ -188,7 +202,7 @@ def _operator(cfg: Config, position, geom=None):
         device=device,
         **_transport_kw(cfg),
     )
-    return Dense(A, geom.wall.resolution, geom.scene.resolution)
+    return Dense(A[0], geom.wall.resolution, geom.scene.resolution)  # one pose: (M, N) shared by the channels
 
 
 def _solve(cfg: Config, photo, valid, position):
@@ -223,7 +237,7 @@ def _stage_refine(ctx) -> dict:
     start = ctx["localize"]["position"]
     if cfg.occluder.search is None or not cfg.refine.enabled:
         return {"position": start, "scene": ctx["reconstruct"]["scene"], "refined": False}
-    from .localization import refine
+    refine = _localization().refine
 
     R = cfg.refine
     device, dtype = _device_dtype(cfg)
@@ -276,7 +290,9 @@ def _stage_evaluate(ctx) -> dict:
         ls = least_squares(op, y, w, cfg.solver.differencing)
         m["least_squares"] = compare(ls, gt)
         lam, tk, _ = select_lambda(
-            lambda lam: tikhonov(op, y, lam, weights=w, differencing=cfg.solver.differencing), gt.to(y.dtype)
+            lambda lam: tikhonov(op, y, lam, weights=w, differencing=cfg.solver.differencing),
+            gt.to(y.dtype),
+            TIKHONOV_GRID,
         )
         m["tikhonov"] = {**compare(tk, gt), "lam": lam}
         tp = ctx["photo"].get("true_position")
