@@ -45,8 +45,8 @@ localize:
   rank: 10
 refine:
   enabled: true
-  iterations: 40
-  widths: [3.0, 1.5, 0.75]
+  iterations: 6              # L-BFGS iterations per soft width
+  widths: [1.0, 0.5, 0.25]   # soft-mask widths (model-wall pixels), annealed
   lr: 0.002
 analysis:
   cfov: true

@@ -363,9 +363,9 @@ class RefineConfig(_Section):
     """Gradient pose refinement with a soft mask of annealed widths (wall pixels)."""
 
     enabled: bool = _value(True, _bool)
-    iterations: int = _value(40, _integer(1))
+    iterations: int = _value(6, _integer(1))
     widths: tuple[float, ...] = _value(
-        (3.0, 1.5, 0.75), _tuple(_positive, None, "a non-empty list of widths")
+        (1.0, 0.5, 0.25), _tuple(_positive, None, "a non-empty list of widths")
     )
     lr: float = _value(0.002, _positive)
 

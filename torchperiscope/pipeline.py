@@ -240,21 +240,9 @@ def _stage_refine(ctx) -> dict:
     refine = _localization().refine
 
     R = cfg.refine
-    device, dtype = _device_dtype(cfg)
-    res = refine(
-        ctx["photo"]["photo"][None].to(device, torch.float64),
-        build_geometry(cfg),
-        build_occluder(cfg),
-        pose_tensor(cfg, start).to(device),
-        scene=ctx["reconstruct"]["scene"][None].to(device, torch.float64),
-        valid=ctx["photo"]["valid"][None].to(device),
-        lam=cfg.solver.lam,
-        iterations=R.iterations,
-        widths=R.widths,
-        lr=R.lr,
-        quadrature=cfg.model.quadrature,
-        emitter=cfg.model.emitter,
-    )
+    res = refine(ctx["photo"]["photo"][None].double(), build_geometry(cfg), build_occluder(cfg),
+                 pose_tensor(cfg, start), valid=ctx["photo"]["valid"][None], widths=R.widths,
+                 iterations=R.iterations, emitter=cfg.model.emitter, lam=cfg.solver.lam, reconstruct=False)
     position = [float(v) for v in res.position[0, :3]]
     f, _ = _solve(cfg, ctx["photo"]["photo"], ctx["photo"]["valid"], position)
     out = {"position": position, "scene": f, "refined": True}
