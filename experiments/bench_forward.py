@@ -34,6 +34,13 @@ def _rss_mb() -> float:
         return int(f.read().split()[1]) * resource.getpagesize() / 2**20
 
 
+def _hwm_mb() -> float:
+    """Peak resident memory of this process image (VmHWM; unlike ru_maxrss it is not inherited
+    from the parent across fork + exec)."""
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmHWM")) / 1024
+
+
 def _peak_child(q, dtype_name, pose6, conn):
     """Run one hard build in a fresh process; send (seconds, peak MB above the baseline, A MB)."""
     import time
@@ -45,7 +52,7 @@ def _peak_child(q, dtype_name, pose6, conn):
     t = time.perf_counter()
     A = transport_matrix(G, card_with_bar(), pose, quadrature=q)
     dt = time.perf_counter() - t
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - base
+    peak = _hwm_mb() - base
     conn.send((dt, peak, A.numel() * A.element_size() / 2**20))
 
 
