@@ -424,7 +424,9 @@ def test_unrolled_checkpoint_steps_and_agreement_with_tv_fista(gen):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-14)
     assert float(g[2].abs().max()) > 0  # per-iteration steps are learnable
     # at initialization the steps are 1 / (1.05 L): the same iterates as tv_fista without a tolerance
-    f_ref, _ = tv_fista(op, y, 0.02, max_iter=10, tol=0.0, inner_iter=10, inner_tol=0.0, gram=False)
+    f_ref, _ = tv_fista(
+        op, y, 0.02, max_iter=10, tol=0.0, inner_iter=10, inner_tol=0.0, restart=False, gram=False
+    )
     torch.testing.assert_close(out.detach(), f_ref, rtol=0, atol=1e-6)
 
 

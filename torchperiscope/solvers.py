@@ -120,7 +120,8 @@ def prox_tv(
         dual: (..., 2, h, w) warm start (the returned dual of a previous call), default zeros.
         tol: per-image early stop (a float or a tensor broadcastable to ``v.shape[:-2]``): an image
             stops once its primal iterate changes by at most ``tol`` relative in one iteration; the
-            others go on, so an image's result does not depend on the rest of the batch.
+            others go on (so an image's result does not depend on the rest of the batch). ``0``:
+            run ``n_iter`` iterations.
 
     Returns:
         ``(u, dual)``, shapes of ``v`` and (..., 2, h, w).
@@ -155,7 +156,7 @@ def prox_tv(
         p_new = q * torch.rsqrt((q * q).sum(-3, keepdim=True).clamp_min(1))  # onto |p| <= 1
         tk_new = (1 + math.sqrt(1 + 4 * tk * tk)) / 2
         r_new = torch.add(p_new, p_new - p, alpha=(tk - 1) / tk_new)
-        if early:  # stopped images keep their dual
+        if early:  # finished images keep their dual
             keep = active[..., None, None, None]
             p_new, r_new = torch.where(keep, p_new, p), torch.where(keep, r_new, r)
         p, r, tk = p_new, r_new, tk_new
@@ -345,6 +346,7 @@ def tv_fista(
     tol: float = 1e-5,
     monotone: bool = False,
     accelerate: bool = True,
+    restart: bool = True,
     step: float | str | None = None,
     inner_iter: int = 100,
     inner_tol: float = 0.01,
@@ -354,9 +356,10 @@ def tv_fista(
 ) -> tuple[torch.Tensor, History]:
     """Solve eq. 11 (see the module docs for the objective and the meaning of ``lam``) by FISTA.
 
-    All photos and colour channels are iterated together. The TV prox is :func:`prox_tv` with
-    ``inner_iter`` FGP iterations, its dual warm-started across outer iterations. Not
-    differentiable (runs under ``torch.no_grad``); see :class:`UnrolledTVFISTA`.
+    All photos and colour channels are iterated together, each with its own step, momentum and
+    stopping of the inner prox, so a photo's result does not depend on the rest of the batch. The
+    TV prox is :func:`prox_tv`, its dual warm-started across outer iterations. Not differentiable
+    (runs under ``torch.no_grad``); see :class:`UnrolledTVFISTA`.
 
     Args:
         A_op: transport operator, scenes (B, C, h, w) -> photos (B, C, H, W), batch shape ``()`` or
@@ -367,9 +370,13 @@ def tv_fista(
             every difference it is part of).
         differencing: fit ``D A f`` to ``D y`` (eq. 11) rather than ``A f`` to ``y``.
         lower, upper: box on ``f`` (default non-negative).
-        max_iter, tol: stop after ``max_iter`` iterations or when ``rel_change <= tol``.
+        max_iter, tol: stop after ``max_iter`` iterations or when ``rel_change <= tol`` for every
+            item (in float32 ``rel_change`` bottoms out near 1e-7 to 1e-6).
         monotone: MFISTA (Beck & Teboulle 2009): the objective never increases.
         accelerate: ``False`` gives plain ISTA (the baseline).
+        restart: adaptive restart (O'Donoghue & Candès 2015, function scheme): an item's momentum
+            is reset when its objective goes up. Without it FISTA with an inexact prox can stall
+            (measured: ``rel_change`` stuck near 1e-3 on one of eight 50 x 50 photos).
         step: ``None``: ``1 / (1.05 L)`` with ``L = ||W D A||^2`` by power iteration; a float: that
             fixed step; ``"backtracking"``: Beck–Teboulle backtracking (``L`` doubled until the
             quadratic upper bound holds, per photo and channel, from the uniform scene's Rayleigh
@@ -378,8 +385,8 @@ def tv_fista(
             iterations, or earlier once its iterate changes by at most ``inner_tol`` times that
             item's previous ``rel_change`` (relative): the prox gets more accurate as FISTA
             converges, which FISTA with an inexact prox needs (a fixed 10 or 30 FGP iterations
-            left objective gaps of 1e-3 and 1e-5 on a 50 x 50 scene). ``inner_tol=0`` runs
-            ``inner_iter`` iterations every time.
+            left relative objective gaps of 1e-3 and 1e-5 on a 50 x 50 scene). ``inner_tol=0``
+            runs ``inner_iter`` iterations every time.
         callback: ``callback(it, f, history)`` after each iteration; a truthy return stops.
         x0: starting scene (B, C, h, w); default zeros.
         gram: use the precomputed ``K^T K`` (N x N) and ``K^T z`` so an iteration costs O(N^2)
@@ -438,7 +445,7 @@ def tv_fista(
         u_f = prob.forward(f)
         obj_f = prob.data(f, u_f) + lam64 * tv_norm(f, torch.float64)
         y_, u_y = f, u_f
-        tk, dual = 1.0, None
+        tk, dual = torch.ones(B, C, dtype=y.dtype, device=y.device), None  # momentum, per item
         rel_item = torch.ones(B, C, dtype=y.dtype, device=y.device)  # per-item rel_change of the last step
         hist = History(lam_eff=lam_eff, gram=prob.Q is not None)
         hist.setup_time = time.perf_counter() - t_setup
@@ -470,18 +477,23 @@ def tv_fista(
             dz = torch.linalg.vector_norm((z - y_).flatten(2), dim=-1)
             rel_item = dz / torch.maximum(ny, nz).clamp_min(torch.finfo(y.dtype).tiny)
             rel = float(rel_item.max())
+            went_up = obj_z > obj_f
+            per_u = (B, C, *(1,) * (u_z.ndim - 2))  # broadcasts a (B, C) tensor over u
             if monotone:
-                keep = obj_z <= obj_f
-                f_new, obj_new = torch.where(keep[..., None, None], z, f), torch.where(keep, obj_z, obj_f)
-                ku = keep.reshape(B, C, *(1,) * (u_z.ndim - 2))
-                u_new = torch.where(ku, u_z, u_f)
+                f_new = torch.where(went_up[..., None, None], f, z)
+                u_new, obj_new = (
+                    torch.where(went_up.reshape(per_u), u_f, u_z),
+                    torch.where(went_up, obj_f, obj_z),
+                )
             else:
                 f_new, u_new, obj_new = z, u_z, obj_z
             if accelerate:
-                tk_new = (1 + math.sqrt(1 + 4 * tk * tk)) / 2
+                if restart:
+                    tk = torch.where(went_up, 1.0, tk)
+                tk_new = (1 + torch.sqrt(1 + 4 * tk * tk)) / 2
                 a, c = tk / tk_new, (tk - 1) / tk_new
-                y_ = f_new + a * (z - f_new) + c * (f_new - f)
-                u_y = u_new + a * (u_z - u_new) + c * (u_new - u_f)
+                y_ = f_new + a[..., None, None] * (z - f_new) + c[..., None, None] * (f_new - f)
+                u_y = u_new + a.reshape(per_u) * (u_z - u_new) + c.reshape(per_u) * (u_new - u_f)
                 tk = tk_new
             else:
                 y_, u_y = f_new, u_new

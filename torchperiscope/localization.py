@@ -1,0 +1,815 @@
+"""Occluder localization (paper §4.1, eq. 10) and joint occluder/scene refinement.
+
+Everything here is batched over photographs (B, C, H, W) and over candidate poses, and works on
+copies of the geometry at coarser *model* resolutions (a wall binned from the photo, a coarse scene,
+few sources per patch), so no stage touches the working-resolution matrix.
+
+**Data model.** Per photo ``b`` and colour channel ``c``: ``y = A(theta) f + b + n`` with a smooth
+background ``b`` (ambient light, light from outside the scene rectangle) and white noise ``n``.
+The data are optionally differenced (``D y``, eq. 11), masked (``valid``), and a low-order
+polynomial background (``background`` = degree; the constant is always implied) is projected out
+of data and model alike, so it is a free nuisance, not fitted by the scene: ``y~ = P T y``,
+``K = P T A`` (``T`` = identity or ``D``, ``P`` the projector orthogonal to the background).
+With ``G = K^T K`` and ``z = K^T y~`` (both per candidate, ``N x N`` and ``N x C``):
+
+* ``method="projection"`` -- eq. 10 as published: ``||U_K^T y~||^2`` with ``U_K`` the top-``K``
+  left singular vectors of ``K`` (from the eigendecomposition of ``G``), ``K`` fixed (``rank``)
+  or the published rule ``K = min(#(s_i / s_1 > threshold), rank)``.
+* ``method="evidence"`` (default) -- the log marginal likelihood of ``y~`` with ``f`` integrated
+  out under a Gaussian smoothness prior (precision ``mu R``, ``R`` the scene's gradient Laplacian,
+  ``mu = alpha`` times the mean diagonal of the unoccluded ``G``, the same for every candidate) and
+  the noise variance profiled out per channel::
+
+      score = -1/2 sum_c [ m log(RSS_c / m) + log det(G + mu R) ],
+      RSS_c = ||y~_c||^2 - z_c^T (G + mu R)^{-1} z_c
+
+  ``z^T (G + mu R)^{-1} z`` is eq. 10's squared projection norm, regularized; the log-determinant
+  is the Occam factor that charges each candidate for the degrees of freedom it offers. Without it
+  a fine model scores the noise it can fit, and more scene degrees of freedom go with a larger
+  shadow: measured on the Table 1 photo at a 50 x 50 scene, the plain projection peaks at the edge
+  of a +-10 mm scan, the evidence within 2 mm (see ``experiments/table1.py``).
+
+The *captured fraction* ``sum_c z_c^T (G + mu R)^{-1} z_c / sum_c ||y~_c||^2`` (or the projection
+fraction) is reported with every score; its contrast over the first search grid (max / median)
+says whether the photo holds shadow information at all.
+
+**Search** (:func:`localize`): a grid over the search box, then grids shrinking around the best
+point, each stage with its own model resolution (:class:`SearchStage`); the last stage's estimate
+is the maximum of a quadratic fitted to its grid (sub-grid accuracy).
+
+**Refinement** (:func:`refine`): from the localization estimate, maximize the same evidence at a
+finer model through the soft visibility, annealing the soft width (wall pixels of the model wall)
+towards the hard mask, with ``torch.optim.LBFGS`` on the pose (scaled to millimetres); then the
+scene at the working resolution by TV-FISTA (eq. 11) at the refined pose. The objective, its
+gradient and the pose trajectory are recorded.
+
+Example:
+    >>> import torch
+    >>> from torchperiscope.geometry import Geometry, ScenePlane, Wall
+    >>> from torchperiscope.occluders import card
+    >>> g = Geometry(ScenePlane((0.021, 0.429), (0.136, 0.4445), (9, 11)), Wall(1.03, (0.521, 0.9582), (0.048, 0.4852), (21, 19)))
+    >>> y = torch.rand(2, 3, 21, 19, dtype=torch.float64)
+    >>> poses = torch.tensor([[0.52, 0.57, 0.30], [0.50, 0.55, 0.28]], dtype=torch.float64)
+    >>> localization_score(y, g, card(0.05), poses).score.shape
+    torch.Size([2, 2])
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+
+import torch
+
+from ._checks import PeriscopeError, check_finite, check_positive, check_range, check_shape
+from .geometry import Geometry, area_resample
+from .occluders import Occluder, check_pose
+from .operators import div2d, edge_weights, grad2d
+from .transport import Transport
+
+__all__ = [
+    "SearchStage",
+    "default_stages",
+    "ScoreResult",
+    "localization_score",
+    "LocalizationResult",
+    "localize",
+    "refinement_objective",
+    "RefinementResult",
+    "refine",
+    "OccluderLocalizer",
+]
+
+_ELEMENTS = 1 << 26  # float64 elements per chunk of candidate matrices (512 MiB)
+_LOW_CONTRAST = 1.02  # captured-fraction contrast below which an estimate is called unreliable
+
+
+# ----------------------------------------------------------------------------------- data model
+def _bin_masked(photo: torch.Tensor, valid: torch.Tensor | None, res: tuple[int, int]):
+    """Area-bin photos (B, C, H0, W0) to ``res`` averaging valid pixels only; a coarse pixel is
+    valid when every fine pixel under it is. Returns (y (B, C, H, W), w (B | 1, 1, H, W) 0/1)."""
+    if valid is None:
+        if tuple(photo.shape[-2:]) == tuple(res):
+            return photo, torch.ones(1, 1, *res, dtype=photo.dtype, device=photo.device)
+        return area_resample(photo, res), torch.ones(1, 1, *res, dtype=photo.dtype, device=photo.device)
+    v = valid.to(photo.dtype)
+    frac = area_resample(v, res)
+    num = area_resample(photo * v, res)
+    w = (frac >= 1 - 1e-9).to(photo.dtype)
+    return torch.where(w > 0, num / frac.clamp_min(1e-300), torch.zeros_like(num)), w
+
+
+def _poly_basis(H: int, W: int, degree: int, constant: bool, dtype, device) -> torch.Tensor:
+    """Monomials x^i z^j (i + j <= degree) on the wall, (nb, H, W); the constant first if asked."""
+    z = torch.linspace(-1, 1, H, dtype=dtype, device=device)[:, None].expand(H, W)
+    x = torch.linspace(-1, 1, W, dtype=dtype, device=device)[None, :].expand(H, W)
+    cols = [x**i * z**j for i in range(degree + 1) for j in range(degree + 1 - i) if i + j > 0]
+    if constant:
+        cols.insert(0, torch.ones(H, W, dtype=dtype, device=device))
+    return torch.stack(cols) if cols else torch.zeros(0, H, W, dtype=dtype, device=device)
+
+
+def _scene_laplacian(h: int, w: int, dtype, device) -> torch.Tensor:
+    """``grad2d^T grad2d`` on an (h, w) scene as a dense (N, N) matrix (Neumann boundary)."""
+    N = h * w
+    eye = torch.eye(N, dtype=dtype, device=device).reshape(N, h, w)
+    return -div2d(grad2d(eye)).reshape(N, N)
+
+
+@dataclass
+class _Data:
+    """Per-photo data of one model resolution: the transformed data and nuisance projector."""
+
+    y: torch.Tensor  # (B, C, H, W) binned photos
+    w: torch.Tensor  # (B | 1, 1, H, W) pixel validity 0/1
+    ybar: torch.Tensor  # (B, C, M): T^T P T y (so that z = A^T ybar)
+    U: torch.Tensor  # (B | 1, M, nb): T^T Q (so that Q^T T A = U^T A)
+    yy: torch.Tensor  # (B, C) ||P T y||^2
+    m: torch.Tensor  # (B | 1,) residual dimension (valid data rows minus nuisance columns)
+    differencing: bool
+
+    def tt(self, X: torch.Tensor, b: int | None) -> torch.Tensor:
+        """``T^T T`` on wall images (..., H, W) of photo ``b`` (None: the shared mask)."""
+        w = self.w if b is None or self.w.shape[0] == 1 else self.w[b : b + 1]
+        w = w[0, 0]
+        if not self.differencing:
+            return X * w
+        we = edge_weights(w)
+        return -div2d(grad2d(X) * (we * we))
+
+
+def _prepare(photo, valid, wall_res, differencing: bool, background: int | None) -> _Data:
+    y, w = _bin_masked(photo, valid, wall_res)
+    B, C, H, W = y.shape
+    M = H * W
+    if background is None:
+        basis = torch.zeros(0, H, W, dtype=y.dtype, device=y.device)
+    else:
+        basis = _poly_basis(H, W, int(background), constant=not differencing, dtype=y.dtype, device=y.device)
+    Us, ms, ybars, yys = [], [], [], []
+    for b in range(w.shape[0]):
+        wb = w[b, 0]
+        if differencing:
+            we = edge_weights(wb)
+            t = lambda X, we=we: (grad2d(X) * we).flatten(-3)  # noqa: E731
+            tT = lambda Z, we=we: -div2d(Z.reshape(*Z.shape[:-1], 2, H, W) * we).flatten(-2)  # noqa: E731
+            rows = int((we > 0).sum())
+        else:
+            t = lambda X, wb=wb: (X * wb).flatten(-2)  # noqa: E731
+            tT = lambda Z, wb=wb: Z.reshape(*Z.shape[:-1], H, W).mul(wb).flatten(-2)  # noqa: E731
+            rows = int((wb > 0).sum())
+        if basis.shape[0]:
+            Q, Rq = torch.linalg.qr(t(basis).T)  # (m, nb)
+            keep = Rq.diagonal().abs() > 1e-10 * Rq.diagonal().abs().max().clamp_min(1e-300)
+            Q = Q[:, keep]
+        else:
+            Q = torch.zeros(t(torch.zeros(1, H, W, dtype=y.dtype, device=y.device)).shape[-1], 0,
+                            dtype=y.dtype, device=y.device)
+        sel = range(B) if w.shape[0] == 1 else [b]
+        ty = t(y[list(sel)])  # (b', C, m)
+        ty = ty - (ty @ Q) @ Q.T
+        ybars.append(tT(ty))
+        yys.append(ty.square().sum(-1))
+        Us.append(tT(Q.T).T if Q.shape[1] else torch.zeros(M, 0, dtype=y.dtype, device=y.device))
+        ms.append(rows - Q.shape[1])
+    return _Data(y, w, torch.cat(ybars), torch.stack(Us), torch.cat(yys),
+                 torch.tensor(ms, dtype=y.dtype, device=y.device), differencing)
+
+
+@dataclass(frozen=True)
+class _Method:
+    method: str = "evidence"
+    alpha: float = 0.1
+    rank: int = 10
+    threshold: float | None = None
+
+
+def _check_method(method, alpha, rank, threshold) -> _Method:
+    if method not in ("evidence", "projection"):
+        raise PeriscopeError(f"method: expected 'evidence' or 'projection', got {method!r}")
+    check_positive(alpha, "alpha")
+    if not isinstance(rank, int) or rank < 1:
+        raise PeriscopeError(f"rank: expected an integer >= 1, got {rank!r}")
+    if threshold is not None and not 0 < float(threshold) < 1:
+        raise PeriscopeError(f"threshold: expected a number in (0, 1) or None, got {threshold!r}")
+    return _Method(method, float(alpha), rank, threshold)
+
+
+def _mu(T: Transport, data: _Data, R: torch.Tensor, alpha: float) -> torch.Tensor:
+    """Prior precision scale: alpha * mean diagonal of the unoccluded G / mean diagonal of R, per
+    mask group (independent of the candidate pose, so every candidate has the same prior)."""
+    A0 = Transport.matrix(_free_transport(T))  # (1, M, N)
+    H, W = T.geometry.wall.resolution
+    out = []
+    for b in range(data.w.shape[0]):
+        X = A0[0].T.reshape(-1, H, W)
+        d = (X * data.tt(X, b)).flatten(1).sum(1) - (A0[0].T @ data.U[b]).square().sum(1)
+        out.append(alpha * d.mean() / R.diagonal().mean())
+    return torch.stack(out)
+
+
+def _free_transport(T: Transport) -> Transport:
+    if not hasattr(T, "_free_cache"):
+        T._free_cache = Transport(T.geometry, None, quadrature=T._setup.quad, emitter=T._setup.emitter,
+                                  dtype=T.dtype, device=T._setup.xs.device)
+    return T._free_cache
+
+
+def _scores_from_A(A, data: _Data, photos: Sequence[int], group: int | None, R, mu, meth: _Method):
+    """Scores of candidate matrices A (P, M, N) for the photos ``photos`` (sharing mask ``group``).
+
+    Returns (score (P, b', C), fraction (P, b'))."""
+    P, M, N = A.shape
+    H, W = data.y.shape[-2:]
+    gi = 0 if group is None or data.w.shape[0] == 1 else group
+    cols = A.mT.reshape(P * N, H, W)
+    TA = data.tt(cols, None if group is None else group).reshape(P, N, M)  # (T^T T A)^T
+    G = TA @ A  # (P, N, N)
+    U = data.U[gi]
+    if U.shape[1]:
+        UA = U.T @ A  # (P, nb, N)
+        G = G - UA.mT @ UA
+    G = 0.5 * (G + G.mT)
+    ybar = data.ybar[list(photos)]  # (b', C, M)
+    bp, C = ybar.shape[:2]
+    z = A.mT @ ybar.reshape(bp * C, M).T  # (P, N, b' C)
+    yy = data.yy[list(photos)].reshape(bp * C)
+    if meth.method == "projection":
+        ev, V = torch.linalg.eigh(G)
+        ev, V = ev.flip(-1), V.flip(-1)
+        s = ev.clamp_min(0).sqrt()
+        k = torch.full((P,), meth.rank, device=A.device)
+        if meth.threshold is not None:
+            k = (s / s[:, :1].clamp_min(1e-300) > meth.threshold).sum(-1).clamp(1, meth.rank)
+        keep = (torch.arange(N, device=A.device)[None] < k[:, None]).to(A.dtype)
+        c = (V.mT @ z).square() / ev.clamp_min(ev[:, :1] * 1e-13).clamp_min(1e-300)[..., None]
+        cap = (c * keep[..., None]).sum(1)  # (P, b' C)
+        frac = cap.reshape(P, bp, C).sum(-1) / yy.reshape(bp, C).sum(-1).clamp_min(1e-300)
+        return cap.reshape(P, bp, C), frac
+    Gr = G + mu[gi] * R
+    L, info = torch.linalg.cholesky_ex(Gr)
+    if bool((info != 0).any()):  # tiny jitter for a numerically semidefinite G (degenerate poses)
+        Gr = Gr + 1e-10 * Gr.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] * torch.eye(
+            N, dtype=A.dtype, device=A.device)
+        L = torch.linalg.cholesky(Gr)
+    x = torch.cholesky_solve(z, L)
+    cap = (z * x).sum(1)  # (P, b' C)
+    rss = (yy[None] - cap).clamp_min(1e-300 + 1e-14 * yy[None])
+    logdet = 2 * torch.log(L.diagonal(dim1=-2, dim2=-1)).sum(-1)  # (P,)
+    m = data.m[gi]
+    score = -0.5 * (m * torch.log(rss / m) + logdet[:, None])
+    frac = cap.reshape(P, bp, C).sum(-1) / yy.reshape(bp, C).sum(-1).clamp_min(1e-300)
+    return score.reshape(P, bp, C), frac
+
+
+@dataclass
+class ScoreResult:
+    """Scores of candidate poses: ``score`` (B, P) (the sum over channels, higher is better),
+    ``channel`` (B, P, C), ``fraction`` (B, P) captured fraction in [0, 1], ``shadow`` (P,) or
+    (B, P) relative shadow energy of each candidate (0: its shadow misses the field of view)."""
+
+    score: torch.Tensor
+    channel: torch.Tensor
+    fraction: torch.Tensor
+    shadow: torch.Tensor
+
+
+def localization_score(
+    photo: torch.Tensor,
+    geometry: Geometry,
+    occluder: Occluder,
+    poses: torch.Tensor,
+    *,
+    valid: torch.Tensor | None = None,
+    method: str = "evidence",
+    differencing: bool = False,
+    background: int | None = 2,
+    alpha: float = 0.1,
+    rank: int = 10,
+    threshold: float | None = None,
+    quadrature: int = 2,
+    visibility: str = "soft",
+    width: float = 0.5,
+    emitter=(0.0, 0.0),
+    chunk: int | None = None,
+    _cache: dict | None = None,
+) -> ScoreResult:
+    """Subspace-projection scores (eq. 10; see the module docs) of candidate occluder poses.
+
+    Args:
+        photo: (B, C, H0, W0) linear photos of the wall; area-binned to ``geometry.wall.resolution``.
+        geometry: the *model* geometry (its scene and wall resolutions are the model's).
+        occluder: the occluder shape.
+        poses: (P, 3|6) candidates shared by all photos, or (B, P, 3|6) per photo.
+        valid: optional (B | 1, 1, H0, W0) pixel validity (bool or 0/1); invalid pixels are excluded.
+        method: ``"evidence"`` (default) or ``"projection"`` (eq. 10 with top-``rank`` vectors,
+            or the published rule when ``threshold`` is given).
+        differencing: score ``D y`` against ``D A`` (eq. 11's differencing) instead of ``y``.
+        background: degree of the polynomial background projected out (None: none).
+        alpha: prior precision relative to the data (evidence), > 0.
+        quadrature, visibility, width, emitter: transport model (``width`` in model wall pixels).
+        chunk: candidates per batch (default: bounded memory).
+
+    Returns:
+        :class:`ScoreResult` with ``score`` (B, P).
+    """
+    meth = _check_method(method, alpha, rank, threshold)
+    B = check_shape(photo, ["B", "C", "H", "W"], "photo")["B"]
+    check_finite(photo, "photo")
+    photo = photo.to(torch.float64)
+    if valid is not None:
+        check_shape(valid, ["*", 1, *photo.shape[-2:]], "valid")
+        if valid.shape[0] not in (1, B):
+            raise PeriscopeError(f"valid: expected batch 1 or {B}, got {valid.shape[0]}")
+    shared = poses.ndim == 2
+    P = poses.shape[-2]
+    flat = check_pose(poses.reshape(-1, poses.shape[-1]).to(torch.float64), "poses")
+    if not shared and poses.shape[0] != B:
+        raise PeriscopeError(f"poses: expected (P, 3) or ({B}, P, 3), got {tuple(poses.shape)}")
+    cache = {} if _cache is None else _cache
+    key = ("data", geometry, differencing, background)
+    if key not in cache:
+        cache[key] = _prepare(photo, valid, geometry.wall.resolution, differencing, background)
+    data = cache[key]
+    tkey = ("T", geometry, quadrature, visibility, float(width), tuple(emitter), id(occluder))
+    if tkey not in cache:
+        cache[tkey] = Transport(geometry, occluder, quadrature=quadrature, visibility=visibility,
+                                width=width, emitter=emitter, dtype=torch.float64, device=photo.device)
+    T = cache[tkey]
+    h, w = geometry.scene.resolution
+    rkey = ("R", h, w)
+    if rkey not in cache:
+        cache[rkey] = _scene_laplacian(h, w, torch.float64, photo.device)
+    R = cache[rkey]
+    mkey = ("mu", geometry, differencing, background, quadrature, meth.alpha, tuple(emitter))
+    if mkey not in cache:
+        cache[mkey] = _mu(T, data, R, meth.alpha)
+    mu = cache[mkey]
+    fkey = ("free", geometry, quadrature, tuple(emitter))
+    if fkey not in cache:
+        cache[fkey] = _free_transport(T).matrix()[0]
+    A0 = cache[fkey]
+    M, N = geometry.M, geometry.N
+    chunk = chunk or max(1, _ELEMENTS // (3 * M * N + 2 * N * N))
+    C = photo.shape[1]
+    score = torch.empty(B, P, C, dtype=torch.float64, device=photo.device)
+    frac = torch.empty(B, P, dtype=torch.float64, device=photo.device)
+    shadow = torch.empty(flat.shape[0], dtype=torch.float64, device=photo.device)
+    per_mask = data.w.shape[0] > 1
+    if shared and not per_mask:
+        groups = [(list(range(B)), slice(0, P), None)]
+    elif shared:
+        groups = [([b], slice(0, P), b) for b in range(B)]
+    else:
+        groups = [([b], slice(b * P, (b + 1) * P), b if per_mask else None) for b in range(B)]
+    done = {}
+    for photos, sl, grp in groups:
+        idx = range(sl.start, sl.stop)
+        for c0 in range(0, len(idx), chunk):
+            rows = list(idx[c0 : c0 + chunk])
+            A = T.matrix(flat[rows])
+            if rows[0] not in done:
+                sh = (A0[None] - A).flatten(1).norm(dim=1) / A0.norm().clamp_min(1e-300)
+                shadow[rows] = sh
+                done.update(dict.fromkeys(rows))
+            s, fr = _scores_from_A(A, data, photos, grp, R, mu, meth)
+            p0 = rows[0] - sl.start
+            score[photos, p0 : p0 + len(rows)] = s.transpose(0, 1)
+            frac[photos, p0 : p0 + len(rows)] = fr.T
+    shadow = shadow if shared else shadow.reshape(B, P)
+    return ScoreResult(score.sum(-1), score, frac, shadow)
+
+
+# ----------------------------------------------------------------------------------------- search
+@dataclass(frozen=True)
+class SearchStage:
+    """One grid of the coarse-to-fine search.
+
+    ``grid``: points per axis (x, y, z). ``scene``/``wall``: model resolutions. ``width``: soft
+    visibility width in model wall pixels (None: hard). ``shrink``: this stage's box spans
+    ``+- shrink`` times the previous stage's grid spacing around the previous estimate (ignored for
+    the first stage, which spans the search box).
+    """
+
+    grid: tuple[int, int, int] = (7, 7, 7)
+    scene: tuple[int, int] = (10, 10)
+    wall: tuple[int, int] = (32, 32)
+    quadrature: int = 2
+    width: float | None = 1.0
+    shrink: float = 1.0
+
+
+def default_stages(grid=(7, 7, 7), refine_steps: int = 2, wall_resolution=(42, 42), quadrature: int = 2,
+                   scene_resolution=(24, 24)) -> tuple[SearchStage, ...]:
+    """The default search: ``grid`` on a cheap model (10 x 10 scene, wall halved), then
+    ``refine_steps`` 5 x 5 x 5 grids shrinking around the best point, the model refined towards
+    ``scene_resolution`` on ``wall_resolution`` (the last one's maximum is interpolated)."""
+    wall = tuple(int(v) for v in wall_resolution)
+    coarse_wall = tuple(max(8, v // 2) for v in wall)
+    stages = [SearchStage(tuple(grid), (10, 10), coarse_wall, quadrature, 1.0)]
+    for k in range(refine_steps):
+        t = (k + 1) / refine_steps
+        res = tuple(int(round(10 + t * (s - 10))) for s in scene_resolution)
+        stages.append(SearchStage((5, 5, 5), res, wall if t > 0.5 else coarse_wall, quadrature,
+                                  0.5 if t > 0.5 else 1.0, 1.0))
+    return tuple(stages)
+
+
+def _search_box(search) -> tuple[tuple[float, float], ...]:
+    if isinstance(search, Mapping):
+        try:
+            box = [search[k] for k in ("x", "y", "z")]
+        except KeyError as e:
+            raise PeriscopeError(f"search: expected keys x, y, z, missing {e}") from None
+    elif all(hasattr(search, k) for k in ("x", "y", "z")):
+        box = [search.x, search.y, search.z]
+    else:
+        raise PeriscopeError(f"search: expected {{x: [lo, hi], y: [...], z: [...]}}, got {search!r}")
+    return tuple(check_range(b, f"search.{k}") for b, k in zip(box, "xyz"))
+
+
+def _grid(box, n) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    axes = [torch.linspace(lo, hi, k, dtype=torch.float64) if k > 1 else
+            torch.tensor([(lo + hi) / 2], dtype=torch.float64) for (lo, hi), k in zip(box, n)]
+    X, Y, Z = torch.meshgrid(*axes, indexing="ij")
+    return torch.stack([X.flatten(), Y.flatten(), Z.flatten()], -1), axes
+
+
+def _quadratic_peak(P: torch.Tensor, s: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor):
+    """Maximum of a quadratic fitted (least squares) to scores ``s`` (n,) at points ``P`` (n, 3),
+    clamped to the box [lo, hi]; falls back to the best point when the fit is not concave."""
+    best = P[int(s.argmax())]
+    c0, sc = P.mean(0), (P.amax(0) - P.amin(0)).clamp_min(1e-12) / 2
+    X = (P - c0) / sc
+    x, y, z = X.unbind(-1)
+    Phi = torch.stack([torch.ones_like(x), x, y, z, x * x, y * y, z * z, x * y, x * z, y * z], 1)
+    if P.shape[0] < 10 or bool((sc <= 1e-12).any()):
+        return best
+    coef = torch.linalg.lstsq(Phi, (s - s.max())[:, None]).solution[:, 0]
+    g = coef[1:4]
+    Hm = torch.stack([torch.stack([2 * coef[4], coef[7], coef[8]]), torch.stack([coef[7], 2 * coef[5], coef[9]]),
+                      torch.stack([coef[8], coef[9], 2 * coef[6]])])
+    if not bool((torch.linalg.eigvalsh(Hm) < 0).all()):
+        return best
+    peak = c0 + sc * torch.linalg.solve(Hm, -g)
+    return torch.minimum(torch.maximum(peak, lo), hi)
+
+
+@dataclass
+class LocalizationResult:
+    """What :func:`localize` found, per photo.
+
+    Attributes:
+        position: (B, 3) estimated reference-point positions (m).
+        score: (B,) score at the estimate's grid point of the last stage.
+        contrast: (B,) max / median of the captured fraction over the first grid (about 1: the
+            photo carries no shadow information).
+        score_map: (B, nx, ny) first-stage scores, maximized over z (for plotting, x by y).
+        score_volume: (B, nx, ny, nz) first-stage scores.
+        score_axes: the first stage's (xs, ys, zs) axes.
+        stages: per stage: ``box`` (B, 3, 2), ``best`` (B, 3), ``candidates``, ``seconds``.
+        timings: seconds per stage name.
+        reliable: (B,) False where the contrast is below the warning threshold.
+    """
+
+    position: torch.Tensor
+    score: torch.Tensor
+    contrast: torch.Tensor
+    score_map: torch.Tensor
+    score_volume: torch.Tensor
+    score_axes: list[torch.Tensor]
+    stages: list[dict] = field(default_factory=list)
+    timings: dict = field(default_factory=dict)
+    reliable: torch.Tensor | None = None
+
+    @property
+    def history(self) -> list[dict]:
+        return self.stages
+
+
+def _check_occluder(occluder):
+    if not isinstance(occluder, Occluder):
+        raise PeriscopeError(f"occluder: expected an Occluder, got {type(occluder).__name__}")
+
+
+def localize(
+    photo: torch.Tensor,
+    geometry: Geometry,
+    occluder: Occluder,
+    search,
+    *,
+    valid: torch.Tensor | None = None,
+    stages: Sequence[SearchStage] | None = None,
+    grid=(7, 7, 7),
+    refine_steps: int = 2,
+    wall_resolution=(42, 42),
+    quadrature: int = 2,
+    scene_resolution=(24, 24),
+    method: str = "evidence",
+    differencing: bool = False,
+    background: int | None = 2,
+    alpha: float = 0.1,
+    rank: int = 10,
+    threshold: float | None = None,
+    emitter=(0.0, 0.0),
+    rotation: torch.Tensor | None = None,
+    interpolate: bool = True,
+    verbose: bool = False,
+) -> LocalizationResult:
+    """Localize the occluder's reference point in ``search`` from photos (B, C, H0, W0).
+
+    Coarse-to-fine (see :class:`SearchStage`; default :func:`default_stages` from ``grid``,
+    ``refine_steps``, ``wall_resolution``, ``quadrature``, ``scene_resolution``): the first grid
+    spans the box and is shared by all photos; later grids follow each photo's estimate (clamped to
+    the box). ``rotation`` (3,) fixes an axis-angle orientation of the occluder (translation
+    search only). Scoring options as :func:`localization_score`.
+
+    Raises:
+        PeriscopeError: bad input, or a search box from which no pose casts a shadow into the
+        field of view.
+
+    Warns:
+        UserWarning: when a photo's score contrast is below 1.02 (no shadow information).
+    """
+    _check_occluder(occluder)
+    b = check_shape(photo, ["B", "C", "H", "W"], "photo")
+    check_finite(photo, "photo")
+    B = b["B"]
+    photo = photo.to(torch.float64)
+    box = torch.tensor(_search_box(search), dtype=torch.float64, device=photo.device)  # (3, 2)
+    D = geometry.depth
+    if not (0 < float(box[1, 0]) and float(box[1, 1]) < D):
+        raise PeriscopeError(f"search.y: expected a range strictly between the scene plane (0) and the wall "
+                             f"({D:g}), got [{float(box[1, 0]):g}, {float(box[1, 1]):g}]")
+    stages = tuple(stages) if stages is not None else default_stages(grid, refine_steps, wall_resolution,
+                                                                      quadrature, scene_resolution)
+    if not stages:
+        raise PeriscopeError("stages: expected at least one SearchStage")
+    rot = None
+    if rotation is not None:
+        rot = torch.as_tensor(rotation, dtype=torch.float64, device=photo.device).reshape(1, 3)
+
+    def posed(p):  # (..., 3) -> (..., 3 | 6)
+        return p if rot is None else torch.cat([p, rot.expand(*p.shape[:-1], 3)], -1)
+
+    kw = dict(valid=valid, method=method, differencing=differencing, background=background, alpha=alpha,
+              rank=rank, threshold=threshold, emitter=emitter, visibility="soft")
+    result_stages, timings = [], {}
+    est, spacing = None, None
+    lo, hi = box[:, 0], box[:, 1]
+    for k, st in enumerate(stages):
+        t0 = time.perf_counter()
+        g = geometry.with_resolution(scene=st.scene, wall=st.wall)
+        vis = dict(visibility="soft", width=st.width) if st.width else dict(visibility="hard", width=1.0)
+        if k == 0:
+            P, axes = _grid(box.tolist(), st.grid)
+            boxes = box[None].expand(B, 3, 2)
+            res = localization_score(photo, g, occluder, posed(P), quadrature=st.quadrature,
+                                     **{**kw, **vis})
+            if bool((res.shadow <= 1e-12).all()):
+                raise PeriscopeError(
+                    "search: no pose in the search box x [{:g}, {:g}], y [{:g}, {:g}], z [{:g}, {:g}] casts a "
+                    "shadow into the camera's field of view on the wall (x [{:g}, {:g}], z [{:g}, {:g}]); "
+                    "move or enlarge the box".format(*box.flatten().tolist(), *geometry.wall.x, *geometry.wall.z))
+            s = torch.where(res.shadow[None] > 1e-12, res.score, torch.full_like(res.score, -math.inf))
+            i = s.argmax(1)
+            est = P[i]
+            frac = torch.where(res.shadow[None] > 1e-12, res.fraction, torch.full_like(res.fraction, math.nan))
+            contrast = frac.nan_to_num(-math.inf).amax(1) / frac.nanmedian(1).values.clamp_min(1e-300)
+            contrast = torch.where(torch.isfinite(contrast), contrast, torch.ones_like(contrast))
+            n = st.grid
+            vol = s.reshape(B, *n)
+            first = dict(volume=vol, axes=axes)
+            best_score = s.gather(1, i[:, None])[:, 0]
+            spacing = torch.tensor([float(a[1] - a[0]) if len(a) > 1 else float(hi[j] - lo[j])
+                                    for j, a in enumerate(axes)], dtype=torch.float64)
+            Pb = P[None].expand(B, -1, -1)
+        else:
+            half = st.shrink * spacing
+            blo = torch.maximum(est - half, lo)
+            bhi = torch.minimum(est + half, hi)
+            Pb = torch.stack([_grid(torch.stack([blo[j], bhi[j]], -1).tolist(), st.grid)[0] for j in range(B)])
+            boxes = torch.stack([blo, bhi], -1)
+            res = localization_score(photo, g, occluder, posed(Pb), quadrature=st.quadrature, **{**kw, **vis})
+            s = torch.where(res.shadow > 1e-12, res.score, torch.full_like(res.score, -math.inf))
+            i = s.argmax(1)
+            est = Pb[torch.arange(B), i]
+            best_score = s.gather(1, i[:, None])[:, 0]
+            n = st.grid
+            spacing = torch.stack([(bhi - blo)[:, j] / max(n[j] - 1, 1) for j in range(3)], -1).amax(0)
+        if interpolate and k == len(stages) - 1 and k > 0:
+            est = torch.stack([_quadratic_peak(Pb[j], s[j], boxes[j, :, 0], boxes[j, :, 1]) for j in range(B)])
+        dt = time.perf_counter() - t0
+        name = f"stage{k}"
+        timings[name] = dt
+        result_stages.append(dict(box=boxes.clone(), best=est.clone(), candidates=int(Pb.shape[1]), seconds=dt,
+                                  scene=st.scene, wall=st.wall, width=st.width))
+        if verbose:
+            print(f"localize {name}: {Pb.shape[1]} candidates, scene {st.scene}, wall {st.wall}: "
+                  f"{est.tolist()} ({dt:.2f} s)")
+    reliable = contrast >= _LOW_CONTRAST
+    for j in torch.nonzero(~reliable).flatten().tolist():
+        warnings.warn(
+            f"localize: photo {j} shows no clear occluder shadow (score contrast max/median = "
+            f"{float(contrast[j]):.4f} < {_LOW_CONTRAST}); the position estimate is unreliable",
+            stacklevel=2)
+    vol = first["volume"]
+    return LocalizationResult(
+        position=est, score=best_score, contrast=contrast, score_map=vol.amax(-1), score_volume=vol,
+        score_axes=first["axes"], stages=result_stages, timings=timings, reliable=reliable)
+
+
+# ------------------------------------------------------------------------------------- refinement
+def refinement_objective(
+    pose: torch.Tensor,
+    photo: torch.Tensor,
+    geometry: Geometry,
+    occluder: Occluder,
+    **kwargs,
+) -> torch.Tensor:
+    """The refinement objective ``-score`` (B,) of :func:`localization_score` at poses (B, 3|6),
+    one pose per photo, differentiable in ``pose`` (soft visibility). Keyword arguments as
+    :func:`localization_score` (``visibility`` is forced to ``"soft"``)."""
+    kwargs = {**kwargs, "visibility": "soft"}
+    return -localization_score(photo, geometry, occluder, pose[:, None], **kwargs).score[:, 0]
+
+
+@dataclass
+class RefinementResult:
+    """What :func:`refine` did, per photo.
+
+    Attributes:
+        position: (B, 3) (or (B, 6)) refined poses.
+        scene: (B, C, h, w) TV reconstruction at the refined pose (None if not asked).
+        history: ``loss`` (steps, B) objective per evaluation, ``position`` (steps, B, 3),
+            ``width`` (steps,), ``grad_norm`` (steps, B).
+        timings: seconds per phase.
+    """
+
+    position: torch.Tensor
+    scene: torch.Tensor | None
+    history: dict
+    timings: dict
+
+
+def refine(
+    photo: torch.Tensor,
+    geometry: Geometry,
+    occluder: Occluder,
+    pose: torch.Tensor,
+    *,
+    scene: torch.Tensor | None = None,
+    valid: torch.Tensor | None = None,
+    model_scene=(40, 40),
+    model_wall=(42, 42),
+    widths: Sequence[float] = (1.0, 0.5, 0.25),
+    iterations: int = 6,
+    tol: float = 1e-5,
+    max_step: float = 0.01,
+    quadrature: int = 2,
+    method: str = "evidence",
+    differencing: bool = False,
+    background: int | None = 2,
+    alpha: float = 0.1,
+    emitter=(0.0, 0.0),
+    reconstruct: bool = True,
+    lam: float = 3e-3,
+    solver_iterations: int = 300,
+    solver_quadrature: int = 4,
+    lr: float | None = None,
+    verbose: bool = False,
+) -> RefinementResult:
+    """Refine occluder poses (B, 3|6) from their localization estimates; then the scene.
+
+    For each soft width in ``widths`` (model wall pixels, annealed towards the hard mask),
+    ``torch.optim.LBFGS`` (strong Wolfe line search, the pose in millimetres) runs at most
+    ``iterations`` iterations on :func:`refinement_objective` at the model resolutions
+    ``model_scene`` x ``model_wall``, stopping when a step moves less than ``tol`` metres; a step
+    is bounded smoothly by ``max_step`` metres per width (``theta = start + r tanh(u / r)``). All photos are refined together (their objectives add up and
+    do not interact). With ``reconstruct``, the scene at ``geometry``'s resolution is the TV-FISTA
+    solution of eq. 11 at the refined pose (``lam``, ``solver_iterations``, hard visibility,
+    ``solver_quadrature`` sources per patch, warm-started from ``scene`` when given).
+
+    ``lr`` is accepted for compatibility with first-order (Adam) configurations and ignored: LBFGS
+    with a line search needs no learning rate.
+    """
+    _check_occluder(occluder)
+    b = check_shape(photo, ["B", "C", "H", "W"], "photo")
+    check_finite(photo, "photo")
+    B = b["B"]
+    photo = photo.to(torch.float64)
+    pose = check_pose(torch.as_tensor(pose, dtype=torch.float64)).to(photo.device)
+    if pose.shape[0] != B:
+        raise PeriscopeError(f"pose: expected one pose per photo, ({B}, 3|6), got {tuple(pose.shape)}")
+    if not widths:
+        raise PeriscopeError("widths: expected a non-empty sequence of soft widths")
+    for wd in widths:
+        check_positive(wd, "widths")
+    if not isinstance(iterations, int) or iterations < 1:
+        raise PeriscopeError(f"iterations: expected an integer >= 1, got {iterations!r}")
+    g = geometry.with_resolution(scene=tuple(model_scene), wall=tuple(model_wall))
+    scale = 1e-3  # optimize in millimetres: gradients and steps of order one
+    radius = check_positive(max_step, "max_step") / scale
+    start = pose[:, :3].clone()
+    rest = pose[:, 3:]
+    hist = dict(loss=[], position=[], width=[], grad_norm=[])
+    timings = {}
+    cache: dict = {}
+    kw = dict(valid=valid, method=method, differencing=differencing, background=background, alpha=alpha,
+              quadrature=quadrature, emitter=emitter, _cache=cache)
+    t_all = time.perf_counter()
+    for wd in widths:
+        t0 = time.perf_counter()
+        # theta = start + radius tanh(u / radius) (mm): a smooth trust region around this width's start
+        u = torch.zeros(B, 3, dtype=torch.float64, device=photo.device, requires_grad=True)
+        opt = torch.optim.LBFGS([u], lr=1.0, max_iter=iterations, max_eval=2 * iterations + 2,
+                                tolerance_change=tol / scale, tolerance_grad=1e-9, history_size=10,
+                                line_search_fn="strong_wolfe")
+
+        def theta(u=u, start=start):
+            return start + scale * radius * torch.tanh(u / radius)
+
+        def closure(wd=wd, theta=theta, opt=opt, u=u):
+            opt.zero_grad()
+            th = theta()
+            loss_b = refinement_objective(torch.cat([th, rest], -1), photo, g, occluder, width=wd, **kw)
+            loss = loss_b.sum()
+            loss.backward()
+            hist["loss"].append(loss_b.detach().clone())
+            hist["position"].append(th.detach().clone())
+            hist["width"].append(float(wd))
+            hist["grad_norm"].append(u.grad.norm(dim=1).clone())
+            return loss
+
+        opt.step(closure)
+        start = theta().detach()
+        timings[f"width {wd:g}"] = time.perf_counter() - t0
+        if verbose:
+            print(f"refine width {wd:g}: {start.tolist()} ({timings[f'width {wd:g}']:.2f} s, "
+                  f"{len(hist['loss'])} evaluations so far)")
+    position = torch.cat([start, rest], -1)
+    timings["pose"] = time.perf_counter() - t_all
+    f = None
+    if reconstruct:
+        t0 = time.perf_counter()
+        f = reconstruct_scene(photo, geometry, occluder, position, valid=valid, lam=lam,
+                              max_iter=solver_iterations, quadrature=solver_quadrature, emitter=emitter, x0=scene)
+        timings["scene"] = time.perf_counter() - t0
+    hist = {k: (torch.stack(v) if v and isinstance(v[0], torch.Tensor) else torch.tensor(v))
+            for k, v in hist.items()}
+    return RefinementResult(position, f, hist, timings)
+
+
+def reconstruct_scene(photo, geometry, occluder, pose, *, valid=None, lam=3e-3, max_iter=300, tol=1e-5,
+                      quadrature=4, emitter=(0.0, 0.0), x0=None, visibility="hard", width=1.0):
+    """TV-FISTA (eq. 11) scenes (B, C, h, w) at ``geometry``'s resolutions for poses (B, 3|6)."""
+    from .operators import Dense
+    from .solvers import tv_fista
+
+    photo = photo.to(torch.float64)
+    y, w = _bin_masked(photo, valid, geometry.wall.resolution)
+    pose = check_pose(torch.as_tensor(pose, dtype=torch.float64))
+    A = Transport(geometry, occluder, quadrature=quadrature, visibility=visibility, width=width,
+                  emitter=emitter, dtype=torch.float64, device=photo.device).matrix(pose)
+    op = Dense(A, geometry.wall.resolution, geometry.scene.resolution)
+    if x0 is not None:
+        x0 = x0.to(torch.float64)
+        if tuple(x0.shape[-2:]) != tuple(geometry.scene.resolution):
+            x0 = area_resample(x0, geometry.scene.resolution)
+    f, _ = tv_fista(op, y, lam, weights=None if valid is None else w.expand(y.shape[0], 1, -1, -1),
+                    max_iter=max_iter, tol=tol, x0=x0)
+    return f
+
+
+class OccluderLocalizer(torch.nn.Module):
+    """A thin module around :func:`localize` and :func:`refine` with a fixed configuration.
+
+    ``forward(photo, valid=None)`` returns ``(LocalizationResult, RefinementResult | None)``.
+    """
+
+    def __init__(self, geometry: Geometry, occluder: Occluder, search, *, refine: bool = True,
+                 localize_kwargs: dict | None = None, refine_kwargs: dict | None = None):
+        super().__init__()
+        _check_occluder(occluder)
+        self.geometry, self.occluder, self.search = geometry, occluder, _search_box(search)
+        self.do_refine = refine
+        self.localize_kwargs = dict(localize_kwargs or {})
+        self.refine_kwargs = dict(refine_kwargs or {})
+
+    def forward(self, photo: torch.Tensor, valid: torch.Tensor | None = None):
+        loc = localize(photo, self.geometry, self.occluder, dict(zip("xyz", self.search)), valid=valid,
+                       **self.localize_kwargs)
+        ref = None
+        if self.do_refine:
+            ref = refine(photo, self.geometry, self.occluder, loc.position, valid=valid, **self.refine_kwargs)
+        return loc, ref
+
+    def extra_repr(self) -> str:
+        return (f"occluder={self.occluder.name}, search={self.search}, refine={self.do_refine}, "
+                f"localize={self.localize_kwargs}, refine_kwargs={self.refine_kwargs}")
+
+
+_ = replace  # (dataclasses.replace re-exported for stage tweaks in user code)
