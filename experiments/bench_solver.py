@@ -212,9 +212,10 @@ def main() -> None:
             **first,
         }
 
-    # batch of 8 photos vs 1: each photo's reference is its converged PSNR (rel_change 1e-7, to save
-    # the 2000 iterations); both runs get the iterations the slowest of the 8 needs to stay in its band
-    trace_b, elapsed_b, _ = run(op, y_b, truth_b, args.lam, max_iter=args.ref_iters, tol=1e-7, gram=True)
+    # batch of 8 photos vs 1: each photo's reference is its converged PSNR (rel_change 1e-6, near the
+    # float32 floor, to save the 2000 iterations); both runs get the iterations the slowest of the 8
+    # needs to stay in its band
+    trace_b, elapsed_b, _ = run(op, y_b, truth_b, args.lam, max_iter=args.ref_iters, tol=1e-6, gram=True)
     ref_b = trace_b[-1]
     hits_b = [time_to_target(trace_b[:, i], elapsed_b, float(ref_b[i])) for i in range(len(y_b))]
     k_fix = max(hit[0] for hit in hits_b)
