@@ -10,7 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from torchperiscope._checks import PeriscopeError
-from torchperiscope.geometry import Geometry, Quadrature, ScenePlane, Wall, grid_quadrature
+from torchperiscope.geometry import Geometry, Quadrature, ScenePlane, Wall, area_resample, grid_quadrature
 from torchperiscope.occluders import card, card_with_bar, chair
 from torchperiscope.transport import (
     Transport,
@@ -123,17 +123,30 @@ def test_separable_and_general_paths_agree(mode):
         assert float((a - b).norm() / a.norm()) < 1e-8
 
 
-def test_soft_tends_to_hard():
+def test_soft_tends_to_pixel_area_coverage():
+    """Soft visibility is the shadow integrated over each wall pixel: as width -> 0 it tends to the
+    pixel-area average of the hard shadow (reference: hard visibility on a k-times finer wall, binned;
+    its own error falls like 1/k), not to the pixel-centre sample that ``hard`` is."""
     g = d11((5, 5), (21, 19))
     p = pose(0.4712, 0.5533, 0.2011)  # generic: no pixel centre on an edge
-    hard = transport_matrix(g, card(0.06), p, quadrature=2)
-    errs = [
-        float((transport_matrix(g, card(0.06), p, quadrature=2, visibility="soft", width=w) - hard).norm())
-        for w in (1.0, 0.1, 0.01, 0.001)
-    ]
-    # only (source, pixel) pairs within ~width of an edge differ: the Frobenius error falls like sqrt(width)
-    assert errs[0] > errs[1] > errs[2] > errs[3]
-    assert errs[3] < 3e-3 * float(hard.norm()) and errs[0] / errs[3] > 0.3 * 1000**0.5
+    occ, N = card(0.06), 25
+    free = transport_matrix(g, None, None, quadrature=2)[0]
+
+    def binned(k):  # the shadowed fraction area-averaged over each pixel, times the centre kernel
+        gf = g.with_resolution(wall=(21 * k, 19 * k))
+        hf = transport_matrix(gf, occ, p, quadrature=2)[0].T.reshape(N, 1, 21 * k, 19 * k)
+        ff = transport_matrix(gf, None, None, quadrature=2)[0].T.reshape(N, 1, 21 * k, 19 * k)
+        return (area_resample(hf, (21, 19)) / area_resample(ff, (21, 19))).reshape(N, -1).T * free
+
+    ref9, ref27 = binned(9), binned(27)
+    hard = transport_matrix(g, occ, p, quadrature=2)[0]
+    errs = [float((transport_matrix(g, occ, p, quadrature=2, visibility="soft", width=w)[0] - ref27).norm()
+                  / ref27.norm()) for w in (1.0, 0.1, 0.01, 0.001)]
+    assert errs[0] > errs[1] > errs[2] and errs[3] < 1.01 * errs[2]  # down to the reference floor
+    assert errs[3] < 2e-3  # the reference's own error at k = 27 (1.5e-3)
+    soft = transport_matrix(g, occ, p, quadrature=2, visibility="soft", width=1e-3)[0]
+    assert float((soft - ref9).norm()) > 2.5 * float((soft - ref27).norm())  # converging to the area average
+    assert float((hard - ref27).norm() / ref27.norm()) > 10 * errs[3]
 
 
 @pytest.mark.parametrize(

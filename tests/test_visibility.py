@@ -5,7 +5,7 @@ import torch
 
 from torchperiscope._checks import PeriscopeError
 from torchperiscope.occluders import from_polygons, load_mesh
-from torchperiscope.visibility import visibility
+from torchperiscope.visibility import edge_coverage, visibility
 
 D = 1.0
 XS = torch.linspace(0.05, 0.95, 10, dtype=torch.float64)  # pixel pitch 0.1
@@ -91,10 +91,27 @@ def test_merged_mesh_has_no_soft_seam(tmp_path):
         from_polygons([verts[:3], [verts[0], verts[2], verts[3]]]).vertices(zero), src, mode="soft", width=0.3
     )
     inside = merged[0, 0][(ZS > 0.52) & (ZS < 0.68)][:, (XS > 0.52) & (XS < 0.68)]  # shadow is [0.4, 0.8]^2
-    assert float(inside.max()) < 0.02  # only the outer edges, 1.5 px away: 2 sigmoid(-5)
+    outer = 2 * float(edge_coverage(torch.tensor(-1.5, dtype=torch.float64), 0.3))  # two edges 1.5 px away
+    assert float(inside.max()) < 1.05 * outer
     assert float(split[0, 0][(ZS > 0.52) & (ZS < 0.68)][:, (XS > 0.52) & (XS < 0.68)].max()) > 0.1
 
 
 def test_visibility_rejects_vertices_outside_the_slab():
     with pytest.raises(PeriscopeError, match="behind the wall"):
         _vis(_square(0.1, 0.1, 0.2, y=1.5), torch.zeros(1, 3, dtype=torch.float64))
+
+
+def test_edge_coverage_is_the_pixel_integral_of_a_logistic_edge():
+    """c(s) = int_{-1/2}^{1/2} sigmoid((s + t) / width) dt (midpoint rule, 20001 nodes), c(s) + c(-s) = 1,
+    the exact box coverage clamp(s + 1/2, 0, 1) as width -> 0, finite gradients far outside."""
+    s = torch.linspace(-4, 4, 81, dtype=torch.float64)
+    t = (torch.arange(20001, dtype=torch.float64) + 0.5) / 20001 - 0.5
+    for width in (0.05, 0.3, 1.0, 3.0):
+        ref = torch.sigmoid((s[:, None] + t[None]) / width).mean(1)
+        torch.testing.assert_close(edge_coverage(s, width), ref, atol=1e-9, rtol=0)
+        torch.testing.assert_close(edge_coverage(s, width) + edge_coverage(-s, width), torch.ones_like(s))
+    torch.testing.assert_close(edge_coverage(s, 1e-4), (s + 0.5).clamp(0, 1), atol=1e-4, rtol=0)
+    x = torch.tensor([-1e4, -50.0, 0.2, 60.0], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda v: edge_coverage(v, 0.25), (x,))
+    edge_coverage(x, 0.01).sum().backward()
+    assert bool(torch.isfinite(x.grad).all())

@@ -36,7 +36,7 @@ from torch import nn
 from ._checks import PeriscopeError, check_finite, check_positive, check_shape
 from .geometry import Geometry, Quadrature, grid_quadrature
 from .occluders import Occluder, check_pose
-from .visibility import check_between, edge_lines, project, shadow
+from .visibility import check_between, edge_coverage, edge_lines, project, shadow
 
 __all__ = ["transport_matrix", "render", "render_adjoint", "Transport", "expsum_inverse_square"]
 
@@ -158,8 +158,9 @@ def _rectangles(occluder: Occluder, V: torch.Tensor):
 
 
 def _step(d: torch.Tensor, mode: str, width: float) -> torch.Tensor:
-    """Coverage of a half-line ``d >= 0`` (pixels): hard indicator or sigmoid of width ``width``."""
-    return (d >= 0).to(d.dtype) if mode == "hard" else torch.sigmoid(d / width)
+    """Coverage of a half-line ``d >= 0`` (pixels): hard indicator at the pixel centre, or the soft
+    pixel-integrated edge of :func:`~torchperiscope.visibility.edge_coverage`."""
+    return (d >= 0).to(d.dtype) if mode == "hard" else edge_coverage(d, width)
 
 
 def _separable_factors(setup: _Setup, occluder, V, mode, width):
@@ -259,7 +260,7 @@ def _shadow_general(setup: _Setup, V: torch.Tensor, mode: str, width: float, f=N
     x0p, z0p = float(setup.xs[0]) / dxp, float(setup.zs[0]) / dzp  # pixel coords of sample (0, 0)
     sx = 1.0 if float(setup.xs[-1] - setup.xs[0]) >= 0 else -1.0  # index direction along x
     sz = 1.0 if float(setup.zs[-1] - setup.zs[0]) >= 0 else -1.0
-    pad = 0.0 if mode == "hard" else 16.0 * width  # sigmoid(-16) = 1e-7: the tails past it are dropped
+    pad = 0.0 if mode == "hard" else 0.5 + 16.0 * width  # coverage < 1e-7 past it: the tails are dropped
     with torch.no_grad():  # windows: index ranges of each (b, n) patch's shadows, padded for soft tails
         proj = project(V.detach()[:, None, None], P[None, :, :, None], g.depth) * scale
         fi = sx * (proj[..., 0].flatten(2) - x0p)  # (B, N, S*F*K) fractional column index

@@ -6,11 +6,15 @@ Distances on the wall are measured in *wall pixels* (x scaled by 1/pixel width, 
 height), so a soft width means the same on every axis.
 
 * hard: a wall point is shadowed when it lies inside (or on the boundary of) a projected polygon.
-* soft: a polygon covers a point with probability ``p = prod_edges sigmoid(-d_e / width)`` (``d_e``
-  the signed distance to the edge's line, positive outside), and visibility is the union over
-  polygons in log space, ``v = exp(sum_f log1p(-p_f))``. As ``width -> 0`` this tends to the hard
-  mask (1/2 on edges). Degenerate projections (a source in a polygon's plane, coincident projected
-  vertices) and zero-length edges are skipped, so values and gradients stay finite.
+* soft: the shadow as a camera pixel records it. Each edge is a logistic step of scale ``width``
+  (pixels; lens blur, penumbra of a finite source) integrated over the pixel's one-pixel footprint
+  across the edge (:func:`edge_coverage`); a polygon covers ``p = prod_edges coverage(-d_e)``
+  (``d_e`` the signed distance to the edge's line, positive outside) and visibility is the union
+  over polygons, ``v = exp(sum_f log1p(-p_f))``. As ``width -> 0`` an axis-aligned edge tends to the
+  exact pixel-area coverage ``clamp(1/2 - d, 0, 1)`` (the box integral is exact for axis-aligned
+  edges and a one-pixel approximation for oblique ones). Degenerate projections (a source in a
+  polygon's plane, coincident projected vertices) and zero-length edges are skipped, so values and
+  gradients stay finite.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import torch
 
 from ._checks import PeriscopeError, check_finite, check_positive, check_shape
 
-__all__ = ["project", "edge_lines", "shadow", "visibility", "check_between"]
+__all__ = ["project", "edge_lines", "edge_coverage", "shadow", "visibility", "check_between"]
 
 
 def check_between(vertices: torch.Tensor, depth: float, name: str = "occluder") -> None:
@@ -70,6 +74,21 @@ def edge_lines(proj: torch.Tensor, eps: float = 1e-9):
     return alpha, beta, gamma, edge_ok, face_ok
 
 
+def edge_coverage(s: torch.Tensor, width: float) -> torch.Tensor:
+    """Fraction of a one-pixel box covered by a logistic edge of scale ``width`` (pixels) whose
+    inside starts ``s`` pixels before the box centre (``s > 0``: the centre is inside):
+    ``int_{-1/2}^{1/2} sigmoid((s + t) / width) dt``, smooth, in [0, 1], ``c(s) + c(-s) = 1``;
+    ``width -> 0`` gives ``clamp(s + 1/2, 0, 1)``. Evaluated on the outer side only (no cancellation)."""
+    tau = float(width)
+
+    def outer(t):  # t <= 0
+        return tau * (torch.nn.functional.softplus((t + 0.5) / tau) - torch.nn.functional.softplus((t - 0.5) / tau))
+
+    a = -s.abs()
+    c = outer(a)
+    return torch.where(s < 0, c, 1 - c)
+
+
 def shadow(lines, u: torch.Tensor, v: torch.Tensor, mode: str = "hard", width: float = 1.0) -> torch.Tensor:
     """Shadowed fraction ``1 - visibility`` at pixel-unit points (u, v).
 
@@ -97,12 +116,13 @@ def shadow(lines, u: torch.Tensor, v: torch.Tensor, mode: str = "hard", width: f
     one_minus = 1 - torch.finfo(alpha.dtype).eps * 4
     log_v = None
     for f in range(F):
-        log_p = None
+        p = None
         for k in range(K):
             d = alpha[..., f, k] * u + beta[..., f, k] * v + gamma[..., f, k]
-            term = torch.nn.functional.logsigmoid(-d / width) * edge_ok[..., f, k]
-            log_p = term if log_p is None else log_p + term
-        p = torch.exp(log_p).clamp(max=one_minus) * face_ok[..., f]
+            ok = edge_ok[..., f, k]
+            term = torch.where(ok, edge_coverage(-d, width), torch.ones_like(d))
+            p = term if p is None else p * term
+        p = p.clamp(max=one_minus) * face_ok[..., f]
         lv = torch.log1p(-p)
         log_v = lv if log_v is None else log_v + lv
     return -torch.expm1(log_v)
