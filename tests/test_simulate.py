@@ -35,6 +35,12 @@ def test_ambient_field_is_smooth_with_unit_mean(gen):
     b = ambient_field((2, 3, 20, 30), gen)
     torch.testing.assert_close(b.mean((-2, -1)), torch.ones(2, 3, dtype=torch.float64))
     assert float(b.min()) > 0.6 and float((b[..., 1:, :] - b[..., :-1, :]).abs().max()) < 0.05
+    # physically shaped lamps, not the quadratic background the localization projects out
+    z, x = torch.meshgrid(torch.linspace(-1, 1, 20, dtype=torch.float64), torch.linspace(-1, 1, 30,
+                          dtype=torch.float64), indexing="ij")
+    Q = torch.stack([torch.ones_like(x), x, z, x * x, z * z, x * z]).flatten(1).T
+    r = b.flatten(2) - (b.flatten(2) @ torch.linalg.pinv(Q).T) @ Q.T
+    assert float(r.abs().amax(-1).median()) > 1e-3
 
 
 def test_simulation_hits_sbr_and_snr_and_converges_to_the_model():

@@ -39,19 +39,22 @@ def bin_photo(photo: torch.Tensor, resolution: tuple[int, int]) -> torch.Tensor:
 
 
 def ambient_field(
-    shape, generator: torch.Generator | None = None, dtype=torch.float64, variation: float = 0.3
+    shape, generator: torch.Generator | None = None, dtype=torch.float64, variation: float = 0.3, lamps: int = 3
 ):
-    """A smooth positive ambient field of mean 1, shape (B, C, H, W): a random low-order (degree 2)
-    polynomial across the wall with relative peak-to-peak ``variation`` (light from outside the
-    CFOV varies slowly across the wall)."""
+    """A smooth positive ambient field of mean 1, shape (B, C, H, W): the irradiance that ``lamps``
+    isotropic point lamps outside the hidden scene (random positions 0.3-1.5 wall widths in front
+    of the wall, up to one wall width beyond its edges; random colours) cast on the Lambertian wall,
+    ``d / r^3`` per lamp, rescaled to relative peak-to-peak ``variation``. Physically shaped, so it is
+    *not* in the low-order polynomial background that the localization projects out."""
     B, C, H, W = shape
-    z = torch.linspace(-1, 1, H, dtype=dtype)[:, None]
-    x = torch.linspace(-1, 1, W, dtype=dtype)[None, :]
-    basis = torch.stack(
-        [x.expand(H, W), z.expand(H, W), (x * x).expand(H, W) - 1 / 3, (z * z).expand(H, W) - 1 / 3, x * z]
-    )  # (5, H, W), zero-mean-ish
-    coef = torch.rand(B, C, 5, generator=generator, dtype=dtype) * 2 - 1
-    field_ = torch.einsum("bck,khw->bchw", coef, basis)
+    z = torch.linspace(1, 0, H, dtype=dtype)[:, None]  # wall coordinates in wall widths, row 0 on top
+    x = torch.linspace(0, 1, W, dtype=dtype)[None, :]
+    u = torch.rand(B, lamps, 3, generator=generator, dtype=dtype)
+    lx, lz, ld = 3 * u[..., 0] - 1, 3 * u[..., 1] - 1, 0.3 + 1.2 * u[..., 2]  # (B, lamps)
+    r2 = (x - lx[..., None, None]) ** 2 + (z - lz[..., None, None]) ** 2 + ld[..., None, None] ** 2
+    E = ld[..., None, None] / r2**1.5  # (B, lamps, H, W)
+    colour = 0.5 + torch.rand(B, C, lamps, generator=generator, dtype=dtype)
+    field_ = torch.einsum("bcl,blhw->bchw", colour, E / E.mean((-2, -1), keepdim=True))
     span = (field_.amax((-2, -1), keepdim=True) - field_.amin((-2, -1), keepdim=True)).clamp_min(1e-12)
     field_ = 1 + variation * (field_ - field_.mean((-2, -1), keepdim=True)) / span
     return field_ / field_.mean((-2, -1), keepdim=True)
