@@ -2,11 +2,14 @@
 
 import pytest
 import torch
+from _setups import d11, pose
 
 from torchperiscope._checks import PeriscopeError
+from torchperiscope.occluders import card, card_with_bar
 from torchperiscope.operators import (
     Dense,
     Differencing,
+    KroneckerSum,
     LinearOperator,
     MatrixFree,
     Weighted,
@@ -15,6 +18,7 @@ from torchperiscope.operators import (
     edge_weights,
     grad2d,
 )
+from torchperiscope.transport import transport_operator
 
 H, W, h, w = 13, 11, 7, 5  # odd, non-square: transposes and off-by-ones show
 B, C = 2, 3
@@ -70,6 +74,30 @@ def _factories():
     def dense_after_blur(gen):
         return dense(gen) @ matrix_free_autograd(gen)
 
+    def kronecker(gen):
+        return KroneckerSum(_rand(gen, 4, H, h), _rand(gen, 4, W, w))
+
+    def kronecker_batched(gen):
+        return KroneckerSum(_rand(gen, B, 4, H, h), _rand(gen, B, 4, W, w))
+
+    def transport_card(gen):  # the separable transport of a posed card, compressed (float64)
+        return transport_operator(d11((h, w), (H, W)), card(0.05), pose(0.52, 0.57, 0.30))
+
+    def transport_card_bar_uncompressed(gen):  # two rectangles, two poses, all L terms
+        p = torch.tensor([[0.52, 0.57, 0.30], [0.55, 0.6, 0.28]], dtype=F64)
+        return transport_operator(d11((h, w), (H, W)), card_with_bar(0.05), p, rtol=0)
+
+    def diff_transport(gen):  # its Gram by the Kronecker formula
+        return Differencing(H, W) @ transport_card(gen)
+
+    def uniform_weighted_diff_transport(gen):  # all pixels valid: still the Kronecker formula
+        wk = edge_weights(torch.full((1, 1, H, W), 0.7, dtype=F64))
+        return compose(Weighted(wk), Differencing(H, W), kronecker_batched(gen))
+
+    def weighted_diff_transport(gen):
+        wk = edge_weights(_rand(gen, 1, C, H, W).abs())
+        return compose(Weighted(wk), Differencing(H, W), transport_card(gen))
+
     return {
         "dense": dense,
         "dense_batched": dense_batched,
@@ -82,6 +110,13 @@ def _factories():
         "matrix_free": matrix_free,
         "matrix_free_autograd": matrix_free_autograd,
         "dense_after_blur": dense_after_blur,
+        "kronecker": kronecker,
+        "kronecker_batched": kronecker_batched,
+        "transport_card": transport_card,
+        "transport_card_bar_uncompressed": transport_card_bar_uncompressed,
+        "diff_transport": diff_transport,
+        "uniform_weighted_diff_transport": uniform_weighted_diff_transport,
+        "weighted_diff_transport": weighted_diff_transport,
     }
 
 
@@ -237,3 +272,44 @@ def test_bad_inputs_name_the_argument(gen):
         MatrixFree(_blur, None, (h, w), (h, w), batch_shape=(2,))
     with pytest.raises(PeriscopeError, match="ops: expected at least one"):
         compose()
+
+
+def test_kronecker_sum_matches_kron_and_compresses_to_its_rank(gen):
+    Fz, Ex = _rand(gen, B, 5, H, h), _rand(gen, B, 5, W, w)
+    Fz[:, 3:] = Fz[:, :2] * 2.0  # terms 3, 4 repeat the z-factors of 0, 1: Kronecker rank 3
+    Ex[:, 3:] = Ex[:, :2]
+    op = KroneckerSum(Fz, Ex)
+    A = torch.stack([sum(torch.kron(Fz[b, k], Ex[b, k]) for k in range(5)) for b in range(B)])
+    x = _rand(gen, B, C, h, w)
+    ref = (A[:, None] @ x.flatten(-2)[..., None]).reshape(B, C, H, W)
+    torch.testing.assert_close(op.apply(x), ref, rtol=1e-12, atol=1e-12)
+    small = op.compress(1e-12)
+    assert small.n_terms == 3 and small.batch_shape == (B, 1)
+    torch.testing.assert_close(small.apply(x), ref, rtol=1e-10, atol=1e-10)
+    # truncation: the error is the dropped singular values' share, at most rtol in Frobenius norm
+    loose = KroneckerSum(_rand(gen, 6, H, h), _rand(gen, 6, W, w)).compress(0.3)
+    full = KroneckerSum(loose.Fz, loose.Ex).compress(0.0)
+    assert loose.n_terms < 6 and full.n_terms == loose.n_terms
+    assert op.cost() == 5 * min(h * w * W + H * h * W, H * h * w + H * w * W)
+
+
+def test_differenced_kronecker_gram_takes_the_formula(gen, monkeypatch):
+    op = compose(
+        Weighted(edge_weights(torch.ones(1, 1, H, W, dtype=F64))),
+        Differencing(H, W),
+        KroneckerSum(_rand(gen, 4, H, h), _rand(gen, 4, W, w)),
+    )
+    ref = op.gram_matrix(chunk=7)  # chunk is ignored by the formula
+    monkeypatch.setattr(LinearOperator, "gram_matrix", lambda *a, **k: pytest.fail("column by column"))
+    torch.testing.assert_close(op.gram_matrix(), ref, rtol=0, atol=0)
+    mat = _materialize(op)
+    torch.testing.assert_close(ref, mat.mT @ mat, rtol=1e-12, atol=1e-10)
+
+
+def test_kronecker_sum_bad_input():
+    with pytest.raises(PeriscopeError, match="Ex: expected the leading dims"):
+        KroneckerSum(torch.zeros(3, H, h), torch.zeros(2, W, w))
+    with pytest.raises(PeriscopeError, match="Fz: expected shape"):
+        KroneckerSum(torch.zeros(H, h), torch.zeros(W, w))
+    with pytest.raises(PeriscopeError, match="rtol"):
+        KroneckerSum(torch.zeros(3, H, h), torch.zeros(3, W, w)).compress(-1.0)

@@ -330,8 +330,13 @@ def test_matrix_free_operator_runs_the_plain_path(gen):
     mf = MatrixFree(op.apply, None, (h, w), (H, W))
     f_mf, hist = tv_fista(mf, y, 0.01, max_iter=8, tol=0.0, gram="auto")
     f_d, _ = tv_fista(op, y, 0.01, max_iter=8, tol=0.0, gram=False)
-    assert not hist.gram  # 35 applications to build a Gram > 8 iterations x 2 images x 2 applications
-    assert tv_fista(mf, y, 0.01, max_iter=9, tol=0.0)[1].gram  # 35 <= 36: now the Gram pays
+    assert not hist.gram
+    # the cost model (solvers._use_gram), in multiply-adds: K = D A with cost(A) = 143 * 35 (the
+    # dense default of a MatrixFree) + cost(D) = 286; build 35 * 5291, a plain iteration
+    # 2 images * 2 * 5291 = 21164, a Gram iteration 2 * 4 * 35^2 = 9800: break-even after 16.3
+    assert not tv_fista(mf, y, 0.01, max_iter=16, tol=0.0)[1].gram
+    assert tv_fista(mf, y, 0.01, max_iter=17, tol=0.0)[1].gram
+    assert not tv_fista(MatrixFree(op.apply, None, (h, w), (H, W), cost=100), y, 0.01, max_iter=17)[1].gram
     torch.testing.assert_close(f_mf, f_d, rtol=0, atol=1e-10)
 
 

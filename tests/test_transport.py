@@ -18,6 +18,7 @@ from torchperiscope.transport import (
     render,
     render_adjoint,
     transport_matrix,
+    transport_operator,
 )
 
 REF = SHARED / "reference" / "transport"
@@ -206,6 +207,49 @@ def test_render_adjoint(occ, p, gen):
     # render equals the matrix product
     A = transport_matrix(g, occ, th, quadrature=2)[0]
     torch.testing.assert_close(Ax.flatten(-2), x.flatten(-2) @ A.T, rtol=1e-10, atol=1e-14)
+
+
+@pytest.mark.parametrize(
+    "occ,p",
+    [
+        (card(0.05), [[0.52, 0.57, 0.30]]),
+        (card_with_bar(), [[0.475, 0.57, 0.214], [0.5, 0.6, 0.25]]),  # two poses: batch (2, 1)
+        (chair(), [[0.52, 0.6, 0.23]]),  # general path: the dense matrix
+    ],
+)
+def test_transport_operator_equals_the_matrix(occ, p, gen):
+    g = d11((29, 36), (63, 63))
+    th = torch.tensor(p, dtype=torch.float64)
+    A = transport_matrix(g, occ, th, quadrature=2)
+    op = transport_operator(g, occ, th, quadrature=2)
+    x = torch.rand(len(p), 3, 29, 36, generator=gen, dtype=torch.float64)
+    ref = (A[:, None] @ x.flatten(-2)[..., None]).reshape(len(p), 3, 63, 63)
+    torch.testing.assert_close(op.apply(x), ref, rtol=1e-9, atol=1e-9 * float(ref.abs().max()))
+    assert op.batch_shape == (() if len(p) == 1 else (len(p), 1))
+    if occ.name != "chair":  # separable: few terms (float64 epsilon), and the module method agrees
+        assert type(op).__name__ == "KroneckerSum" and op.n_terms <= 24
+        T = Transport(g, occ, quadrature=2, dtype=torch.float64)
+        torch.testing.assert_close(T.operator(th).apply(x), op.apply(x), rtol=1e-12, atol=0)
+        # float32 compresses to float32 epsilon: fewer terms, same operator to ~1e-6
+        op32 = transport_operator(g, occ, th.float(), quadrature=2)
+        assert op32.n_terms < op.n_terms
+        assert float((op32.apply(x.float()).double() - ref).norm() / ref.norm()) < 2e-6
+
+
+def test_transport_operator_passes_gradients_to_the_pose(gen):
+    g = d11((7, 9), (13, 11))
+    x = torch.rand(1, 3, 7, 9, generator=gen, dtype=torch.float64)
+    y = torch.rand(1, 3, 13, 11, generator=gen, dtype=torch.float64)
+    kw = dict(quadrature=2, visibility="soft", width=1.0)
+
+    def grad(build):
+        th = pose(0.5, 0.57, 0.28).requires_grad_(True)
+        return torch.autograd.grad((build(th) * y).sum(), th)[0]
+
+    via_op = grad(lambda th: transport_operator(g, card(0.05), th, **kw).apply(x))
+    via_matrix = grad(lambda th: render(x, g, card(0.05), th, **kw))
+    assert float(via_op.abs().max()) > 0
+    torch.testing.assert_close(via_op, via_matrix, rtol=1e-10, atol=1e-12)
 
 
 def test_float32_matches_float64():

@@ -10,7 +10,8 @@ through the tensors they hold, so ``Dense(A(theta), ...)`` passes gradients to `
 Algebra: :meth:`LinearOperator.apply`, :meth:`~LinearOperator.adjoint`, :meth:`~LinearOperator.gram`
 (``A^T A x``), :meth:`~LinearOperator.sqnorm` (largest eigenvalue of ``A^T A``), ``A @ B``
 (composition), :meth:`~LinearOperator.gram_matrix` (the explicit ``N x N`` matrix ``A^T A``, cheap
-per iteration when ``N << M``).
+per iteration when ``N << M``), :meth:`~LinearOperator.cost` (multiply-adds of one application to
+one image: the estimate solvers use to choose between the operator and its explicit Gram).
 
 Example:
     >>> import torch
@@ -36,6 +37,7 @@ __all__ = [
     "LinearOperator",
     "Dense",
     "MatrixFree",
+    "KroneckerSum",
     "Differencing",
     "Weighted",
     "Composition",
@@ -84,6 +86,19 @@ def edge_weights(w: torch.Tensor) -> torch.Tensor:
     wx = torch.nn.functional.pad(w[..., :, 1:] * w[..., :, :-1], (0, 1))
     wz = torch.nn.functional.pad(w[..., 1:, :] * w[..., :-1, :], (0, 0, 0, 1))
     return torch.stack((wx, wz), dim=-3)
+
+
+def _broadcast_shapes(*shapes: Sequence[int]) -> tuple[int, ...]:
+    """``torch.broadcast_shapes`` without its first-call cost (it imports sympy: ~0.4 s)."""
+    n = max((len(s) for s in shapes), default=0)
+    out = [1] * n
+    for s in shapes:
+        for i, d in enumerate(s, n - len(s)):
+            if d != 1:
+                if out[i] not in (1, d):
+                    raise PeriscopeError(f"shapes {[tuple(s) for s in shapes]} do not broadcast")
+                out[i] = d
+    return tuple(out)
 
 
 def _batch_shape(shape: Sequence[int], name: str) -> tuple[int, ...]:
@@ -137,6 +152,14 @@ class LinearOperator:
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         return self.apply(x)
+
+    def cost(self) -> int:
+        """Multiply-adds of one :meth:`apply` (or :meth:`adjoint`) to one image, an estimate.
+
+        The default is that of an explicit matrix, ``in_size * out_size``; operators with a cheaper
+        structure say so. Solvers compare it with the ``N^2`` of an explicit Gram per iteration.
+        """
+        return self.in_size * self.out_size
 
     def __matmul__(self, other: LinearOperator) -> Composition:
         return Composition(self, other)
@@ -249,6 +272,11 @@ class LinearOperator:
             G[..., start:, start:stop] = tail
         return G.tril() + G.tril(-1).mT
 
+    def _gram_after(self, outer: list[LinearOperator]) -> torch.Tensor | None:
+        """The explicit Gram of ``compose(*outer, self)`` by a structured formula, or None (then
+        :meth:`gram_matrix` goes column by column)."""
+        return None
+
     def __repr__(self) -> str:
         batch = f", batch_shape={self.batch_shape}" if self.batch_shape else ""
         return f"{type(self).__name__}(in_shape={self.in_shape}, out_shape={self.out_shape}{batch})"
@@ -311,7 +339,8 @@ class MatrixFree(LinearOperator):
     ``forward_fn`` maps (*lead, *in_shape) -> (*lead, *out_shape) and must be linear; ``adjoint_fn``
     maps back. With ``adjoint_fn=None`` the adjoint is the vector-Jacobian product of
     ``forward_fn`` (exact for a linear map, and itself differentiable). The callables take dtype and
-    device from their input; :meth:`to` returns the operator unchanged.
+    device from their input; :meth:`to` returns the operator unchanged. ``cost``: multiply-adds per
+    image of one application (:meth:`LinearOperator.cost`; default that of a dense matrix).
     """
 
     def __init__(
@@ -324,10 +353,15 @@ class MatrixFree(LinearOperator):
         batch_shape: Sequence[int] = (),
         dtype: torch.dtype | None = None,
         device: torch.device | None = None,
+        cost: int | None = None,
     ):
         super().__init__(in_shape, out_shape, batch_shape, dtype, device)
         self.forward_fn = forward_fn
         self.adjoint_fn = adjoint_fn
+        self._cost = cost
+
+    def cost(self) -> int:
+        return self._cost if self._cost is not None else super().cost()
 
     def apply(self, x: torch.Tensor) -> torch.Tensor:
         self._check_in(x)
@@ -343,6 +377,181 @@ class MatrixFree(LinearOperator):
         return vjp(y.expand_as(out))[0]
 
 
+class KroneckerSum(LinearOperator):
+    """A sum of Kronecker products: ``A = sum_l Fz[l] (x) Ex[l]``, scenes (.., h, w) -> (.., H, W).
+
+    ``Fz`` is (L, H, h) and ``Ex`` (L, W, w) (shared by every photo), or (B, L, H, h) and
+    (B, L, W, w) (one operator per photo, shared by the channels; batch 1 is stored as shared).
+    Entry ``A[iz * W + ix, r * w + c] = sum_l Fz[l, iz, r] * Ex[l, ix, c]`` (the flattening of
+    :class:`Dense`), so an image is mapped as ``sum_l Fz[l] @ x @ Ex[l]^T`` without forming A:
+    ``L * min(h w W + H h W, H h w + H w W)`` multiply-adds instead of ``H W h w``
+    (:meth:`cost`). :func:`torchperiscope.transport.transport_operator` builds one for a posed
+    occluder; autograd flows through the factors.
+
+    Example:
+        >>> gen = torch.Generator().manual_seed(0)
+        >>> Fz, Ex = torch.rand(3, 13, 7, generator=gen), torch.rand(3, 11, 5, generator=gen)
+        >>> op = KroneckerSum(Fz, Ex)
+        >>> A = sum(torch.kron(Fz[l], Ex[l]) for l in range(3))  # (13 * 11, 7 * 5)
+        >>> x = torch.rand(2, 3, 7, 5, generator=gen)
+        >>> torch.allclose(op.apply(x).flatten(-2), x.flatten(-2) @ A.T, rtol=1e-5)
+        True
+        >>> op.compress(1e-6).n_terms <= 3
+        True
+    """
+
+    def __init__(self, Fz: torch.Tensor, Ex: torch.Tensor):
+        for name, F in (("Fz", Fz), ("Ex", Ex)):
+            if not isinstance(F, torch.Tensor) or F.ndim not in (3, 4):
+                got = tuple(F.shape) if isinstance(F, torch.Tensor) else type(F).__name__
+                raise PeriscopeError(
+                    f"{name}: expected shape (L, rows, cols) or (B, L, rows, cols), got {got}"
+                )
+        if Fz.ndim != Ex.ndim or Fz.shape[: Fz.ndim - 2] != Ex.shape[: Ex.ndim - 2]:
+            raise PeriscopeError(
+                f"Ex: expected the leading dims {tuple(Fz.shape[:-2])} of Fz, got {tuple(Ex.shape)}"
+            )
+        if Fz.dtype != Ex.dtype or Fz.device != Ex.device:
+            raise PeriscopeError(f"Ex: expected Fz's dtype {Fz.dtype} and device {Fz.device}")
+        check_finite(Fz.detach(), "Fz")
+        check_finite(Ex.detach(), "Ex")
+        if Fz.ndim == 4 and Fz.shape[0] == 1:
+            Fz, Ex = Fz[0], Ex[0]
+        batch = () if Fz.ndim == 3 else (Fz.shape[0], 1)
+        super().__init__(
+            Fz.shape[-1:] + Ex.shape[-1:], Fz.shape[-2:-1] + Ex.shape[-2:-1], batch, Fz.dtype, Fz.device
+        )
+        # stored as (*batch, L, rows, cols) so that they broadcast against (..., B, C, L, ., .)
+        self.Fz = Fz if Fz.ndim == 3 else Fz[:, None]
+        self.Ex = Ex if Ex.ndim == 3 else Ex[:, None]
+
+    @property
+    def n_terms(self) -> int:
+        """The number L of Kronecker products."""
+        return self.Fz.shape[-3]
+
+    def cost(self) -> int:
+        (H, W), (h, w) = self.out_shape, self.in_shape
+        return self.n_terms * min(h * w * W + H * h * W, H * h * w + H * w * W)
+
+    def _x_first(self) -> bool:
+        (H, W), (h, w) = self.out_shape, self.in_shape
+        return h * w * W + H * h * W <= H * h * w + H * w * W
+
+    def _terms(self, x: torch.Tensor, A: torch.Tensor, B: torch.Tensor, A_first: bool) -> torch.Tensor:
+        """``sum_l A[l] @ x @ B[l]^T`` for x (..., p, q), A (*batch, L, P, p), B (*batch, L, Q, q).
+
+        The second product contracts the terms and one image axis at once (one matmul with an
+        inner size of L * p or L * q), in chunks of terms that bound the intermediate's size."""
+        L = A.shape[-3]
+        lead = _broadcast_shapes(x.shape[:-2], A.shape[:-3])
+        per_term = math.prod(lead) * max(A.shape[-2] * x.shape[-1], x.shape[-2] * B.shape[-2])
+        step = max(1, min(L, _CHUNK_ELEMENTS // max(per_term, 1)))
+        out = None
+        x = x.unsqueeze(-3)  # (..., 1, p, q) against the factors' (*batch, L, ., .)
+        for l0 in range(0, L, step):
+            a, b = A[..., l0 : l0 + step, :, :], B[..., l0 : l0 + step, :, :]
+            if A_first:  # u_l = A_l x: (..., l, P, q); then [u_1 .. u_l] @ [B_1 .. B_l]^T
+                u = (a @ x).movedim(-3, -2).flatten(-2)  # (..., P, l q)
+                part = u @ b.movedim(-3, -2).flatten(-2).mT  # (*batch, l q, Q)
+            else:  # t_l = x B_l^T: (..., l, p, Q); then [A_1 .. A_l] @ [t_1; ..; t_l]
+                t = (x @ b.mT).flatten(-3, -2)  # (..., l p, Q)
+                part = a.movedim(-3, -2).flatten(-2) @ t  # (*batch, P, l p) @ (..., l p, Q)
+            out = part if out is None else out + part
+        return out
+
+    def apply(self, x: torch.Tensor) -> torch.Tensor:
+        self._check_in(x)
+        return self._terms(x, self.Fz, self.Ex, not self._x_first())
+
+    def adjoint(self, y: torch.Tensor) -> torch.Tensor:
+        self._check_out(y)
+        return self._terms(y, self.Fz.mT, self.Ex.mT, self._x_first())  # apply's order, reversed
+
+    def _apply_basis(self, start: int, stop: int, nb: int) -> torch.Tensor:
+        w = self.in_shape[1]
+        j = torch.arange(start, stop, device=self.Fz.device)
+        cols = torch.einsum(
+            "...lak,...lxk->k...ax", self.Fz[..., j // w], self.Ex[..., j % w]
+        )  # (k, *batch, H, W): the columns themselves
+        return cols if self.batch_shape else cols.reshape(stop - start, *(1,) * nb, *self.out_shape)
+
+    def gram_matrix(self, *, chunk: int | None = None) -> torch.Tensor:
+        """``A^T A`` (*batch, N, N) from the factors, ``sum_kl (Fz_k^T Fz_l) (x) (Ex_k^T Ex_l)``:
+        ``L^2 N^2`` multiply-adds instead of ``N`` products with ``A^T`` (``chunk`` is unused)."""
+        return self._gram_after([])
+
+    def _gram_after(self, outer: list[LinearOperator]) -> torch.Tensor | None:
+        """Gram of ``[Weighted(c)] @ [Differencing] @ self`` for a uniform weight ``c``: the
+        differences of a Kronecker sum are two Kronecker sums (differences of the rows of ``Ex``,
+        then of ``Fz``), each Gram by the formula of :meth:`gram_matrix`."""
+        scale, ops = 1.0, list(outer)
+        if ops and isinstance(ops[0], Weighted):
+            w = ops[0].w.detach()
+            if len(ops) > 1 and isinstance(ops[1], Differencing):  # entries D leaves at 0 do not count
+                w = torch.cat((w[..., 0, :, :-1].flatten(), w[..., 1, :-1, :].flatten()))
+            if not bool((w == w.flatten()[0]).all()):
+                return None
+            scale, ops = w.flatten()[0] ** 2, ops[1:]
+        if ops and isinstance(ops[-1], Differencing):
+            ops = ops[:-1]
+            parts = [(self.Fz, self.Ex.diff(dim=-2)), (self.Fz.diff(dim=-2), self.Ex)]
+        else:
+            parts = [(self.Fz, self.Ex)]
+        if ops:
+            return None
+        h, w = self.in_shape
+        G = 0
+        for Fz, Ex in parts:
+            P = torch.einsum("...kar,...las->...klrs", Fz, Fz).flatten(-4, -3)  # (*b, L^2, h, h)
+            Q = torch.einsum("...kbc,...lbd->...klcd", Ex, Ex).flatten(-4, -3)  # (*b, L^2, w, w)
+            G = G + torch.einsum("...krs,...kcd->...rcsd", P, Q).reshape(*P.shape[:-3], h * w, h * w)
+        batch = _broadcast_shapes(self.batch_shape, *(op.batch_shape for op in outer))
+        G = G * scale
+        return G.expand(*batch, h * w, h * w) if batch else G
+
+    def compress(self, rtol: float | None = None) -> KroneckerSum:
+        """The same operator with fewer terms: relative Frobenius error ``<= rtol``.
+
+        ``A`` rearranged as the (H h) x (W w) matrix ``sum_l vec(Fz[l]) vec(Ex[l])^T`` has rank
+        ``<= L``; its truncated SVD (QR of both factor stacks, SVD of the L x L core, in float64)
+        gives the fewest terms for the tolerance (Van Loan & Pitsianis). ``rtol`` defaults to
+        ``sqrt(L) * eps`` of the factors' dtype, the rounding level of a sum of L terms (exact to
+        working precision). For a card occluder's transport (126^2 wall, 50^2 scene, L = 108) that
+        keeps 6 terms in float32 and 17 in float64. The SVD has no useful derivative for the
+        dropped terms: compress factors that do not need autograd.
+        """
+        if rtol is None:
+            rtol = math.sqrt(self.n_terms) * torch.finfo(self.dtype).eps
+        if not (math.isfinite(float(rtol)) and float(rtol) >= 0):
+            raise PeriscopeError(f"rtol: expected a finite number >= 0, got {rtol!r}")
+        L = self.n_terms
+        F = self.Fz.detach().double().flatten(-2)  # (*batch, L, H h)
+        E = self.Ex.detach().double().flatten(-2)
+        Qf, Rf = torch.linalg.qr(F.mT)  # (*batch, Hh, L), (*batch, L, L)
+        Qe, Re = torch.linalg.qr(E.mT)
+        U, S, Vh = torch.linalg.svd(Rf @ Re.mT)
+        tail = S.square().flip(-1).cumsum(-1).flip(-1).sqrt()  # tail[k] = ||S[k:]||
+        keep = (tail > float(rtol) * tail[..., :1]).sum(-1)
+        r = max(1, int(keep.max()))
+        if r >= L:
+            return self
+        sq = S[..., :r].sqrt()
+        Fz = (Qf @ (U[..., :r] * sq[..., None, :])).mT.reshape(*F.shape[:-2], r, *self.Fz.shape[-2:])
+        Ex = (Qe @ (Vh[..., :r, :].mT * sq[..., None, :])).mT.reshape(*E.shape[:-2], r, *self.Ex.shape[-2:])
+        Fz, Ex = Fz.to(self.dtype), Ex.to(self.dtype)
+        if self.batch_shape:
+            Fz, Ex = Fz[:, 0], Ex[:, 0]
+        return KroneckerSum(Fz, Ex)
+
+    def to(self, dtype=None, device=None) -> KroneckerSum:
+        Fz, Ex = (F if not self.batch_shape else F[:, 0] for F in (self.Fz, self.Ex))
+        return KroneckerSum(Fz.to(dtype=dtype, device=device), Ex.to(dtype=dtype, device=device))
+
+    def __repr__(self) -> str:
+        return super().__repr__()[:-1] + f", n_terms={self.n_terms})"
+
+
 class Differencing(LinearOperator):
     """The differencing matrix D of eq. 11 on an (H, W) grid: (..., H, W) -> (..., 2, H, W).
 
@@ -354,6 +563,9 @@ class Differencing(LinearOperator):
 
     def __init__(self, H: int, W: int):
         super().__init__((H, W), (2, H, W))
+
+    def cost(self) -> int:
+        return 2 * self.in_size
 
     def apply(self, x: torch.Tensor) -> torch.Tensor:
         self._check_in(x)
@@ -383,6 +595,9 @@ class Weighted(LinearOperator):
         super().__init__(w.shape[2:], w.shape[2:], w.shape[:2], w.dtype, w.device)
         self.w = w
 
+    def cost(self) -> int:
+        return self.in_size
+
     def apply(self, x: torch.Tensor) -> torch.Tensor:
         self._check_in(x)
         return x * self.w
@@ -407,11 +622,14 @@ class Composition(LinearOperator):
                 f"inner: expected out_shape {outer.in_shape} to match the outer operator's in_shape, "
                 f"got {inner.out_shape}"
             )
-        batch = torch.broadcast_shapes(outer.batch_shape, inner.batch_shape)
+        batch = _broadcast_shapes(outer.batch_shape, inner.batch_shape)
         dtype = outer.dtype if outer.dtype is not None else inner.dtype
         device = outer.device if outer.device is not None else inner.device
         super().__init__(inner.in_shape, outer.out_shape, batch, dtype, device)
         self.outer, self.inner = outer, inner
+
+    def cost(self) -> int:
+        return self.outer.cost() + self.inner.cost()
 
     def apply(self, x: torch.Tensor) -> torch.Tensor:
         return self.outer.apply(self.inner.apply(x))
@@ -421,6 +639,18 @@ class Composition(LinearOperator):
 
     def _apply_basis(self, start: int, stop: int, nb: int) -> torch.Tensor:
         return self.outer.apply(self.inner._apply_basis(start, stop, nb))
+
+    def _factors(self) -> list[LinearOperator]:
+        """The chain of non-composite factors, outermost first."""
+        out = []
+        for op in (self.outer, self.inner):
+            out += op._factors() if isinstance(op, Composition) else [op]
+        return out
+
+    def gram_matrix(self, *, chunk: int | None = None) -> torch.Tensor:
+        ops = self._factors()
+        G = ops[-1]._gram_after(ops[:-1])  # e.g. differences of a Kronecker sum: a formula
+        return G if G is not None else super().gram_matrix(chunk=chunk)
 
     def _adjoint_tail(self, y: torch.Tensor, start: int) -> torch.Tensor:
         return self.inner._adjoint_tail(self.outer.adjoint(y), start)

@@ -42,7 +42,9 @@ __all__ = [
 ]
 
 
-TIKHONOV_GRID = [1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0]  # reports pick the best of these against the truth
+# reports pick the best of these against the truth: 10^-6 .. 10^2 in half decades (one Gram and one
+# eigendecomposition serve the whole grid, so each value costs two N x N products)
+TIKHONOV_GRID = [10.0 ** (e / 2) for e in range(-12, 5)]
 
 
 # ---------------------------------------------------------------------------------------- building
@@ -188,13 +190,14 @@ def _stage_localize(ctx) -> dict:
 
 
 def _operator(cfg: Config, position, geom=None):
-    """The dense transport operator at the working resolutions for an occluder position."""
-    from .operators import Dense
-    from .transport import transport_matrix
+    """The transport operator at the working resolutions for an occluder position, shared by the
+    channels: the compressed Kronecker factors on the separable path (cards), else the dense
+    matrix (:func:`~torchperiscope.transport.transport_operator`)."""
+    from .transport import transport_operator
 
     device, dtype = _device_dtype(cfg)
     geom = geom or build_geometry(cfg)
-    A = transport_matrix(
+    return transport_operator(
         geom,
         build_occluder(cfg),
         pose_tensor(cfg, position, dtype).to(device),
@@ -202,7 +205,6 @@ def _operator(cfg: Config, position, geom=None):
         device=device,
         **_transport_kw(cfg),
     )
-    return Dense(A[0], geom.wall.resolution, geom.scene.resolution)  # one pose: (M, N) shared by the channels
 
 
 def _solve(cfg: Config, photo, valid, position):
@@ -210,7 +212,7 @@ def _solve(cfg: Config, photo, valid, position):
 
     op = _operator(cfg, position)
     S = cfg.solver
-    device, dtype = op.A.device, op.A.dtype
+    device, dtype = op.device, op.dtype
     f, hist = tv_fista(
         op,
         photo[None].to(device=device, dtype=dtype),
@@ -257,7 +259,7 @@ def _stage_evaluate(ctx) -> dict:
     from .analysis import cfov_polygon
     from .geometry import area_resample
     from .metrics import compare
-    from .solvers import least_squares, select_lambda, tikhonov
+    from .solvers import NormalEquations, select_lambda
 
     geom = build_geometry(cfg)
     position = ctx["refine"]["position"]
@@ -269,19 +271,16 @@ def _stage_evaluate(ctx) -> dict:
     if truth is not None:
         op = _operator(cfg, position)
         gt = area_resample(torch.as_tensor(truth)[None].double(), geom.scene.resolution)
-        y = ctx["photo"]["photo"][None].to(op.A.dtype)
-        w = ctx["photo"]["valid"][None].to(op.A.dtype)
+        y = ctx["photo"]["photo"][None].to(device=op.device, dtype=op.dtype)
+        w = ctx["photo"]["valid"][None].to(device=op.device, dtype=op.dtype)
         f = ctx["refine"]["scene"][None]
         m = out["metrics"]
         m.update(compare(f, gt))
         m["localization_only"] = compare(ctx["reconstruct"]["scene"][None], gt)
-        ls = least_squares(op, y, w, cfg.solver.differencing)
+        normal = NormalEquations(op, y, w, cfg.solver.differencing)  # one Gram for LS and the grid
+        ls = normal(0.0).cpu()
         m["least_squares"] = compare(ls, gt)
-        lam, tk, _ = select_lambda(
-            lambda lam: tikhonov(op, y, lam, weights=w, differencing=cfg.solver.differencing),
-            gt.to(y.dtype),
-            TIKHONOV_GRID,
-        )
+        lam, tk, _ = select_lambda(lambda lam: normal(lam).cpu(), gt.to(y.dtype), TIKHONOV_GRID)
         m["tikhonov"] = {**compare(tk, gt), "lam": lam}
         tp = ctx["photo"].get("true_position")
         if tp is not None:

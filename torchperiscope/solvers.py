@@ -66,12 +66,16 @@ __all__ = [
     "tv_fista",
     "least_squares",
     "tikhonov",
+    "NormalEquations",
     "select_lambda",
     "UnrolledTVFISTA",
 ]
 
 _MARGIN = 1.05  # safe step 1 / (margin * L): power iteration underestimates L
-_GRAM_SPEEDUP = 32  # building an explicit Gram (BLAS-3) ~ N / 32 memory-bound iterations (CPU)
+# A product with an explicit matrix and a few right-hand sides streams the matrix from memory: about
+# 4x the time per multiply-add of a matrix-matrix product (measured, 126^2 x 50^2 float32 transport,
+# 3 channels, CPU: 5.7 vs 22-26 GMAC/s). See _use_gram for the cost model.
+_STREAM = 4
 
 
 def tv_norm(f: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
@@ -208,18 +212,41 @@ class _Problem:
 
         Block power iteration (:meth:`~torchperiscope.operators.LinearOperator.sqnorm`) stopped at a
         relative change <= ``rtol`` underestimates by about ``rtol / (1 - r^2)``, ``r`` the ratio of
-        the 5th to the 1st eigenvalue: 1e-4 stays far inside the 1.05 margin of the step.
+        the 5th to the 1st eigenvalue: 1e-4 stays far inside the 1.05 margin of the step. Measured
+        on ``D A`` of the D11 card at 25^2, 40^2 and 50^2 (126^2 wall): 16-21 iterations (50-70 ms,
+        a fifth of a 50^2 3-channel solve), underestimates <= 2.5e-4; 1e-3 would save 5 iterations
+        but left a 2.8 % underestimate on a small random problem with a small eigengap.
         """
         # Q = K^T K is symmetric PSD: lambda_max(Q) = sqrt(lambda_max(Q^T Q))
         L = self.Q.sqnorm(rtol=rtol).sqrt() if self.Q is not None else self.K.sqnorm(rtol=rtol)
         return L.expand(self.lam_eff.shape)
 
 
-def _is_explicit(op: LinearOperator) -> bool:
-    """True when ``op`` is Dense factors and cheap diagonal/stencil factors (Gram by one BLAS-3 product)."""
+def _time(op: LinearOperator) -> float:
+    """Estimated time of one application to one image, in matrix-matrix multiply-adds."""
     if isinstance(op, Composition):
-        return _is_explicit(op.outer) and _is_explicit(op.inner)
-    return isinstance(op, (Dense, Weighted, Differencing))
+        return _time(op.outer) + _time(op.inner)
+    return op.cost() * (_STREAM if isinstance(op, Dense) else 1)
+
+
+def _use_gram(K: LinearOperator, n_images: int, n_iter: int) -> bool:
+    """The cost model of ``gram="auto"``: is the explicit ``N x N`` Gram cheaper over ``n_iter``?
+
+    In multiply-adds at matrix-matrix speed (:meth:`~torchperiscope.operators.LinearOperator.cost`,
+    explicit matrices streamed at ``_STREAM`` times that): a plain iteration applies ``K`` and
+    ``K^T`` to every image, ``2 n_images time(K)``; a Gram iteration applies the explicit Gram,
+    ``n_images _STREAM N^2``; building each distinct Gram costs ``N cost(K)`` (one product with
+    ``K^T`` per unit vector, matrix-matrix). The Gram is used when ``N <= M / 2`` and
+    ``build + n_iter gram_iteration < n_iter plain_iteration``. Examples: a dense 126^2 x 50^2
+    ``A`` with 3 channels breaks even after ~110 iterations; the compressed
+    :class:`~torchperiscope.operators.KroneckerSum` of a card's transport never does (its
+    iteration is cheaper than the Gram's).
+    """
+    N, M = K.in_size, K.out_size
+    if 2 * N > M:
+        return False
+    build = math.prod(K.batch_shape) * N * K.cost()
+    return build + n_iter * n_images * _STREAM * N * N < n_iter * 2 * n_images * _time(K)
 
 
 def _squeeze_gram(G: torch.Tensor) -> torch.Tensor:
@@ -291,11 +318,8 @@ def _build(
     zn = torch.linalg.vector_norm(z.double().flatten(2), dim=-1)
     lam_eff = (lam * zn * k1 / math.sqrt(h * w)).to(y.dtype)
     prob = _Problem(K, z, lam_eff, k1.square() / (h * w))
-    N, M = h * w, K.out_size
-    n_gram = math.prod(K.batch_shape)
-    if gram == "auto":  # cost of building the Gram(s), in plain iterations (2 applications per image)
-        build = n_gram * N / (_GRAM_SPEEDUP if _is_explicit(K) else 2 * B * C)
-        gram = 2 * N <= M and build <= n_iter
+    if gram == "auto":
+        gram = _use_gram(K, B * C, n_iter)
     if gram:
         prob.Q = Dense(_squeeze_gram(K.gram_matrix()), (h, w), (h, w))
         prob.b = K.adjoint(z)
@@ -390,9 +414,13 @@ def tv_fista(
         callback: ``callback(it, f, history)`` after each iteration; a truthy return stops.
         x0: starting scene (B, C, h, w); default zeros.
         gram: use the precomputed ``K^T K`` (N x N) and ``K^T z`` so an iteration costs O(N^2)
-            instead of O(M N). ``"auto"``: when ``N <= M / 2`` and building it is estimated cheaper
-            than ``max_iter`` plain iterations (for an explicit matrix, building costs about
-            ``N / 32`` iterations per distinct Gram; for a matrix-free operator ``N`` applications).
+            instead of two products with ``K``. ``"auto"``: when ``N <= M / 2`` and building it
+            plus ``max_iter`` Gram iterations is estimated cheaper than ``max_iter`` plain ones
+            (the cost model of ``_use_gram``: operator costs from
+            :meth:`~torchperiscope.operators.LinearOperator.cost`). For the transport of
+            :func:`~torchperiscope.transport.transport_operator` on the separable path (a
+            compressed Kronecker sum) the plain path wins; for a dense matrix, after ~100
+            iterations.
 
     Returns:
         ``(f, history)``: the scene (B, C, h, w) in ``y``'s dtype and a :class:`History`.
@@ -510,24 +538,57 @@ def tv_fista(
     return f, hist
 
 
-def _normal_solve(
-    A_op: LinearOperator, y: torch.Tensor, lam: float, weights: torch.Tensor | None, differencing: bool
-) -> torch.Tensor:
-    """``(K^T K + mu I) f = K^T z`` in float64, ``mu = lam * trace(K^T K) / N``; lstsq if singular."""
-    check_positive(lam, "lam", strict=False)
-    prob = _build(A_op.to(torch.float64), y.double(), 0.0, weights, differencing, False, 1)
-    G = prob.K.gram_matrix()  # (*batch, N, N), batch () or (B | 1, C | 1): broadcasts against (B, C)
-    N = G.shape[-1]
-    eye = torch.eye(N, dtype=G.dtype, device=G.device)
-    G = G + (lam * G.diagonal(dim1=-2, dim2=-1).sum(-1) / N)[..., None, None] * eye
-    rhs = prob.K.adjoint(prob.z).flatten(2).unsqueeze(-1)
-    chol, info = torch.linalg.cholesky_ex(G)
-    if bool((info == 0).all()):
-        f = torch.cholesky_solve(rhs, chol)
-    else:
-        Gb = G.expand(*rhs.shape[:-2], N, N)
-        f = torch.linalg.lstsq(Gb, rhs, driver="gelsd" if G.device.type == "cpu" else None).solution
-    return f.squeeze(-1).reshape(*y.shape[:2], *A_op.in_shape).to(y.dtype)
+class NormalEquations:
+    """Closed-form least squares and Tikhonov solutions of one problem, for any number of ``lam``.
+
+    ``f(lam) = argmin 1/2 ||W D (A f - y)||^2 + mu/2 ||f||^2`` with ``mu = lam * trace(K^T K) / N``
+    (``K = W D A``; ``lam`` relative to the mean eigenvalue of ``K^T K``: exposure- and
+    scale-invariant). The Gram ``K^T K`` (``N x N``, float64; by the Kronecker formula for a
+    differenced :class:`~torchperiscope.operators.KroneckerSum`) is built and eigendecomposed
+    once, ``K^T K = V diag(e) V^T``; each call is then two ``N x N`` products,
+    ``f = V diag(1 / (e + mu)) V^T K^T z``. Eigenvalues ``e + mu`` below ``N eps max(e)`` count as
+    zero, so a singular system (``lam = 0`` with a rank-deficient ``K``) gets the minimum-norm
+    solution. No box.
+
+    Args:
+        A_op, y, weights, differencing: as in :func:`tv_fista`.
+
+    Example:
+        >>> from torchperiscope.operators import Dense
+        >>> gen = torch.Generator().manual_seed(0)
+        >>> op = Dense(torch.rand(13 * 11, 7 * 5, generator=gen, dtype=torch.float64), (13, 11), (7, 5))
+        >>> y = op.apply(torch.rand(1, 3, 7, 5, generator=gen, dtype=torch.float64))
+        >>> ne = NormalEquations(op, y)
+        >>> [tuple(ne(lam).shape) for lam in (0.0, 1e-3)]
+        [(1, 3, 7, 5), (1, 3, 7, 5)]
+    """
+
+    def __init__(
+        self,
+        A_op: LinearOperator,
+        y: torch.Tensor,
+        weights: torch.Tensor | None = None,
+        differencing: bool = True,
+    ):
+        if not isinstance(A_op, LinearOperator):
+            raise PeriscopeError(f"A_op: expected a LinearOperator, got {type(A_op).__name__}")
+        prob = _build(A_op.to(torch.float64), y.double(), 0.0, weights, differencing, False, 1)
+        G = prob.K.gram_matrix()  # (*batch, N, N), batch () or (B | 1, C | 1): broadcasts over (B, C)
+        N = G.shape[-1]
+        self.mean_eig = G.diagonal(dim1=-2, dim2=-1).sum(-1) / N  # (*batch)
+        self.eig, self.V = torch.linalg.eigh(G)  # G = V diag(eig) V^T, once for every lam
+        self.Vtb = self.V.mT @ prob.K.adjoint(prob.z).flatten(2).unsqueeze(-1)  # (B, C, N, 1)
+        # eigenvalues at rounding level are treated as zero (minimum-norm least squares)
+        self.cutoff = N * torch.finfo(G.dtype).eps * self.eig[..., -1:].clamp_min(0)
+        self.out_shape, self.dtype = (*y.shape[:2], *A_op.in_shape), y.dtype
+
+    def __call__(self, lam: float) -> torch.Tensor:
+        """The solution for ``lam >= 0`` (0: least squares), (B, C, h, w) in ``y``'s dtype."""
+        check_positive(lam, "lam", strict=False)
+        d = self.eig + lam * self.mean_eig[..., None]
+        inv = torch.where(d > self.cutoff, 1 / torch.where(d > self.cutoff, d, 1.0), 0.0)
+        f = self.V @ (inv[..., None] * self.Vtb)
+        return f.squeeze(-1).reshape(self.out_shape).to(self.dtype)
 
 
 def least_squares(
@@ -538,10 +599,11 @@ def least_squares(
 ) -> torch.Tensor:
     """Unconstrained ``argmin 1/2 ||W D (A f - y)||^2`` (eq. 11 with ``lam = 0``), (B, C, h, w).
 
-    Closed form from the N x N Gram in float64 (Cholesky; minimum-norm ``lstsq`` when singular).
-    ``differencing=False`` gives the pseudo-inverse estimate ``A^+ y`` of §4.2.
+    Closed form from the N x N Gram in float64 (:class:`NormalEquations`; minimum norm when singular).
+    ``differencing=False`` gives the pseudo-inverse estimate ``A^+ y`` of §4.2. For several
+    baselines of one problem build :class:`NormalEquations` once.
     """
-    return _normal_solve(A_op, y, 0.0, weights, differencing)
+    return NormalEquations(A_op, y, weights, differencing)(0.0)
 
 
 def tikhonov(
@@ -555,9 +617,11 @@ def tikhonov(
     """``argmin 1/2 ||W D (A f - y)||^2 + mu/2 ||f||^2`` with ``mu = lam * trace(K^T K) / N``.
 
     ``K = W D A``; ``lam`` is relative to the mean eigenvalue of ``K^T K`` (exposure- and
-    scale-invariant). Closed form in float64, (B, C, h, w) in ``y``'s dtype; no box.
+    scale-invariant). Closed form in float64, (B, C, h, w) in ``y``'s dtype; no box. For a grid of
+    ``lam`` build :class:`NormalEquations` once (one Gram for all).
     """
-    return _normal_solve(A_op, y, lam, weights, differencing)
+    check_positive(lam, "lam", strict=False)
+    return NormalEquations(A_op, y, weights, differencing)(lam)
 
 
 def select_lambda(
@@ -568,7 +632,7 @@ def select_lambda(
     """Pick the ``lam`` of a log grid whose ``solve(lam)`` is closest to ``truth`` (for reports).
 
     Args:
-        solve: ``lam -> f`` (B, C, h, w), e.g. ``lambda lam: tikhonov(A, y, lam)``.
+        solve: ``lam -> f`` (B, C, h, w), e.g. ``NormalEquations(A, y)`` (one Gram for the grid).
         truth: ground-truth scene, shape of ``f``.
         lams: grid, default ``10 ** (-6, -5.5, ..., 1)``.
 

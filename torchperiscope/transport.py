@@ -16,7 +16,9 @@ Two evaluation paths, chosen automatically, agree to ~1e-9 relative:
   translation. ``1 / r^4`` is expanded in a positive exponential sum (``exp(-t dx^2) exp(-t dz^2)``
   per term, trapezoid rule on ``1/x^2 = int exp(2u - e^u x) du``) and each rectangle's shadow is a
   product of an x- and a z-indicator, so A is a short sum of Kronecker products: built by one
-  matrix product, and ``render`` applies it without materializing A.
+  matrix product, and ``render`` applies it without materializing A. For many products with one
+  pose, :func:`transport_operator` / :meth:`Transport.operator` keep the factors (compressed to
+  the fewest terms) as a :class:`~torchperiscope.operators.KroneckerSum`.
 * **general** -- any polygon mesh and pose: the unoccluded transport minus the shadowed part,
   evaluated per patch inside the bounding window of its shadows, chunked to bound memory
   (checkpointed in backward).
@@ -36,9 +38,17 @@ from torch import nn
 from ._checks import PeriscopeError, check_finite, check_positive, check_shape
 from .geometry import Geometry, Quadrature, grid_quadrature
 from .occluders import Occluder, check_pose
+from .operators import Dense, KroneckerSum, LinearOperator
 from .visibility import check_between, edge_coverage, edge_lines, project, shadow
 
-__all__ = ["transport_matrix", "render", "render_adjoint", "Transport", "expsum_inverse_square"]
+__all__ = [
+    "transport_matrix",
+    "transport_operator",
+    "render",
+    "render_adjoint",
+    "Transport",
+    "expsum_inverse_square",
+]
 
 _MAX_ELEMENTS = 1 << 22  # elements per chunk tensor in the general path
 
@@ -409,6 +419,20 @@ def _matrix(setup, occluder, pose, V, mode, width) -> torch.Tensor:
     return (free[None] - sh.reshape(V.shape[0], g.N, H * W).transpose(1, 2)).clamp_min(0)
 
 
+def _operator(setup, occluder, pose, V, mode, width, rtol) -> LinearOperator:
+    """A(theta) as an operator: the separable factors (compressed unless they carry autograd), or
+    the dense matrix."""
+    g = setup.geometry
+    if not _separable(setup, occluder, pose):
+        A = _matrix(setup, occluder, pose, V, mode, width)
+        return Dense(A[0] if A.shape[0] == 1 else A, g.wall.resolution, g.scene.resolution)
+    if rtol is not None and not (math.isfinite(float(rtol)) and float(rtol) >= 0):
+        raise PeriscopeError(f"rtol: expected a finite number >= 0 or None, got {rtol!r}")
+    op = KroneckerSum(*_separable_factors(setup, occluder, V, mode, width))
+    needs_grad = torch.is_grad_enabled() and (op.Fz.requires_grad or op.Ex.requires_grad)
+    return op if needs_grad or rtol == 0 else op.compress(rtol)
+
+
 def _free(setup: _Setup) -> torch.Tensor:
     if setup.axes is not None:
         Fz, Ex = _separable_factors(setup, None, None, "hard", 1.0)
@@ -417,6 +441,58 @@ def _free(setup: _Setup) -> torch.Tensor:
         A = torch.einsum("lar,lxc->axrc", Fz[0], Ex[0])
         return A.reshape(H * W, h * w)
     return _free_direct(setup)
+
+
+def transport_operator(
+    geometry: Geometry,
+    occluder: Occluder | None,
+    pose: torch.Tensor | None,
+    *,
+    quadrature: int | tuple[int, int] | Quadrature = 4,
+    wall: tuple[torch.Tensor, torch.Tensor] | None = None,
+    visibility: str = "hard",
+    width: float = 1.0,
+    emitter=(0.0, 0.0),
+    dtype: torch.dtype | None = None,
+    device=None,
+    rtol: float | None = None,
+) -> LinearOperator:
+    """A(theta) for fixed poses as a :class:`~torchperiscope.operators.LinearOperator`, scenes
+    (B, C, h, w) -> photos (B, C, H, W), for the many products of an iterative solver.
+
+    On the separable path (see the module docs) a
+    :class:`~torchperiscope.operators.KroneckerSum` of the factors, built once: one product costs
+    ``L (h w W + H h W)`` multiply-adds instead of ``H W h w``. Without autograd the factors are
+    compressed to the fewest terms whose relative Frobenius error is at most ``rtol`` (default:
+    the rounding level ``sqrt(L) eps`` of the dtype, i.e. exact to working precision; ``0``: keep
+    all ``L``; see :meth:`~torchperiscope.operators.KroneckerSum.compress`) -- for the card in the
+    D11 geometry (126^2 wall, 50^2 scene, 4 x 4 sources) 6 terms instead of 108 in float32.
+    When the pose requires grad (and grad mode is on), the factors are kept uncompressed and
+    gradients flow to the pose through them. Unlike :func:`transport_matrix` the entries are not
+    clamped at 0 (the exponential sum's rounding leaves entries of about ``-1e-9 max |A|``).
+    On the general path: :class:`~torchperiscope.operators.Dense` of :func:`transport_matrix`.
+    Batch shape ``()`` for one pose, ``(B, 1)`` for B poses (one per photo). Other arguments as
+    :func:`transport_matrix`.
+
+    Example:
+        >>> from torchperiscope.geometry import Geometry, ScenePlane, Wall
+        >>> from torchperiscope.occluders import card
+        >>> g = Geometry(ScenePlane((0.02, 0.43), (0.14, 0.44), (9, 11)),
+        ...              Wall(1.03, (0.52, 0.96), (0.05, 0.49), (13, 15)))
+        >>> pose = torch.tensor([[0.52, 0.57, 0.30]], dtype=torch.float64)
+        >>> op = transport_operator(g, card(0.05), pose)
+        >>> type(op).__name__, op.in_shape, op.out_shape
+        ('KroneckerSum', (9, 11), (13, 15))
+        >>> A = transport_matrix(g, card(0.05), pose)[0]
+        >>> x = torch.rand(2, 3, 9, 11, dtype=torch.float64)
+        >>> bool(torch.allclose(op.apply(x).flatten(-2), x.flatten(-2) @ A.T, rtol=1e-9))
+        True
+    """
+    width = _check_mode(visibility, width)
+    dtype, device = _dtype_of(pose, dtype), _device_of(pose, device)
+    setup = _setup(geometry, quadrature, wall, emitter, dtype, device)
+    pose, V = _posed(occluder, pose, setup, dtype, device)
+    return _operator(setup, occluder, pose, V, visibility, width, rtol)
 
 
 def _scene_pose(scene, pose, name="scene"):
@@ -430,15 +506,8 @@ def _apply(setup, occluder, pose, V, mode, width, x, adjoint: bool):
     """y = A x (x: (B, C, h, w)) or x = A^T y (y: (B, C, H, W)) for the posed occluder."""
     g = setup.geometry
     if _separable(setup, occluder, pose):
-        Fz, Ex = _separable_factors(setup, occluder, V, mode, width)
-        if Fz.shape[0] != x.shape[0]:
-            Fz, Ex = Fz.expand(x.shape[0], -1, -1, -1), Ex.expand(x.shape[0], -1, -1, -1)
-        out = 0
-        for l0 in range(0, Fz.shape[1], 32):  # chunks over terms bound the intermediate's size
-            F_, E_ = Fz[:, l0 : l0 + 32], Ex[:, l0 : l0 + 32]
-            eq = "blar,bkax,blxc->bkrc" if adjoint else "blar,bkrc,blxc->bkax"
-            out = out + torch.einsum(eq, F_, x, E_)
-        return out
+        op = KroneckerSum(*_separable_factors(setup, occluder, V, mode, width))
+        return op.adjoint(x) if adjoint else op.apply(x)
     H, W = g.wall.resolution
     h, w = g.scene.resolution
     if adjoint:  # the general path's adjoint goes through the matrix
@@ -502,7 +571,8 @@ def _render(
 class Transport(nn.Module):
     """Transport model with fixed geometry, occluder shape and settings; the pose is an input.
 
-    ``T.matrix(pose)`` -> (B, M, N); ``T(scene, pose)`` -> photos; ``T.adjoint(photo, pose)``.
+    ``T.matrix(pose)`` -> (B, M, N); ``T.operator(pose)`` -> a linear operator (factors kept);
+    ``T(scene, pose)`` -> photos; ``T.adjoint(photo, pose)``.
     Pose-independent quantities (sources, wall samples, exponential sum) are built once.
     """
 
@@ -541,6 +611,14 @@ class Transport(nn.Module):
         pose, V = self._pose(pose)
         mode = visibility or self.visibility
         return _matrix(self._setup, self.occluder, pose, V, mode, _check_mode(mode, width or self.width))
+
+    def operator(self, pose=None, *, visibility=None, width=None, rtol=None) -> LinearOperator:
+        """A(theta) at fixed poses as a linear operator (see :func:`transport_operator`)."""
+        pose, V = self._pose(pose)
+        mode = visibility or self.visibility
+        return _operator(
+            self._setup, self.occluder, pose, V, mode, _check_mode(mode, width or self.width), rtol
+        )
 
     def forward(self, scene: torch.Tensor, pose=None) -> torch.Tensor:
         pose, V = self._pose(pose)
