@@ -14,8 +14,7 @@ occluder:
   size: 0.05
   position: [0.52, 0.57, 0.30]    # the true pose, also the simulation's (simulate.position: null)
   rotation: null
-  # search: {x: [0.47, 0.57], y: [0.52, 0.62], z: [0.25, 0.35]}   # localization is not merged yet (issue 4):
-  #   the occluder is taken as known at `position` until it lands
+  search: {x: [0.45, 0.57], y: [0.50, 0.62], z: [0.25, 0.37]}   # localize in this box (the truth is off its grid points)
 photo:
   path: null                      # simulated
   resolution: [126, 126]
@@ -49,16 +48,20 @@ solver:
   differencing: true
   upper_bound: null
 localize:
-  wall_resolution: [63, 63]
+  grid: [7, 7, 7]                 # first grid over occluder.search
+  widths: [4.0, 1.5, 0.75]        # one annealed stage per soft width (model-wall pixels)
+  scene_resolution: [16, 16]      # the cheap search model
+  wall_resolution: [32, 32]
   quadrature: 2
-  grid: [9, 9, 9]
-  refine_steps: 3
+  method: evidence                # or projection (eq. 10 as published, top-`rank` singular vectors)
+  background: 2                   # ambient model: degree of the wall polynomial projected out (2: smooth ambient light)
   rank: 10
 refine:
   enabled: true
-  iterations: 6              # L-BFGS iterations per soft width
-  widths: [1.0, 0.5, 0.25]   # soft-mask widths (model-wall pixels), annealed
-  lr: 0.002
+  widths: [0.5, 0.25]             # soft widths (model-wall pixels), annealed
+  scene_resolutions: [[24, 24], [32, 32]]
+  wall_resolutions: [[42, 42], [63, 63]]
+  iterations: [8, 4]              # L-BFGS iterations per width
 analysis:
   cfov: true
   crb: false

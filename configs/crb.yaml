@@ -36,16 +36,20 @@ solver:
   differencing: true
   upper_bound: null
 localize:
-  wall_resolution: [63, 63]   # the published localization resolution (16x binning)
+  grid: [7, 7, 7]                 # first grid over occluder.search
+  widths: [4.0, 1.5, 0.75]        # one annealed stage per soft width (model-wall pixels)
+  scene_resolution: [16, 16]      # the cheap search model
+  wall_resolution: [32, 32]
   quadrature: 2
-  grid: [5, 5, 5]             # the published coarse grid
-  refine_steps: 3
+  method: evidence                # or projection (eq. 10 as published, top-`rank` singular vectors)
+  background: 0                   # ambient model: degree of the wall polynomial projected out (0: a constant)
   rank: 10
 refine:
   enabled: true
-  iterations: 6              # L-BFGS iterations per soft width
-  widths: [1.0, 0.5, 0.25]   # soft-mask widths (model-wall pixels), annealed
-  lr: 0.002
+  widths: [0.5, 0.25]             # soft widths (model-wall pixels), annealed
+  scene_resolutions: [[24, 24], [32, 32]]
+  wall_resolutions: [[42, 42], [63, 63]]
+  iterations: [8, 4]              # L-BFGS iterations per width
 analysis:
   cfov: true
   crb: true

@@ -37,12 +37,11 @@ def test_shipped_config_values():
     assert (chair.occluder.mesh, chair.occluder.position) == ("chair", (0.52, 0.60, 0.23))
     syn = load_config(CONFIGS / "paper_synthetic.yaml")
     assert (syn.occluder.mesh, syn.occluder.size, syn.occluder.position) == ("card", 0.05, (0.52, 0.57, 0.30))
-    # the occluder is known until localization lands (issue 4); the search box stays in the file as a comment
-    assert syn.scene.resolution == (50, 50) and syn.occluder.search is None
-    box = load_config(CONFIGS / "paper_synthetic.yaml", ["occluder.search={x: [0.47, 0.57], y: [0.52, 0.62], z: [0.25, 0.35]}"])
-    assert [b[1] - b[0] for b in (box.occluder.search.x, box.occluder.search.y, box.occluder.search.z)] == (
-        pytest.approx([0.1, 0.1, 0.1])
-    )
+    # the default run localizes in a 12 cm box whose grid points miss the truth
+    box = syn.occluder.search
+    assert syn.scene.resolution == (50, 50) and (box.x, box.y, box.z) == ((0.45, 0.57), (0.50, 0.62), (0.25, 0.37))
+    known = load_config(CONFIGS / "paper_synthetic.yaml", ["occluder.search=null"])
+    assert known.occluder.search is None
     sim = syn.simulate
     assert (sim.scene, sim.resolution, sim.photo_resolution, sim.snr_db, sim.sbr) == (
         "builtin:shapes",
@@ -53,7 +52,8 @@ def test_shipped_config_values():
     )
     ambient = load_config(CONFIGS / "ambient.yaml")
     assert ambient.simulate.sbr == 1.0
-    assert replace(ambient, simulate=replace(ambient.simulate, sbr=None), output=syn.output) == syn
+    assert ambient.localize.background == 2 and syn.localize.background == 0  # the ambient-light model
+    assert replace(ambient, simulate=replace(ambient.simulate, sbr=None), output=syn.output, localize=syn.localize) == syn
     crb = load_config(CONFIGS / "crb.yaml")
     assert crb.analysis.crb is True and replace(crb, analysis=d11.analysis, output=d11.output) == d11
 

@@ -165,3 +165,22 @@ def test_crb_command_writes_maps(tmp_path):
 def test_device_cpu_tensors():
     cfg = tiny("unused")
     assert cfg.model.torch_device() == torch.device("cpu")
+
+
+def test_run_localizes_and_refines_when_a_search_box_is_given(tmp_path):
+    """Search box -> localize -> refine: the estimate, its score contrast, per-stage positions and the
+    score map land in result.json and the figures (a small photo: coarse accuracy only)."""
+    cfg = load_config(CONFIGS / "paper_synthetic.yaml", [
+        "scene.resolution=[12, 12]", "photo.resolution=[63, 63]", "simulate.resolution=[40, 40]",
+        "simulate.photo_resolution=[126, 126]", "simulate.quadrature=4", "model.quadrature=2",
+        "solver.iterations=60", "localize.grid=[5, 5, 5]", "refine.widths=[0.5]",
+        "refine.scene_resolutions=[[16, 16]]", "refine.wall_resolutions=[[32, 32]]", "refine.iterations=[4]",
+        f"output.dir={tmp_path / 'r'}",
+    ])
+    res = json.loads(json.dumps(pipeline.run(cfg, tmp_path / "r"), default=str))
+    loc = res["localization"]
+    assert loc["localized"] and loc["reliable"] and loc["score_contrast"] > 10
+    assert len(loc["stage_positions"]) == 3 and res["refinement"]["refined"]
+    assert res["metrics"]["localization_error_m"] < 0.015 and res["metrics"]["occluder_error_m"] < 0.015
+    assert {f"report-figure_{k}.png" for k in ("score_map", "refine", "refine_pose")} <= {
+        p.name for p in (tmp_path / "r" / "figures").iterdir()}

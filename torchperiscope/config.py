@@ -349,25 +349,43 @@ class SolverConfig(_Section):
 
 @dataclass(frozen=True)
 class LocalizeConfig(_Section):
-    """Occluder localization: wall grid, sources per block, search grid, refinements, rank."""
+    """Occluder localization (eq. 10, :func:`torchperiscope.localization.localize`): the first grid
+    over ``occluder.search``, one annealed stage per soft width (model wall pixels) on the cheap
+    ``scene_resolution`` x ``wall_resolution`` model, sources per patch, the score ``method``, the
+    ambient-light model (``background``: degree of the wall polynomial projected out; 0 = a
+    constant, 2 for rooms with ambient light), ``rank`` for ``method: projection``."""
 
-    wall_resolution: tuple[int, int] = _value((63, 63), _resolution)
+    grid: tuple[int, int, int] = _value((7, 7, 7), _tuple(_integer(1), 3, "[nx, ny, nz] (positive integers)"))
+    widths: tuple[float, ...] = _value((4.0, 1.5, 0.75), _tuple(_positive, None, "a non-empty list of widths"))
+    scene_resolution: tuple[int, int] = _value((16, 16), _resolution)
+    wall_resolution: tuple[int, int] = _value((32, 32), _resolution)
     quadrature: int = _value(2, _integer(1))
-    grid: tuple[int, int, int] = _value((9, 9, 9), _tuple(_integer(1), 3, "[nx, ny, nz] (positive integers)"))
-    refine_steps: int = _value(3, _integer(0))
+    method: str = _value("evidence", _choice("evidence", "projection"))
+    background: int | None = _value(0, _optional(_integer(0)))
     rank: int = _value(10, _integer(1))
 
 
 @dataclass(frozen=True)
 class RefineConfig(_Section):
-    """Gradient pose refinement with a soft mask of annealed widths (wall pixels)."""
+    """Joint pose refinement (:func:`torchperiscope.localization.refine`): L-BFGS on the same score
+    through the soft visibility, one stage per soft width (model wall pixels, annealed), each with
+    its model resolutions and iteration cap."""
 
     enabled: bool = _value(True, _bool)
-    iterations: int = _value(6, _integer(1))
-    widths: tuple[float, ...] = _value(
-        (1.0, 0.5, 0.25), _tuple(_positive, None, "a non-empty list of widths")
+    widths: tuple[float, ...] = _value((0.5, 0.25), _tuple(_positive, None, "a non-empty list of widths"))
+    scene_resolutions: tuple[tuple[int, int], ...] = _value(
+        ((24, 24), (32, 32)), _tuple(_resolution, None, "a list of [rows, columns], one per width")
     )
-    lr: float = _value(0.002, _positive)
+    wall_resolutions: tuple[tuple[int, int], ...] = _value(
+        ((42, 42), (63, 63)), _tuple(_resolution, None, "a list of [rows, columns], one per width")
+    )
+    iterations: tuple[int, ...] = _value((8, 4), _tuple(_integer(1), None, "a list of iteration caps, one per width"))
+
+    def _validate(self, name: str) -> None:
+        n = len(self.widths)
+        for key in ("scene_resolutions", "wall_resolutions", "iterations"):
+            if len(getattr(self, key)) != n:
+                raise PeriscopeError(f"{name}.{key}: expected one entry per width ({n}), got {len(getattr(self, key))}")
 
 
 @dataclass(frozen=True)

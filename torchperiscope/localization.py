@@ -7,14 +7,17 @@ few sources per patch), so no stage touches the working-resolution matrix.
 **Data model.** Per photo ``b`` and colour channel ``c``: ``y = A(theta) f + b + n`` with a smooth
 background ``b`` (ambient light, light from outside the scene rectangle) and white noise ``n``.
 The data are optionally differenced (``D y``, eq. 11), masked (``valid``), and a low-order
-polynomial background (``background`` = degree; the constant is always implied) is projected out
-of data and model alike, so it is a free nuisance, not fitted by the scene: ``y~ = P T y``,
+polynomial background (``background`` = degree; 0 = a constant, None = none) is projected out of
+data and model alike, so it is a free nuisance, not fitted by the scene: ``y~ = P T y``,
 ``K = P T A`` (``T`` = identity or ``D``, ``P`` the projector orthogonal to the background).
+Projecting out more than the constant also removes part of the shadow's own low-frequency signal:
+on the Table 1 photo without ambient light the refined estimate is 0.9 mm off with degree 0 and
+6 mm with degree 2, so use degree 2 only when the room has ambient light.
 With ``G = K^T K`` and ``z = K^T y~`` (both per candidate, ``N x N`` and ``N x C``):
 
 * ``method="projection"`` -- eq. 10 as published: ``||U_K^T y~||^2`` with ``U_K`` the top-``K``
-  left singular vectors of ``K`` (from the eigendecomposition of ``G``), ``K`` fixed (``rank``)
-  or the published rule ``K = min(#(s_i / s_1 > threshold), rank)``.
+  left singular vectors of ``K`` (a randomized range finder or the eigendecomposition of ``G``),
+  ``K`` fixed (``rank``) or the published rule ``K = min(#(s_i / s_1 > threshold), rank)``.
 * ``method="evidence"`` (default) -- the log marginal likelihood of ``y~`` with ``f`` integrated
   out under a Gaussian smoothness prior (precision ``mu R``, ``R`` the scene's gradient Laplacian,
   ``mu = alpha`` times the mean diagonal of the unoccluded ``G``, the same for every candidate) and
@@ -24,24 +27,24 @@ With ``G = K^T K`` and ``z = K^T y~`` (both per candidate, ``N x N`` and ``N x C
       RSS_c = ||y~_c||^2 - z_c^T (G + mu R)^{-1} z_c
 
   ``z^T (G + mu R)^{-1} z`` is eq. 10's squared projection norm, regularized; the log-determinant
-  is the Occam factor that charges each candidate for the degrees of freedom it offers. Without it
-  a fine model scores the noise it can fit, and more scene degrees of freedom go with a larger
-  shadow: measured on the Table 1 photo at a 50 x 50 scene, the plain projection peaks at the edge
-  of a +-10 mm scan, the evidence within 2 mm (see ``experiments/table1.py``).
+  is the Occam factor that charges each candidate for the degrees of freedom it offers.
 
-The *captured fraction* ``sum_c z_c^T (G + mu R)^{-1} z_c / sum_c ||y~_c||^2`` (or the projection
-fraction) is reported with every score; its contrast over the first search grid (max / median)
-says whether the photo holds shadow information at all.
+The model's soft visibility integrates each shadow edge over the wall pixel (see
+:mod:`torchperiscope.visibility`), as the binned photo does: with pixel-centre sampling the score
+jumps whenever an edge crosses a pixel centre and its maximum lands pixels away from the truth.
 
-**Search** (:func:`localize`): a grid over the search box, then grids shrinking around the best
-point, each stage with its own model resolution (:class:`SearchStage`); the last stage's estimate
+The *contrast* (:class:`LocalizationResult`) compares the best first-grid candidate with the model
+without an occluder: a log Bayes factor below 10 means the photo holds no usable shadow information.
+
+**Search** (:func:`localize`): a grid over the search box, then grids of half the spacing around
+the best point, one stage per soft width (annealed: the first, blurred model widens the true pose's
+basin beyond the grid spacing), on a cheap model (:class:`SearchStage`); the last stage's estimate
 is the maximum of a quadratic fitted to its grid (sub-grid accuracy).
 
-**Refinement** (:func:`refine`): from the localization estimate, maximize the same evidence at a
-finer model through the soft visibility, annealing the soft width (wall pixels of the model wall)
-towards the hard mask, with ``torch.optim.LBFGS`` on the pose (scaled to millimetres); then the
-scene at the working resolution by TV-FISTA (eq. 11) at the refined pose. The objective, its
-gradient and the pose trajectory are recorded.
+**Refinement** (:func:`refine`): from the localization estimate, maximize the same evidence on
+finer models through the soft visibility, annealing the soft width, with ``torch.optim.LBFGS`` on
+the pose (scaled to millimetres). The objective, its gradient norm and the pose trajectory are
+recorded. The scene is then recovered at the refined pose by TV-FISTA (eq. 11).
 
 Example:
     >>> import torch
@@ -60,7 +63,7 @@ import math
 import time
 import warnings
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import torch
 
@@ -84,7 +87,9 @@ __all__ = [
 ]
 
 _ELEMENTS = 1 << 26  # float64 elements per chunk of candidate matrices (512 MiB)
-_LOW_CONTRAST = 1.02  # captured-fraction contrast below which an estimate is called unreliable
+# contrast below which an estimate is called unreliable: a log Bayes factor of 10 of the best first-grid
+# candidate over the model without an occluder (evidence), or their captured-fraction ratio (projection)
+_LOW_CONTRAST = {"evidence": 10.0, "projection": 1.02}
 
 
 # ----------------------------------------------------------------------------------- data model
@@ -130,6 +135,15 @@ class _Data:
     yy: torch.Tensor  # (B, C) ||P T y||^2
     m: torch.Tensor  # (B | 1,) residual dimension (valid data rows minus nuisance columns)
     differencing: bool
+    yt: torch.Tensor  # (B, C, m) P T y
+    Q: list  # per mask: (m, nb) orthonormal nuisance basis in the data space
+
+    def t(self, X: torch.Tensor, b: int | None) -> torch.Tensor:
+        """``T`` on wall images (..., H, W) of photo ``b``'s mask -> (..., m)."""
+        w = (self.w if b is None or self.w.shape[0] == 1 else self.w[b : b + 1])[0, 0]
+        if not self.differencing:
+            return (X * w).flatten(-2)
+        return (grad2d(X) * edge_weights(w)).flatten(-3)
 
     def tt(self, X: torch.Tensor, b: int | None) -> torch.Tensor:
         """``T^T T`` on wall images (..., H, W) of photo ``b`` (None: the shared mask)."""
@@ -149,7 +163,7 @@ def _prepare(photo, valid, wall_res, differencing: bool, background: int | None)
         basis = torch.zeros(0, H, W, dtype=y.dtype, device=y.device)
     else:
         basis = _poly_basis(H, W, int(background), constant=not differencing, dtype=y.dtype, device=y.device)
-    Us, ms, ybars, yys = [], [], [], []
+    Us, ms, ybars, yys, yts, Qs = [], [], [], [], [], []
     for b in range(w.shape[0]):
         wb = w[b, 0]
         if differencing:
@@ -172,11 +186,13 @@ def _prepare(photo, valid, wall_res, differencing: bool, background: int | None)
         ty = t(y[list(sel)])  # (b', C, m)
         ty = ty - (ty @ Q) @ Q.T
         ybars.append(tT(ty))
+        yts.append(ty)
+        Qs.append(Q)
         yys.append(ty.square().sum(-1))
         Us.append(tT(Q.T).T if Q.shape[1] else torch.zeros(M, 0, dtype=y.dtype, device=y.device))
         ms.append(rows - Q.shape[1])
     return _Data(y, w, torch.cat(ybars), torch.stack(Us), torch.cat(yys),
-                 torch.tensor(ms, dtype=y.dtype, device=y.device), differencing)
+                 torch.tensor(ms, dtype=y.dtype, device=y.device), differencing, torch.cat(yts), Qs)
 
 
 @dataclass(frozen=True)
@@ -185,6 +201,9 @@ class _Method:
     alpha: float = 0.1
     rank: int = 10
     threshold: float | None = None
+    oversample: int = 30
+    power: int = 1
+    seed: int = 0
 
 
 def _check_method(method, alpha, rank, threshold) -> _Method:
@@ -225,6 +244,8 @@ def _scores_from_A(A, data: _Data, photos: Sequence[int], group: int | None, R, 
     P, M, N = A.shape
     H, W = data.y.shape[-2:]
     gi = 0 if group is None or data.w.shape[0] == 1 else group
+    if meth.method == "projection":
+        return _projection(A, data, photos, group, meth)
     cols = A.mT.reshape(P * N, H, W)
     TA = data.tt(cols, None if group is None else group).reshape(P, N, M)  # (T^T T A)^T
     G = TA @ A  # (P, N, N)
@@ -237,18 +258,6 @@ def _scores_from_A(A, data: _Data, photos: Sequence[int], group: int | None, R, 
     bp, C = ybar.shape[:2]
     z = A.mT @ ybar.reshape(bp * C, M).T  # (P, N, b' C)
     yy = data.yy[list(photos)].reshape(bp * C)
-    if meth.method == "projection":
-        ev, V = torch.linalg.eigh(G)
-        ev, V = ev.flip(-1), V.flip(-1)
-        s = ev.clamp_min(0).sqrt()
-        k = torch.full((P,), meth.rank, device=A.device)
-        if meth.threshold is not None:
-            k = (s / s[:, :1].clamp_min(1e-300) > meth.threshold).sum(-1).clamp(1, meth.rank)
-        keep = (torch.arange(N, device=A.device)[None] < k[:, None]).to(A.dtype)
-        c = (V.mT @ z).square() / ev.clamp_min(ev[:, :1] * 1e-13).clamp_min(1e-300)[..., None]
-        cap = (c * keep[..., None]).sum(1)  # (P, b' C)
-        frac = cap.reshape(P, bp, C).sum(-1) / yy.reshape(bp, C).sum(-1).clamp_min(1e-300)
-        return cap.reshape(P, bp, C), frac
     Gr = G + mu[gi] * R
     L, info = torch.linalg.cholesky_ex(Gr)
     if bool((info != 0).any()):  # tiny jitter for a numerically semidefinite G (degenerate poses)
@@ -265,16 +274,66 @@ def _scores_from_A(A, data: _Data, photos: Sequence[int], group: int | None, R, 
     return score.reshape(P, bp, C), frac
 
 
+def _projection(A, data: _Data, photos, group, meth: _Method):
+    """Eq. 10: captured energy ``||U_K^T y~||^2`` of the top-``K`` left singular vectors of
+    ``K = P T A`` (exact for small problems, a randomized range finder otherwise)."""
+    P, M, N = A.shape
+    H, W = data.y.shape[-2:]
+    gi = 0 if group is None or data.w.shape[0] == 1 else group
+    Kp = data.t(A.mT.reshape(P, N, H, W), None if group is None else group).mT  # (P, m, N)
+    Q = data.Q[gi]
+    if Q.shape[1]:
+        Kp = Kp - Q @ (Q.T @ Kp)
+    yt = data.yt[list(photos)]  # (b', C, m)
+    bp, C, m = yt.shape
+    Y = yt.reshape(bp * C, m).T  # (m, b' C)
+    rank = min(meth.rank, N)
+    ell = min(N, rank + meth.oversample)
+    if meth.threshold is None and rank >= N:  # the whole range of K: QR, no squared condition number
+        Qa = torch.linalg.qr(Kp).Q
+        cap = (Qa.mT @ Y).square().sum(1)
+    else:
+        if ell >= N or N <= 2 * ell:  # exact: eigendecomposition of the Gram
+            Ub, Qy = None, None
+            ev, V = torch.linalg.eigh(Kp.mT @ Kp)
+            ev, V = ev.flip(-1).clamp_min(0), V.flip(-1)
+            s = ev.sqrt()
+            proj = (V.mT @ (Kp.mT @ Y)) / s.clamp_min(s[:, :1] * 1e-12).clamp_min(1e-300)[..., None]
+        else:  # randomized range finder with common random numbers (the same sketch for every pose)
+            gen = torch.Generator(device="cpu").manual_seed(meth.seed)
+            omega = torch.randn(N, ell, generator=gen, dtype=A.dtype).to(A.device)
+            Yr = Kp @ omega
+            for _ in range(meth.power):
+                Yr = Kp @ (Kp.mT @ torch.linalg.qr(Yr).Q)
+            Qy = torch.linalg.qr(Yr).Q  # (P, m, ell)
+            Bm = Qy.mT @ Kp  # (P, ell, N)
+            ev, Ub = torch.linalg.eigh(Bm @ Bm.mT)
+            ev, Ub = ev.flip(-1).clamp_min(0), Ub.flip(-1)
+            s = ev.sqrt()
+            proj = Ub.mT @ (Qy.mT @ Y)  # (P, ell, b' C)
+        k = torch.full((P,), rank, device=A.device)
+        if meth.threshold is not None:
+            k = (s / s[:, :1].clamp_min(1e-300) > meth.threshold).sum(-1).clamp(1, rank)
+        keep = (torch.arange(proj.shape[1], device=A.device)[None] < k[:, None]).to(A.dtype)
+        cap = (proj.square() * keep[..., None]).sum(1)
+    yy = data.yy[list(photos)].reshape(bp, C)
+    frac = cap.reshape(P, bp, C).sum(-1) / yy.sum(-1).clamp_min(1e-300)
+    return cap.reshape(P, bp, C), frac
+
+
 @dataclass
 class ScoreResult:
     """Scores of candidate poses: ``score`` (B, P) (the sum over channels, higher is better),
     ``channel`` (B, P, C), ``fraction`` (B, P) captured fraction in [0, 1], ``shadow`` (P,) or
-    (B, P) relative shadow energy of each candidate (0: its shadow misses the field of view)."""
+    (B, P) relative shadow energy of each candidate (0: its shadow misses the field of view);
+    ``free`` (B,) and ``free_fraction`` (B,): the same for the model without an occluder."""
 
     score: torch.Tensor
     channel: torch.Tensor
     fraction: torch.Tensor
     shadow: torch.Tensor
+    free: torch.Tensor
+    free_fraction: torch.Tensor
 
 
 def localization_score(
@@ -286,7 +345,7 @@ def localization_score(
     valid: torch.Tensor | None = None,
     method: str = "evidence",
     differencing: bool = False,
-    background: int | None = 2,
+    background: int | None = 0,
     alpha: float = 0.1,
     rank: int = 10,
     threshold: float | None = None,
@@ -344,10 +403,12 @@ def localization_score(
     if rkey not in cache:
         cache[rkey] = _scene_laplacian(h, w, torch.float64, photo.device)
     R = cache[rkey]
-    mkey = ("mu", geometry, differencing, background, quadrature, meth.alpha, tuple(emitter))
-    if mkey not in cache:
-        cache[mkey] = _mu(T, data, R, meth.alpha)
-    mu = cache[mkey]
+    mu = None
+    if meth.method == "evidence":
+        mkey = ("mu", geometry, differencing, background, quadrature, meth.alpha, tuple(emitter))
+        if mkey not in cache:
+            cache[mkey] = _mu(T, data, R, meth.alpha)
+        mu = cache[mkey]
     fkey = ("free", geometry, quadrature, tuple(emitter))
     if fkey not in cache:
         cache[fkey] = _free_transport(T).matrix()[0]
@@ -380,7 +441,12 @@ def localization_score(
             score[photos, p0 : p0 + len(rows)] = s.transpose(0, 1)
             frac[photos, p0 : p0 + len(rows)] = fr.T
     shadow = shadow if shared else shadow.reshape(B, P)
-    return ScoreResult(score.sum(-1), score, frac, shadow)
+    free = torch.empty(B, dtype=torch.float64, device=photo.device)
+    free_frac = torch.empty(B, dtype=torch.float64, device=photo.device)
+    for photos, _, grp in groups:
+        s0, f0 = _scores_from_A(A0[None], data, photos, grp, R, mu, meth)
+        free[photos], free_frac[photos] = s0[0].sum(-1), f0[0]
+    return ScoreResult(score.sum(-1), score, frac, shadow, free, free_frac)
 
 
 # ----------------------------------------------------------------------------------------- search
@@ -402,20 +468,19 @@ class SearchStage:
     shrink: float = 1.0
 
 
-def default_stages(grid=(7, 7, 7), refine_steps: int = 2, wall_resolution=(42, 42), quadrature: int = 2,
-                   scene_resolution=(24, 24)) -> tuple[SearchStage, ...]:
-    """The default search: ``grid`` on a cheap model (10 x 10 scene, wall halved), then
-    ``refine_steps`` 5 x 5 x 5 grids shrinking around the best point, the model refined towards
-    ``scene_resolution`` on ``wall_resolution`` (the last one's maximum is interpolated)."""
-    wall = tuple(int(v) for v in wall_resolution)
-    coarse_wall = tuple(max(8, v // 2) for v in wall)
-    stages = [SearchStage(tuple(grid), (10, 10), coarse_wall, quadrature, 1.0)]
-    for k in range(refine_steps):
-        t = (k + 1) / refine_steps
-        res = tuple(int(round(10 + t * (s - 10))) for s in scene_resolution)
-        stages.append(SearchStage((5, 5, 5), res, wall if t > 0.5 else coarse_wall, quadrature,
-                                  0.5 if t > 0.5 else 1.0, 1.0))
-    return tuple(stages)
+def default_stages(grid=(7, 7, 7), widths=(4.0, 1.5, 0.75), scene_resolution=(16, 16),
+                   wall_resolution=(32, 32), quadrature: int = 2) -> tuple[SearchStage, ...]:
+    """The default search, annealed: one stage per soft width (model wall pixels), all on the cheap
+    ``scene_resolution`` x ``wall_resolution`` model. The first spans the box with ``grid``; its
+    large blur widens the true pose's basin beyond the grid spacing (measured on the Table 1 photo:
+    with width 0.5 the grid point 8 mm from the truth scores below one 37 mm away, with width 4 it
+    wins). Each later stage is a 5 x 5 x 5 grid of half the spacing around the previous best,
+    sharper; the last one's maximum is interpolated."""
+    if not widths:
+        raise PeriscopeError("widths: expected at least one soft width")
+    first = SearchStage(tuple(grid), tuple(scene_resolution), tuple(wall_resolution), quadrature, widths[0])
+    return (first,) + tuple(SearchStage((5, 5, 5), tuple(scene_resolution), tuple(wall_resolution), quadrature,
+                                        wd, 1.0) for wd in widths[1:])
 
 
 def _search_box(search) -> tuple[tuple[float, float], ...]:
@@ -465,8 +530,9 @@ class LocalizationResult:
     Attributes:
         position: (B, 3) estimated reference-point positions (m).
         score: (B,) score at the estimate's grid point of the last stage.
-        contrast: (B,) max / median of the captured fraction over the first grid (about 1: the
-            photo carries no shadow information).
+        contrast: (B,) how much better the best first-grid candidate explains the photo than no
+            occluder: the log Bayes factor (``method="evidence"``; below 10 the photo carries no
+            usable shadow information) or the captured-fraction ratio (``"projection"``; about 1: none).
         score_map: (B, nx, ny) first-stage scores, maximized over z (for plotting, x by y).
         score_volume: (B, nx, ny, nz) first-stage scores.
         score_axes: the first stage's (xs, ys, zs) axes.
@@ -490,6 +556,16 @@ class LocalizationResult:
         return self.stages
 
 
+def _contrast(res: ScoreResult, method: str) -> torch.Tensor:
+    """(B,) how much better the best first-grid candidate explains the photo than no occluder at
+    all: a log Bayes factor (evidence) or a captured-fraction ratio (projection)."""
+    ok = res.shadow[None] > 1e-12 if res.shadow.ndim == 1 else res.shadow > 1e-12
+    v = res.score if method == "evidence" else res.fraction
+    top = torch.where(ok, v, torch.full_like(v, -math.inf)).amax(1)
+    c = top - res.free if method == "evidence" else top / res.free_fraction.clamp_min(1e-300)
+    return torch.where(torch.isfinite(c), c, torch.zeros_like(c))
+
+
 def _check_occluder(occluder):
     if not isinstance(occluder, Occluder):
         raise PeriscopeError(f"occluder: expected an Occluder, got {type(occluder).__name__}")
@@ -504,13 +580,13 @@ def localize(
     valid: torch.Tensor | None = None,
     stages: Sequence[SearchStage] | None = None,
     grid=(7, 7, 7),
-    refine_steps: int = 2,
-    wall_resolution=(42, 42),
+    widths=(4.0, 1.5, 0.75),
+    scene_resolution=(16, 16),
+    wall_resolution=(32, 32),
     quadrature: int = 2,
-    scene_resolution=(24, 24),
     method: str = "evidence",
     differencing: bool = False,
-    background: int | None = 2,
+    background: int | None = 0,
     alpha: float = 0.1,
     rank: int = 10,
     threshold: float | None = None,
@@ -522,7 +598,7 @@ def localize(
     """Localize the occluder's reference point in ``search`` from photos (B, C, H0, W0).
 
     Coarse-to-fine (see :class:`SearchStage`; default :func:`default_stages` from ``grid``,
-    ``refine_steps``, ``wall_resolution``, ``quadrature``, ``scene_resolution``): the first grid
+    ``widths``, ``scene_resolution``, ``wall_resolution``, ``quadrature``): the first grid
     spans the box and is shared by all photos; later grids follow each photo's estimate (clamped to
     the box). ``rotation`` (3,) fixes an axis-angle orientation of the occluder (translation
     search only). Scoring options as :func:`localization_score`.
@@ -544,8 +620,8 @@ def localize(
     if not (0 < float(box[1, 0]) and float(box[1, 1]) < D):
         raise PeriscopeError(f"search.y: expected a range strictly between the scene plane (0) and the wall "
                              f"({D:g}), got [{float(box[1, 0]):g}, {float(box[1, 1]):g}]")
-    stages = tuple(stages) if stages is not None else default_stages(grid, refine_steps, wall_resolution,
-                                                                      quadrature, scene_resolution)
+    stages = tuple(stages) if stages is not None else default_stages(grid, widths, scene_resolution,
+                                                                      wall_resolution, quadrature)
     if not stages:
         raise PeriscopeError("stages: expected at least one SearchStage")
     rot = None
@@ -577,9 +653,7 @@ def localize(
             s = torch.where(res.shadow[None] > 1e-12, res.score, torch.full_like(res.score, -math.inf))
             i = s.argmax(1)
             est = P[i]
-            frac = torch.where(res.shadow[None] > 1e-12, res.fraction, torch.full_like(res.fraction, math.nan))
-            contrast = frac.nan_to_num(-math.inf).amax(1) / frac.nanmedian(1).values.clamp_min(1e-300)
-            contrast = torch.where(torch.isfinite(contrast), contrast, torch.ones_like(contrast))
+            contrast = _contrast(res, method)
             n = st.grid
             vol = s.reshape(B, *n)
             first = dict(volume=vol, axes=axes)
@@ -610,11 +684,13 @@ def localize(
         if verbose:
             print(f"localize {name}: {Pb.shape[1]} candidates, scene {st.scene}, wall {st.wall}: "
                   f"{est.tolist()} ({dt:.2f} s)")
-    reliable = contrast >= _LOW_CONTRAST
+    low = _LOW_CONTRAST[method]
+    reliable = contrast >= low
+    what = "log Bayes factor over no occluder" if method == "evidence" else "captured-fraction ratio over no occluder"
     for j in torch.nonzero(~reliable).flatten().tolist():
         warnings.warn(
-            f"localize: photo {j} shows no clear occluder shadow (score contrast max/median = "
-            f"{float(contrast[j]):.4f} < {_LOW_CONTRAST}); the position estimate is unreliable",
+            f"localize: photo {j} shows no clear occluder shadow (score contrast, {what} = "
+            f"{float(contrast[j]):.4g} < {low:g}); the position estimate is unreliable",
             stacklevel=2)
     vol = first["volume"]
     return LocalizationResult(
@@ -643,16 +719,25 @@ class RefinementResult:
 
     Attributes:
         position: (B, 3) (or (B, 6)) refined poses.
-        scene: (B, C, h, w) TV reconstruction at the refined pose (None if not asked).
         history: ``loss`` (steps, B) objective per evaluation, ``position`` (steps, B, 3),
             ``width`` (steps,), ``grad_norm`` (steps, B).
         timings: seconds per phase.
     """
 
     position: torch.Tensor
-    scene: torch.Tensor | None
     history: dict
     timings: dict
+
+
+def _per_width(res, n: int, name: str) -> list[tuple[int, int]]:
+    """One (rows, cols) model resolution per soft width: a pair is shared, a sequence of pairs aligned."""
+    res = [tuple(int(v) for v in res)] if len(res) == 2 and all(isinstance(v, int) for v in res) else \
+        [tuple(int(v) for v in r) for r in res]
+    if len(res) == 1:
+        res = res * n
+    if len(res) != n or any(len(r) != 2 or min(r) < 1 for r in res):
+        raise PeriscopeError(f"{name}: expected (rows, cols) or one per width ({n}), got {res!r}")
+    return res
 
 
 def refine(
@@ -661,40 +746,32 @@ def refine(
     occluder: Occluder,
     pose: torch.Tensor,
     *,
-    scene: torch.Tensor | None = None,
     valid: torch.Tensor | None = None,
-    model_scene=(40, 40),
-    model_wall=(42, 42),
-    widths: Sequence[float] = (1.0, 0.5, 0.25),
-    iterations: int = 6,
+    model_scene=((24, 24), (32, 32)),
+    model_wall=((42, 42), (63, 63)),
+    widths: Sequence[float] = (0.5, 0.25),
+    iterations: int | Sequence[int] = (8, 4),
     tol: float = 1e-5,
     max_step: float = 0.01,
     quadrature: int = 2,
     method: str = "evidence",
     differencing: bool = False,
-    background: int | None = 2,
+    background: int | None = 0,
     alpha: float = 0.1,
     emitter=(0.0, 0.0),
-    reconstruct: bool = True,
-    lam: float = 3e-3,
-    solver_iterations: int = 300,
-    solver_quadrature: int = 4,
-    lr: float | None = None,
     verbose: bool = False,
 ) -> RefinementResult:
-    """Refine occluder poses (B, 3|6) from their localization estimates; then the scene.
+    """Refine occluder poses (B, 3|6) from their localization estimates.
 
-    For each soft width in ``widths`` (model wall pixels, annealed towards the hard mask),
-    ``torch.optim.LBFGS`` (strong Wolfe line search, the pose in millimetres) runs at most
-    ``iterations`` iterations on :func:`refinement_objective` at the model resolutions
-    ``model_scene`` x ``model_wall``, stopping when a step moves less than ``tol`` metres; a step
-    is bounded smoothly by ``max_step`` metres per width (``theta = start + r tanh(u / r)``). All photos are refined together (their objectives add up and
-    do not interact). With ``reconstruct``, the scene at ``geometry``'s resolution is the TV-FISTA
-    solution of eq. 11 at the refined pose (``lam``, ``solver_iterations``, hard visibility,
-    ``solver_quadrature`` sources per patch, warm-started from ``scene`` when given).
-
-    ``lr`` is accepted for compatibility with first-order (Adam) configurations and ignored: LBFGS
-    with a line search needs no learning rate.
+    For each soft width in ``widths`` (model wall pixels, annealed towards the pixel-integrated
+    hard shadow), ``torch.optim.LBFGS`` (strong Wolfe line search, the pose in millimetres) runs at
+    most ``iterations`` iterations (one number, or one per width) on :func:`refinement_objective`
+    at that width's model resolutions ``model_scene`` x ``model_wall`` (a (rows, cols) pair, or one
+    per width: coarse models first, they are cheap), stopping when a step moves less than ``tol``
+    metres; a step is bounded smoothly by ``max_step`` metres per width
+    (``theta = start + r tanh(u / r)``). All photos are refined together (their objectives add up
+    and do not interact). The scene is marginalized in the objective; recover it at the refined
+    pose with TV-FISTA (:func:`torchperiscope.solvers.tv_fista`, as the pipeline does).
     """
     _check_occluder(occluder)
     b = check_shape(photo, ["B", "C", "H", "W"], "photo")
@@ -708,9 +785,11 @@ def refine(
         raise PeriscopeError("widths: expected a non-empty sequence of soft widths")
     for wd in widths:
         check_positive(wd, "widths")
-    if not isinstance(iterations, int) or iterations < 1:
-        raise PeriscopeError(f"iterations: expected an integer >= 1, got {iterations!r}")
-    g = geometry.with_resolution(scene=tuple(model_scene), wall=tuple(model_wall))
+    n = len(widths)
+    scenes, walls = _per_width(model_scene, n, "model_scene"), _per_width(model_wall, n, "model_wall")
+    iters = [iterations] * n if isinstance(iterations, int) else list(iterations)
+    if len(iters) != n or any(not isinstance(k, int) or k < 1 for k in iters):
+        raise PeriscopeError(f"iterations: expected an integer >= 1 or one per width ({n}), got {iterations!r}")
     scale = 1e-3  # optimize in millimetres: gradients and steps of order one
     radius = check_positive(max_step, "max_step") / scale
     start = pose[:, :3].clone()
@@ -721,18 +800,19 @@ def refine(
     kw = dict(valid=valid, method=method, differencing=differencing, background=background, alpha=alpha,
               quadrature=quadrature, emitter=emitter, _cache=cache)
     t_all = time.perf_counter()
-    for wd in widths:
+    for wd, ms, mw, its in zip(widths, scenes, walls, iters):
         t0 = time.perf_counter()
+        g = geometry.with_resolution(scene=ms, wall=mw)
         # theta = start + radius tanh(u / radius) (mm): a smooth trust region around this width's start
         u = torch.zeros(B, 3, dtype=torch.float64, device=photo.device, requires_grad=True)
-        opt = torch.optim.LBFGS([u], lr=1.0, max_iter=iterations, max_eval=2 * iterations + 2,
+        opt = torch.optim.LBFGS([u], lr=1.0, max_iter=its, max_eval=2 * its + 2,
                                 tolerance_change=tol / scale, tolerance_grad=1e-9, history_size=10,
                                 line_search_fn="strong_wolfe")
 
         def theta(u=u, start=start):
             return start + scale * radius * torch.tanh(u / radius)
 
-        def closure(wd=wd, theta=theta, opt=opt, u=u):
+        def closure(wd=wd, theta=theta, opt=opt, u=u, g=g):
             opt.zero_grad()
             th = theta()
             loss_b = refinement_objective(torch.cat([th, rest], -1), photo, g, occluder, width=wd, **kw)
@@ -752,36 +832,9 @@ def refine(
                   f"{len(hist['loss'])} evaluations so far)")
     position = torch.cat([start, rest], -1)
     timings["pose"] = time.perf_counter() - t_all
-    f = None
-    if reconstruct:
-        t0 = time.perf_counter()
-        f = reconstruct_scene(photo, geometry, occluder, position, valid=valid, lam=lam,
-                              max_iter=solver_iterations, quadrature=solver_quadrature, emitter=emitter, x0=scene)
-        timings["scene"] = time.perf_counter() - t0
     hist = {k: (torch.stack(v) if v and isinstance(v[0], torch.Tensor) else torch.tensor(v))
             for k, v in hist.items()}
-    return RefinementResult(position, f, hist, timings)
-
-
-def reconstruct_scene(photo, geometry, occluder, pose, *, valid=None, lam=3e-3, max_iter=300, tol=1e-5,
-                      quadrature=4, emitter=(0.0, 0.0), x0=None, visibility="hard", width=1.0):
-    """TV-FISTA (eq. 11) scenes (B, C, h, w) at ``geometry``'s resolutions for poses (B, 3|6)."""
-    from .operators import Dense
-    from .solvers import tv_fista
-
-    photo = photo.to(torch.float64)
-    y, w = _bin_masked(photo, valid, geometry.wall.resolution)
-    pose = check_pose(torch.as_tensor(pose, dtype=torch.float64))
-    A = Transport(geometry, occluder, quadrature=quadrature, visibility=visibility, width=width,
-                  emitter=emitter, dtype=torch.float64, device=photo.device).matrix(pose)
-    op = Dense(A, geometry.wall.resolution, geometry.scene.resolution)
-    if x0 is not None:
-        x0 = x0.to(torch.float64)
-        if tuple(x0.shape[-2:]) != tuple(geometry.scene.resolution):
-            x0 = area_resample(x0, geometry.scene.resolution)
-    f, _ = tv_fista(op, y, lam, weights=None if valid is None else w.expand(y.shape[0], 1, -1, -1),
-                    max_iter=max_iter, tol=tol, x0=x0)
-    return f
+    return RefinementResult(position, hist, timings)
 
 
 class OccluderLocalizer(torch.nn.Module):
@@ -811,5 +864,3 @@ class OccluderLocalizer(torch.nn.Module):
         return (f"occluder={self.occluder.name}, search={self.search}, refine={self.do_refine}, "
                 f"localize={self.localize_kwargs}, refine_kwargs={self.refine_kwargs}")
 
-
-_ = replace  # (dataclasses.replace re-exported for stage tweaks in user code)

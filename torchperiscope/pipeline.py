@@ -146,22 +146,11 @@ def _stage_photo(ctx) -> dict:
     }
 
 
-def _localization():
-    try:
-        from . import localization
-    except ImportError:
-        raise PeriscopeError(
-            "occluder.search: occluder localization is not part of this version yet; remove occluder.search "
-            "(set it to null) to reconstruct with occluder.position as the known pose"
-        ) from None
-    return localization
-
-
 def _stage_localize(ctx) -> dict:
     cfg: Config = ctx["cfg"]
     if cfg.occluder.search is None:
         return {"position": list(map(float, cfg.occluder.position)), "localized": False}
-    localize = _localization().localize
+    from .localization import localize
 
     box = cfg.occluder.search
     L = cfg.localize
@@ -171,21 +160,27 @@ def _stage_localize(ctx) -> dict:
         build_occluder(cfg),
         {"x": box.x, "y": box.y, "z": box.z},
         valid=ctx["photo"]["valid"][None],
+        grid=L.grid,
+        widths=L.widths,
+        scene_resolution=L.scene_resolution,
         wall_resolution=L.wall_resolution,
         quadrature=L.quadrature,
-        grid=L.grid,
-        refine_steps=L.refine_steps,
+        method=L.method,
+        background=L.background,
         rank=L.rank,
         emitter=cfg.model.emitter,
+        rotation=cfg.occluder.rotation,
     )
     out = {
         "position": [float(v) for v in res.position[0]],
         "localized": True,
-        "score_contrast": float(res.contrast[0]) if getattr(res, "contrast", None) is not None else math.nan,
+        "score_contrast": float(res.contrast[0]),
+        "reliable": bool(res.reliable[0]),
+        "stage_positions": [[float(v) for v in st["best"][0]] for st in res.stages],
+        "seconds": dict(res.timings),
+        "score_map": res.score_map[0].float(),
+        "score_axes": [list(map(float, a)) for a in res.score_axes],
     }
-    if getattr(res, "score_map", None) is not None:
-        out["score_map"] = torch.as_tensor(res.score_map[0]).float()
-        out["score_axes"] = [list(map(float, a)) for a in res.score_axes]
     return out
 
 
@@ -239,19 +234,19 @@ def _stage_refine(ctx) -> dict:
     start = ctx["localize"]["position"]
     if cfg.occluder.search is None or not cfg.refine.enabled:
         return {"position": start, "scene": ctx["reconstruct"]["scene"], "refined": False}
-    refine = _localization().refine
+    from .localization import refine
 
     R = cfg.refine
+    L = cfg.localize
     res = refine(ctx["photo"]["photo"][None].double(), build_geometry(cfg), build_occluder(cfg),
                  pose_tensor(cfg, start), valid=ctx["photo"]["valid"][None], widths=R.widths,
-                 iterations=R.iterations, emitter=cfg.model.emitter, lam=cfg.solver.lam, reconstruct=False)
+                 model_scene=R.scene_resolutions, model_wall=R.wall_resolutions, iterations=list(R.iterations),
+                 quadrature=L.quadrature, method=L.method, background=L.background, emitter=cfg.model.emitter)
     position = [float(v) for v in res.position[0, :3]]
     f, _ = _solve(cfg, ctx["photo"]["photo"], ctx["photo"]["valid"], position)
-    out = {"position": position, "scene": f, "refined": True}
-    if getattr(res, "history", None) is not None and "loss" in res.history:
-        out["loss"] = torch.as_tensor(res.history["loss"]).double().flatten()
-        out["trajectory"] = torch.as_tensor(res.history["position"]).double().reshape(-1, 3)
-    return out
+    return {"position": position, "scene": f, "refined": True, "seconds": dict(res.timings),
+            "loss": res.history["loss"].double().flatten(),
+            "trajectory": res.history["position"].double().reshape(-1, 3)}
 
 
 def _stage_evaluate(ctx) -> dict:
@@ -330,9 +325,15 @@ def _stage_report(ctx) -> dict:
     curves = {"reconstruct": ctx["reconstruct"]["objective"]}
     figs["solver"] = plotting.figure_curves(curves)
     if "loss" in ctx["refine"]:
+        loss = ctx["refine"]["loss"].numpy()
         figs["refine"] = plotting.figure_curves(
-            {"refinement loss": ctx["refine"]["loss"]}, xlabel="step", ylabel="loss"
+            {"-log evidence": loss - loss[0]}, xlabel="evaluation", ylabel="objective - start", logy=False
         )
+        traj = ctx["refine"]["trajectory"].numpy()
+        tp = ctx["photo"].get("true_position")
+        curves = ({"|error| [mm]": 1e3 * np.linalg.norm(traj - np.asarray(tp), axis=1)} if tp else
+                  {f"{k} - start [mm]": 1e3 * (traj[:, i] - traj[0, i]) for i, k in enumerate("xyz")})
+        figs["refine_pose"] = plotting.figure_curves(curves, xlabel="evaluation", ylabel="mm", logy=False)
     if "score_map" in ctx["localize"]:
         ax = ctx["localize"]["score_axes"]
         sm = ctx["localize"]["score_map"].numpy()
@@ -360,6 +361,8 @@ def _summary(ctx) -> dict:
         "scene_path": ctx["report"]["scene_path"],
         "scene_shape": list(ctx["refine"]["scene"].shape),
         "metrics": ev.get("metrics", {}),
+        "localization": {k: v for k, v in ctx["localize"].items() if k not in ("score_map", "score_axes")},
+        "refinement": {k: ctx["refine"][k] for k in ("refined", "seconds") if k in ctx["refine"]},
         "report": str(ctx["run"].root),
     }
 

@@ -1,0 +1,138 @@
+"""Occluder localization (eq. 10) and joint refinement: accuracy on a finer simulation than the
+model (not an inverse crime), gradients against finite differences, batching, bad input."""
+
+import warnings
+
+import pytest
+import torch
+from _setups import d11, pose
+
+from torchperiscope._checks import PeriscopeError
+from torchperiscope.localization import (
+    SearchStage,
+    localization_score,
+    localize,
+    refine,
+    refinement_objective,
+)
+from torchperiscope.occluders import card
+from torchperiscope.simulate import builtin_scene, simulate_photo
+
+TRUTH = (0.52, 0.57, 0.30)  # the paper's Table 1 card
+
+
+@pytest.fixture(scope="module")
+def photo():
+    """The Table 1 card in the D11 geometry: a 40 x 40 truth rendered with 4 x 4 sources per pixel
+    on a 252^2 wall binned to 126^2, 45 dB (the model uses 2 x 2 sources on 16^2 - 32^2 scenes)."""
+    g = d11((20, 20), (126, 126))
+    gt = builtin_scene("shapes", (40, 40))[None]
+    sim = simulate_photo(gt, g, card(0.05), pose(*TRUTH), photo_resolution=(252, 252), quadrature=4,
+                         snr_db=45, generator=torch.Generator().manual_seed(0))
+    return g, sim.photo
+
+
+def _err_mm(p, truth=TRUTH):
+    return float((p[..., :3] - torch.tensor(truth, dtype=torch.float64)).norm(dim=-1).max()) * 1e3
+
+
+def test_localize_finds_the_card_from_an_offset_box(photo):
+    g, y = photo
+    box = dict(x=[0.485, 0.545], y=[0.555, 0.615], z=[0.28, 0.34])  # centre 15, 15, 10 mm off the truth
+    res = localize(y, g, card(0.05), box, grid=(5, 5, 5), widths=(4.0, 1.5, 0.75))
+    assert _err_mm(res.position) < 10.0  # measured 8.1 mm with a 15 mm first grid on the 16^2 x 32^2 model
+    assert bool(res.reliable.all()) and float(res.contrast.min()) > 100
+    assert res.score_map.shape == (1, 5, 5) and res.score_volume.shape == (1, 5, 5, 5)
+    assert [len(a) for a in res.score_axes] == [5, 5, 5] and len(res.stages) == 3
+
+
+def test_refine_recovers_a_perturbed_pose(photo):
+    g, y = photo
+    start = pose(*TRUTH) + torch.tensor([[0.003, -0.003, 0.002]], dtype=torch.float64)  # 4.7 mm off
+    res = refine(y, g, card(0.05), start, model_scene=(24, 24), model_wall=(42, 42), widths=(0.5,), iterations=8)
+    assert _err_mm(res.position) < 0.6 * _err_mm(start)
+    loss = res.history["loss"][:, 0]
+    assert float(loss[-1]) < float(loss[0])  # the objective went down
+    assert res.history["position"].shape == (len(loss), 1, 3)
+
+
+def test_refinement_gradient_matches_finite_differences(photo):
+    g, y = photo
+    gm = g.with_resolution(scene=(10, 10), wall=(21, 21))
+    p = pose(0.5213, 0.5688, 0.3021).requires_grad_(True)
+    kw = dict(width=1.0, quadrature=2)
+    refinement_objective(p, y, gm, card(0.05), **kw).sum().backward()
+    h = 1e-6
+    fd = []
+    for i in range(3):
+        e = torch.zeros(1, 3, dtype=torch.float64)
+        e[0, i] = h
+        with torch.no_grad():
+            fp = refinement_objective(p + e, y, gm, card(0.05), **kw)
+            fm = refinement_objective(p - e, y, gm, card(0.05), **kw)
+        fd.append(float((fp - fm).sum()) / (2 * h))
+    torch.testing.assert_close(p.grad[0], torch.tensor(fd, dtype=torch.float64), rtol=1e-4, atol=1e-6 * max(map(abs, fd)))
+
+
+def test_scores_are_batched_over_photos_and_poses(photo):
+    g, y = photo
+    gm = g.with_resolution(scene=(8, 8), wall=(16, 16))
+    P = torch.tensor([TRUTH, (0.50, 0.55, 0.28), (0.54, 0.59, 0.31)], dtype=torch.float64)
+    y2 = torch.cat([y, y.flip(-1)])
+    both = localization_score(y2, gm, card(0.05), P)
+    one = localization_score(y2[1:], gm, card(0.05), P)
+    torch.testing.assert_close(both.score[1], one.score[0])
+    per_photo = localization_score(y2, gm, card(0.05), P[None].expand(2, -1, -1))
+    torch.testing.assert_close(per_photo.score, both.score)
+    assert both.score.shape == (2, 3) and both.channel.shape == (2, 3, 3)
+
+
+def test_a_photo_without_shadow_information_warns():
+    g = d11((10, 10), (32, 32))
+    with pytest.warns(UserWarning, match="no clear occluder shadow"):
+        res = localize(torch.ones(1, 3, 32, 32, dtype=torch.float64), g, card(0.05),
+                       dict(x=[0.47, 0.57], y=[0.52, 0.62], z=[0.25, 0.35]), grid=(3, 3, 3), widths=(4.0,),
+                       scene_resolution=(8, 8), wall_resolution=(16, 16))
+    assert not bool(res.reliable[0]) and float(res.contrast[0]) < 10
+
+
+def test_a_search_box_without_any_shadow_in_the_fov_is_an_error():
+    g = d11((10, 10), (32, 32))
+    y = torch.rand(1, 3, 32, 32, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    far = dict(x=[-3.0, -2.9], y=[0.1, 0.2], z=[3.0, 3.1])  # its shadows land far left of the field of view
+    with pytest.raises(PeriscopeError, match="no pose in the search box"):
+        localize(y, g, card(0.05), far, grid=(2, 2, 2), widths=(4.0,), scene_resolution=(8, 8), wall_resolution=(16, 16))
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(photo=torch.full((1, 3, 32, 32), float("nan"), dtype=torch.float64)), "photo"),
+        (dict(photo=torch.ones(3, 32, 32, dtype=torch.float64)), "photo"),
+        (dict(search=dict(x=[0.47, 0.57], y=[0.52, 1.2], z=[0.25, 0.35])), "search.y"),
+        (dict(search=dict(x=[0.47, 0.57], z=[0.25, 0.35])), "search"),
+        (dict(search=dict(x=[0.57, 0.47], y=[0.52, 0.62], z=[0.25, 0.35])), "search.x"),
+        (dict(occluder="card"), "occluder"),
+        (dict(method="svd"), "method"),
+    ],
+)
+def test_bad_input_is_a_clear_error(kwargs, match):
+    g = d11((10, 10), (32, 32))
+    args = dict(photo=torch.ones(1, 3, 32, 32, dtype=torch.float64), geometry=g, occluder=card(0.05),
+                search=dict(x=[0.47, 0.57], y=[0.52, 0.62], z=[0.25, 0.35]))
+    extra = {k: v for k, v in kwargs.items() if k not in args}
+    args.update({k: v for k, v in kwargs.items() if k in args})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(PeriscopeError, match=match):
+            localize(**args, grid=(2, 2, 2), stages=[SearchStage((2, 2, 2), (6, 6), (12, 12), 1, 4.0)], **extra)
+
+
+def test_refine_rejects_bad_schedules(photo):
+    g, y = photo
+    with pytest.raises(PeriscopeError, match="iterations"):
+        refine(y, g, card(0.05), pose(*TRUTH), widths=(0.5, 0.25), iterations=(3,))
+    with pytest.raises(PeriscopeError, match="model_scene"):
+        refine(y, g, card(0.05), pose(*TRUTH), widths=(0.5, 0.25), model_scene=((8, 8), (9, 9), (10, 10)))
+    with pytest.raises(PeriscopeError, match="pose"):
+        refine(y, g, card(0.05), torch.ones(2, 3, dtype=torch.float64) * 0.5)
