@@ -10,6 +10,7 @@ import torch
 from torchperiscope._checks import PeriscopeError
 from torchperiscope.operators import Dense, Differencing, MatrixFree, Weighted, edge_weights, grad2d
 from torchperiscope.solvers import (
+    NormalEquations,
     UnrolledTVFISTA,
     least_squares,
     prox_tv,
@@ -480,3 +481,40 @@ def test_bad_inputs_raise_naming_the_argument(gen):
         prox_tv(y, -1.0)
     with pytest.raises(PeriscopeError, match="lam: expected a finite number >= 0"):
         tikhonov(op, y, -1.0)
+
+
+def test_tv_beats_least_squares_and_best_tikhonov_without_inverse_crime():
+    """The quality claim at small size: a 40^2 ground truth rendered with 4 x 4 sources per pixel onto
+    a 252^2 wall binned to 63^2 (45 dB), reconstructed at 20^2 with 2 x 2 sources per patch; each
+    baseline at its best lambda against the truth. Measured: TV 18.45 dB (lam 1e-3), Tikhonov
+    16.26 dB (best of the pipeline's grid), least squares -0.02 dB."""
+    from _setups import d11, pose
+
+    from torchperiscope.geometry import area_resample
+    from torchperiscope.metrics import psnr
+    from torchperiscope.occluders import card
+    from torchperiscope.pipeline import TIKHONOV_GRID
+    from torchperiscope.simulate import builtin_scene, simulate_photo
+    from torchperiscope.transport import transport_operator
+
+    gt = builtin_scene("shapes", (40, 40))[None]
+    p = pose(0.52, 0.57, 0.30)
+    sim = simulate_photo(
+        gt,
+        d11((40, 40), (63, 63)),
+        card(0.05),
+        p,
+        photo_resolution=(252, 252),
+        quadrature=4,
+        snr_db=45,
+        generator=torch.Generator().manual_seed(0),
+    )
+    op = transport_operator(d11((20, 20), (63, 63)), card(0.05), p, quadrature=2)
+    truth = area_resample(gt, (20, 20))
+    tv = float(psnr(tv_fista(op, sim.photo, 1e-3, max_iter=300, tol=1e-5)[0], truth)[0])
+    normal = NormalEquations(op, sim.photo)
+    ls = float(psnr(normal(0.0), truth)[0])
+    _, tk, _ = select_lambda(normal, truth, TIKHONOV_GRID)
+    tk = float(psnr(tk, truth)[0])
+    assert tv > 17.5
+    assert tv >= tk + 1.5 and tv >= ls + 10.0
