@@ -29,7 +29,7 @@ model:
   dtype: float32
   device: auto
 solver:
-  lam: 0.01
+  lam: 0.001                     # normalized TV weight: within 0.3 dB of the best at 25^2-50^2 (experiments/fig5_fig7_reconstruction.py)
   iterations: 1100         # the published FISTA cap
   tol: 1.0e-6
   monotone: false

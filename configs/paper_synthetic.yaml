@@ -43,9 +43,9 @@ simulate:
   position: null
   seed: 0
 solver:
-  lam: 0.01
-  iterations: 500
-  tol: 1.0e-6
+  lam: 0.001                     # normalized TV weight: within 0.3 dB of the best at 25^2-50^2 (experiments/fig5_fig7_reconstruction.py)
+  iterations: 200                 # within 0.01 dB of 500 at 50^2 (2.4 s vs 11 s)
+  tol: 1.0e-5
   monotone: false
   differencing: true
   upper_bound: null

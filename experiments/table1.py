@@ -36,13 +36,22 @@ OFFSET = np.array([0.0115, -0.0115, 0.0115])  # |offset| = 2.0 cm
 
 
 def _box(centre, half):
-    return "{" + ", ".join(f"{k}: [{c - half:.4f}, {c + half:.4f}]" for k, c in zip("xyz", centre, strict=True)) + "}"
+    return (
+        "{"
+        + ", ".join(f"{k}: [{c - half:.4f}, {c + half:.4f}]" for k, c in zip("xyz", centre, strict=True))
+        + "}"
+    )
 
 
 SETUPS = {
-    "published box": ("paper_synthetic.yaml", [
-        "occluder.search={x: [0.1, 0.6], y: [0.1, 0.6], z: [0.0, 0.3]}",
-        "localize.grid=[9, 9, 9]", "localize.widths=[4.0, 4.0, 1.5, 0.75]"]),
+    "published box": (
+        "paper_synthetic.yaml",
+        [
+            "occluder.search={x: [0.1, 0.6], y: [0.1, 0.6], z: [0.0, 0.3]}",
+            "localize.grid=[9, 9, 9]",
+            "localize.widths=[4.0, 4.0, 1.5, 0.75]",
+        ],
+    ),
     "12 cm box": ("paper_synthetic.yaml", []),
     "offset, SBR 1": ("ambient.yaml", [f"occluder.search={_box(TRUTH + OFFSET, 0.05)}"]),
 }
@@ -57,24 +66,48 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for name, (config, overrides) in SETUPS.items():
             for n in sizes:
-                cfg = load_config(CONFIGS / config, [*overrides, f"scene.resolution=[{n}, {n}]", "analysis.cfov=false"])
+                cfg = load_config(
+                    CONFIGS / config, [*overrides, f"scene.resolution=[{n}, {n}]", "analysis.cfov=false"]
+                )
                 t0 = time.perf_counter()
                 res = run(cfg, Path(tmp) / f"{name}-{n}".replace(" ", "_").replace(",", ""))
                 wall = time.perf_counter() - t0
                 m, tm = res["metrics"], res["timings"]
-                rows.append(dict(
-                    setup=name, n=n,
-                    loc_mm=1e3 * m["localization_error_m"], refined_mm=1e3 * m["occluder_error_m"],
-                    paper_mm=PAPER[n] if name == "published box" else float("nan"),
-                    psnr_loc=m["localization_only"]["psnr"], psnr_ref=m["psnr"],
-                    ssim_loc=m["localization_only"]["ssim"], ssim_ref=m["ssim"],
-                    t_localize=tm["localize"], t_refine_pose=res["refinement"].get("seconds", {}).get("pose", float("nan")),
-                    t_total=wall, position=res["occluder_position"],
-                ))
-                print(f"{name} {n}^2: {rows[-1]['loc_mm']:.1f} mm -> {rows[-1]['refined_mm']:.1f} mm, "
-                      f"PSNR {rows[-1]['psnr_loc']:.2f} -> {rows[-1]['psnr_ref']:.2f} dB ({wall:.0f} s)", flush=True)
-    cols = ["setup", "n", "loc_mm", "refined_mm", "paper_mm", "psnr_loc", "psnr_ref", "ssim_ref", "t_localize",
-            "t_refine_pose", "t_total"]
+                rows.append(
+                    dict(
+                        setup=name,
+                        n=n,
+                        loc_mm=1e3 * m["localization_error_m"],
+                        refined_mm=1e3 * m["occluder_error_m"],
+                        paper_mm=PAPER[n] if name == "published box" else float("nan"),
+                        psnr_loc=m["localization_only"]["psnr"],
+                        psnr_ref=m["psnr"],
+                        ssim_loc=m["localization_only"]["ssim"],
+                        ssim_ref=m["ssim"],
+                        t_localize=tm["localize"],
+                        t_refine_pose=res["refinement"].get("seconds", {}).get("pose", float("nan")),
+                        t_total=wall,
+                        position=res["occluder_position"],
+                    )
+                )
+                print(
+                    f"{name} {n}^2: {rows[-1]['loc_mm']:.1f} mm -> {rows[-1]['refined_mm']:.1f} mm, "
+                    f"PSNR {rows[-1]['psnr_loc']:.2f} -> {rows[-1]['psnr_ref']:.2f} dB ({wall:.0f} s)",
+                    flush=True,
+                )
+    cols = [
+        "setup",
+        "n",
+        "loc_mm",
+        "refined_mm",
+        "paper_mm",
+        "psnr_loc",
+        "psnr_ref",
+        "ssim_ref",
+        "t_localize",
+        "t_refine_pose",
+        "t_total",
+    ]
     print(f"\nTable 1 ({machine()})")
     print_table(rows, cols, {c: ".2f" for c in cols[2:]})
     write_json("table1.json", dict(rows=rows, truth=TRUTH.tolist(), paper_mm=PAPER))
@@ -96,11 +129,32 @@ def _plot(rows) -> None:
             r = next((r for r in rows if r["n"] == n and r["setup"] == s), None)
             if r is None:
                 continue
-            ax[0].bar(i + (2 * j) * w, r["loc_mm"], w, color=f"C{j}", alpha=0.45, label=f"{s}: localized" if i == 0 else None)
-            ax[0].bar(i + (2 * j + 1) * w, r["refined_mm"], w, color=f"C{j}", label=f"{s}: refined" if i == 0 else None)
-            ax[1].plot([r["psnr_loc"], r["psnr_ref"]], [i + j * w] * 2, "-o", color=f"C{j}", label=s if i == 0 else None)
+            ax[0].bar(
+                i + (2 * j) * w,
+                r["loc_mm"],
+                w,
+                color=f"C{j}",
+                alpha=0.45,
+                label=f"{s}: localized" if i == 0 else None,
+            )
+            ax[0].bar(
+                i + (2 * j + 1) * w,
+                r["refined_mm"],
+                w,
+                color=f"C{j}",
+                label=f"{s}: refined" if i == 0 else None,
+            )
+            ax[1].plot(
+                [r["psnr_loc"], r["psnr_ref"]],
+                [i + j * w] * 2,
+                "-o",
+                color=f"C{j}",
+                label=s if i == 0 else None,
+            )
         if n in PAPER:
-            ax[0].bar(i + 2 * len(setups) * w, PAPER[n], w, color="k", alpha=0.3, label="paper" if i == 0 else None)
+            ax[0].bar(
+                i + 2 * len(setups) * w, PAPER[n], w, color="k", alpha=0.3, label="paper" if i == 0 else None
+            )
     ax[0].set_xticks(np.arange(len(sizes)) + 0.4, [f"{n}$^2$" for n in sizes])
     ax[0].set_ylabel("occluder error [mm]")
     ax[0].axhline(3, color="k", lw=0.6, ls=":")

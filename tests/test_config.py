@@ -39,7 +39,8 @@ def test_shipped_config_values():
     assert (syn.occluder.mesh, syn.occluder.size, syn.occluder.position) == ("card", 0.05, (0.52, 0.57, 0.30))
     # the default run localizes in a 12 cm box whose grid points miss the truth
     box = syn.occluder.search
-    assert syn.scene.resolution == (50, 50) and (box.x, box.y, box.z) == ((0.45, 0.57), (0.50, 0.62), (0.25, 0.37))
+    assert syn.scene.resolution == (50, 50)
+    assert (box.x, box.y, box.z) == ((0.45, 0.57), (0.50, 0.62), (0.25, 0.37))
     known = load_config(CONFIGS / "paper_synthetic.yaml", ["occluder.search=null"])
     assert known.occluder.search is None
     sim = syn.simulate
@@ -53,7 +54,10 @@ def test_shipped_config_values():
     ambient = load_config(CONFIGS / "ambient.yaml")
     assert ambient.simulate.sbr == 1.0
     assert ambient.localize.background == 2 and syn.localize.background == 0  # the ambient-light model
-    assert replace(ambient, simulate=replace(ambient.simulate, sbr=None), output=syn.output, localize=syn.localize) == syn
+    no_ambient = replace(
+        ambient, simulate=replace(ambient.simulate, sbr=None), output=syn.output, localize=syn.localize
+    )
+    assert no_ambient == syn
     crb = load_config(CONFIGS / "crb.yaml")
     assert crb.analysis.crb is True and replace(crb, analysis=d11.analysis, output=d11.output) == d11
 

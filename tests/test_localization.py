@@ -27,8 +27,16 @@ def photo():
     on a 252^2 wall binned to 126^2, 45 dB (the model uses 2 x 2 sources on 16^2 - 32^2 scenes)."""
     g = d11((20, 20), (126, 126))
     gt = builtin_scene("shapes", (40, 40))[None]
-    sim = simulate_photo(gt, g, card(0.05), pose(*TRUTH), photo_resolution=(252, 252), quadrature=4,
-                         snr_db=45, generator=torch.Generator().manual_seed(0))
+    sim = simulate_photo(
+        gt,
+        g,
+        card(0.05),
+        pose(*TRUTH),
+        photo_resolution=(252, 252),
+        quadrature=4,
+        snr_db=45,
+        generator=torch.Generator().manual_seed(0),
+    )
     return g, sim.photo
 
 
@@ -49,7 +57,9 @@ def test_localize_finds_the_card_from_an_offset_box(photo):
 def test_refine_recovers_a_perturbed_pose(photo):
     g, y = photo
     start = pose(*TRUTH) + torch.tensor([[0.003, -0.003, 0.002]], dtype=torch.float64)  # 4.7 mm off
-    res = refine(y, g, card(0.05), start, model_scene=(24, 24), model_wall=(42, 42), widths=(0.5,), iterations=8)
+    res = refine(
+        y, g, card(0.05), start, model_scene=(24, 24), model_wall=(42, 42), widths=(0.5,), iterations=8
+    )
     assert _err_mm(res.position) < 0.6 * _err_mm(start)
     loss = res.history["loss"][:, 0]
     assert float(loss[-1]) < float(loss[0])  # the objective went down
@@ -71,7 +81,9 @@ def test_refinement_gradient_matches_finite_differences(photo):
             fp = refinement_objective(p + e, y, gm, card(0.05), **kw)
             fm = refinement_objective(p - e, y, gm, card(0.05), **kw)
         fd.append(float((fp - fm).sum()) / (2 * h))
-    torch.testing.assert_close(p.grad[0], torch.tensor(fd, dtype=torch.float64), rtol=1e-4, atol=1e-6 * max(map(abs, fd)))
+    torch.testing.assert_close(
+        p.grad[0], torch.tensor(fd, dtype=torch.float64), rtol=1e-4, atol=1e-6 * max(map(abs, fd))
+    )
 
 
 def test_scores_are_batched_over_photos_and_poses(photo):
@@ -90,9 +102,16 @@ def test_scores_are_batched_over_photos_and_poses(photo):
 def test_a_photo_without_shadow_information_warns():
     g = d11((10, 10), (32, 32))
     with pytest.warns(UserWarning, match="no clear occluder shadow"):
-        res = localize(torch.ones(1, 3, 32, 32, dtype=torch.float64), g, card(0.05),
-                       dict(x=[0.47, 0.57], y=[0.52, 0.62], z=[0.25, 0.35]), grid=(3, 3, 3), widths=(4.0,),
-                       scene_resolution=(8, 8), wall_resolution=(16, 16))
+        res = localize(
+            torch.ones(1, 3, 32, 32, dtype=torch.float64),
+            g,
+            card(0.05),
+            dict(x=[0.47, 0.57], y=[0.52, 0.62], z=[0.25, 0.35]),
+            grid=(3, 3, 3),
+            widths=(4.0,),
+            scene_resolution=(8, 8),
+            wall_resolution=(16, 16),
+        )
     assert not bool(res.reliable[0]) and float(res.contrast[0]) < 10
 
 
@@ -101,7 +120,16 @@ def test_a_search_box_without_any_shadow_in_the_fov_is_an_error():
     y = torch.rand(1, 3, 32, 32, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     far = dict(x=[-3.0, -2.9], y=[0.1, 0.2], z=[3.0, 3.1])  # its shadows land far left of the field of view
     with pytest.raises(PeriscopeError, match="no pose in the search box"):
-        localize(y, g, card(0.05), far, grid=(2, 2, 2), widths=(4.0,), scene_resolution=(8, 8), wall_resolution=(16, 16))
+        localize(
+            y,
+            g,
+            card(0.05),
+            far,
+            grid=(2, 2, 2),
+            widths=(4.0,),
+            scene_resolution=(8, 8),
+            wall_resolution=(16, 16),
+        )
 
 
 @pytest.mark.parametrize(
@@ -118,14 +146,20 @@ def test_a_search_box_without_any_shadow_in_the_fov_is_an_error():
 )
 def test_bad_input_is_a_clear_error(kwargs, match):
     g = d11((10, 10), (32, 32))
-    args = dict(photo=torch.ones(1, 3, 32, 32, dtype=torch.float64), geometry=g, occluder=card(0.05),
-                search=dict(x=[0.47, 0.57], y=[0.52, 0.62], z=[0.25, 0.35]))
+    args = dict(
+        photo=torch.ones(1, 3, 32, 32, dtype=torch.float64),
+        geometry=g,
+        occluder=card(0.05),
+        search=dict(x=[0.47, 0.57], y=[0.52, 0.62], z=[0.25, 0.35]),
+    )
     extra = {k: v for k, v in kwargs.items() if k not in args}
     args.update({k: v for k, v in kwargs.items() if k in args})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         with pytest.raises(PeriscopeError, match=match):
-            localize(**args, grid=(2, 2, 2), stages=[SearchStage((2, 2, 2), (6, 6), (12, 12), 1, 4.0)], **extra)
+            localize(
+                **args, grid=(2, 2, 2), stages=[SearchStage((2, 2, 2), (6, 6), (12, 12), 1, 4.0)], **extra
+            )
 
 
 def test_refine_rejects_bad_schedules(photo):

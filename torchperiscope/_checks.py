@@ -34,7 +34,7 @@ def check_shape(x: torch.Tensor, dims: Sequence[str | int], name: str) -> dict[s
     if x.ndim != len(dims):
         raise PeriscopeError(f"{name}: expected shape {spec}, got {tuple(x.shape)}")
     bound: dict[str, int] = {}
-    for d, s in zip(dims, x.shape):
+    for d, s in zip(dims, x.shape, strict=True):
         if isinstance(d, int):
             ok = s == d
         elif d == "*":

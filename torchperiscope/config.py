@@ -339,7 +339,7 @@ class SimulateConfig(_Section):
 class SolverConfig(_Section):
     """TV-FISTA: weight, iteration cap, relative tolerance, options, optional upper bound."""
 
-    lam: float = _value(0.01, _nonneg)
+    lam: float = _value(1e-3, _nonneg)
     iterations: int = _value(500, _integer(1))
     tol: float = _value(1.0e-6, _nonneg)
     monotone: bool = _value(False, _bool)
@@ -356,7 +356,9 @@ class LocalizeConfig(_Section):
     constant, 2 for rooms with ambient light), ``rank`` for ``method: projection``."""
 
     grid: tuple[int, int, int] = _value((7, 7, 7), _tuple(_integer(1), 3, "[nx, ny, nz] (positive integers)"))
-    widths: tuple[float, ...] = _value((4.0, 1.5, 0.75), _tuple(_positive, None, "a non-empty list of widths"))
+    widths: tuple[float, ...] = _value(
+        (4.0, 1.5, 0.75), _tuple(_positive, None, "a non-empty list of widths")
+    )
     scene_resolution: tuple[int, int] = _value((16, 16), _resolution)
     wall_resolution: tuple[int, int] = _value((32, 32), _resolution)
     quadrature: int = _value(2, _integer(1))
@@ -379,13 +381,16 @@ class RefineConfig(_Section):
     wall_resolutions: tuple[tuple[int, int], ...] = _value(
         ((42, 42), (63, 63)), _tuple(_resolution, None, "a list of [rows, columns], one per width")
     )
-    iterations: tuple[int, ...] = _value((8, 4), _tuple(_integer(1), None, "a list of iteration caps, one per width"))
+    iterations: tuple[int, ...] = _value(
+        (8, 4), _tuple(_integer(1), None, "a list of iteration caps, one per width")
+    )
 
     def _validate(self, name: str) -> None:
         n = len(self.widths)
         for key in ("scene_resolutions", "wall_resolutions", "iterations"):
             if len(getattr(self, key)) != n:
-                raise PeriscopeError(f"{name}.{key}: expected one entry per width ({n}), got {len(getattr(self, key))}")
+                got = len(getattr(self, key))
+                raise PeriscopeError(f"{name}.{key}: expected one entry per width ({n}), got {got}")
 
 
 @dataclass(frozen=True)

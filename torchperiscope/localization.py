@@ -50,7 +50,8 @@ Example:
     >>> import torch
     >>> from torchperiscope.geometry import Geometry, ScenePlane, Wall
     >>> from torchperiscope.occluders import card
-    >>> g = Geometry(ScenePlane((0.021, 0.429), (0.136, 0.4445), (9, 11)), Wall(1.03, (0.521, 0.9582), (0.048, 0.4852), (21, 19)))
+    >>> g = Geometry(ScenePlane((0.021, 0.429), (0.136, 0.4445), (9, 11)),
+    ...              Wall(1.03, (0.521, 0.9582), (0.048, 0.4852), (21, 19)))
     >>> y = torch.rand(2, 3, 21, 19, dtype=torch.float64)
     >>> poses = torch.tensor([[0.52, 0.57, 0.30], [0.50, 0.55, 0.28]], dtype=torch.float64)
     >>> localization_score(y, g, card(0.05), poses).score.shape
@@ -180,8 +181,12 @@ def _prepare(photo, valid, wall_res, differencing: bool, background: int | None)
             keep = Rq.diagonal().abs() > 1e-10 * Rq.diagonal().abs().max().clamp_min(1e-300)
             Q = Q[:, keep]
         else:
-            Q = torch.zeros(t(torch.zeros(1, H, W, dtype=y.dtype, device=y.device)).shape[-1], 0,
-                            dtype=y.dtype, device=y.device)
+            Q = torch.zeros(
+                t(torch.zeros(1, H, W, dtype=y.dtype, device=y.device)).shape[-1],
+                0,
+                dtype=y.dtype,
+                device=y.device,
+            )
         sel = range(B) if w.shape[0] == 1 else [b]
         ty = t(y[list(sel)])  # (b', C, m)
         ty = ty - (ty @ Q) @ Q.T
@@ -191,8 +196,17 @@ def _prepare(photo, valid, wall_res, differencing: bool, background: int | None)
         yys.append(ty.square().sum(-1))
         Us.append(tT(Q.T).T if Q.shape[1] else torch.zeros(M, 0, dtype=y.dtype, device=y.device))
         ms.append(rows - Q.shape[1])
-    return _Data(y, w, torch.cat(ybars), torch.stack(Us), torch.cat(yys),
-                 torch.tensor(ms, dtype=y.dtype, device=y.device), differencing, torch.cat(yts), Qs)
+    return _Data(
+        y,
+        w,
+        torch.cat(ybars),
+        torch.stack(Us),
+        torch.cat(yys),
+        torch.tensor(ms, dtype=y.dtype, device=y.device),
+        differencing,
+        torch.cat(yts),
+        Qs,
+    )
 
 
 @dataclass(frozen=True)
@@ -232,8 +246,14 @@ def _mu(T: Transport, data: _Data, R: torch.Tensor, alpha: float) -> torch.Tenso
 
 def _free_transport(T: Transport) -> Transport:
     if not hasattr(T, "_free_cache"):
-        T._free_cache = Transport(T.geometry, None, quadrature=T._setup.quad, emitter=T._setup.emitter,
-                                  dtype=T.dtype, device=T._setup.xs.device)
+        T._free_cache = Transport(
+            T.geometry,
+            None,
+            quadrature=T._setup.quad,
+            emitter=T._setup.emitter,
+            dtype=T.dtype,
+            device=T._setup.xs.device,
+        )
     return T._free_cache
 
 
@@ -262,7 +282,8 @@ def _scores_from_A(A, data: _Data, photos: Sequence[int], group: int | None, R, 
     L, info = torch.linalg.cholesky_ex(Gr)
     if bool((info != 0).any()):  # tiny jitter for a numerically semidefinite G (degenerate poses)
         Gr = Gr + 1e-10 * Gr.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] * torch.eye(
-            N, dtype=A.dtype, device=A.device)
+            N, dtype=A.dtype, device=A.device
+        )
         L = torch.linalg.cholesky(Gr)
     x = torch.cholesky_solve(z, L)
     cap = (z * x).sum(1)  # (P, b' C)
@@ -395,8 +416,16 @@ def localization_score(
     data = cache[key]
     tkey = ("T", geometry, quadrature, visibility, float(width), tuple(emitter), id(occluder))
     if tkey not in cache:
-        cache[tkey] = Transport(geometry, occluder, quadrature=quadrature, visibility=visibility,
-                                width=width, emitter=emitter, dtype=torch.float64, device=photo.device)
+        cache[tkey] = Transport(
+            geometry,
+            occluder,
+            quadrature=quadrature,
+            visibility=visibility,
+            width=width,
+            emitter=emitter,
+            dtype=torch.float64,
+            device=photo.device,
+        )
     T = cache[tkey]
     h, w = geometry.scene.resolution
     rkey = ("R", h, w)
@@ -468,8 +497,13 @@ class SearchStage:
     shrink: float = 1.0
 
 
-def default_stages(grid=(7, 7, 7), widths=(4.0, 1.5, 0.75), scene_resolution=(16, 16),
-                   wall_resolution=(32, 32), quadrature: int = 2) -> tuple[SearchStage, ...]:
+def default_stages(
+    grid=(7, 7, 7),
+    widths=(4.0, 1.5, 0.75),
+    scene_resolution=(16, 16),
+    wall_resolution=(32, 32),
+    quadrature: int = 2,
+) -> tuple[SearchStage, ...]:
     """The default search, annealed: one stage per soft width (model wall pixels), all on the cheap
     ``scene_resolution`` x ``wall_resolution`` model. The first spans the box with ``grid``; its
     large blur widens the true pose's basin beyond the grid spacing (measured on the Table 1 photo:
@@ -479,8 +513,10 @@ def default_stages(grid=(7, 7, 7), widths=(4.0, 1.5, 0.75), scene_resolution=(16
     if not widths:
         raise PeriscopeError("widths: expected at least one soft width")
     first = SearchStage(tuple(grid), tuple(scene_resolution), tuple(wall_resolution), quadrature, widths[0])
-    return (first,) + tuple(SearchStage((5, 5, 5), tuple(scene_resolution), tuple(wall_resolution), quadrature,
-                                        wd, 1.0) for wd in widths[1:])
+    return (first,) + tuple(
+        SearchStage((5, 5, 5), tuple(scene_resolution), tuple(wall_resolution), quadrature, wd, 1.0)
+        for wd in widths[1:]
+    )
 
 
 def _search_box(search) -> tuple[tuple[float, float], ...]:
@@ -493,12 +529,16 @@ def _search_box(search) -> tuple[tuple[float, float], ...]:
         box = [search.x, search.y, search.z]
     else:
         raise PeriscopeError(f"search: expected {{x: [lo, hi], y: [...], z: [...]}}, got {search!r}")
-    return tuple(check_range(b, f"search.{k}") for b, k in zip(box, "xyz"))
+    return tuple(check_range(b, f"search.{k}") for b, k in zip(box, "xyz", strict=True))
 
 
 def _grid(box, n) -> tuple[torch.Tensor, list[torch.Tensor]]:
-    axes = [torch.linspace(lo, hi, k, dtype=torch.float64) if k > 1 else
-            torch.tensor([(lo + hi) / 2], dtype=torch.float64) for (lo, hi), k in zip(box, n)]
+    axes = [
+        torch.linspace(lo, hi, k, dtype=torch.float64)
+        if k > 1
+        else torch.tensor([(lo + hi) / 2], dtype=torch.float64)
+        for (lo, hi), k in zip(box, n, strict=True)
+    ]
     X, Y, Z = torch.meshgrid(*axes, indexing="ij")
     return torch.stack([X.flatten(), Y.flatten(), Z.flatten()], -1), axes
 
@@ -515,8 +555,13 @@ def _quadratic_peak(P: torch.Tensor, s: torch.Tensor, lo: torch.Tensor, hi: torc
         return best
     coef = torch.linalg.lstsq(Phi, (s - s.max())[:, None]).solution[:, 0]
     g = coef[1:4]
-    Hm = torch.stack([torch.stack([2 * coef[4], coef[7], coef[8]]), torch.stack([coef[7], 2 * coef[5], coef[9]]),
-                      torch.stack([coef[8], coef[9], 2 * coef[6]])])
+    Hm = torch.stack(
+        [
+            torch.stack([2 * coef[4], coef[7], coef[8]]),
+            torch.stack([coef[7], 2 * coef[5], coef[9]]),
+            torch.stack([coef[8], coef[9], 2 * coef[6]]),
+        ]
+    )
     if not bool((torch.linalg.eigvalsh(Hm) < 0).all()):
         return best
     peak = c0 + sc * torch.linalg.solve(Hm, -g)
@@ -618,10 +663,15 @@ def localize(
     box = torch.tensor(_search_box(search), dtype=torch.float64, device=photo.device)  # (3, 2)
     D = geometry.depth
     if not (0 < float(box[1, 0]) and float(box[1, 1]) < D):
-        raise PeriscopeError(f"search.y: expected a range strictly between the scene plane (0) and the wall "
-                             f"({D:g}), got [{float(box[1, 0]):g}, {float(box[1, 1]):g}]")
-    stages = tuple(stages) if stages is not None else default_stages(grid, widths, scene_resolution,
-                                                                      wall_resolution, quadrature)
+        raise PeriscopeError(
+            f"search.y: expected a range strictly between the scene plane (0) and the wall "
+            f"({D:g}), got [{float(box[1, 0]):g}, {float(box[1, 1]):g}]"
+        )
+    stages = (
+        tuple(stages)
+        if stages is not None
+        else default_stages(grid, widths, scene_resolution, wall_resolution, quadrature)
+    )
     if not stages:
         raise PeriscopeError("stages: expected at least one SearchStage")
     rot = None
@@ -631,8 +681,17 @@ def localize(
     def posed(p):  # (..., 3) -> (..., 3 | 6)
         return p if rot is None else torch.cat([p, rot.expand(*p.shape[:-1], 3)], -1)
 
-    kw = dict(valid=valid, method=method, differencing=differencing, background=background, alpha=alpha,
-              rank=rank, threshold=threshold, emitter=emitter, visibility="soft")
+    kw = dict(
+        valid=valid,
+        method=method,
+        differencing=differencing,
+        background=background,
+        alpha=alpha,
+        rank=rank,
+        threshold=threshold,
+        emitter=emitter,
+        visibility="soft",
+    )
     result_stages, timings = [], {}
     est, spacing = None, None
     lo, hi = box[:, 0], box[:, 1]
@@ -643,13 +702,16 @@ def localize(
         if k == 0:
             P, axes = _grid(box.tolist(), st.grid)
             boxes = box[None].expand(B, 3, 2)
-            res = localization_score(photo, g, occluder, posed(P), quadrature=st.quadrature,
-                                     **{**kw, **vis})
+            res = localization_score(photo, g, occluder, posed(P), quadrature=st.quadrature, **{**kw, **vis})
             if bool((res.shadow <= 1e-12).all()):
                 raise PeriscopeError(
-                    "search: no pose in the search box x [{:g}, {:g}], y [{:g}, {:g}], z [{:g}, {:g}] casts a "
+                    "search: no pose in the search box x [{:g}, {:g}], y [{:g}, {:g}], z [{:g}, {:g}] "
+                    "casts a "
                     "shadow into the camera's field of view on the wall (x [{:g}, {:g}], z [{:g}, {:g}]); "
-                    "move or enlarge the box".format(*box.flatten().tolist(), *geometry.wall.x, *geometry.wall.z))
+                    "move or enlarge the box".format(
+                        *box.flatten().tolist(), *geometry.wall.x, *geometry.wall.z
+                    )
+                )
             s = torch.where(res.shadow[None] > 1e-12, res.score, torch.full_like(res.score, -math.inf))
             i = s.argmax(1)
             est = P[i]
@@ -658,14 +720,18 @@ def localize(
             vol = s.reshape(B, *n)
             first = dict(volume=vol, axes=axes)
             best_score = s.gather(1, i[:, None])[:, 0]
-            spacing = torch.tensor([float(a[1] - a[0]) if len(a) > 1 else float(hi[j] - lo[j])
-                                    for j, a in enumerate(axes)], dtype=torch.float64)
+            spacing = torch.tensor(
+                [float(a[1] - a[0]) if len(a) > 1 else float(hi[j] - lo[j]) for j, a in enumerate(axes)],
+                dtype=torch.float64,
+            )
             Pb = P[None].expand(B, -1, -1)
         else:
             half = st.shrink * spacing
             blo = torch.maximum(est - half, lo)
             bhi = torch.minimum(est + half, hi)
-            Pb = torch.stack([_grid(torch.stack([blo[j], bhi[j]], -1).tolist(), st.grid)[0] for j in range(B)])
+            Pb = torch.stack(
+                [_grid(torch.stack([blo[j], bhi[j]], -1).tolist(), st.grid)[0] for j in range(B)]
+            )
             boxes = torch.stack([blo, bhi], -1)
             res = localization_score(photo, g, occluder, posed(Pb), quadrature=st.quadrature, **{**kw, **vis})
             s = torch.where(res.shadow > 1e-12, res.score, torch.full_like(res.score, -math.inf))
@@ -675,27 +741,53 @@ def localize(
             n = st.grid
             spacing = torch.stack([(bhi - blo)[:, j] / max(n[j] - 1, 1) for j in range(3)], -1).amax(0)
         if interpolate and k == len(stages) - 1 and k > 0:
-            est = torch.stack([_quadratic_peak(Pb[j], s[j], boxes[j, :, 0], boxes[j, :, 1]) for j in range(B)])
+            est = torch.stack(
+                [_quadratic_peak(Pb[j], s[j], boxes[j, :, 0], boxes[j, :, 1]) for j in range(B)]
+            )
         dt = time.perf_counter() - t0
         name = f"stage{k}"
         timings[name] = dt
-        result_stages.append(dict(box=boxes.clone(), best=est.clone(), candidates=int(Pb.shape[1]), seconds=dt,
-                                  scene=st.scene, wall=st.wall, width=st.width))
+        result_stages.append(
+            dict(
+                box=boxes.clone(),
+                best=est.clone(),
+                candidates=int(Pb.shape[1]),
+                seconds=dt,
+                scene=st.scene,
+                wall=st.wall,
+                width=st.width,
+            )
+        )
         if verbose:
-            print(f"localize {name}: {Pb.shape[1]} candidates, scene {st.scene}, wall {st.wall}: "
-                  f"{est.tolist()} ({dt:.2f} s)")
+            print(
+                f"localize {name}: {Pb.shape[1]} candidates, scene {st.scene}, wall {st.wall}: "
+                f"{est.tolist()} ({dt:.2f} s)"
+            )
     low = _LOW_CONTRAST[method]
     reliable = contrast >= low
-    what = "log Bayes factor over no occluder" if method == "evidence" else "captured-fraction ratio over no occluder"
+    what = (
+        "log Bayes factor over no occluder"
+        if method == "evidence"
+        else "captured-fraction ratio over no occluder"
+    )
     for j in torch.nonzero(~reliable).flatten().tolist():
         warnings.warn(
             f"localize: photo {j} shows no clear occluder shadow (score contrast, {what} = "
             f"{float(contrast[j]):.4g} < {low:g}); the position estimate is unreliable",
-            stacklevel=2)
+            stacklevel=2,
+        )
     vol = first["volume"]
     return LocalizationResult(
-        position=est, score=best_score, contrast=contrast, score_map=vol.amax(-1), score_volume=vol,
-        score_axes=first["axes"], stages=result_stages, timings=timings, reliable=reliable)
+        position=est,
+        score=best_score,
+        contrast=contrast,
+        score_map=vol.amax(-1),
+        score_volume=vol,
+        score_axes=first["axes"],
+        stages=result_stages,
+        timings=timings,
+        reliable=reliable,
+    )
 
 
 # ------------------------------------------------------------------------------------- refinement
@@ -731,8 +823,11 @@ class RefinementResult:
 
 def _per_width(res, n: int, name: str) -> list[tuple[int, int]]:
     """One (rows, cols) model resolution per soft width: a pair is shared, a sequence of pairs aligned."""
-    res = [tuple(int(v) for v in res)] if len(res) == 2 and all(isinstance(v, int) for v in res) else \
-        [tuple(int(v) for v in r) for r in res]
+    res = (
+        [tuple(int(v) for v in res)]
+        if len(res) == 2 and all(isinstance(v, int) for v in res)
+        else [tuple(int(v) for v in r) for r in res]
+    )
     if len(res) == 1:
         res = res * n
     if len(res) != n or any(len(r) != 2 or min(r) < 1 for r in res):
@@ -789,7 +884,9 @@ def refine(
     scenes, walls = _per_width(model_scene, n, "model_scene"), _per_width(model_wall, n, "model_wall")
     iters = [iterations] * n if isinstance(iterations, int) else list(iterations)
     if len(iters) != n or any(not isinstance(k, int) or k < 1 for k in iters):
-        raise PeriscopeError(f"iterations: expected an integer >= 1 or one per width ({n}), got {iterations!r}")
+        raise PeriscopeError(
+            f"iterations: expected an integer >= 1 or one per width ({n}), got {iterations!r}"
+        )
     scale = 1e-3  # optimize in millimetres: gradients and steps of order one
     radius = check_positive(max_step, "max_step") / scale
     start = pose[:, :3].clone()
@@ -797,17 +894,32 @@ def refine(
     hist = dict(loss=[], position=[], width=[], grad_norm=[])
     timings = {}
     cache: dict = {}
-    kw = dict(valid=valid, method=method, differencing=differencing, background=background, alpha=alpha,
-              quadrature=quadrature, emitter=emitter, _cache=cache)
+    kw = dict(
+        valid=valid,
+        method=method,
+        differencing=differencing,
+        background=background,
+        alpha=alpha,
+        quadrature=quadrature,
+        emitter=emitter,
+        _cache=cache,
+    )
     t_all = time.perf_counter()
-    for wd, ms, mw, its in zip(widths, scenes, walls, iters):
+    for wd, ms, mw, its in zip(widths, scenes, walls, iters, strict=True):
         t0 = time.perf_counter()
         g = geometry.with_resolution(scene=ms, wall=mw)
         # theta = start + radius tanh(u / radius) (mm): a smooth trust region around this width's start
         u = torch.zeros(B, 3, dtype=torch.float64, device=photo.device, requires_grad=True)
-        opt = torch.optim.LBFGS([u], lr=1.0, max_iter=its, max_eval=2 * its + 2,
-                                tolerance_change=tol / scale, tolerance_grad=1e-9, history_size=10,
-                                line_search_fn="strong_wolfe")
+        opt = torch.optim.LBFGS(
+            [u],
+            lr=1.0,
+            max_iter=its,
+            max_eval=2 * its + 2,
+            tolerance_change=tol / scale,
+            tolerance_grad=1e-9,
+            history_size=10,
+            line_search_fn="strong_wolfe",
+        )
 
         def theta(u=u, start=start):
             return start + scale * radius * torch.tanh(u / radius)
@@ -828,12 +940,16 @@ def refine(
         start = theta().detach()
         timings[f"width {wd:g}"] = time.perf_counter() - t0
         if verbose:
-            print(f"refine width {wd:g}: {start.tolist()} ({timings[f'width {wd:g}']:.2f} s, "
-                  f"{len(hist['loss'])} evaluations so far)")
+            print(
+                f"refine width {wd:g}: {start.tolist()} ({timings[f'width {wd:g}']:.2f} s, "
+                f"{len(hist['loss'])} evaluations so far)"
+            )
     position = torch.cat([start, rest], -1)
     timings["pose"] = time.perf_counter() - t_all
-    hist = {k: (torch.stack(v) if v and isinstance(v[0], torch.Tensor) else torch.tensor(v))
-            for k, v in hist.items()}
+    hist = {
+        k: (torch.stack(v) if v and isinstance(v[0], torch.Tensor) else torch.tensor(v))
+        for k, v in hist.items()
+    }
     return RefinementResult(position, hist, timings)
 
 
@@ -843,8 +959,16 @@ class OccluderLocalizer(torch.nn.Module):
     ``forward(photo, valid=None)`` returns ``(LocalizationResult, RefinementResult | None)``.
     """
 
-    def __init__(self, geometry: Geometry, occluder: Occluder, search, *, refine: bool = True,
-                 localize_kwargs: dict | None = None, refine_kwargs: dict | None = None):
+    def __init__(
+        self,
+        geometry: Geometry,
+        occluder: Occluder,
+        search,
+        *,
+        refine: bool = True,
+        localize_kwargs: dict | None = None,
+        refine_kwargs: dict | None = None,
+    ):
         super().__init__()
         _check_occluder(occluder)
         self.geometry, self.occluder, self.search = geometry, occluder, _search_box(search)
@@ -853,14 +977,21 @@ class OccluderLocalizer(torch.nn.Module):
         self.refine_kwargs = dict(refine_kwargs or {})
 
     def forward(self, photo: torch.Tensor, valid: torch.Tensor | None = None):
-        loc = localize(photo, self.geometry, self.occluder, dict(zip("xyz", self.search)), valid=valid,
-                       **self.localize_kwargs)
+        loc = localize(
+            photo,
+            self.geometry,
+            self.occluder,
+            dict(zip("xyz", self.search, strict=True)),
+            valid=valid,
+            **self.localize_kwargs,
+        )
         ref = None
         if self.do_refine:
             ref = refine(photo, self.geometry, self.occluder, loc.position, valid=valid, **self.refine_kwargs)
         return loc, ref
 
     def extra_repr(self) -> str:
-        return (f"occluder={self.occluder.name}, search={self.search}, refine={self.do_refine}, "
-                f"localize={self.localize_kwargs}, refine_kwargs={self.refine_kwargs}")
-
+        return (
+            f"occluder={self.occluder.name}, search={self.search}, refine={self.do_refine}, "
+            f"localize={self.localize_kwargs}, refine_kwargs={self.refine_kwargs}"
+        )

@@ -240,7 +240,8 @@ def _stage_refine(ctx) -> dict:
     L = cfg.localize
     res = refine(ctx["photo"]["photo"][None].double(), build_geometry(cfg), build_occluder(cfg),
                  pose_tensor(cfg, start), valid=ctx["photo"]["valid"][None], widths=R.widths,
-                 model_scene=R.scene_resolutions, model_wall=R.wall_resolutions, iterations=list(R.iterations),
+                 model_scene=R.scene_resolutions, model_wall=R.wall_resolutions,
+                 iterations=list(R.iterations),
                  quadrature=L.quadrature, method=L.method, background=L.background, emitter=cfg.model.emitter)
     position = [float(v) for v in res.position[0, :3]]
     f, _ = _solve(cfg, ctx["photo"]["photo"], ctx["photo"]["valid"], position)

@@ -39,7 +39,11 @@ def bin_photo(photo: torch.Tensor, resolution: tuple[int, int]) -> torch.Tensor:
 
 
 def ambient_field(
-    shape, generator: torch.Generator | None = None, dtype=torch.float64, variation: float = 0.3, lamps: int = 3
+    shape,
+    generator: torch.Generator | None = None,
+    dtype=torch.float64,
+    variation: float = 0.3,
+    lamps: int = 3,
 ):
     """A smooth positive ambient field of mean 1, shape (B, C, H, W): the irradiance that ``lamps``
     isotropic point lamps outside the hidden scene (random positions 0.3-1.5 wall widths in front

@@ -82,7 +82,8 @@ def edge_coverage(s: torch.Tensor, width: float) -> torch.Tensor:
     tau = float(width)
 
     def outer(t):  # t <= 0
-        return tau * (torch.nn.functional.softplus((t + 0.5) / tau) - torch.nn.functional.softplus((t - 0.5) / tau))
+        sp = torch.nn.functional.softplus
+        return tau * (sp((t + 0.5) / tau) - sp((t - 0.5) / tau))
 
     a = -s.abs()
     c = outer(a)
