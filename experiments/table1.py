@@ -24,10 +24,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 from _common import RESULTS, machine, print_table, write_json
 
 from torchperiscope.config import load_config
-from torchperiscope.pipeline import run
+from torchperiscope.localization import localize, refine
+from torchperiscope.pipeline import build_geometry, build_occluder, load_scene_image, pose_tensor, run
+from torchperiscope.simulate import simulate_photo
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 TRUTH = np.array([0.52, 0.57, 0.30])
@@ -110,8 +113,79 @@ def main() -> None:
     ]
     print(f"\nTable 1 ({machine()})")
     print_table(rows, cols, {c: ".2f" for c in cols[2:]})
-    write_json("table1.json", dict(rows=rows, truth=TRUTH.tolist(), paper_mm=PAPER))
+    stages = _stages()
+    print("\nPer stage, configs/paper_synthetic.yaml (tensor API: localize + refine)")
+    print_table(
+        stages,
+        ["stage", "model", "evaluations", "seconds", "error_mm"],
+        {"seconds": ".2f", "error_mm": ".2f"},
+    )
+    write_json("table1.json", dict(rows=rows, stages=stages, truth=TRUTH.tolist(), paper_mm=PAPER))
     _plot(rows)
+
+
+def _stages() -> list[dict]:
+    """Time and error after each search stage and each refinement width (the default config's photo)."""
+    cfg = load_config(CONFIGS / "paper_synthetic.yaml")
+    s, L, R = cfg.simulate, cfg.localize, cfg.refine
+    g, occ = build_geometry(cfg), build_occluder(cfg)
+    sim = simulate_photo(
+        load_scene_image(s.scene, s.resolution)[None],
+        build_geometry(cfg, scene=s.resolution),
+        occ,
+        pose_tensor(cfg, cfg.occluder.position),
+        photo_resolution=s.photo_resolution,
+        quadrature=s.quadrature,
+        snr_db=s.snr_db,
+        generator=torch.Generator().manual_seed(s.seed),
+    )
+    box = cfg.occluder.search
+    loc = localize(
+        sim.photo,
+        g,
+        occ,
+        {"x": box.x, "y": box.y, "z": box.z},
+        grid=L.grid,
+        widths=L.widths,
+        scene_resolution=L.scene_resolution,
+        wall_resolution=L.wall_resolution,
+        quadrature=L.quadrature,
+    )
+    err = lambda p: 1e3 * float(np.linalg.norm(np.asarray(p, dtype=float).ravel()[:3] - TRUTH))  # noqa: E731
+    out = [
+        dict(
+            stage=f"search {k}",
+            model=f"{st['scene'][0]}^2 x {st['wall'][0]}^2, w {st['width']:g}",
+            evaluations=st["candidates"],
+            seconds=st["seconds"],
+            error_mm=err(st["best"][0]),
+        )
+        for k, st in enumerate(loc.stages)
+    ]
+    ref = refine(
+        sim.photo,
+        g,
+        occ,
+        loc.position,
+        widths=R.widths,
+        model_scene=R.scene_resolutions,
+        model_wall=R.wall_resolutions,
+        iterations=list(R.iterations),
+        quadrature=L.quadrature,
+    )
+    widths = ref.history["width"].tolist()
+    for wd, ms, mw in zip(R.widths, R.scene_resolutions, R.wall_resolutions, strict=True):
+        last = max(i for i, v in enumerate(widths) if v == wd)
+        out.append(
+            dict(
+                stage=f"refine w {wd:g}",
+                model=f"{ms[0]}^2 x {mw[0]}^2",
+                evaluations=sum(v == wd for v in widths),
+                seconds=ref.timings[f"width {wd:g}"],
+                error_mm=err(ref.history["position"][last, 0]),
+            )
+        )
+    return out
 
 
 def _plot(rows) -> None:
