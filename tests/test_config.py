@@ -66,9 +66,9 @@ def test_defaults_and_plain_dict():
     cfg = Config.from_dict({})
     d = cfg.to_dict()
     assert d["solver"] == {
-        "lam": 0.01,
-        "iterations": 500,
-        "tol": 1e-6,
+        "lam": 0.001,
+        "iterations": 200,
+        "tol": 1e-5,
         "monotone": False,
         "differencing": True,
         "upper_bound": None,

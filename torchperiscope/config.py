@@ -340,8 +340,8 @@ class SolverConfig(_Section):
     """TV-FISTA: weight, iteration cap, relative tolerance, options, optional upper bound."""
 
     lam: float = _value(1e-3, _nonneg)
-    iterations: int = _value(500, _integer(1))
-    tol: float = _value(1.0e-6, _nonneg)
+    iterations: int = _value(200, _integer(1))
+    tol: float = _value(1.0e-5, _nonneg)
     monotone: bool = _value(False, _bool)
     differencing: bool = _value(True, _bool)
     upper_bound: float | None = _value(None, _optional(_positive))
