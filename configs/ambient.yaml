@@ -23,7 +23,7 @@ photo:
   camera_matrix: null
   saturation: 0.98
 model:
-  quadrature: 4
+  quadrature: 6                   # sources per scene patch (the published 6 x 6)
   emitter: [0, 0]                 # Lambertian scene
   visibility: hard
   soft_width: 1.0

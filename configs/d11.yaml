@@ -24,7 +24,7 @@ photo:
   camera_matrix: null
   saturation: 0.98
 model:
-  quadrature: 4            # the published reconstruction used 6 x 6 sources per block
+  quadrature: 6            # the published reconstruction used 6 x 6 sources per block
   emitter: [1, 18]         # the published LCD model: cos^1 horizontally, cos^18 vertically
   visibility: hard
   soft_width: 1.0

@@ -25,7 +25,7 @@ photo:
   camera_matrix: null
   saturation: 0.98
 model:
-  quadrature: 4
+  quadrature: 6                   # sources per scene patch (the published 6 x 6; 4 x 4 loses 0.65 dB at 50^2, 2 dB at 25^2)
   emitter: [0, 0]                 # Lambertian scene
   visibility: hard
   soft_width: 1.0

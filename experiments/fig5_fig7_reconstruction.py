@@ -3,7 +3,7 @@
 The paper's synthetic setup (§5.1): a 0.05 m card at (0.52, 0.57, 0.30) m, the D11 scene plane and
 FOV, a 100 x 100 ground truth rendered with 8 x 8 sources per pixel onto a 1008^2 wall, area-binned
 to 126^2, 45 dB. The occluder is known here (localization is Table 1's experiment). Reconstructions
-at 50^2, 40^2, 25^2 (4 x 4 sources per patch, A from ``transport_operator``) by TV-FISTA on the
+at 50^2, 40^2, 25^2 (6 x 6 sources per patch, as published, A from ``transport_operator``) by TV-FISTA on the
 differenced photo (eq. 11), least squares and Tikhonov, each at its best lambda against the ground
 truth (TV: quarter-decade grid 1e-4 .. 10^-2.5; Tikhonov: ``pipeline.TIKHONOV_GRID``; an oracle
 choice, as in the paper's comparison), PSNR and SSIM against the ground truth area-averaged to
@@ -63,7 +63,7 @@ def photos(gt, quick: bool) -> dict:
     return out
 
 
-def reconstruct(y, res, gt, q=4, lams=None):
+def reconstruct(y, res, gt, q=6, lams=None):
     """TV-FISTA at each ``lam`` of ``lams`` (best against the truth kept), least squares, Tikhonov
     at its best ``lam`` on ``TIKHONOV_GRID``; all on the same differenced photo (eq. 11)."""
     g = geometry(res)
