@@ -681,15 +681,16 @@ def localize(
     def posed(p):  # (..., 3) -> (..., 3 | 6)
         return p if rot is None else torch.cat([p, rot.expand(*p.shape[:-1], 3)], -1)
 
+    # scoring options shared by every stage (the model resolution and soft width vary per stage)
     kw = dict(
         valid=valid,
         method=method,
         differencing=differencing,
         background=background,
         alpha=alpha,
+        emitter=emitter,
         rank=rank,
         threshold=threshold,
-        emitter=emitter,
         visibility="soft",
     )
     result_stages, timings = [], {}
@@ -894,14 +895,15 @@ def refine(
     hist = dict(loss=[], position=[], width=[], grad_norm=[])
     timings = {}
     cache: dict = {}
+    # scoring options shared by every width (the same cache of data, priors and transport setups)
     kw = dict(
         valid=valid,
         method=method,
         differencing=differencing,
         background=background,
         alpha=alpha,
-        quadrature=quadrature,
         emitter=emitter,
+        quadrature=quadrature,
         _cache=cache,
     )
     t_all = time.perf_counter()

@@ -108,6 +108,14 @@ def _batch_shape(shape: Sequence[int], name: str) -> tuple[int, ...]:
     return shape
 
 
+def _check_trailing(x, shape: tuple[int, ...], name: str) -> None:
+    """Raise unless ``x`` is a tensor whose trailing dims equal ``shape`` (any leading batch dims)."""
+    k = len(shape)
+    if not isinstance(x, torch.Tensor) or x.ndim < k or tuple(x.shape[x.ndim - k :]) != tuple(shape):
+        got = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
+        raise PeriscopeError(f"{name}: expected shape (..., {', '.join(map(str, shape))}), got {got}")
+
+
 class LinearOperator:
     """A linear map from ``(*lead, *in_shape)`` to ``(*lead, *out_shape)`` (see the module docs).
 
@@ -171,20 +179,10 @@ class LinearOperator:
         return self
 
     def _check_in(self, x: torch.Tensor, name: str = "x") -> None:
-        k = len(self.in_shape)
-        if not isinstance(x, torch.Tensor) or x.ndim < k or tuple(x.shape[x.ndim - k :]) != self.in_shape:
-            got = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
-            raise PeriscopeError(
-                f"{name}: expected shape (..., {', '.join(map(str, self.in_shape))}), got {got}"
-            )
+        _check_trailing(x, self.in_shape, name)
 
     def _check_out(self, y: torch.Tensor, name: str = "y") -> None:
-        k = len(self.out_shape)
-        if not isinstance(y, torch.Tensor) or y.ndim < k or tuple(y.shape[y.ndim - k :]) != self.out_shape:
-            got = tuple(y.shape) if isinstance(y, torch.Tensor) else type(y).__name__
-            raise PeriscopeError(
-                f"{name}: expected shape (..., {', '.join(map(str, self.out_shape))}), got {got}"
-            )
+        _check_trailing(y, self.out_shape, name)
 
     def sqnorm(
         self, *, rtol: float = 1e-6, max_iter: int = 1000, generator: torch.Generator | None = None
