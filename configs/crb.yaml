@@ -35,6 +35,7 @@ solver:
   monotone: false
   differencing: true
   upper_bound: null
+  background: 0                   # ambient model: degree of the smooth wall polynomial left free (0: a constant; 2 in a lit room)
 localize:
   grid: [9, 9, 9]                 # first grid over the published (large) search box
   widths: [4.0, 4.0, 1.5, 0.75]   # one annealed stage per soft width (model-wall pixels), as in Table 1

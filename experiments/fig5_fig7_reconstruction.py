@@ -8,8 +8,9 @@ differenced photo (eq. 11), least squares and Tikhonov, each at its best lambda 
 truth (TV: quarter-decade grid 1e-4 .. 10^-2.5; Tikhonov: ``pipeline.TIKHONOV_GRID``; an oracle
 choice, as in the paper's comparison), PSNR and SSIM against the ground truth area-averaged to
 each resolution; and how much one common TV lambda loses at each resolution. Then ambient light at
-SBR = 1 and 0.5 (``simulate_photo``'s random lamps), same noise, TV lambda fixed at the no-ambient
-best.
+SBR = 1 and 0.5 (``simulate_photo``'s random lamps; the same camera, so the same read noise, 45 dB
+of the signal) at 50^2, by differencing alone (``background`` 0) and with a degree-2 smooth
+nuisance (``background`` 2), TV lambda fixed at the no-ambient best and at each case's best.
 
     python experiments/fig5_fig7_reconstruction.py [--quick]
 
@@ -63,9 +64,10 @@ def photos(gt, quick: bool) -> dict:
     return out
 
 
-def reconstruct(y, res, gt, q=6, lams=None):
+def reconstruct(y, res, gt, q=6, lams=None, background=0):
     """TV-FISTA at each ``lam`` of ``lams`` (best against the truth kept), least squares, Tikhonov
-    at its best ``lam`` on ``TIKHONOV_GRID``; all on the same differenced photo (eq. 11)."""
+    at its best ``lam`` on ``TIKHONOV_GRID``; all on the same differenced photo (eq. 11) with the
+    same ``background`` nuisance."""
     g = geometry(res)
     t = time.perf_counter()
     op = transport_operator(g, card(0.05), POSE.float(), quadrature=q)  # compressed Kronecker sum
@@ -75,7 +77,7 @@ def reconstruct(y, res, gt, q=6, lams=None):
     t = time.perf_counter()
     best = None
     for lm in lams or LAMS:
-        f, hist = tv_fista(op, y, lm, max_iter=400, tol=1e-5)
+        f, hist = tv_fista(op, y, lm, max_iter=400, tol=1e-5, background=background)
         m = compare(f, truth)
         sweep[f"{lm:.3g}"] = {"psnr": m["psnr"], "ssim": m["ssim"], "iterations": hist.n_iter}
         if best is None or m["psnr"] > best[1]["psnr"]:
@@ -83,7 +85,7 @@ def reconstruct(y, res, gt, q=6, lams=None):
     t_tv = time.perf_counter() - t
     rows["tv"] = {**best[1], "lam": best[0], "iterations": best[3], "sweep": sweep}
     t = time.perf_counter()
-    normal = NormalEquations(op, y)  # one float64 Gram and eigendecomposition for LS and the grid
+    normal = NormalEquations(op, y, background=background)  # one float64 Gram and eigendecomposition for LS and the grid
     ls = normal(0.0)
     rows["least_squares"] = compare(ls, truth)
     lam_t, tk, mse = select_lambda(normal, truth, TIKHONOV_GRID)
@@ -153,24 +155,32 @@ def main():
 
     amb = []
     lam50 = results["fig5"]["50x50"]["tv"]["lam"]
-    for sbr in (None, 1.0, 0.5):
-        rows, imgs = reconstruct(ys[sbr], (50, 50), gt, lams=[lam50])
-        results["fig7"][str(sbr)] = rows
-        amb.append(
-            {
-                "SBR": "inf" if sbr is None else f"{sbr:g}",
-                "TV_psnr": rows["tv"]["psnr"],
-                "TV_ssim": rows["tv"]["ssim"],
-                "LS_psnr": rows["least_squares"]["psnr"],
-                "Tik_psnr": rows["tikhonov"]["psnr"],
-                "imgs": imgs,
-            }
-        )
+    for bg in (0, 2):
+        for sbr in (None, 1.0, 0.5):
+            rows, imgs = reconstruct(ys[sbr], (50, 50), gt, background=bg)
+            results["fig7"][f"background{bg}_sbr{sbr}"] = rows
+            sweep = rows["tv"]["sweep"]
+            amb.append(
+                {
+                    "background": bg,
+                    "SBR": "inf" if sbr is None else f"{sbr:g}",
+                    "TV_psnr": sweep[f"{lam50:.3g}"]["psnr"],
+                    "TV_ssim": sweep[f"{lam50:.3g}"]["ssim"],
+                    "TV_best_psnr": rows["tv"]["psnr"],
+                    "TV_best_lam": rows["tv"]["lam"],
+                    "Tik_psnr": rows["tikhonov"]["psnr"],
+                    "imgs": imgs,
+                }
+            )
+    dark = amb[0]["TV_psnr"]  # differencing alone, no ambient light: the reference
     for a in amb:
-        a["loss_dB"] = amb[0]["TV_psnr"] - a["TV_psnr"]
-    print("\nFigure 7 (ambient light, 50x50, lam fixed at the no-ambient best):")
-    cols = ["SBR", "TV_psnr", "TV_ssim", "loss_dB", "LS_psnr", "Tik_psnr"]
-    print_table(amb, cols, {c: ".3f" if c == "TV_ssim" else ".2f" for c in cols})
+        a["loss_dB"] = dark - a["TV_psnr"]
+        a["loss_best_dB"] = amb[0]["TV_best_psnr"] - a["TV_best_psnr"]
+    print(f"\nFigure 7 (ambient light, 50x50, TV lam {lam50:.3g} = the no-ambient best; losses against "
+          "differencing alone without ambient light):")
+    cols = ["background", "SBR", "TV_psnr", "TV_ssim", "loss_dB", "TV_best_psnr", "TV_best_lam", "loss_best_dB",
+            "Tik_psnr"]
+    print_table(amb, cols, {c: ".3f" if c == "TV_ssim" else ".3g" if "lam" in c else ".2f" for c in cols[2:]})
     results["seconds_total"] = time.perf_counter() - t_start
     results["loadavg_after"] = os.getloadavg()
     results["fig7_table"] = [{k: v for k, v in a.items() if k != "imgs"} for a in amb]
@@ -185,7 +195,9 @@ def main():
             show_scene(ax, img, geometry(res), f"{title} ({res[0]}x{res[1]})", scale=float(gt.max()))
     fig.tight_layout()
     fig.savefig(RESULTS / "fig5.png", dpi=100)
-    f7 = figure_reconstruction({f"SBR {a['SBR']}": a["imgs"]["TV-FISTA"] for a in amb}, geometry((50, 50)))
+    f7 = figure_reconstruction(
+        {f"SBR {a['SBR']}, background {a['background']}": a["imgs"]["TV-FISTA"] for a in amb}, geometry((50, 50))
+    )
     f7.savefig(RESULTS / "fig7.png", dpi=100)
     print(f"wrote {RESULTS / 'fig5_fig7.json'}, fig5.png, fig7.png")
 

@@ -54,8 +54,13 @@ def test_shipped_config_values():
     ambient = load_config(CONFIGS / "ambient.yaml")
     assert ambient.simulate.sbr == 1.0
     assert ambient.localize.background == 2 and syn.localize.background == 0  # the ambient-light model
+    assert ambient.solver.background == 2 and syn.solver.background == 0
     no_ambient = replace(
-        ambient, simulate=replace(ambient.simulate, sbr=None), output=syn.output, localize=syn.localize
+        ambient,
+        simulate=replace(ambient.simulate, sbr=None),
+        output=syn.output,
+        localize=syn.localize,
+        solver=syn.solver,
     )
     assert no_ambient == syn
     crb = load_config(CONFIGS / "crb.yaml")
@@ -72,6 +77,7 @@ def test_defaults_and_plain_dict():
         "monotone": False,
         "differencing": True,
         "upper_bound": None,
+        "background": 0,
     }
     assert d["scene"]["resolution"] == [29, 36] and d["simulate"] is None and d["occluder"]["search"] is None
     assert Config.from_dict(yaml.safe_load(cfg.dump_yaml())) == cfg

@@ -7,6 +7,7 @@ from _setups import d11, pose
 from torchperiscope._checks import PeriscopeError
 from torchperiscope.occluders import card, card_with_bar
 from torchperiscope.operators import (
+    Complement,
     Dense,
     Differencing,
     KroneckerSum,
@@ -17,6 +18,7 @@ from torchperiscope.operators import (
     div2d,
     edge_weights,
     grad2d,
+    polynomial_basis,
 )
 from torchperiscope.transport import transport_operator
 
@@ -98,7 +100,22 @@ def _factories():
         wk = edge_weights(_rand(gen, 1, C, H, W).abs())
         return compose(Weighted(wk), Differencing(H, W), transport_card(gen))
 
+    def complement(gen):  # shared: the smooth wall polynomials of degree <= 2
+        return Complement(polynomial_basis(H, W, 2), (H, W))
+
+    def complement_per_item(gen):  # per photo and channel, with a dependent vector (dropped)
+        V = _rand(gen, B, C, 3, H, W)
+        return Complement(torch.cat((V, V[:, :, :1] - 2 * V[:, :, 1:2]), 2), (H, W))
+
+    def complement_diff_transport(gen):  # its Gram: the Kronecker formula minus a low-rank term
+        D = Differencing(H, W)
+        return compose(Complement(D.apply(polynomial_basis(H, W, 2, constant=False)), D.out_shape),
+                       D, transport_card(gen))
+
     return {
+        "complement": complement,
+        "complement_per_item": complement_per_item,
+        "complement_diff_transport": complement_diff_transport,
         "dense": dense,
         "dense_batched": dense_batched,
         "dense_per_channel": dense_per_channel,
@@ -313,3 +330,26 @@ def test_kronecker_sum_bad_input():
         KroneckerSum(torch.zeros(H, h), torch.zeros(W, w))
     with pytest.raises(PeriscopeError, match="rtol"):
         KroneckerSum(torch.zeros(3, H, h), torch.zeros(3, W, w)).compress(-1.0)
+
+
+def test_complement_projects_out_its_span(gen):
+    V = _rand(gen, 2, 3, 4, H, W)
+    V[:, :, 3] = V[:, :, 0] + V[:, :, 1]  # dependent: the rank is 3
+    P = Complement(V, (H, W))
+    assert int((P.Q.norm(dim=-2) > 0.5).sum(-1).min()) == 3
+    x = _rand(gen, 2, 3, H, W)
+    Px = P.apply(x)
+    torch.testing.assert_close(P.apply(Px), Px, rtol=0, atol=1e-12)  # idempotent
+    assert float(P.apply(V.movedim(2, 0)).abs().max()) < 1e-12  # the span is annihilated
+    assert float((Px * V.movedim(2, 0)).sum((-2, -1)).abs().max()) < 1e-12  # residual orthogonal to it
+    with pytest.raises(PeriscopeError, match="basis: expected shape"):
+        Complement(torch.zeros(3, H, W + 1), (H, W))
+    with pytest.raises(PeriscopeError, match="basis: expected finite"):
+        Complement(torch.full((3, H, W), float("nan")), (H, W))
+
+
+def test_complement_gram_keeps_the_kronecker_formula(gen, monkeypatch):
+    op = FACTORIES["complement_diff_transport"](gen)
+    ref = _materialize(op)
+    monkeypatch.setattr(LinearOperator, "gram_matrix", lambda *a, **k: pytest.fail("column by column"))
+    torch.testing.assert_close(op.gram_matrix(), ref.mT @ ref, rtol=1e-12, atol=1e-10)

@@ -29,6 +29,14 @@ def test_noise_reaches_target_snr_and_is_reproducible():
     y3, _ = add_noise(x, None, torch.Generator().manual_seed(3), poisson_peak=1e4)
     rel = ((y3 - x) ** 2).mean() / x.mean() * 1e4 / x.max()
     assert 0.8 < float(rel) < 1.2  # shot-noise variance = signal in photon units
+    # a fixed camera (reference = the signal): added light adds shot noise, the read noise stays
+    amb = x + 2.0
+    y4, s4 = add_noise(amb, 30, torch.Generator().manual_seed(3), reference=x)
+    assert s4 == s
+    torch.testing.assert_close(y4 - amb, y1 - x)
+    y5, _ = add_noise(amb, None, torch.Generator().manual_seed(3), poisson_peak=1e4, reference=x)
+    rel = ((y5 - amb) ** 2).mean() / amb.mean() * 1e4 / x.max()
+    assert 0.8 < float(rel) < 1.2
 
 
 def test_ambient_field_is_smooth_with_unit_mean(gen):
@@ -61,8 +69,8 @@ def test_simulation_hits_sbr_and_snr_and_converges_to_the_model():
     sbr = sim.clean.mean() / sim.ambient.mean()
     assert abs(float(sbr) - 0.5) < 1e-9
     noise = sim.photo - sim.clean - sim.ambient
-    snr = 10 * torch.log10(((sim.clean + sim.ambient) ** 2).mean() / (noise**2).mean())
-    assert abs(float(snr) - 40) < 0.3
+    snr = 10 * torch.log10((sim.clean**2).mean() / (noise**2).mean())
+    assert abs(float(snr) - 40) < 0.3  # the signal's SNR: the ambient light does not change the camera
     # the finer model differs from the coarse one, but by little: not an inverse crime, not a different world
     coarse = render(area_resample(gt, (9, 11)), g, card(0.05), p, quadrature=1)
     rel = float((coarse - sim.clean).norm() / sim.clean.norm())

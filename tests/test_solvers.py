@@ -518,3 +518,59 @@ def test_tv_beats_least_squares_and_best_tikhonov_without_inverse_crime():
     tk = float(psnr(tk, truth)[0])
     assert tv > 17.5
     assert tv >= tk + 1.5 and tv >= ls + 10.0
+
+
+def test_background_nuisance_is_ignored_exactly(gen):
+    """A smooth wall polynomial added to the photo changes nothing once it is a free nuisance; at
+    lam = 0 TV-FISTA and the closed form agree, and lam keeps its scale (the uniform scene is
+    measured before the projection)."""
+    from torchperiscope.operators import polynomial_basis
+
+    op, y, _ = _setup(gen, noise=0.02)
+    poly = polynomial_basis(H, W, 2)
+    b = torch.einsum("bck,khw->bchw", torch.randn(2, 3, 6, generator=gen, dtype=F64), poly)
+    weights = (torch.rand(2, 1, H, W, generator=gen, dtype=F64) > 0.1).to(F64)
+    common = {"weights": weights, "background": 2, "max_iter": 3000, "tol": 1e-12}
+    f1, h1 = tv_fista(op, y, 0.01, **common)
+    f2, h2 = tv_fista(op, y + 3 * b, 0.01, **common)
+    assert h1.converged and h2.converged
+    torch.testing.assert_close(f2, f1, rtol=0, atol=1e-8 * float(f1.abs().max()))
+    lam_plain = tv_fista(op, y, 0.01, weights=weights, max_iter=1)[1].lam_eff
+    ratio = h1.lam_eff / lam_plain  # = ||P z|| / ||z||: only the data's norm changes
+    assert bool(((ratio > 0.2) & (ratio <= 1 + 1e-12)).all())
+    f_ls = least_squares(op, y + b, weights, background=2)
+    f0, _ = tv_fista(op, y + b, 0.0, lower=None, **{**common, "tol": 1e-14, "max_iter": 20000})
+    torch.testing.assert_close(f0, f_ls, rtol=0, atol=1e-7 * float(f_ls.abs().max()))
+    with pytest.raises(PeriscopeError, match="background: expected None or a polynomial degree"):
+        tv_fista(op, y, 0.01, background=-1)
+
+
+def test_background_model_recovers_the_scene_under_lamp_light():
+    """Ambient light from lamps (not a polynomial) at SBR 0.5, same camera noise (45 dB of the
+    signal), the finer simulation of the quality test: differencing alone loses several dB,
+    with a degree-2 nuisance the loss stays within 2 dB. Measured: 18.45 dB dark, 16.00 dB
+    (background 0) and 18.10 dB (background 2) lit."""
+    from _setups import d11, pose
+
+    from torchperiscope.geometry import area_resample
+    from torchperiscope.metrics import psnr
+    from torchperiscope.occluders import card
+    from torchperiscope.simulate import builtin_scene, simulate_photo
+    from torchperiscope.transport import transport_operator
+
+    gt = builtin_scene("shapes", (40, 40))[None]
+    p = pose(0.52, 0.57, 0.30)
+    kw = dict(photo_resolution=(252, 252), quadrature=4, snr_db=45)
+    dark, lit = (
+        simulate_photo(gt, d11((40, 40), (63, 63)), card(0.05), p, sbr=sbr, generator=torch.Generator().manual_seed(0),
+                       **kw)
+        for sbr in (None, 0.5)
+    )
+    op = transport_operator(d11((20, 20), (63, 63)), card(0.05), p, quadrature=2)
+    truth = area_resample(gt, (20, 20))
+
+    def score(sim, bg):
+        return float(psnr(tv_fista(op, sim.photo, 1e-3, max_iter=300, tol=1e-5, background=bg)[0], truth)[0])
+
+    ref, plain, model = score(dark, 0), score(lit, 0), score(lit, 2)
+    assert model >= ref - 2.0 and model >= plain + 1.5

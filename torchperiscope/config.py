@@ -337,7 +337,9 @@ class SimulateConfig(_Section):
 
 @dataclass(frozen=True)
 class SolverConfig(_Section):
-    """TV-FISTA: weight, iteration cap, relative tolerance, options, optional upper bound."""
+    """TV-FISTA: weight, iteration cap, relative tolerance, options, optional upper bound, and the
+    ambient-light model (``background``: degree of a smooth wall polynomial that is a free nuisance,
+    as in ``localize``; 0 = a constant, which differencing cancels anyway; 2 for lit rooms)."""
 
     lam: float = _value(1e-3, _nonneg)
     iterations: int = _value(200, _integer(1))
@@ -345,6 +347,7 @@ class SolverConfig(_Section):
     monotone: bool = _value(False, _bool)
     differencing: bool = _value(True, _bool)
     upper_bound: float | None = _value(None, _optional(_positive))
+    background: int | None = _value(0, _optional(_integer(0)))
 
 
 @dataclass(frozen=True)

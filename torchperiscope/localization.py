@@ -71,7 +71,7 @@ import torch
 from ._checks import PeriscopeError, check_finite, check_positive, check_range, check_shape
 from .geometry import Geometry, area_resample
 from .occluders import Occluder, check_pose
-from .operators import div2d, edge_weights, grad2d
+from .operators import div2d, edge_weights, grad2d, polynomial_basis
 from .transport import Transport
 
 __all__ = [
@@ -106,16 +106,6 @@ def _bin_masked(photo: torch.Tensor, valid: torch.Tensor | None, res: tuple[int,
     num = area_resample(photo * v, res)
     w = (frac >= 1 - 1e-9).to(photo.dtype)
     return torch.where(w > 0, num / frac.clamp_min(1e-300), torch.zeros_like(num)), w
-
-
-def _poly_basis(H: int, W: int, degree: int, constant: bool, dtype, device) -> torch.Tensor:
-    """Monomials x^i z^j (i + j <= degree) on the wall, (nb, H, W); the constant first if asked."""
-    z = torch.linspace(-1, 1, H, dtype=dtype, device=device)[:, None].expand(H, W)
-    x = torch.linspace(-1, 1, W, dtype=dtype, device=device)[None, :].expand(H, W)
-    cols = [x**i * z**j for i in range(degree + 1) for j in range(degree + 1 - i) if i + j > 0]
-    if constant:
-        cols.insert(0, torch.ones(H, W, dtype=dtype, device=device))
-    return torch.stack(cols) if cols else torch.zeros(0, H, W, dtype=dtype, device=device)
 
 
 def _scene_laplacian(h: int, w: int, dtype, device) -> torch.Tensor:
@@ -163,7 +153,7 @@ def _prepare(photo, valid, wall_res, differencing: bool, background: int | None)
     if background is None:
         basis = torch.zeros(0, H, W, dtype=y.dtype, device=y.device)
     else:
-        basis = _poly_basis(H, W, int(background), constant=not differencing, dtype=y.dtype, device=y.device)
+        basis = polynomial_basis(H, W, int(background), not differencing, y.dtype, y.device)
     Us, ms, ybars, yys, yts, Qs = [], [], [], [], [], []
     for b in range(w.shape[0]):
         wb = w[b, 0]

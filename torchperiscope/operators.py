@@ -40,11 +40,13 @@ __all__ = [
     "KroneckerSum",
     "Differencing",
     "Weighted",
+    "Complement",
     "Composition",
     "compose",
     "grad2d",
     "div2d",
     "edge_weights",
+    "polynomial_basis",
 ]
 
 _CHUNK_ELEMENTS = 2**23  # per-chunk budget (elements) of the intermediates in gram_matrix
@@ -608,6 +610,76 @@ class Weighted(LinearOperator):
         return Weighted(self.w.to(dtype=dtype, device=device))
 
 
+def polynomial_basis(
+    H: int, W: int, degree: int, constant: bool = True, dtype=torch.float64, device=None
+) -> torch.Tensor:
+    """Monomials ``x^i z^j`` (``1 <= i + j <= degree``, the constant first when ``constant``) on an
+    (H, W) wall grid with ``x, z`` in [-1, 1], (nb, H, W): the smooth-background nuisance basis."""
+    z = torch.linspace(-1, 1, H, dtype=dtype, device=device)[:, None].expand(H, W)
+    x = torch.linspace(-1, 1, W, dtype=dtype, device=device)[None, :].expand(H, W)
+    cols = [x**i * z**j for i in range(degree + 1) for j in range(degree + 1 - i) if i + j > 0]
+    if constant:
+        cols.insert(0, torch.ones(H, W, dtype=dtype, device=device))
+    return torch.stack(cols) if cols else torch.zeros(0, H, W, dtype=dtype, device=device)
+
+
+class Complement(LinearOperator):
+    """Projector onto the orthogonal complement of a span: ``x -> x - Q Q^T x``, self-adjoint,
+    idempotent, ``||P||^2 = 1``.
+
+    ``basis`` is (*batch, k, *shape) with batch ``()`` or ``(B | 1, C | 1)``: k vectors per item,
+    orthonormalized (``Q``, QR in float64; directions with ``|R_ii| <= 1e-10 max |R_ii|`` are
+    dropped, so a dependent basis is fine). Composed after the data transform, it makes the span a
+    free nuisance that a fit cannot use: ``min_c ||r - B c||^2 = ||P r||^2``.
+    """
+
+    def __init__(self, basis: torch.Tensor, shape: Sequence[int]):
+        shape = tuple(int(s) for s in shape)
+        if not isinstance(basis, torch.Tensor) or basis.ndim not in (len(shape) + 1, len(shape) + 3) or tuple(
+            basis.shape[basis.ndim - len(shape) :]
+        ) != shape:
+            got = tuple(basis.shape) if isinstance(basis, torch.Tensor) else type(basis).__name__
+            raise PeriscopeError(f"basis: expected shape (*batch, k, {', '.join(map(str, shape))}), got {got}")
+        check_finite(basis.detach(), "basis")
+        batch = basis.shape[: basis.ndim - len(shape) - 1]
+        V = basis.reshape(*batch, basis.shape[len(batch)], -1).mT.double()  # (*batch, n, k)
+        Q, R = torch.linalg.qr(V)
+        d = R.diagonal(dim1=-2, dim2=-1).abs()
+        keep = d > 1e-10 * d.amax(-1, keepdim=True).clamp_min(1e-300)
+        super().__init__(shape, shape, batch, basis.dtype, basis.device)
+        self.Q = (Q * keep[..., None, :]).to(basis.dtype)
+
+    @classmethod
+    def _from_q(cls, Q: torch.Tensor, shape) -> Complement:
+        op = cls.__new__(cls)
+        LinearOperator.__init__(op, shape, shape, Q.shape[:-2], Q.dtype, Q.device)
+        op.Q = Q
+        return op
+
+    def cost(self) -> int:
+        return 2 * self.in_size * self.Q.shape[-1]
+
+    def apply(self, x: torch.Tensor) -> torch.Tensor:
+        self._check_in(x)
+        xf = x.flatten(x.ndim - len(self.in_shape)).unsqueeze(-2)  # (*lead, 1, n)
+        out = xf - (xf @ self.Q) @ self.Q.mT  # leading dims broadcast against the batch
+        return out.reshape(*out.shape[:-2], *self.in_shape)
+
+    adjoint = apply
+
+    def gram_of(self, inner: LinearOperator) -> torch.Tensor:
+        """The explicit Gram of ``self @ inner``: ``G_inner - V^T V`` with ``V = Q^T inner``
+        (``k`` adjoint products), keeping ``inner``'s structured Gram formula."""
+        k = self.Q.shape[-1]
+        cols = self.Q.movedim(-1, 0).reshape(k, *self.batch_shape, *self.in_shape)
+        V = inner.adjoint(cols)  # (k, *batch', *inner.in_shape)
+        V = V.reshape(k, *V.shape[1 : V.ndim - len(inner.in_shape)], -1).movedim(0, -2)  # (*b, k, N)
+        return inner.gram_matrix() - V.mT @ V
+
+    def to(self, dtype=None, device=None) -> Complement:
+        return Complement._from_q(self.Q.to(dtype=dtype, device=device), self.in_shape)
+
+
 class Composition(LinearOperator):
     """``outer @ inner``: ``x -> outer(inner(x))``; ``inner.out_shape`` must equal ``outer.in_shape``."""
 
@@ -647,6 +719,8 @@ class Composition(LinearOperator):
 
     def gram_matrix(self, *, chunk: int | None = None) -> torch.Tensor:
         ops = self._factors()
+        if isinstance(ops[0], Complement):  # a low-rank correction of the inner Gram
+            return ops[0].gram_of(compose(*ops[1:]))
         G = ops[-1]._gram_after(ops[:-1])  # e.g. differences of a Kronecker sum: a formula
         return G if G is not None else super().gram_matrix(chunk=chunk)
 

@@ -69,21 +69,25 @@ def add_noise(
     snr_db: float | None,
     generator: torch.Generator | None = None,
     poisson_peak: float | None = None,
+    reference: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, float]:
     """Noisy photos and the Gaussian sigma used.
 
-    SNR (dB) = 10 log10(mean(photo^2) / sigma^2) per photo, for additive white Gaussian noise.
-    With ``poisson_peak`` (photons at the brightest pixel), shot noise is drawn first (Poisson on
-    the photon counts, rescaled back), then the Gaussian read noise at the SNR.
+    The camera is fixed by ``reference`` (default ``photo``): Gaussian noise with
+    SNR (dB) = 10 log10(mean(reference^2) / sigma^2), and with ``poisson_peak`` shot noise first,
+    Poisson on photon counts with ``poisson_peak`` photons at the brightest pixel of ``reference``
+    (then rescaled back). Light in ``photo`` beyond ``reference`` (ambient light at a fixed
+    exposure) thus adds shot noise but does not change the read noise.
     """
+    ref = photo if reference is None else reference
     out = photo
     if poisson_peak is not None:
         peak = check_positive(poisson_peak, "poisson_peak")
-        scale = peak / photo.amax().clamp_min(1e-300)
+        scale = peak / ref.amax().clamp_min(1e-300)
         out = torch.poisson((photo * scale).clamp_min(0), generator=generator) / scale
     sigma = 0.0
     if snr_db is not None:
-        power = (photo * photo).mean()
+        power = (ref * ref).mean()
         sigma = float(torch.sqrt(power / 10 ** (float(snr_db) / 10)))
         out = out + sigma * torch.randn(
             photo.shape, generator=generator, dtype=photo.dtype, device=photo.device
@@ -124,7 +128,9 @@ def simulate_photo(
     The render uses ``quadrature`` x ``quadrature`` sources per ground-truth pixel and a wall grid of
     ``photo_resolution`` (default: the working resolution) that is area-binned to
     ``geometry.wall.resolution``; then ambient light ``b`` with mean(signal) / mean(b) = ``sbr`` and
-    noise are added.
+    noise are added. The noise is set by the signal (``snr_db`` and ``poisson_peak`` of the photo
+    without ambient light, :func:`add_noise`): one camera at one exposure, so switching the ambient
+    light on adds its shot noise (with ``poisson_peak``) but leaves the read noise as it was.
     """
     check_shape(scene, ["B", "C", "h", "w"], "scene")
     check_finite(scene, "scene")
@@ -144,7 +150,7 @@ def simulate_photo(
         check_positive(sbr, "sbr")
         level = clean.mean((-2, -1), keepdim=True).mean(1, keepdim=True) / float(sbr)
         amb = level * ambient_field(clean.shape, generator, dtype)
-    photo, sigma = add_noise(clean + amb, snr_db, generator, poisson_peak)
+    photo, sigma = add_noise(clean + amb, snr_db, generator, poisson_peak, reference=clean)
     meta = dict(
         photo_resolution=(Hf, Wf),
         quadrature=quadrature,

@@ -10,6 +10,17 @@ background), ``W`` the weights of the differences (:func:`~torchperiscope.operat
 the pixel weights; a difference counts iff both its pixels are valid). Without differencing the
 data term is ``1/2 ||W (A f - y)||^2`` with the pixel weights.
 
+**Background nuisance** (``background`` = a degree ``d``): eq. 7's ``b`` modelled as a smooth wall
+polynomial ``B c`` (:func:`~torchperiscope.operators.polynomial_basis`, degree <= ``d``) with free
+coefficients, minimized out in closed form: the data term becomes ``1/2 ||P W D (A f - y)||^2``
+with ``P`` the projector orthogonal to ``W D B`` (:class:`~torchperiscope.operators.Complement`).
+Differencing alone cancels a constant; ambient light from lamps and walls varies smoothly but not
+constantly across the wall, and its differences are then fitted by the scene. Measured
+(``experiments/fig5_fig7_reconstruction.py``, 50^2 from the 126^2 photo, lamp-shaped ambient
+light, noise 45 dB of the signal, lam 5.6e-4): at SBR 1 / 0.5 degree 2 gives 20.15 / 19.33 dB
+against 17.37 / 15.64 dB with differencing alone; without ambient light it costs 0.13 dB
+(20.45 -> 20.31 dB), so use it when the room is lit.
+
 **TV.** Isotropic, forward differences, Neumann boundary: ``TV(f) = sum_{r,c} sqrt(dx^2 + dz^2)``
 with ``dx = f[r, c+1] - f[r, c]``, ``dz = f[r+1, c] - f[r, c]`` (zero past the last column/row), in
 scene units per pixel, unnormalized (:func:`tv_norm`).
@@ -19,7 +30,10 @@ scene units per pixel, unnormalized (:func:`tv_norm`).
     f_scale = ||z|| / ||W D A 1||            (level of a uniform scene explaining the data)
     lam_eff = lam * ||z||^2 / (f_scale * sqrt(h * w)) = lam * ||z|| * ||W D A 1|| / sqrt(h * w)
 
-so the objective divided by ``||z||^2`` reads ``1/2 ||W D (A f - y)||^2 / ||z||^2 + lam * R(f)``
+(with a background nuisance ``z = P W D y`` and ``||W D A 1||`` is taken before ``P``: it measures
+the scene, while ``P`` shrinks a uniform scene's smooth image, 2.4x in norm for the D11 card at
+degree 2, which would otherwise move the best ``lam`` by that factor), so the objective
+divided by ``||z||^2`` reads ``1/2 ||W D (A f - y)||^2 / ||z||^2 + lam * R(f)``
 with ``R(f) = TV(f) / (f_scale * sqrt(h * w))``. **Meaning of lam:** the weight, relative to the
 misfit of the empty scene (1/2 at ``f = 0``), of a normalized TV in which one straight edge across
 a square scene with a jump of ``f_scale`` counts 1. Consequences, all exact: ``y -> alpha * y``
@@ -49,6 +63,7 @@ from torch import nn
 
 from torchperiscope._checks import PeriscopeError, check_finite, check_positive, check_shape
 from torchperiscope.operators import (
+    Complement,
     Composition,
     Dense,
     Differencing,
@@ -57,6 +72,7 @@ from torchperiscope.operators import (
     div2d,
     edge_weights,
     grad2d,
+    polynomial_basis,
 )
 
 __all__ = [
@@ -141,30 +157,56 @@ def prox_tv(
         raise PeriscopeError(
             f"dual: expected shape (..., 2, {v.shape[-2]}, {v.shape[-1]}), got {tuple(p.shape)}"
         )
-    t_u = t[..., None, None]
+    t_u = t[..., None, None].expand(v.shape[:-2] + (1, 1))
     inv = (t_u > 0) / (8 * t_u + (t_u == 0))  # 1 / (8 t), 0 where t == 0 (gradient-safe)
     inv = inv[..., None, :, :]
     tol = torch.as_tensor(tol, dtype=v.dtype, device=v.device)
-    early = bool((tol > 0).any())
-    active = torch.ones(v.shape[:-2], dtype=torch.bool, device=v.device)
+    if bool((tol > 0).any()):
+        lead, (h, w) = v.shape[:-2], v.shape[-2:]
+        n = math.prod(lead)
+        p = _fgp_compact(
+            v.reshape(n, h, w), t_u.reshape(n, 1, 1), inv.reshape(n, 1, 1, 1),
+            p.expand(*lead, 2, h, w).reshape(n, 2, h, w), lower, upper, n_iter, tol.expand(lead).reshape(n),
+        ).reshape(*lead, 2, h, w)
+    else:
+        r, tk = p, 1.0
+        for _ in range(n_iter):
+            p, r, tk = _fgp_step(v, t_u, inv, p, r, tk, lower, upper)
+    return _box(torch.addcmul(v, t_u, div2d(p)), lower, upper), p
+
+
+def _fgp_step(v, t_u, inv, p, r, tk, lower, upper, u=None):
+    """One FGP iteration from the extrapolated dual ``r`` (``u`` = its primal, if known)."""
+    if u is None:
+        u = _box(torch.addcmul(v, t_u, div2d(r)), lower, upper)
+    q = torch.addcmul(r, inv, grad2d(u))
+    p_new = q * torch.rsqrt((q * q).sum(-3, keepdim=True).clamp_min(1))  # onto |p| <= 1
+    tk_new = (1 + math.sqrt(1 + 4 * tk * tk)) / 2
+    return p_new, torch.add(p_new, p_new - p, alpha=(tk - 1) / tk_new), tk_new
+
+
+def _fgp_compact(v, t_u, inv, p, lower, upper, n_iter, tol):
+    """FGP on n images (n, h, w) with a per-image early stop: an image stops once its primal changes
+    by at most ``tol`` (n,) relative and keeps its dual; the iterations go on over the images still
+    active only (gathered, so a finished image costs nothing). Returns the duals (n, 2, h, w)."""
+    out = p.clone()
+    idx = torch.arange(v.shape[0], device=v.device)
     r, tk, u_prev = p, 1.0, None
     for _ in range(n_iter):
         u = _box(torch.addcmul(v, t_u, div2d(r)), lower, upper)
-        if early and u_prev is not None:
+        if u_prev is not None:
             change = torch.linalg.vector_norm((u - u_prev).flatten(-2), dim=-1)
-            active = active & (change > tol * torch.linalg.vector_norm(u.flatten(-2), dim=-1))
-            if not bool(active.any()):
-                break
+            act = change > tol * torch.linalg.vector_norm(u.flatten(-2), dim=-1)
+            if not bool(act.all()):
+                out[idx[~act]] = p[~act]
+                if not bool(act.any()):
+                    return out
+                keep = act.nonzero().squeeze(1)
+                idx, v, t_u, inv, tol, p, r, u = (x[keep] for x in (idx, v, t_u, inv, tol, p, r, u))
         u_prev = u
-        q = torch.addcmul(r, inv, grad2d(u))
-        p_new = q * torch.rsqrt((q * q).sum(-3, keepdim=True).clamp_min(1))  # onto |p| <= 1
-        tk_new = (1 + math.sqrt(1 + 4 * tk * tk)) / 2
-        r_new = torch.add(p_new, p_new - p, alpha=(tk - 1) / tk_new)
-        if early:  # finished images keep their dual
-            keep = active[..., None, None, None]
-            p_new, r_new = torch.where(keep, p_new, p), torch.where(keep, r_new, r)
-        p, r, tk = p_new, r_new, tk_new
-    return _box(torch.addcmul(v, t_u, div2d(p)), lower, upper), p
+        p, r, tk = _fgp_step(v, t_u, inv, p, r, tk, lower, upper, u)
+    out[idx] = p
+    return out
 
 
 @dataclass
@@ -264,6 +306,7 @@ def _build(
     differencing: bool,
     gram: bool | str,
     n_iter: int,
+    background: int | None = None,
 ) -> _Problem:
     """Validate inputs and assemble ``K = W D A``, its data ``z`` and ``lam_eff`` (see module docs)."""
     if not isinstance(A_op, LinearOperator) or len(A_op.in_shape) != 2 or len(A_op.out_shape) != 2:
@@ -286,10 +329,7 @@ def _build(
             raise PeriscopeError(f"lam: expected a finite number >= 0, got {lam}")
     else:
         check_positive(lam, "lam", strict=False)
-    K, z = A_op, y
-    if differencing:
-        D = Differencing(H, W)
-        K, z = D @ K, D.apply(y)
+    T = [Differencing(H, W)] if differencing else []  # the data transform, innermost first
     if weights is not None:
         check_shape(weights, ["*", "*", H, W], "weights")
         if weights.shape[0] not in (1, B) or weights.shape[1] not in (1, C):
@@ -307,17 +347,32 @@ def _build(
             b, c = (int(i) for i in empty.nonzero()[0])
             what = "every pair of neighbouring pixels" if differencing else "every pixel"
             raise PeriscopeError(f"weights: exclude {what} (all weights zero) for photo {b}, channel {c}")
-        K, z = Weighted(wk) @ K, wk * z
-    z = z.expand(B, C, *K.out_shape)
+        T.append(Weighted(wk))
+    if background is not None:
+        if not isinstance(background, int) or isinstance(background, bool) or background < 0:
+            raise PeriscopeError(f"background: expected None or a polynomial degree >= 0, got {background!r}")
+        basis = polynomial_basis(H, W, background, not differencing, y.dtype, y.device)[:, None, None]
+        if basis.shape[0]:  # the nuisance through the same transform as the data: (b, c, k, *out)
+            for op in T:
+                basis = op.apply(basis)
+            T.append(Complement(basis.movedim(0, 2), basis.shape[3:]))
+    K, z = A_op, y
     ones = torch.ones(1, 1, h, w, dtype=y.dtype, device=y.device)
-    k1 = torch.linalg.vector_norm(K.apply(ones).double().flatten(-len(K.out_shape)), dim=-1).expand(B, C)
-    if bool((k1 == 0).any()):
+    u1, k1 = A_op.apply(ones), None
+    for op in T:
+        if isinstance(op, Complement):  # lam's scene scale: the uniform scene before the nuisance
+            k1 = torch.linalg.vector_norm(u1.double().flatten(-len(op.in_shape)), dim=-1).expand(B, C)
+        K, z, u1 = op @ K, op.apply(z), op.apply(u1)
+    z = z.expand(B, C, *K.out_shape)
+    k1sq = torch.linalg.vector_norm(u1.double().flatten(-len(K.out_shape)), dim=-1).square().expand(B, C)
+    if bool((k1sq == 0).any()):
         raise PeriscopeError(
             "A_op: a uniform scene gives zero (weighted, differenced) data, so lam cannot be normalized"
         )
+    k1 = k1sq.sqrt() if k1 is None else k1
     zn = torch.linalg.vector_norm(z.double().flatten(2), dim=-1)
     lam_eff = (lam * zn * k1 / math.sqrt(h * w)).to(y.dtype)
-    prob = _Problem(K, z, lam_eff, k1.square() / (h * w))
+    prob = _Problem(K, z, lam_eff, k1sq / (h * w))
     if gram == "auto":
         gram = _use_gram(K, B * C, n_iter)
     if gram:
@@ -377,6 +432,7 @@ def tv_fista(
     callback: Callable[[int, torch.Tensor, History], bool | None] | None = None,
     x0: torch.Tensor | None = None,
     gram: bool | str = "auto",
+    background: int | None = None,
 ) -> tuple[torch.Tensor, History]:
     """Solve eq. 11 (see the module docs for the objective and the meaning of ``lam``) by FISTA.
 
@@ -421,6 +477,9 @@ def tv_fista(
             :func:`~torchperiscope.transport.transport_operator` on the separable path (a
             compressed Kronecker sum) the plain path wins; for a dense matrix, after ~100
             iterations.
+        background: degree of a smooth wall polynomial that is a free nuisance (ambient light,
+            light from outside the scene rectangle; see the module docs); ``None``: none beyond
+            what differencing cancels (with differencing, 0 is the same).
 
     Returns:
         ``(f, history)``: the scene (B, C, h, w) in ``y``'s dtype and a :class:`History`.
@@ -454,7 +513,7 @@ def tv_fista(
         raise PeriscopeError(f"callback: expected a callable or None, got {type(callback).__name__}")
     with torch.no_grad():
         t_setup = time.perf_counter()
-        prob = _build(A_op, y, lam, weights, differencing, gram, max_iter)
+        prob = _build(A_op, y, lam, weights, differencing, gram, max_iter, background)
         B, C = y.shape[:2]
         if x0 is None:
             f = torch.zeros(B, C, *A_op.in_shape, dtype=y.dtype, device=y.device)
@@ -551,7 +610,7 @@ class NormalEquations:
     solution. No box.
 
     Args:
-        A_op, y, weights, differencing: as in :func:`tv_fista`.
+        A_op, y, weights, differencing, background: as in :func:`tv_fista`.
 
     Example:
         >>> from torchperiscope.operators import Dense
@@ -569,10 +628,11 @@ class NormalEquations:
         y: torch.Tensor,
         weights: torch.Tensor | None = None,
         differencing: bool = True,
+        background: int | None = None,
     ):
         if not isinstance(A_op, LinearOperator):
             raise PeriscopeError(f"A_op: expected a LinearOperator, got {type(A_op).__name__}")
-        prob = _build(A_op.to(torch.float64), y.double(), 0.0, weights, differencing, False, 1)
+        prob = _build(A_op.to(torch.float64), y.double(), 0.0, weights, differencing, False, 1, background)
         G = prob.K.gram_matrix()  # (*batch, N, N), batch () or (B | 1, C | 1): broadcasts over (B, C)
         N = G.shape[-1]
         self.mean_eig = G.diagonal(dim1=-2, dim2=-1).sum(-1) / N  # (*batch)
@@ -596,6 +656,7 @@ def least_squares(
     y: torch.Tensor,
     weights: torch.Tensor | None = None,
     differencing: bool = True,
+    background: int | None = None,
 ) -> torch.Tensor:
     """Unconstrained ``argmin 1/2 ||W D (A f - y)||^2`` (eq. 11 with ``lam = 0``), (B, C, h, w).
 
@@ -603,7 +664,7 @@ def least_squares(
     ``differencing=False`` gives the pseudo-inverse estimate ``A^+ y`` of §4.2. For several
     baselines of one problem build :class:`NormalEquations` once.
     """
-    return NormalEquations(A_op, y, weights, differencing)(0.0)
+    return NormalEquations(A_op, y, weights, differencing, background)(0.0)
 
 
 def tikhonov(
@@ -613,6 +674,7 @@ def tikhonov(
     *,
     weights: torch.Tensor | None = None,
     differencing: bool = True,
+    background: int | None = None,
 ) -> torch.Tensor:
     """``argmin 1/2 ||W D (A f - y)||^2 + mu/2 ||f||^2`` with ``mu = lam * trace(K^T K) / N``.
 
@@ -621,7 +683,7 @@ def tikhonov(
     ``lam`` build :class:`NormalEquations` once (one Gram for all).
     """
     check_positive(lam, "lam", strict=False)
-    return NormalEquations(A_op, y, weights, differencing)(lam)
+    return NormalEquations(A_op, y, weights, differencing, background)(lam)
 
 
 def select_lambda(
@@ -669,7 +731,7 @@ class UnrolledTVFISTA(nn.Module):
             ``rho_k = 0`` at initialization (``L = ||W D A||^2`` per forward, by power iteration,
             differentiable).
         inner_iter: FGP iterations per prox.
-        differencing, lower, upper: as in :func:`tv_fista`.
+        differencing, lower, upper, background: as in :func:`tv_fista`.
         checkpoint: recompute each iteration in backward (``torch.utils.checkpoint``), so memory
             does not grow with ``n_iter``.
         gram: as in :func:`tv_fista` (``"auto"`` judged against ``n_iter``).
@@ -692,6 +754,7 @@ class UnrolledTVFISTA(nn.Module):
         checkpoint: bool = False,
         gram: bool | str = False,
         sqnorm_rtol: float = 1e-4,
+        background: int | None = None,
     ):
         super().__init__()
         if not isinstance(n_iter, int) or n_iter < 1:
@@ -707,6 +770,7 @@ class UnrolledTVFISTA(nn.Module):
         self.n_iter, self.inner_iter = n_iter, inner_iter
         self.differencing, self.lower, self.upper = differencing, lower, upper
         self.checkpoint, self.gram, self.sqnorm_rtol = checkpoint, gram, sqnorm_rtol
+        self.background = background
 
     def _step(
         self,
@@ -732,7 +796,7 @@ class UnrolledTVFISTA(nn.Module):
         x0: torch.Tensor | None = None,
     ) -> torch.Tensor:
         lam = self.log_lam.exp().to(y.dtype)
-        prob = _build(A_op, y, lam, weights, self.differencing, self.gram, self.n_iter)
+        prob = _build(A_op, y, lam, weights, self.differencing, self.gram, self.n_iter, self.background)
         s0 = (1 / (_MARGIN * prob.lipschitz(self.sqnorm_rtol))).to(y.dtype)
         B, C = y.shape[:2]
         if x0 is None:
@@ -760,6 +824,6 @@ class UnrolledTVFISTA(nn.Module):
         return (
             f"n_iter={self.n_iter}, lam={float(self.log_lam.exp()):.3g}, "
             f"learn_step={self.log_step is not None}, inner_iter={self.inner_iter}, "
-            f"differencing={self.differencing}, box=({self.lower}, {self.upper}), "
+            f"differencing={self.differencing}, background={self.background}, box=({self.lower}, {self.upper}), "
             f"checkpoint={self.checkpoint}"
         )
