@@ -447,6 +447,8 @@ class KroneckerSum(LinearOperator):
         lead = _broadcast_shapes(x.shape[:-2], A.shape[:-3])
         per_term = math.prod(lead) * max(A.shape[-2] * x.shape[-1], x.shape[-2] * B.shape[-2])
         step = max(1, min(L, _CHUNK_ELEMENTS // max(per_term, 1)))
+        if A.ndim == 3:
+            return self._terms_shared(x, A, B, A_first, step)
         out = None
         x = x.unsqueeze(-3)  # (..., 1, p, q) against the factors' (*batch, L, ., .)
         for l0 in range(0, L, step):
@@ -459,6 +461,30 @@ class KroneckerSum(LinearOperator):
                 part = a.movedim(-3, -2).flatten(-2) @ t  # (*batch, P, l p) @ (..., l p, Q)
             out = part if out is None else out + part
         return out
+
+    @staticmethod
+    def _terms_shared(x: torch.Tensor, A: torch.Tensor, B: torch.Tensor, A_first: bool, step: int):
+        """:meth:`_terms` with factors shared by every image: the images are folded into the rows
+        of two plain matrix products per chunk of terms (broadcasting the factors against a batch
+        of images would copy them once per image: 11x the time of one image for 8 x 3 images)."""
+        (L, P, p), Q, q = A.shape, B.shape[-2], x.shape[-1]
+        lead = x.shape[:-2]
+        xn = x.reshape(-1, p, q)
+        n = xn.shape[0]
+        out = None
+        for l0 in range(0, L, step):
+            a, b = A[l0 : l0 + step], B[l0 : l0 + step]
+            k = a.shape[0]
+            if A_first:  # [A_1; ..; A_k] @ [x_1 .. x_n], then [u_1 .. u_k] @ [B_1^T; ..; B_k^T]
+                u = (a.reshape(k * P, p) @ xn.movedim(0, 1).reshape(p, n * q)).reshape(k, P, n, q)
+                part = u.permute(2, 1, 0, 3).reshape(n * P, k * q) @ b.mT.reshape(k * q, Q)
+                part = part.reshape(n, P, Q)
+            else:  # [x_1; ..; x_n] @ [B_1^T .. B_k^T], then per image [A_1 .. A_k] @ [t_1; ..; t_k]
+                t = (xn.reshape(n * p, q) @ b.permute(2, 0, 1).reshape(q, k * Q)).reshape(n, p, k, Q)
+                tt = t.permute(0, 3, 2, 1).reshape(n * Q, k * p)  # rows (image, Q), cols (term, p)
+                part = (tt @ a.permute(0, 2, 1).reshape(k * p, P)).reshape(n, Q, P).mT
+            out = part if out is None else out + part
+        return out.reshape(*lead, P, Q)
 
     def apply(self, x: torch.Tensor) -> torch.Tensor:
         self._check_in(x)
