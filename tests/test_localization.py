@@ -8,6 +8,7 @@ import torch
 from _setups import d11, pose
 
 from torchperiscope._checks import PeriscopeError
+from torchperiscope.geometry import Geometry, ScenePlane, Wall
 from torchperiscope.localization import (
     SearchStage,
     localization_score,
@@ -15,7 +16,7 @@ from torchperiscope.localization import (
     refine,
     refinement_objective,
 )
-from torchperiscope.occluders import card
+from torchperiscope.occluders import card, chair
 from torchperiscope.simulate import builtin_scene, simulate_photo
 
 TRUTH = (0.52, 0.57, 0.30)  # the paper's Table 1 card
@@ -42,6 +43,57 @@ def photo():
 
 def _err_mm(p, truth=TRUTH):
     return float((p[..., :3] - torch.tensor(truth, dtype=torch.float64)).norm(dim=-1).max()) * 1e3
+
+
+@pytest.mark.slow
+def test_chair_is_localized_and_refined_on_a_finer_simulation():
+    """The Chair setup (configs/chair.yaml) with a uniformly lit LCD: an 8 x 8 truth rendered with
+    4 x 4 sources per pixel on a 128^2 wall (hard) binned to 32^2, 45 dB, the LCD emitter profile;
+    the model uses 2 x 2 sources, 8^2 scenes, soft pixel-integrated shadows. The sharp cheap search
+    in a box whose centre is 5 mm off, then refinement at 32^2, land within a few mm (measured:
+    11.5 mm localized, 1.3 mm refined; ~40 s on one core)."""
+    g = Geometry(
+        ScenePlane((0.021, 0.429), (0.136, 0.4445), (8, 8)),
+        Wall(1.03, (0.543, 0.944), (0.064, 0.465), (32, 32)),
+    )
+    truth = (0.52, 0.60, 0.23)
+    sim = simulate_photo(
+        torch.ones(1, 3, 8, 8, dtype=torch.float64),
+        g,
+        chair(),
+        pose(*truth),
+        photo_resolution=(128, 128),
+        quadrature=4,
+        emitter=(1, 18),
+        snr_db=45,
+        generator=torch.Generator().manual_seed(0),
+    )
+    kw = dict(emitter=(1, 18), quadrature=2)
+    box = dict(x=[0.495, 0.535], y=[0.56, 0.64], z=[0.21, 0.25])
+    loc = localize(
+        sim.photo,
+        g,
+        chair(),
+        box,
+        grid=(5, 5, 9),  # 10, 20, 5 mm: the chair's basin is narrow in z
+        widths=(0.25, 0.25),
+        scene_resolution=(8, 8),
+        wall_resolution=(16, 16),
+        **kw,
+    )
+    assert _err_mm(loc.position, truth) < 20.0
+    ref = refine(
+        sim.photo,
+        g,
+        chair(),
+        loc.position,
+        model_scene=(8, 8),
+        model_wall=(32, 32),
+        widths=(0.25, 0.1),
+        iterations=(6, 6),
+        **kw,
+    )
+    assert _err_mm(ref.position, truth) < 3.0
 
 
 def test_localize_finds_the_card_from_an_offset_box(photo):

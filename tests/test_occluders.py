@@ -5,7 +5,14 @@ import pytest
 import torch
 
 from torchperiscope._checks import PeriscopeError
-from torchperiscope.occluders import axis_angle_to_matrix, card, card_with_bar, chair, load_mesh
+from torchperiscope.occluders import (
+    axis_angle_to_matrix,
+    card,
+    card_with_bar,
+    chair,
+    from_polygons,
+    load_mesh,
+)
 
 
 def test_card_reference_is_lower_left_corner():
@@ -31,6 +38,18 @@ def test_chair_has_twelve_plates_with_seat_at_reference():
     V = occ.vertices(torch.tensor([[0.5, 0.6, 0.2]], dtype=torch.float64))[0]
     assert abs(float(V[..., 0].min()) - 0.5) < 1e-12 and abs(float(V[..., 1].min()) - 0.6) < 1e-12
     assert abs(float(V[..., 2].max()) - 0.275) < 1e-12 and float(V[..., 2].min()) == 0.0
+
+
+def test_edge_axes_mark_the_axis_parallel_shadow_edges():
+    """Under translation, fronto-parallel rectangles (legs to the floor included) have only vertical
+    ("u") and horizontal ("v") shadow edges; a seat plate (constant z) only its two x-edges."""
+    axes = chair().edge_axes()
+    assert len(axes) == 12 and all(len(a) == 4 for a in axes)
+    assert sorted(map(sorted, axes[2:])) == [["u", "u", "v", "v"]] * 10
+    assert [sorted(a, key=str) for a in axes[:2]] == [[None, None, "v", "v"]] * 2
+    assert card(0.05).edge_axes()[0] in (("u", "v", "u", "v"), ("v", "u", "v", "u"))
+    tilted = from_polygons([[[0, 0.5, 0], [0.1, 0.52, 0], [0.1, 0.52, 0.1], [0, 0.5, 0.1]]])
+    assert sorted(tilted.edge_axes()[0], key=str) == [None, None, "u", "u"]
 
 
 def test_rotation_is_orthonormal_and_differentiable():

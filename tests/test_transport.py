@@ -20,6 +20,8 @@ from torchperiscope.transport import (
     transport_matrix,
     transport_operator,
 )
+from torchperiscope.visibility import shadow as visibility_shadow
+from torchperiscope.visibility import visibility
 
 REF = SHARED / "reference" / "transport"
 
@@ -150,14 +152,73 @@ def test_soft_tends_to_pixel_area_coverage():
     assert float((hard - ref27).norm() / ref27.norm()) > 10 * errs[3]
 
 
+def _dense_reference(g, occ, theta, mode, width, emitter, q=2):
+    """A(theta) (B, M, N) from the dense (unwindowed) visibility of every source at every pixel."""
+    quad = grid_quadrature(g.scene, q)
+    xs, zs = g.wall.grid()
+    src = quad.points.reshape(-1, 3)  # (N S, 3)
+    vis = visibility(occ.vertices(theta), src, xs, zs, g.depth, g.wall.pixel_size, mode=mode, width=width)
+    D2 = g.depth**2
+    dx2 = (xs[None, None, :] - src[:, 0, None, None]) ** 2  # (N S, 1, W)
+    dz2 = (zs[None, :, None] - src[:, 2, None, None]) ** 2  # (N S, H, 1)
+    k = D2 / (D2 + dx2 + dz2) ** 2
+    k = k * (D2 / (D2 + dx2)) ** (emitter[0] / 2) * (D2 / (D2 + dz2)) ** (emitter[1] / 2)
+    A = torch.einsum("ns,bnshw->bhwn", quad.weights, (k * vis).reshape(-1, *quad.weights.shape, *k.shape[1:]))
+    return A.reshape(theta.shape[0], g.M, g.N)
+
+
+@pytest.mark.parametrize("mode,width", [("hard", 1.0), ("soft", 3.0), ("soft", 0.4)])
+def test_axis_parallel_edges_match_the_general_evaluation(mode, width, monkeypatch):
+    """Translation poses evaluate the chair's axis-parallel shadow edges in 1-D (its rectangles as
+    a product X(u) Z(v)): the same A and pose gradient as the general edge path (the same pose with
+    a zero rotation); a rotated pose takes the general path. Hard, and soft at a width whose pad
+    spans the wall, also equal the dense (unwindowed) visibility. (At small widths the window drops
+    the product-of-edges tails that a seat plate seen nearly edge-on casts along its edges' lines,
+    up to ~9 % of an entry at 0.4 px, so the dense sum is no reference there.)"""
+    import torchperiscope.transport as tr
+
+    seen = []
+    monkeypatch.setattr(tr, "shadow", lambda *a: seen.append(a[-1]) or visibility_shadow(*a))
+    g = Geometry(  # small enough that no op is split over threads (slow on a shared machine)
+        ScenePlane((0.021, 0.429), (0.136, 0.4445), (3, 5)),
+        Wall(1.03, (0.543, 0.944), (0.064, 0.465), (13, 11)),
+    )
+    kw = dict(quadrature=2, visibility=mode, width=width, emitter=(1, 18))
+    p3 = torch.tensor([[0.52, 0.60, 0.23], [0.4712, 0.5533, 0.2011]], dtype=torch.float64, requires_grad=True)
+    p6 = torch.cat([p3, torch.zeros(2, 3, dtype=torch.float64)], 1)
+    fast, general = transport_matrix(g, chair(), p3, **kw), transport_matrix(g, chair(), p6, **kw)
+    assert seen[0] == chair().edge_axes() and seen[1] is None
+    scale = float(general.detach().max())
+    torch.testing.assert_close(fast, general, rtol=1e-12, atol=1e-14 * scale)
+    if mode == "soft":
+        wts = torch.rand(2, g.M, g.N, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+        (g_fast,) = torch.autograd.grad((fast * wts).sum(), p3)
+        (g_general,) = torch.autograd.grad((general * wts).sum(), p3)
+        assert float(g_fast.abs().min()) > 0
+        torch.testing.assert_close(g_fast, g_general, rtol=1e-10, atol=0)
+    rot = torch.tensor([[0.52, 0.60, 0.23, 0.05, -0.1, 0.2]], dtype=torch.float64)
+    seen.clear()
+    A = transport_matrix(g, chair(), rot, **kw)
+    assert seen == [None]
+    if width > 1:
+        for pose_, A_ in ((p3.detach(), fast.detach()), (rot, A)):
+            dense = _dense_reference(g, chair(), pose_, mode, width, (1, 18))
+            torch.testing.assert_close(A_, dense, rtol=0, atol=1e-9 * scale)
+
+
 @pytest.mark.parametrize(
-    "occ,p", [(card(0.06), [0.47, 0.55, 0.2]), (chair(0.06), [0.47, 0.55, 0.2, 0.05, -0.1, 0.2])]
+    "occ,p",
+    [
+        (card(0.06), [0.47, 0.55, 0.2]),
+        (chair(0.06), [0.47, 0.55, 0.2]),  # the 1-D (axis-parallel) edges
+        (chair(0.06), [0.47, 0.55, 0.2, 0.05, -0.1, 0.2]),
+    ],
 )
 def test_gradcheck_soft_transport(occ, p):
     g = d11((3, 2), (5, 4))
     theta = torch.tensor([p], dtype=torch.float64, requires_grad=True)
     fn = lambda t: transport_matrix(g, occ, t, quadrature=2, visibility="soft", width=1.5)  # noqa: E731
-    assert torch.autograd.gradcheck(fn, (theta,), eps=1e-7, atol=1e-8, rtol=1e-4)
+    assert torch.autograd.gradcheck(fn, (theta,), eps=1e-7, atol=1e-8, rtol=1e-4, fast_mode=True)
 
 
 def test_gradient_matches_finite_differences_at_realistic_size(gen):

@@ -71,6 +71,23 @@ class Occluder:
                 return False
         return True
 
+    def edge_axes(self) -> tuple[tuple[str | None, ...], ...]:
+        """Per polygon and edge (F x K; edge k joins vertices k and k + 1), the wall axis its
+        shadow edge is parallel to under *translation* poses, for every point source on y = 0:
+        ``"u"`` (vertical: both ends share x and y), ``"v"`` (horizontal: both ends share y and
+        world z, i.e. the same local z or both on the floor), None otherwise. Exact comparisons,
+        so the projected edge's other coordinate difference is exactly 0 (see
+        :func:`~torchperiscope.visibility.shadow`'s ``axes``)."""
+        P, fl = self.polygons, self.floor
+        Q, fq = torch.roll(P, -1, dims=1), torch.roll(fl, -1, dims=1)
+        same_y = P[..., 1] == Q[..., 1]
+        u = same_y & (P[..., 0] == Q[..., 0])
+        v = same_y & ((fl & fq) | (~fl & ~fq & (P[..., 2] == Q[..., 2])))
+        return tuple(
+            tuple("u" if a else "v" if b else None for a, b in zip(ru.tolist(), rv.tolist(), strict=True))
+            for ru, rv in zip(u, v, strict=True)
+        )
+
     def vertices(self, pose: torch.Tensor) -> torch.Tensor:
         """World vertices (B, F, K, 3) for poses (B, 3) or (B, 6); differentiable in ``pose``."""
         pose = check_pose(pose)

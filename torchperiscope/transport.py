@@ -50,7 +50,7 @@ __all__ = [
     "expsum_inverse_square",
 ]
 
-_MAX_ELEMENTS = 1 << 22  # elements per chunk tensor in the general path
+_MAX_ELEMENTS = 1 << 18  # elements per chunk tensor in the general path (cache-sized: faster than larger)
 
 
 @lru_cache(maxsize=32)
@@ -255,11 +255,14 @@ def _kernel(setup: _Setup, S: torch.Tensor, px: torch.Tensor, pz: torch.Tensor) 
     return k
 
 
-def _shadow_general(setup: _Setup, V: torch.Tensor, mode: str, width: float, f=None) -> torch.Tensor:
+def _shadow_general(
+    setup: _Setup, V: torch.Tensor, mode: str, width: float, f=None, axes=None
+) -> torch.Tensor:
     """Shadowed part of the transport, (B, N, H, W): per patch, inside its shadows' window.
 
     With scenes ``f`` (B, C, N) it returns the shadowed part of the photos, (B, C, H, W), without
-    holding the (B, N, H, W) tensor."""
+    holding the (B, N, H, W) tensor. ``axes``: the occluder's edge axes under a translation pose
+    (:func:`_edge_axes`), so that axis-parallel shadow edges are evaluated in 1-D."""
     g = setup.geometry
     H, W = g.wall.resolution
     dzp, dxp = setup.pixel
@@ -292,7 +295,7 @@ def _shadow_general(setup: _Setup, V: torch.Tensor, mode: str, width: float, f=N
     ar_h, ar_w = torch.arange(Bh, device=V.device), torch.arange(Bw, device=V.device)
     for n0 in range(0, N, chunk):
         sl = slice(n0, n0 + chunk)
-        args = (V, P[sl], wts[sl], ia[:, sl], ja[:, sl], Bh, Bw, mode, width)
+        args = (V, P[sl], wts[sl], ia[:, sl], ja[:, sl], Bh, Bw, mode, width, axes)
         if torch.is_grad_enabled() and V.requires_grad:
             vals = torch.utils.checkpoint.checkpoint(_window_contrib, setup, *args, use_reentrant=False)
         else:
@@ -309,11 +312,11 @@ def _shadow_general(setup: _Setup, V: torch.Tensor, mode: str, width: float, f=N
             bc = torch.arange(B * C, device=V.device).reshape(B, C)
             flat = bc[:, :, None, None, None] * (H * W) + pix[:, None]
             ok = ok[:, None].expand_as(vals)
-        out = out.index_add(0, flat.expand_as(vals)[ok], vals[ok])
+        out.index_add_(0, flat.expand_as(vals)[ok], vals[ok])  # in place: a copy per chunk is quadratic in B
     return out.reshape(B, N if f is None else C, H, W)
 
 
-def _window_contrib(setup, V, P, wts, ia, ja, Bh, Bw, mode, width):
+def _window_contrib(setup, V, P, wts, ia, ja, Bh, Bw, mode, width, axes):
     """Sum over the sources of each patch of ``w K (1 - v)`` on its window: (B, n, Bh, Bw)."""
     g = setup.geometry
     H, W = g.wall.resolution
@@ -326,7 +329,7 @@ def _window_contrib(setup, V, P, wts, ia, ja, Bh, Bw, mode, width):
     lines = tuple(t[:, :, :, None, None] for t in edge_lines(proj))  # (B, n, S, 1, 1, F[, K])
     u = (px / dxp)[:, :, None, None, :]  # (B, n, 1, 1, Bw)
     v = (pz / dzp)[:, :, None, :, None]  # (B, n, 1, Bh, 1)
-    sh = shadow(lines, u, v, mode, width)  # (B, n, S, Bh, Bw)
+    sh = shadow(lines, u, v, mode, width, axes)  # (B, n, S, Bh, Bw)
     k = _kernel(setup, P[None], px[:, :, None, None, :], pz[:, :, None, :, None])
     return torch.einsum("bnsyx,ns->bnyx", sh * k, wts)
 
@@ -398,6 +401,12 @@ def _separable(setup: _Setup, occluder, pose) -> bool:
     )
 
 
+def _edge_axes(occluder: Occluder, pose: torch.Tensor):
+    """:meth:`Occluder.edge_axes` for translation poses (B, 3); None (every edge general) with a
+    rotation, whose gradient also moves the edges' directions."""
+    return occluder.edge_axes() if pose.shape[1] == 3 else None
+
+
 def _matrix(setup, occluder, pose, V, mode, width) -> torch.Tensor:
     g = setup.geometry
     H, W = g.wall.resolution
@@ -415,7 +424,7 @@ def _matrix(setup, occluder, pose, V, mode, width) -> torch.Tensor:
     free = _free(setup)
     if V is None:
         return free[None]
-    sh = _shadow_general(setup, V, mode, width)
+    sh = _shadow_general(setup, V, mode, width, axes=_edge_axes(occluder, pose))
     return (free[None] - sh.reshape(V.shape[0], g.N, H * W).transpose(1, 2)).clamp_min(0)
 
 
@@ -521,7 +530,7 @@ def _apply(setup, occluder, pose, V, mode, width, x, adjoint: bool):
         return free
     f = x.flatten(-2)
     Vb = V.expand(x.shape[0], -1, -1, -1) if V.shape[0] != x.shape[0] else V
-    return (free - _shadow_general(setup, Vb, mode, width, f)).clamp_min(0)
+    return (free - _shadow_general(setup, Vb, mode, width, f, _edge_axes(occluder, pose))).clamp_min(0)
 
 
 def render(

@@ -90,43 +90,63 @@ def edge_coverage(s: torch.Tensor, width: float) -> torch.Tensor:
     return torch.where(s < 0, c, 1 - c)
 
 
-def shadow(lines, u: torch.Tensor, v: torch.Tensor, mode: str = "hard", width: float = 1.0) -> torch.Tensor:
+def shadow(
+    lines, u: torch.Tensor, v: torch.Tensor, mode: str = "hard", width: float = 1.0, axes=None
+) -> torch.Tensor:
     """Shadowed fraction ``1 - visibility`` at pixel-unit points (u, v).
 
     ``lines`` from :func:`edge_lines` with shapes (..., F, K); ``u`` and ``v`` broadcast against
     ``(..., P)`` where P indexes points (e.g. (..., 1, Wb) and (..., Hb, 1) for a window; then the
     leading dims of ``lines`` must be padded with singleton point dims by the caller).
+    ``axes`` (optional, F x K codes): ``"u"`` for an edge whose line is vertical on the wall for
+    every source (``beta == 0`` exactly, so ``d`` depends on ``u`` only), ``"v"`` for a horizontal
+    one (``alpha == 0``), None otherwise (:meth:`~torchperiscope.occluders.Occluder.edge_axes`).
+    Such an edge is evaluated on the shape of ``u`` (``v``) alone and the face's coverage is the
+    product of its u-, v- and other factors, so an axis-aligned rectangle's shadow costs one
+    product per point: the same values (the product reordered) and gradients (``d alpha`` resp.
+    ``d beta`` are 0 for such an edge) as without ``axes``.
     Returns a tensor of the broadcast point shape, in [0, 1].
     """
     alpha, beta, gamma, edge_ok, face_ok = lines
     F, K = alpha.shape[-2], alpha.shape[-1]
-    if mode == "hard":
-        covered = None
-        for f in range(F):
-            inside = None
-            for k in range(K):
-                d = alpha[..., f, k] * u + beta[..., f, k] * v + gamma[..., f, k]
-                ok = (d <= 0) | ~edge_ok[..., f, k]
-                inside = ok if inside is None else inside & ok
-            inside = inside & face_ok[..., f]
-            covered = inside if covered is None else covered | inside
-        return covered.to(u.dtype if u.is_floating_point() else alpha.dtype)
-    if mode != "soft":
+    if mode not in ("hard", "soft"):
         raise PeriscopeError(f"visibility: expected mode 'hard' or 'soft', got {mode!r}")
-    width = check_positive(width, "width")
-    one_minus = 1 - torch.finfo(alpha.dtype).eps * 4
-    log_v = None
+    hard = mode == "hard"
+    if not hard:
+        width = check_positive(width, "width")
+        one_minus = 1 - torch.finfo(alpha.dtype).eps * 4
+
+    def edge(f, k, axis):  # hard: inside the edge's half-plane (or a skipped edge); soft: its coverage
+        a, b, c, ok = alpha[..., f, k], beta[..., f, k], gamma[..., f, k], edge_ok[..., f, k]
+        d = a * u + c if axis == "u" else b * v + c if axis == "v" else a * u + b * v + c
+        if hard:
+            return (d <= 0) | ~ok
+        return torch.where(ok, edge_coverage(-d, width), torch.ones_like(d))
+
+    covered, log_v = None, None
     for f in range(F):
-        p = None
+        groups = {}  # axis -> product (soft) / conjunction (hard) of that axis' edges, in edge order
         for k in range(K):
-            d = alpha[..., f, k] * u + beta[..., f, k] * v + gamma[..., f, k]
-            ok = edge_ok[..., f, k]
-            term = torch.where(ok, edge_coverage(-d, width), torch.ones_like(d))
-            p = term if p is None else p * term
-        p = p.clamp(max=one_minus) * face_ok[..., f]
-        lv = torch.log1p(-p)
-        log_v = lv if log_v is None else log_v + lv
-    return -torch.expm1(log_v)
+            axis = axes[f][k] if axes is not None else None
+            t = edge(f, k, axis)
+            prev = groups.get(axis)
+            groups[axis] = t if prev is None else (prev & t if hard else prev * t)
+        parts = [groups[a] for a in ("u", "v", None) if a in groups]
+        if hard:
+            inside = parts[0] & face_ok[..., f]
+            for t in parts[1:]:
+                inside = inside & t
+            covered = inside if covered is None else covered | inside
+        else:
+            q = -parts[0] * face_ok[..., f]  # -p, negated and masked (0 or 1) on the smallest factor
+            for t in parts[1:]:
+                q = q * t
+            lv = torch.log1p(q.clamp(min=-one_minus))
+            log_v = lv if log_v is None else log_v + lv
+    if hard:
+        covered = covered.expand(torch.broadcast_shapes(covered.shape, u.shape, v.shape))
+        return covered.to(u.dtype if u.is_floating_point() else alpha.dtype)
+    return -torch.expm1(log_v).expand(torch.broadcast_shapes(log_v.shape, u.shape, v.shape))
 
 
 def visibility(
