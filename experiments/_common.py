@@ -54,3 +54,33 @@ def print_table(rows: list[dict], cols: list[str], fmt: dict | None = None) -> N
                 for c in cols
             )
         )
+
+
+def stage_rows(loc, ref, refine_cfg, err) -> list[dict]:
+    """Time and error after each search stage of ``loc`` (:func:`~torchperiscope.localization.localize`)
+    and each refinement width of ``ref`` (:func:`~torchperiscope.localization.refine`, run with the
+    widths and models of ``refine_cfg``); ``err(pose) -> mm``."""
+    rows = [
+        dict(
+            stage=f"search {k}",
+            model=f"{st['scene'][0]}^2 x {st['wall'][0]}^2, w {st['width']:g}",
+            evaluations=st["candidates"],
+            seconds=st["seconds"],
+            error_mm=err(st["best"][0]),
+        )
+        for k, st in enumerate(loc.stages)
+    ]
+    R = refine_cfg
+    widths = ref.history["width"].tolist()
+    for wd, ms, mw in zip(R.widths, R.scene_resolutions, R.wall_resolutions, strict=True):
+        mine = [i for i, v in enumerate(widths) if abs(v - wd) < 1e-6]  # the history holds float32 widths
+        rows.append(
+            dict(
+                stage=f"refine w {wd:g}",
+                model=f"{ms[0]}^2 x {mw[0]}^2",
+                evaluations=len(mine),
+                seconds=ref.timings[f"width {wd:g}"],
+                error_mm=err(ref.history["position"][mine[-1], 0]),
+            )
+        )
+    return rows

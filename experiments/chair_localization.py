@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _common import RESULTS, machine, print_table, write_json
+from _common import RESULTS, machine, print_table, stage_rows, write_json
 
 from torchperiscope.config import load_config
 from torchperiscope.localization import localize, refine
@@ -91,17 +91,6 @@ def main() -> None:
         verbose=True,
         **shared,
     )
-    rows = [
-        dict(
-            stage=f"search {k}",
-            model=f"{st['scene'][0]}^2 x {st['wall'][0]}^2, w {st['width']:g}",
-            evaluations=st["candidates"],
-            seconds=st["seconds"],
-            error_mm=err(st["best"][0]),
-        )
-        for k, st in enumerate(loc.stages)
-    ]
-    rows[-1]["error_mm"] = err(loc.position[0])  # the last stage's interpolated estimate
     ref = refine(
         photo,
         g,
@@ -114,18 +103,8 @@ def main() -> None:
         verbose=True,
         **shared,
     )
-    widths = ref.history["width"].tolist()
-    for wd, ms, mw in zip(R.widths, R.scene_resolutions, R.wall_resolutions, strict=True):
-        mine = [i for i, v in enumerate(widths) if abs(v - wd) < 1e-6]  # the history holds float32 widths
-        rows.append(
-            dict(
-                stage=f"refine w {wd:g}",
-                model=f"{ms[0]}^2 x {mw[0]}^2",
-                evaluations=len(mine),
-                seconds=ref.timings[f"width {wd:g}"],
-                error_mm=err(ref.history["position"][mine[-1], 0]),
-            )
-        )
+    rows = stage_rows(loc, ref, R, err)
+    rows[len(loc.stages) - 1]["error_mm"] = err(loc.position[0])  # the last stage's interpolated estimate
     total = sum(r["seconds"] for r in rows)
     print(f"\nChair, simulated ({machine()}); localize + refine {total:.1f} s, simulation {t_sim:.1f} s")
     print_table(

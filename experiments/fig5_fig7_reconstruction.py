@@ -85,7 +85,7 @@ def reconstruct(y, res, gt, q=6, lams=None, background=0):
     t_tv = time.perf_counter() - t
     rows["tv"] = {**best[1], "lam": best[0], "iterations": best[3], "sweep": sweep}
     t = time.perf_counter()
-    normal = NormalEquations(op, y, background=background)  # one float64 Gram and eigendecomposition for LS and the grid
+    normal = NormalEquations(op, y, background=background)  # one float64 Gram + eigh for LS and the grid
     ls = normal(0.0)
     rows["least_squares"] = compare(ls, truth)
     lam_t, tk, mse = select_lambda(normal, truth, TIKHONOV_GRID)
@@ -178,8 +178,8 @@ def main():
         a["loss_best_dB"] = amb[0]["TV_best_psnr"] - a["TV_best_psnr"]
     print(f"\nFigure 7 (ambient light, 50x50, TV lam {lam50:.3g} = the no-ambient best; losses against "
           "differencing alone without ambient light):")
-    cols = ["background", "SBR", "TV_psnr", "TV_ssim", "loss_dB", "TV_best_psnr", "TV_best_lam", "loss_best_dB",
-            "Tik_psnr"]
+    cols = ["background", "SBR", "TV_psnr", "TV_ssim", "loss_dB", "TV_best_psnr", "TV_best_lam",
+            "loss_best_dB", "Tik_psnr"]
     print_table(amb, cols, {c: ".3f" if c == "TV_ssim" else ".3g" if "lam" in c else ".2f" for c in cols[2:]})
     results["seconds_total"] = time.perf_counter() - t_start
     results["loadavg_after"] = os.getloadavg()
@@ -196,7 +196,8 @@ def main():
     fig.tight_layout()
     fig.savefig(RESULTS / "fig5.png", dpi=100)
     f7 = figure_reconstruction(
-        {f"SBR {a['SBR']}, background {a['background']}": a["imgs"]["TV-FISTA"] for a in amb}, geometry((50, 50))
+        {f"SBR {a['SBR']}, background {a['background']}": a["imgs"]["TV-FISTA"] for a in amb},
+        geometry((50, 50)),
     )
     f7.savefig(RESULTS / "fig7.png", dpi=100)
     print(f"wrote {RESULTS / 'fig5_fig7.json'}, fig5.png, fig7.png")

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _common import RESULTS, machine, print_table, write_json
+from _common import RESULTS, machine, print_table, stage_rows, write_json
 
 from torchperiscope.config import load_config
 from torchperiscope.localization import localize, refine
@@ -152,16 +152,6 @@ def _stages() -> list[dict]:
         quadrature=L.quadrature,
     )
     err = lambda p: 1e3 * float(np.linalg.norm(np.asarray(p, dtype=float).ravel()[:3] - TRUTH))  # noqa: E731
-    out = [
-        dict(
-            stage=f"search {k}",
-            model=f"{st['scene'][0]}^2 x {st['wall'][0]}^2, w {st['width']:g}",
-            evaluations=st["candidates"],
-            seconds=st["seconds"],
-            error_mm=err(st["best"][0]),
-        )
-        for k, st in enumerate(loc.stages)
-    ]
     ref = refine(
         sim.photo,
         g,
@@ -173,19 +163,7 @@ def _stages() -> list[dict]:
         iterations=list(R.iterations),
         quadrature=L.quadrature,
     )
-    widths = ref.history["width"].tolist()
-    for wd, ms, mw in zip(R.widths, R.scene_resolutions, R.wall_resolutions, strict=True):
-        last = max(i for i, v in enumerate(widths) if v == wd)
-        out.append(
-            dict(
-                stage=f"refine w {wd:g}",
-                model=f"{ms[0]}^2 x {mw[0]}^2",
-                evaluations=sum(v == wd for v in widths),
-                seconds=ref.timings[f"width {wd:g}"],
-                error_mm=err(ref.history["position"][last, 0]),
-            )
-        )
-    return out
+    return stage_rows(loc, ref, R, err)
 
 
 def _plot(rows) -> None:

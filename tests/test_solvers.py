@@ -561,9 +561,9 @@ def test_background_model_recovers_the_scene_under_lamp_light():
     gt = builtin_scene("shapes", (40, 40))[None]
     p = pose(0.52, 0.57, 0.30)
     kw = dict(photo_resolution=(252, 252), quadrature=4, snr_db=45)
+    g = d11((40, 40), (63, 63))
     dark, lit = (
-        simulate_photo(gt, d11((40, 40), (63, 63)), card(0.05), p, sbr=sbr, generator=torch.Generator().manual_seed(0),
-                       **kw)
+        simulate_photo(gt, g, card(0.05), p, sbr=sbr, generator=torch.Generator().manual_seed(0), **kw)
         for sbr in (None, 0.5)
     )
     op = transport_operator(d11((20, 20), (63, 63)), card(0.05), p, quadrature=2)

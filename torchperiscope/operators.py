@@ -665,7 +665,8 @@ class Complement(LinearOperator):
             basis.shape[basis.ndim - len(shape) :]
         ) != shape:
             got = tuple(basis.shape) if isinstance(basis, torch.Tensor) else type(basis).__name__
-            raise PeriscopeError(f"basis: expected shape (*batch, k, {', '.join(map(str, shape))}), got {got}")
+            want = ", ".join(map(str, shape))
+            raise PeriscopeError(f"basis: expected shape (*batch, k, {want}), got {got}")
         check_finite(basis.detach(), "basis")
         batch = basis.shape[: basis.ndim - len(shape) - 1]
         V = basis.reshape(*batch, basis.shape[len(batch)], -1).mT.double()  # (*batch, n, k)

@@ -274,7 +274,8 @@ def _stage_evaluate(ctx) -> dict:
         m = out["metrics"]
         m.update(compare(f, gt))
         m["localization_only"] = compare(ctx["reconstruct"]["scene"][None], gt)
-        normal = NormalEquations(op, y, w, cfg.solver.differencing, cfg.solver.background)  # one Gram for LS and the grid
+        # one Gram for LS and the grid
+        normal = NormalEquations(op, y, w, cfg.solver.differencing, cfg.solver.background)
         ls = normal(0.0).cpu()
         m["least_squares"] = compare(ls, gt)
         lam, tk, _ = select_lambda(lambda lam: normal(lam).cpu(), gt.to(y.dtype), TIKHONOV_GRID)

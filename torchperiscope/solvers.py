@@ -824,6 +824,7 @@ class UnrolledTVFISTA(nn.Module):
         return (
             f"n_iter={self.n_iter}, lam={float(self.log_lam.exp()):.3g}, "
             f"learn_step={self.log_step is not None}, inner_iter={self.inner_iter}, "
-            f"differencing={self.differencing}, background={self.background}, box=({self.lower}, {self.upper}), "
+            f"differencing={self.differencing}, background={self.background}, "
+            f"box=({self.lower}, {self.upper}), "
             f"checkpoint={self.checkpoint}"
         )
