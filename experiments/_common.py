@@ -73,7 +73,7 @@ def stage_rows(loc, ref, refine_cfg, err) -> list[dict]:
     R = refine_cfg
     widths = ref.history["width"].tolist()
     for wd, ms, mw in zip(R.widths, R.scene_resolutions, R.wall_resolutions, strict=True):
-        mine = [i for i, v in enumerate(widths) if abs(v - wd) < 1e-6]  # the history holds float32 widths
+        mine = [i for i, v in enumerate(widths) if v == wd]
         rows.append(
             dict(
                 stage=f"refine w {wd:g}",

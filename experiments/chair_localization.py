@@ -25,7 +25,14 @@ from _common import RESULTS, machine, print_table, stage_rows, write_json
 
 from torchperiscope.config import load_config
 from torchperiscope.localization import localize, refine
-from torchperiscope.pipeline import build_geometry, build_occluder, pose_tensor
+from torchperiscope.pipeline import (
+    build_geometry,
+    build_occluder,
+    localize_options,
+    pose_tensor,
+    refine_options,
+    search_box,
+)
 from torchperiscope.simulate import builtin_scene, simulate_photo
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "chair.yaml"
@@ -66,7 +73,7 @@ def main() -> None:
     if args.quick:
         args.truth, args.sources, args.fine_wall = 32, 4, 252
     cfg = load_config(CONFIG, args.set)
-    L, R, box = cfg.localize, cfg.refine, cfg.occluder.search
+    R = cfg.refine
     truth = np.asarray(cfg.occluder.position, dtype=float)
     err = lambda p: 1e3 * float(np.linalg.norm(np.asarray(p, dtype=float).ravel()[:3] - truth))  # noqa: E731
 
@@ -75,34 +82,8 @@ def main() -> None:
         f"simulated {args.truth}^2 x {args.sources}^2 sources -> {args.fine_wall}^2 -> 126^2 ({t_sim:.0f} s)"
     )
     g, occ = build_geometry(cfg), build_occluder(cfg)
-    shared = dict(
-        quadrature=L.quadrature, method=L.method, background=L.background, emitter=cfg.model.emitter
-    )
-    loc = localize(
-        photo,
-        g,
-        occ,
-        {"x": box.x, "y": box.y, "z": box.z},
-        grid=L.grid,
-        widths=L.widths,
-        scene_resolution=L.scene_resolution,
-        wall_resolution=L.wall_resolution,
-        rank=L.rank,
-        verbose=True,
-        **shared,
-    )
-    ref = refine(
-        photo,
-        g,
-        occ,
-        loc.position,
-        widths=R.widths,
-        model_scene=R.scene_resolutions,
-        model_wall=R.wall_resolutions,
-        iterations=list(R.iterations),
-        verbose=True,
-        **shared,
-    )
+    loc = localize(photo, g, occ, search_box(cfg), verbose=True, **localize_options(cfg))
+    ref = refine(photo, g, occ, loc.position, verbose=True, **refine_options(cfg))
     rows = stage_rows(loc, ref, R, err)
     rows[len(loc.stages) - 1]["error_mm"] = err(loc.position[0])  # the last stage's interpolated estimate
     total = sum(r["seconds"] for r in rows)

@@ -29,7 +29,16 @@ from _common import RESULTS, machine, print_table, stage_rows, write_json
 
 from torchperiscope.config import load_config
 from torchperiscope.localization import localize, refine
-from torchperiscope.pipeline import build_geometry, build_occluder, load_scene_image, pose_tensor, run
+from torchperiscope.pipeline import (
+    build_geometry,
+    build_occluder,
+    load_scene_image,
+    localize_options,
+    pose_tensor,
+    refine_options,
+    run,
+    search_box,
+)
 from torchperiscope.simulate import simulate_photo
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -127,7 +136,7 @@ def main() -> None:
 def _stages() -> list[dict]:
     """Time and error after each search stage and each refinement width (the default config's photo)."""
     cfg = load_config(CONFIGS / "paper_synthetic.yaml")
-    s, L, R = cfg.simulate, cfg.localize, cfg.refine
+    s = cfg.simulate
     g, occ = build_geometry(cfg), build_occluder(cfg)
     sim = simulate_photo(
         load_scene_image(s.scene, s.resolution)[None],
@@ -139,31 +148,10 @@ def _stages() -> list[dict]:
         snr_db=s.snr_db,
         generator=torch.Generator().manual_seed(s.seed),
     )
-    box = cfg.occluder.search
-    loc = localize(
-        sim.photo,
-        g,
-        occ,
-        {"x": box.x, "y": box.y, "z": box.z},
-        grid=L.grid,
-        widths=L.widths,
-        scene_resolution=L.scene_resolution,
-        wall_resolution=L.wall_resolution,
-        quadrature=L.quadrature,
-    )
+    loc = localize(sim.photo, g, occ, search_box(cfg), **localize_options(cfg))
     err = lambda p: 1e3 * float(np.linalg.norm(np.asarray(p, dtype=float).ravel()[:3] - TRUTH))  # noqa: E731
-    ref = refine(
-        sim.photo,
-        g,
-        occ,
-        loc.position,
-        widths=R.widths,
-        model_scene=R.scene_resolutions,
-        model_wall=R.wall_resolutions,
-        iterations=list(R.iterations),
-        quadrature=L.quadrature,
-    )
-    return stage_rows(loc, ref, R, err)
+    ref = refine(sim.photo, g, occ, loc.position, **refine_options(cfg))
+    return stage_rows(loc, ref, cfg.refine, err)
 
 
 def _plot(rows) -> None:

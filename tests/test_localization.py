@@ -116,6 +116,7 @@ def test_refine_recovers_a_perturbed_pose(photo):
     loss = res.history["loss"][:, 0]
     assert float(loss[-1]) < float(loss[0])  # the objective went down
     assert res.history["position"].shape == (len(loss), 1, 3)
+    assert res.history["width"].dtype == torch.float64 and set(res.history["width"].tolist()) == {0.5}
 
 
 def test_refinement_gradient_matches_finite_differences(photo):
@@ -222,3 +223,13 @@ def test_refine_rejects_bad_schedules(photo):
         refine(y, g, card(0.05), pose(*TRUTH), widths=(0.5, 0.25), model_scene=((8, 8), (9, 9), (10, 10)))
     with pytest.raises(PeriscopeError, match="pose"):
         refine(y, g, card(0.05), torch.ones(2, 3, dtype=torch.float64) * 0.5)
+
+
+def test_gram_function_gradient_and_symmetry():
+    from torchperiscope.localization import _Gram
+
+    X = torch.randn(2, 7, 4, dtype=torch.float64, requires_grad=True)
+    G = _Gram.apply(X)
+    assert torch.equal(G, G.mT)
+    assert torch.allclose(G, X.mT @ X, rtol=1e-14, atol=1e-14)
+    assert torch.autograd.gradcheck(_Gram.apply, (X,))

@@ -184,3 +184,17 @@ def test_run_localizes_and_refines_when_a_search_box_is_given(tmp_path):
     assert res["metrics"]["localization_error_m"] < 0.015 and res["metrics"]["occluder_error_m"] < 0.015
     assert {f"report-figure_{k}.png" for k in ("score_map", "refine", "refine_pose")} <= {
         p.name for p in (tmp_path / "r" / "figures").iterdir()}
+
+
+def test_localize_and_refine_options_come_from_the_config():
+    cfg = load_config(
+        Path(pipeline.__file__).resolve().parents[1] / "configs" / "ambient.yaml",
+        ["localize.method=projection", "localize.rank=7", "refine.iterations=[3, 2]"],
+    )
+    loc, ref = pipeline.localize_options(cfg), pipeline.refine_options(cfg)
+    assert (loc["method"], loc["rank"], loc["background"]) == ("projection", 7, 2)
+    assert loc["grid"] == cfg.localize.grid and loc["emitter"] == cfg.model.emitter
+    assert (ref["method"], ref["background"], ref["iterations"]) == ("projection", 2, [3, 2])
+    assert ref["widths"] == cfg.refine.widths
+    box = cfg.occluder.search
+    assert pipeline.search_box(cfg) == {"x": box.x, "y": box.y, "z": box.z}

@@ -247,6 +247,22 @@ def _free_transport(T: Transport) -> Transport:
     return T._free_cache
 
 
+class _Gram(torch.autograd.Function):
+    """``X^T X`` (..., N, N) of X (..., M, N), symmetric to the bit, with the one-product
+    backward ``X (dG + dG^T)`` (autograd's two products plus a sum cost 2x as much)."""
+
+    @staticmethod
+    def forward(ctx, X):
+        ctx.save_for_backward(X)
+        G = X.mT @ X
+        return 0.5 * (G + G.mT)
+
+    @staticmethod
+    def backward(ctx, dG):
+        (X,) = ctx.saved_tensors
+        return X @ (dG + dG.mT)
+
+
 def _scores_from_A(A, data: _Data, photos: Sequence[int], group: int | None, R, mu, meth: _Method):
     """Scores of candidate matrices A (P, M, N) for the photos ``photos`` (sharing mask ``group``).
 
@@ -256,14 +272,16 @@ def _scores_from_A(A, data: _Data, photos: Sequence[int], group: int | None, R, 
     gi = 0 if group is None or data.w.shape[0] == 1 else group
     if meth.method == "projection":
         return _projection(A, data, photos, group, meth)
-    cols = A.mT.reshape(P * N, H, W)
-    TA = data.tt(cols, None if group is None else group).reshape(P, N, M)  # (T^T T A)^T
-    G = TA @ A  # (P, N, N)
+    if data.differencing:
+        cols = A.mT.reshape(P * N, H, W)
+        G = data.tt(cols, None if group is None else group).reshape(P, N, M) @ A  # (T^T T A)^T A
+        G = 0.5 * (G + G.mT)
+    else:  # T^T T = the 0/1 pixel mask: G = (w A)^T (w A), no transposed copies of A
+        w = (data.w if group is None or data.w.shape[0] == 1 else data.w[group : group + 1])[0, 0]
+        G = _Gram.apply(A if bool((w == 1).all()) else A * w.reshape(M, 1))  # (P, N, N)
     U = data.U[gi]
     if U.shape[1]:
-        UA = U.T @ A  # (P, nb, N)
-        G = G - UA.mT @ UA
-    G = 0.5 * (G + G.mT)
+        G = G - _Gram.apply(U.T @ A)  # (P, N, N), still exactly symmetric
     ybar = data.ybar[list(photos)]  # (b', C, M)
     bp, C = ybar.shape[:2]
     z = A.mT @ ybar.reshape(bp * C, M).T  # (P, N, b' C)
@@ -452,7 +470,11 @@ def localization_score(
             rows = list(idx[c0 : c0 + chunk])
             A = T.matrix(flat[rows])
             if rows[0] not in done:
-                sh = (A0[None] - A).flatten(1).norm(dim=1) / A0.norm().clamp_min(1e-300)
+                sh = torch.cdist(  # ||A0 - A|| without materializing the difference
+                    A.detach().reshape(1, len(rows), M * N),
+                    A0.reshape(1, 1, M * N),
+                    compute_mode="donot_use_mm_for_euclid_dist",
+                )[0, :, 0] / A0.norm().clamp_min(1e-300)
                 shadow[rows] = sh
                 done.update(dict.fromkeys(rows))
             s, fr = _scores_from_A(A, data, photos, grp, R, mu, meth)
@@ -939,7 +961,7 @@ def refine(
     position = torch.cat([start, rest], -1)
     timings["pose"] = time.perf_counter() - t_all
     hist = {
-        k: (torch.stack(v) if v and isinstance(v[0], torch.Tensor) else torch.tensor(v))
+        k: (torch.stack(v) if v and isinstance(v[0], torch.Tensor) else torch.tensor(v, dtype=torch.float64))
         for k, v in hist.items()
     }
     return RefinementResult(position, hist, timings)

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ._checks import PeriscopeError
 from .config import Config
 from .geometry import Geometry, ScenePlane, Wall
 
@@ -39,6 +40,9 @@ __all__ = [
     "build_occluder",
     "pose_tensor",
     "load_scene_image",
+    "search_box",
+    "localize_options",
+    "refine_options",
 ]
 
 
@@ -73,6 +77,48 @@ def pose_tensor(cfg: Config, position, dtype=torch.float64) -> torch.Tensor:
     """(1, 3) translation, or (1, 6) with the configured axis-angle rotation."""
     p = list(map(float, position)) + (list(cfg.occluder.rotation) if cfg.occluder.rotation else [])
     return torch.tensor([p], dtype=dtype)
+
+
+def search_box(cfg: Config) -> dict:
+    """``occluder.search`` as the ``{"x": (lo, hi), "y": ..., "z": ...}`` box of
+    :func:`~torchperiscope.localization.localize` (metres)."""
+    box = cfg.occluder.search
+    if box is None:
+        raise PeriscopeError("occluder.search: the config has no search box")
+    return {"x": box.x, "y": box.y, "z": box.z}
+
+
+def _score_options(cfg: Config) -> dict:
+    L = cfg.localize
+    return dict(quadrature=L.quadrature, method=L.method, background=L.background, emitter=cfg.model.emitter)
+
+
+def localize_options(cfg: Config) -> dict:
+    """Keyword arguments of :func:`~torchperiscope.localization.localize` from ``cfg.localize``,
+    the model's emitter and the occluder's fixed rotation (the one place that maps them)."""
+    L = cfg.localize
+    return dict(
+        grid=L.grid,
+        widths=L.widths,
+        scene_resolution=L.scene_resolution,
+        wall_resolution=L.wall_resolution,
+        rank=L.rank,
+        rotation=cfg.occluder.rotation,
+        **_score_options(cfg),
+    )
+
+
+def refine_options(cfg: Config) -> dict:
+    """Keyword arguments of :func:`~torchperiscope.localization.refine` from ``cfg.refine`` (the
+    schedule) and the scoring options of ``cfg.localize`` (the same score as the search)."""
+    R = cfg.refine
+    return dict(
+        widths=R.widths,
+        model_scene=R.scene_resolutions,
+        model_wall=R.wall_resolutions,
+        iterations=list(R.iterations),
+        **_score_options(cfg),
+    )
 
 
 def load_scene_image(source: str, resolution) -> torch.Tensor:
@@ -152,24 +198,13 @@ def _stage_localize(ctx) -> dict:
         return {"position": list(map(float, cfg.occluder.position)), "localized": False}
     from .localization import localize
 
-    box = cfg.occluder.search
-    L = cfg.localize
     res = localize(
         ctx["photo"]["photo"][None].double(),
         build_geometry(cfg),
         build_occluder(cfg),
-        {"x": box.x, "y": box.y, "z": box.z},
+        search_box(cfg),
         valid=ctx["photo"]["valid"][None],
-        grid=L.grid,
-        widths=L.widths,
-        scene_resolution=L.scene_resolution,
-        wall_resolution=L.wall_resolution,
-        quadrature=L.quadrature,
-        method=L.method,
-        background=L.background,
-        rank=L.rank,
-        emitter=cfg.model.emitter,
-        rotation=cfg.occluder.rotation,
+        **localize_options(cfg),
     )
     out = {
         "position": [float(v) for v in res.position[0]],
@@ -237,13 +272,14 @@ def _stage_refine(ctx) -> dict:
         return {"position": start, "scene": ctx["reconstruct"]["scene"], "refined": False}
     from .localization import refine
 
-    R = cfg.refine
-    L = cfg.localize
-    res = refine(ctx["photo"]["photo"][None].double(), build_geometry(cfg), build_occluder(cfg),
-                 pose_tensor(cfg, start), valid=ctx["photo"]["valid"][None], widths=R.widths,
-                 model_scene=R.scene_resolutions, model_wall=R.wall_resolutions,
-                 iterations=list(R.iterations),
-                 quadrature=L.quadrature, method=L.method, background=L.background, emitter=cfg.model.emitter)
+    res = refine(
+        ctx["photo"]["photo"][None].double(),
+        build_geometry(cfg),
+        build_occluder(cfg),
+        pose_tensor(cfg, start),
+        valid=ctx["photo"]["valid"][None],
+        **refine_options(cfg),
+    )
     position = [float(v) for v in res.position[0, :3]]
     f, _ = _solve(cfg, ctx["photo"]["photo"], ctx["photo"]["valid"], position)
     return {"position": position, "scene": f, "refined": True, "seconds": dict(res.timings),
