@@ -54,7 +54,7 @@ localize:
   grid: [7, 7, 7]                 # first grid over occluder.search
   widths: [4.0, 1.5, 0.75]        # one annealed stage per soft width (model-wall pixels)
   scene_resolution: [16, 16]      # the cheap search model
-  wall_resolution: [32, 32]
+  wall_resolution: [32, 32]       # one [rows, columns], or one per width: [[32, 32], [32, 32], [63, 63]]
   quadrature: 2
   method: evidence                # or projection (eq. 10 as published, top-`rank` singular vectors)
   background: 0                   # ambient model: degree of the wall polynomial projected out (0: a constant)

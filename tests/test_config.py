@@ -106,6 +106,14 @@ def test_defaults_and_plain_dict():
         ({"photo": {"corners": [[1, 2]]}}, "photo.corners: expected 4 pixel positions"),
         ({"photo": {"white_balance": [1, 0, 1]}}, "photo.white_balance[1]: expected a finite number > 0"),
         ({"refine": {"widths": []}}, "refine.widths: expected a non-empty list"),
+        (
+            {"localize": {"widths": [4, 1], "wall_resolution": [[32, 32], [63, 63], [126, 126]]}},
+            "localize.wall_resolution: expected one [rows, columns] or one per width (2), got 3",
+        ),
+        (
+            {"localize": {"scene_resolution": [[16, 16], [0, 16]]}},
+            "localize.scene_resolution[1][0]: expected",
+        ),
         ({"occluder": {"position": [0.4, 1.2, 0.2]}}, "occluder.position: y = 1.2 must lie strictly between"),
         ({"occluder": {"position": [0.4, 0.0, 0.2]}}, "occluder.position: y = 0.0 must lie strictly between"),
         ({"occluder": {"search": {"x": [0, 1], "y": [0.1, 1.5], "z": [0, 1]}}}, "occluder.search.y: y = 1.5"),
@@ -209,3 +217,8 @@ def test_bad_files(tmp_path):
     empty = tmp_path / "empty.yaml"
     empty.write_text("")
     assert load_config(empty) == Config.from_dict({})
+
+
+def test_localize_resolutions_per_width():
+    cfg = Config.from_dict({"localize": {"widths": [4, 1.5], "wall_resolution": [[32, 32], [63, 63]]}})
+    assert cfg.localize.wall_resolution == ((32, 32), (63, 63)) and cfg.localize.scene_resolution == (16, 16)

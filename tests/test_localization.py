@@ -233,3 +233,17 @@ def test_gram_function_gradient_and_symmetry():
     assert torch.equal(G, G.mT)
     assert torch.allclose(G, X.mT @ X, rtol=1e-14, atol=1e-14)
     assert torch.autograd.gradcheck(_Gram.apply, (X,))
+
+
+def test_default_stages_take_one_model_or_one_per_width():
+    from torchperiscope.localization import default_stages
+
+    shared = default_stages((7, 7, 7), (4.0, 1.5), (16, 16), (32, 32))
+    assert [(st.grid, st.scene, st.wall, st.width) for st in shared] == [
+        ((7, 7, 7), (16, 16), (32, 32), 4.0),
+        ((5, 5, 5), (16, 16), (32, 32), 1.5),
+    ]
+    per = default_stages((7, 7, 7), (4.0, 1.5), (16, 16), ((32, 32), (63, 63)))
+    assert [st.wall for st in per] == [(32, 32), (63, 63)] and [st.scene for st in per] == [(16, 16)] * 2
+    with pytest.raises(PeriscopeError, match="wall_resolution"):
+        default_stages((7, 7, 7), (4.0, 1.5), (16, 16), ((32, 32),) * 3)

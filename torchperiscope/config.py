@@ -140,6 +140,14 @@ def _range(v: Any, name: str) -> tuple[float, float]:
 
 
 _resolution = _tuple(_integer(1), 2, "[rows, columns] (positive integers)")
+_resolutions = _tuple(_resolution, None, "a list of [rows, columns], one per width")
+
+
+def _resolution_or_list(v: Any, name: str):
+    """One [rows, columns] pair (shared by every width) or a list of pairs, one per width."""
+    if isinstance(v, list | tuple) and v and all(isinstance(x, list | tuple) for x in v):
+        return _resolutions(v, name)
+    return _resolution(v, name)
 _vec3 = _tuple(_number, 3, "[x, y, z]")
 _matrix3 = _tuple(_tuple(_number, 3, "a row of 3 numbers"), 3, "a 3 x 3 matrix (3 rows of 3 numbers)")
 
@@ -354,7 +362,8 @@ class SolverConfig(_Section):
 class LocalizeConfig(_Section):
     """Occluder localization (eq. 10, :func:`torchperiscope.localization.localize`): the first grid
     over ``occluder.search``, one annealed stage per soft width (model wall pixels) on the cheap
-    ``scene_resolution`` x ``wall_resolution`` model, sources per patch, the score ``method``, the
+    ``scene_resolution`` x ``wall_resolution`` model (one pair, or a list with one per width), sources
+    per patch, the score ``method``, the
     ambient-light model (``background``: degree of the wall polynomial projected out; 0 = a
     constant, 2 for rooms with ambient light), ``rank`` for ``method: projection``."""
 
@@ -362,12 +371,21 @@ class LocalizeConfig(_Section):
     widths: tuple[float, ...] = _value(
         (4.0, 1.5, 0.75), _tuple(_positive, None, "a non-empty list of widths")
     )
-    scene_resolution: tuple[int, int] = _value((16, 16), _resolution)
-    wall_resolution: tuple[int, int] = _value((32, 32), _resolution)
+    scene_resolution: tuple = _value((16, 16), _resolution_or_list)
+    wall_resolution: tuple = _value((32, 32), _resolution_or_list)
     quadrature: int = _value(2, _integer(1))
     method: str = _value("evidence", _choice("evidence", "projection"))
     background: int | None = _value(0, _optional(_integer(0)))
     rank: int = _value(10, _integer(1))
+
+    def _validate(self, name: str) -> None:
+        n = len(self.widths)
+        for key in ("scene_resolution", "wall_resolution"):
+            v = getattr(self, key)
+            if isinstance(v[0], tuple) and len(v) != n:
+                raise PeriscopeError(
+                    f"{name}.{key}: expected one [rows, columns] or one per width ({n}), got {len(v)}"
+                )
 
 
 @dataclass(frozen=True)
@@ -379,10 +397,10 @@ class RefineConfig(_Section):
     enabled: bool = _value(True, _bool)
     widths: tuple[float, ...] = _value((0.5, 0.25), _tuple(_positive, None, "a non-empty list of widths"))
     scene_resolutions: tuple[tuple[int, int], ...] = _value(
-        ((24, 24), (32, 32)), _tuple(_resolution, None, "a list of [rows, columns], one per width")
+        ((24, 24), (32, 32)), _resolutions
     )
     wall_resolutions: tuple[tuple[int, int], ...] = _value(
-        ((42, 42), (63, 63)), _tuple(_resolution, None, "a list of [rows, columns], one per width")
+        ((42, 42), (63, 63)), _resolutions
     )
     iterations: tuple[int, ...] = _value(
         (8, 4), _tuple(_integer(1), None, "a list of iteration caps, one per width")

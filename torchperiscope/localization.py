@@ -516,18 +516,21 @@ def default_stages(
     wall_resolution=(32, 32),
     quadrature: int = 2,
 ) -> tuple[SearchStage, ...]:
-    """The default search, annealed: one stage per soft width (model wall pixels), all on the cheap
-    ``scene_resolution`` x ``wall_resolution`` model. The first spans the box with ``grid``; its
+    """The default search, annealed: one stage per soft width (model wall pixels), on the cheap
+    ``scene_resolution`` x ``wall_resolution`` model (a (rows, cols) pair, or one pair per width:
+    finer walls for the sharper stages). The first spans the box with ``grid``; its
     large blur widens the true pose's basin beyond the grid spacing (measured on the Table 1 photo:
     with width 0.5 the grid point 8 mm from the truth scores below one 37 mm away, with width 4 it
     wins). Each later stage is a 5 x 5 x 5 grid of half the spacing around the previous best,
     sharper; the last one's maximum is interpolated."""
     if not widths:
         raise PeriscopeError("widths: expected at least one soft width")
-    first = SearchStage(tuple(grid), tuple(scene_resolution), tuple(wall_resolution), quadrature, widths[0])
-    return (first,) + tuple(
-        SearchStage((5, 5, 5), tuple(scene_resolution), tuple(wall_resolution), quadrature, wd, 1.0)
-        for wd in widths[1:]
+    n = len(widths)
+    scenes = _per_width(scene_resolution, n, "scene_resolution")
+    walls = _per_width(wall_resolution, n, "wall_resolution")
+    return tuple(
+        SearchStage(tuple(grid) if k == 0 else (5, 5, 5), sc, wl, quadrature, wd, 1.0)
+        for k, (wd, sc, wl) in enumerate(zip(widths, scenes, walls, strict=True))
     )
 
 
