@@ -148,6 +148,8 @@ def _resolution_or_list(v: Any, name: str):
     if isinstance(v, list | tuple) and v and all(isinstance(x, list | tuple) for x in v):
         return _resolutions(v, name)
     return _resolution(v, name)
+
+
 _vec3 = _tuple(_number, 3, "[x, y, z]")
 _matrix3 = _tuple(_tuple(_number, 3, "a row of 3 numbers"), 3, "a 3 x 3 matrix (3 rows of 3 numbers)")
 
@@ -362,10 +364,10 @@ class SolverConfig(_Section):
 class LocalizeConfig(_Section):
     """Occluder localization (eq. 10, :func:`torchperiscope.localization.localize`): the first grid
     over ``occluder.search``, one annealed stage per soft width (model wall pixels) on the cheap
-    ``scene_resolution`` x ``wall_resolution`` model (one pair, or a list with one per width), sources
-    per patch, the score ``method``, the
-    ambient-light model (``background``: degree of the wall polynomial projected out; 0 = a
-    constant, 2 for rooms with ambient light), ``rank`` for ``method: projection``."""
+    ``scene_resolution`` x ``wall_resolution`` model (one pair, or a list with one per width),
+    sources per patch, the score ``method``, the ambient-light model (``background``: degree of the
+    wall polynomial projected out; 0 = a constant, 2 for rooms with ambient light), ``rank`` for
+    ``method: projection``."""
 
     grid: tuple[int, int, int] = _value((7, 7, 7), _tuple(_integer(1), 3, "[nx, ny, nz] (positive integers)"))
     widths: tuple[float, ...] = _value(
