@@ -71,7 +71,7 @@ import torch
 from ._checks import PeriscopeError, check_finite, check_positive, check_range, check_shape
 from .geometry import Geometry, area_resample
 from .occluders import Occluder, check_pose
-from .operators import div2d, edge_weights, grad2d, polynomial_basis
+from .operators import Complement, div2d, edge_weights, grad2d, polynomial_basis
 from .transport import Transport
 
 __all__ = [
@@ -166,10 +166,10 @@ def _prepare(photo, valid, wall_res, differencing: bool, background: int | None)
             t = lambda X, wb=wb: (X * wb).flatten(-2)  # noqa: E731
             tT = lambda Z, wb=wb: Z.reshape(*Z.shape[:-1], H, W).mul(wb).flatten(-2)  # noqa: E731
             rows = int((wb > 0).sum())
-        if basis.shape[0]:
-            Q, Rq = torch.linalg.qr(t(basis).T)  # (m, nb)
-            keep = Rq.diagonal().abs() > 1e-10 * Rq.diagonal().abs().max().clamp_min(1e-300)
-            Q = Q[:, keep]
+        if basis.shape[0]:  # the solver's nuisance projector, in the transformed data space
+            tb = t(basis)  # (nb, m)
+            Q = Complement(tb, tb.shape[1:]).Q  # (m, nb), dependent directions zeroed
+            Q = Q[:, Q.abs().amax(0) > 0]
         else:
             Q = torch.zeros(
                 t(torch.zeros(1, H, W, dtype=y.dtype, device=y.device)).shape[-1],
