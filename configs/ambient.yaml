@@ -52,10 +52,10 @@ localize:
   grid: [7, 7, 7]                 # first grid over occluder.search
   widths: [4.0, 1.5, 0.75]        # one annealed stage per soft width (model-wall pixels)
   scene_resolution: [16, 16]      # the cheap search model
-  wall_resolution: [32, 32]
+  wall_resolution: [63, 63]       # a free background needs the finer wall (pose CRB 16-20 mm at 32^2, 1.6 mm at 63^2)
   quadrature: 2
-  method: evidence                # or projection (eq. 10 as published, top-`rank` singular vectors)
-  background: 2                   # ambient model: degree of the wall polynomial projected out (2: smooth ambient light)
+  method: profile                 # no Occam factor: with a free background it biases the pose (experiments/ambient_localization.py)
+  background: 4                   # ambient model: degree of the wall polynomial projected out (lamp light is not quadratic)
   rank: 10
 refine:
   enabled: true
@@ -63,6 +63,8 @@ refine:
   scene_resolutions: [[24, 24], [32, 32]]
   wall_resolutions: [[42, 42], [63, 63]]
   iterations: [8, 4]              # L-BFGS iterations per width
+  method: null                    # the refinement's score (null: localize.method)
+  background: 6                   # lamp light minus a degree-6 polynomial is < 0.1 sigma per pixel (degree 4: up to 0.33)
 analysis:
   cfov: true
   crb: false

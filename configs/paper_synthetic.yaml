@@ -56,7 +56,7 @@ localize:
   scene_resolution: [16, 16]      # the cheap search model
   wall_resolution: [32, 32]       # one [rows, columns], or one per width: [[32, 32], [32, 32], [63, 63]]
   quadrature: 2
-  method: evidence                # or projection (eq. 10 as published, top-`rank` singular vectors)
+  method: evidence                # or profile (no Occam factor: lit rooms, configs/ambient.yaml) or projection (eq. 10 as published)
   background: 0                   # ambient model: degree of the wall polynomial projected out (0: a constant)
   rank: 10
 refine:
@@ -65,6 +65,8 @@ refine:
   scene_resolutions: [[24, 24], [32, 32]]
   wall_resolutions: [[42, 42], [63, 63]]
   iterations: [8, 4]              # L-BFGS iterations per width
+  method: null                    # the refinement's score (null: localize.method)
+  background: null                # and ambient model (null: localize.background)
 analysis:
   cfov: true
   crb: false

@@ -24,7 +24,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 from _common import RESULTS, machine, print_table, stage_rows, write_json
 
 from torchperiscope.config import load_config
@@ -32,14 +31,12 @@ from torchperiscope.localization import localize, refine
 from torchperiscope.pipeline import (
     build_geometry,
     build_occluder,
-    load_scene_image,
     localize_options,
-    pose_tensor,
     refine_options,
     run,
     search_box,
+    simulate_from_config,
 )
-from torchperiscope.simulate import simulate_photo
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 TRUTH = np.array([0.52, 0.57, 0.30])
@@ -136,18 +133,8 @@ def main() -> None:
 def _stages() -> list[dict]:
     """Time and error after each search stage and each refinement width (the default config's photo)."""
     cfg = load_config(CONFIGS / "paper_synthetic.yaml")
-    s = cfg.simulate
     g, occ = build_geometry(cfg), build_occluder(cfg)
-    sim = simulate_photo(
-        load_scene_image(s.scene, s.resolution)[None],
-        build_geometry(cfg, scene=s.resolution),
-        occ,
-        pose_tensor(cfg, cfg.occluder.position),
-        photo_resolution=s.photo_resolution,
-        quadrature=s.quadrature,
-        snr_db=s.snr_db,
-        generator=torch.Generator().manual_seed(s.seed),
-    )
+    sim, _, _ = simulate_from_config(cfg)
     loc = localize(sim.photo, g, occ, search_box(cfg), **localize_options(cfg))
     err = lambda p: 1e3 * float(np.linalg.norm(np.asarray(p, dtype=float).ravel()[:3] - TRUTH))  # noqa: E731
     ref = refine(sim.photo, g, occ, loc.position, **refine_options(cfg))

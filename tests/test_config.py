@@ -53,13 +53,16 @@ def test_shipped_config_values():
     )
     ambient = load_config(CONFIGS / "ambient.yaml")
     assert ambient.simulate.sbr == 1.0
-    assert ambient.localize.background == 2 and syn.localize.background == 0  # the ambient-light model
+    assert ambient.localize.background == 4 and syn.localize.background == 0  # the ambient-light model
+    assert (ambient.localize.method, syn.localize.method) == ("profile", "evidence")
+    assert (ambient.refine.background, syn.refine.background) == (6, None)  # None: as localize
     assert ambient.solver.background == 2 and syn.solver.background == 0
     no_ambient = replace(
         ambient,
         simulate=replace(ambient.simulate, sbr=None),
         output=syn.output,
         localize=syn.localize,
+        refine=syn.refine,
         solver=syn.solver,
     )
     assert no_ambient == syn

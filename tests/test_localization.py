@@ -139,6 +139,45 @@ def test_refinement_gradient_matches_finite_differences(photo):
     )
 
 
+@pytest.mark.parametrize("method", ["evidence", "profile"])
+def test_scores_match_their_closed_forms(method):
+    """Both scores from a direct solve (no Cholesky): the scene's penalized least squares
+    ``RSS = min_f ||P (y - A f)||^2 + mu f^T R f`` with the background projected out by ``P``;
+    evidence = profile - 1/2 C log det(A^T P A + mu R)."""
+    from torchperiscope.operators import polynomial_basis
+    from torchperiscope.transport import Transport
+
+    g = d11((4, 5), (12, 11))
+    gen = torch.Generator().manual_seed(3)
+    y = torch.rand(1, 3, 12, 11, dtype=torch.float64, generator=gen)
+    p = pose(0.52, 0.57, 0.30)
+    kw = dict(quadrature=2, visibility="soft", width=0.5, dtype=torch.float64)
+    A = Transport(g, card(0.05), **kw).matrix(p)[0]  # (M, N)
+    A0 = Transport(g, None, **kw).matrix()[0]
+    B = polynomial_basis(12, 11, 1).flatten(1).T  # constant, x, z: (M, 3)
+    Pm = torch.eye(132, dtype=torch.float64) - B @ torch.linalg.pinv(B)
+    eye = lambda n: torch.eye(n, dtype=torch.float64)  # noqa: E731
+    Dz = torch.kron(torch.diff(eye(4), dim=0), eye(5))  # forward differences, Neumann boundary
+    Dx = torch.kron(eye(4), torch.diff(eye(5), dim=0))
+    R = Dz.T @ Dz + Dx.T @ Dx
+    alpha = 0.1
+    mu = alpha * (Pm @ A0).square().sum(0).mean() / R.diagonal().mean()
+    K = Pm @ A
+    m = 132 - 3
+    expect = 0.0
+    for c in range(3):
+        yt = Pm @ y[0, c].flatten()
+        stacked = torch.cat([K, mu.sqrt() * Dz, mu.sqrt() * Dx])  # ||.||^2 = ||K f - yt||^2 + mu f^T R f
+        rhs = torch.cat([yt, torch.zeros(len(Dz) + len(Dx), dtype=torch.float64)])
+        f = torch.linalg.lstsq(stacked, rhs[:, None]).solution[:, 0]
+        rss = (yt - K @ f).square().sum() + mu * f @ R @ f
+        expect = expect - 0.5 * m * torch.log(rss / m)
+    if method == "evidence":
+        expect = expect - 1.5 * torch.linalg.slogdet(K.T @ K + mu * R).logabsdet
+    got = localization_score(y, g, card(0.05), p, method=method, background=1, alpha=alpha, width=0.5)
+    torch.testing.assert_close(got.score[0, 0], expect, rtol=1e-10, atol=1e-8)
+
+
 def test_scores_are_batched_over_photos_and_poses(photo):
     g, y = photo
     gm = g.with_resolution(scene=(8, 8), wall=(16, 16))
@@ -247,3 +286,24 @@ def test_default_stages_take_one_model_or_one_per_width():
     assert [st.wall for st in per] == [(32, 32), (63, 63)] and [st.scene for st in per] == [(16, 16)] * 2
     with pytest.raises(PeriscopeError, match="wall_resolution"):
         default_stages((7, 7, 7), (4.0, 1.5), (16, 16), ((32, 32),) * 3)
+
+
+def test_a_background_that_absorbs_the_smooth_transport_still_scores():
+    """Degree 8 (45 columns) absorbs nearly all of the unoccluded transport's smooth image, so
+    ``A^T A - (U^T A)^T (U^T A)`` is rounding error of A^T A (Cholesky failed here before the
+    ridge at that rounding level): finite scores, and the shadowing pose still beats none."""
+    g = d11((8, 8), (32, 32))
+    sim = simulate_photo(
+        builtin_scene("shapes", (16, 16))[None],
+        g,
+        card(0.05),
+        pose(*TRUTH),
+        photo_resolution=(64, 64),
+        quadrature=2,
+        snr_db=45,
+        generator=torch.Generator().manual_seed(0),
+    )
+    for method in ("evidence", "profile"):
+        res = localization_score(sim.photo, g, card(0.05), pose(*TRUTH), method=method, background=8)
+        assert bool(torch.isfinite(res.score).all()) and bool(torch.isfinite(res.free).all())
+        assert float(res.score[0, 0]) > float(res.free[0])

@@ -2,6 +2,7 @@
 
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -170,20 +171,32 @@ def test_device_cpu_tensors():
 def test_run_localizes_and_refines_when_a_search_box_is_given(tmp_path):
     """Search box -> localize -> refine: the estimate, its score contrast, per-stage positions and the
     score map land in result.json and the figures (a small photo: coarse accuracy only)."""
-    cfg = load_config(CONFIGS / "paper_synthetic.yaml", [
-        "scene.resolution=[12, 12]", "photo.resolution=[63, 63]", "simulate.resolution=[40, 40]",
-        "simulate.photo_resolution=[126, 126]", "simulate.quadrature=4", "model.quadrature=2",
-        "solver.iterations=60", "localize.grid=[5, 5, 5]", "refine.widths=[0.5]",
-        "refine.scene_resolutions=[[16, 16]]", "refine.wall_resolutions=[[32, 32]]", "refine.iterations=[4]",
-        f"output.dir={tmp_path / 'r'}",
-    ])
+    cfg = load_config(
+        CONFIGS / "paper_synthetic.yaml",
+        [
+            "scene.resolution=[12, 12]",
+            "photo.resolution=[63, 63]",
+            "simulate.resolution=[40, 40]",
+            "simulate.photo_resolution=[126, 126]",
+            "simulate.quadrature=4",
+            "model.quadrature=2",
+            "solver.iterations=60",
+            "localize.grid=[5, 5, 5]",
+            "refine.widths=[0.5]",
+            "refine.scene_resolutions=[[16, 16]]",
+            "refine.wall_resolutions=[[32, 32]]",
+            "refine.iterations=[4]",
+            f"output.dir={tmp_path / 'r'}",
+        ],
+    )
     res = json.loads(json.dumps(pipeline.run(cfg, tmp_path / "r"), default=str))
     loc = res["localization"]
     assert loc["localized"] and loc["reliable"] and loc["score_contrast"] > 10
     assert len(loc["stage_positions"]) == 3 and res["refinement"]["refined"]
     assert res["metrics"]["localization_error_m"] < 0.015 and res["metrics"]["occluder_error_m"] < 0.015
     assert {f"report-figure_{k}.png" for k in ("score_map", "refine", "refine_pose")} <= {
-        p.name for p in (tmp_path / "r" / "figures").iterdir()}
+        p.name for p in (tmp_path / "r" / "figures").iterdir()
+    }
 
 
 def test_localize_and_refine_options_come_from_the_config():
@@ -192,9 +205,13 @@ def test_localize_and_refine_options_come_from_the_config():
         ["localize.method=projection", "localize.rank=7", "refine.iterations=[3, 2]"],
     )
     loc, ref = pipeline.localize_options(cfg), pipeline.refine_options(cfg)
-    assert (loc["method"], loc["rank"], loc["background"]) == ("projection", 7, 2)
+    assert (loc["method"], loc["rank"], loc["background"]) == ("projection", 7, 4)
     assert loc["grid"] == cfg.localize.grid and loc["emitter"] == cfg.model.emitter
-    assert (ref["method"], ref["background"], ref["iterations"]) == ("projection", 2, [3, 2])
+    assert (ref["method"], ref["background"], ref["iterations"]) == ("projection", 6, [3, 2])  # refine's own
     assert ref["widths"] == cfg.refine.widths
+    own = replace(cfg, refine=replace(cfg.refine, method="evidence", background=None))
+    mine = pipeline.refine_options(own)
+    assert (mine["method"], mine["background"]) == ("evidence", 4)  # None: localize's
+    assert pipeline.localize_options(own)["method"] == "projection"  # the search keeps its own
     box = cfg.occluder.search
     assert pipeline.search_box(cfg) == {"x": box.x, "y": box.y, "z": box.z}

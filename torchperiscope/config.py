@@ -376,7 +376,7 @@ class LocalizeConfig(_Section):
     scene_resolution: tuple = _value((16, 16), _resolution_or_list)
     wall_resolution: tuple = _value((32, 32), _resolution_or_list)
     quadrature: int = _value(2, _integer(1))
-    method: str = _value("evidence", _choice("evidence", "projection"))
+    method: str = _value("evidence", _choice("evidence", "profile", "projection"))
     background: int | None = _value(0, _optional(_integer(0)))
     rank: int = _value(10, _integer(1))
 
@@ -394,19 +394,18 @@ class LocalizeConfig(_Section):
 class RefineConfig(_Section):
     """Joint pose refinement (:func:`torchperiscope.localization.refine`): L-BFGS on the same score
     through the soft visibility, one stage per soft width (model wall pixels, annealed), each with
-    its model resolutions and iteration cap."""
+    its model resolutions and iteration cap. ``method`` and ``background``: the refinement's own
+    score and ambient model (null: those of ``localize``)."""
 
     enabled: bool = _value(True, _bool)
     widths: tuple[float, ...] = _value((0.5, 0.25), _tuple(_positive, None, "a non-empty list of widths"))
-    scene_resolutions: tuple[tuple[int, int], ...] = _value(
-        ((24, 24), (32, 32)), _resolutions
-    )
-    wall_resolutions: tuple[tuple[int, int], ...] = _value(
-        ((42, 42), (63, 63)), _resolutions
-    )
+    scene_resolutions: tuple[tuple[int, int], ...] = _value(((24, 24), (32, 32)), _resolutions)
+    wall_resolutions: tuple[tuple[int, int], ...] = _value(((42, 42), (63, 63)), _resolutions)
     iterations: tuple[int, ...] = _value(
         (8, 4), _tuple(_integer(1), None, "a list of iteration caps, one per width")
     )
+    method: str | None = _value(None, _optional(_choice("evidence", "profile", "projection")))
+    background: int | None = _value(None, _optional(_integer(0)))
 
     def _validate(self, name: str) -> None:
         n = len(self.widths)

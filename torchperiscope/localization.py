@@ -12,7 +12,8 @@ data and model alike, so it is a free nuisance, not fitted by the scene: ``y~ = 
 ``K = P T A`` (``T`` = identity or ``D``, ``P`` the projector orthogonal to the background).
 Projecting out more than the constant also removes part of the shadow's own low-frequency signal:
 on the Table 1 photo without ambient light the refined estimate is 0.9 mm off with degree 0 and
-6 mm with degree 2, so use degree 2 only when the room has ambient light.
+6 mm with degree 2, so use a background only when the room is lit (configs/ambient.yaml: degree 4
+for the search, 6 for the refinement, with ``method="profile"``).
 With ``G = K^T K`` and ``z = K^T y~`` (both per candidate, ``N x N`` and ``N x C``):
 
 * ``method="projection"`` -- eq. 10 as published: ``||U_K^T y~||^2`` with ``U_K`` the top-``K``
@@ -28,6 +29,14 @@ With ``G = K^T K`` and ``z = K^T y~`` (both per candidate, ``N x N`` and ``N x C
 
   ``z^T (G + mu R)^{-1} z`` is eq. 10's squared projection norm, regularized; the log-determinant
   is the Occam factor that charges each candidate for the degrees of freedom it offers.
+* ``method="profile"`` -- the same without the log-determinant: the scene and the noise variance
+  maximized out (``RSS_c`` is the penalized least-squares misfit ``min_f ||y~_c - K f||^2 +
+  mu f^T R f``), i.e. eq. 10's projection norm over the whole range of ``K``, regularized. The
+  Occam factor is right only if the smoothness prior is; the shapes scene is not Gaussian-smooth,
+  and once a free background (``background`` >= 2) has flattened the data term, the
+  log-determinant's pose dependence moves the optimum: on the SBR 1 Table 1 photo (lamps),
+  refined from the truth with ``background`` 4, evidence drifts 18 mm, profile 2.1 mm. Without
+  ambient light the data term dominates and evidence is the better choice (Table 1).
 
 The model's soft visibility integrates each shadow edge over the wall pixel (see
 :mod:`torchperiscope.visibility`), as the binned photo does: with pixel-centre sampling the score
@@ -90,7 +99,7 @@ __all__ = [
 _ELEMENTS = 1 << 26  # float64 elements per chunk of candidate matrices (512 MiB)
 # contrast below which an estimate is called unreliable: a log Bayes factor of 10 of the best first-grid
 # candidate over the model without an occluder (evidence), or their captured-fraction ratio (projection)
-_LOW_CONTRAST = {"evidence": 10.0, "projection": 1.02}
+_LOW_CONTRAST = {"evidence": 10.0, "profile": 10.0, "projection": 1.02}
 
 
 # ----------------------------------------------------------------------------------- data model
@@ -211,8 +220,8 @@ class _Method:
 
 
 def _check_method(method, alpha, rank, threshold) -> _Method:
-    if method not in ("evidence", "projection"):
-        raise PeriscopeError(f"method: expected 'evidence' or 'projection', got {method!r}")
+    if method not in ("evidence", "profile", "projection"):
+        raise PeriscopeError(f"method: expected 'evidence', 'profile' or 'projection', got {method!r}")
     check_positive(alpha, "alpha")
     if not isinstance(rank, int) or rank < 1:
         raise PeriscopeError(f"rank: expected an integer >= 1, got {rank!r}")
@@ -279,6 +288,7 @@ def _scores_from_A(A, data: _Data, photos: Sequence[int], group: int | None, R, 
     else:  # T^T T = the 0/1 pixel mask: G = (w A)^T (w A), no transposed copies of A
         w = (data.w if group is None or data.w.shape[0] == 1 else data.w[group : group + 1])[0, 0]
         G = _Gram.apply(A if bool((w == 1).all()) else A * w.reshape(M, 1))  # (P, N, N)
+    g0 = G.detach().diagonal(dim1=-2, dim2=-1).mean(-1)  # (P,) the scale of A^T A before the nuisance
     U = data.U[gi]
     if U.shape[1]:
         G = G - _Gram.apply(U.T @ A)  # (P, N, N), still exactly symmetric
@@ -288,17 +298,26 @@ def _scores_from_A(A, data: _Data, photos: Sequence[int], group: int | None, R, 
     yy = data.yy[list(photos)].reshape(bp * C)
     Gr = G + mu[gi] * R
     L, info = torch.linalg.cholesky_ex(Gr)
-    if bool((info != 0).any()):  # tiny jitter for a numerically semidefinite G (degenerate poses)
-        Gr = Gr + 1e-10 * Gr.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] * torch.eye(
-            N, dtype=A.dtype, device=A.device
+    # Numerically semidefinite (degenerate poses; a high-degree background that absorbs nearly all of
+    # a smooth A, where G = A^T A - (U^T A)^T (U^T A) keeps only rounding error of the larger A^T A):
+    # a ridge at that rounding level, relative to A^T A's own scale, never to what is left of it.
+    eye = torch.eye(N, dtype=A.dtype, device=A.device)
+    for jitter in (1e-10, 1e-8):
+        if not bool((info != 0).any()):
+            break
+        L, info = torch.linalg.cholesky_ex(Gr + jitter * g0[:, None, None] * eye)
+    if bool((info != 0).any()):
+        raise PeriscopeError(
+            f"localization: the scene model is singular at {int((info != 0).sum())} candidate pose(s) "
+            f"even with a ridge; lower the background degree or the scene resolution"
         )
-        L = torch.linalg.cholesky(Gr)
     x = torch.cholesky_solve(z, L)
     cap = (z * x).sum(1)  # (P, b' C)
     rss = (yy[None] - cap).clamp_min(1e-300 + 1e-14 * yy[None])
     logdet = 2 * torch.log(L.diagonal(dim1=-2, dim2=-1)).sum(-1)  # (P,)
     m = data.m[gi]
-    score = -0.5 * (m * torch.log(rss / m) + logdet[:, None])
+    occam = logdet[:, None] if meth.method == "evidence" else 0.0
+    score = -0.5 * (m * torch.log(rss / m) + occam)
     frac = cap.reshape(P, bp, C).sum(-1) / yy.reshape(bp, C).sum(-1).clamp_min(1e-300)
     return score.reshape(P, bp, C), frac
 
@@ -393,7 +412,8 @@ def localization_score(
         occluder: the occluder shape.
         poses: (P, 3|6) candidates shared by all photos, or (B, P, 3|6) per photo.
         valid: optional (B | 1, 1, H0, W0) pixel validity (bool or 0/1); invalid pixels are excluded.
-        method: ``"evidence"`` (default) or ``"projection"`` (eq. 10 with top-``rank`` vectors,
+        method: ``"evidence"`` (default), ``"profile"`` (evidence without the Occam factor) or
+            ``"projection"`` (eq. 10 with top-``rank`` vectors,
             or the published rule when ``threshold`` is given).
         differencing: score ``D y`` against ``D A`` (eq. 11's differencing) instead of ``y``.
         background: degree of the polynomial background projected out (None: none).
@@ -441,7 +461,7 @@ def localization_score(
         cache[rkey] = _scene_laplacian(h, w, torch.float64, photo.device)
     R = cache[rkey]
     mu = None
-    if meth.method == "evidence":
+    if meth.method != "projection":
         mkey = ("mu", geometry, differencing, background, quadrature, meth.alpha, tuple(emitter))
         if mkey not in cache:
             cache[mkey] = _mu(T, data, R, meth.alpha)
@@ -592,7 +612,8 @@ class LocalizationResult:
         score: (B,) score at the estimate's grid point of the last stage.
         contrast: (B,) how much better the best first-grid candidate explains the photo than no
             occluder: the log Bayes factor (``method="evidence"``; below 10 the photo carries no
-            usable shadow information) or the captured-fraction ratio (``"projection"``; about 1: none).
+            usable shadow information), the log likelihood ratio (``"profile"``, the same rule) or
+            the captured-fraction ratio (``"projection"``; about 1: none).
         score_map: (B, nx, ny) first-stage scores, maximized over z (for plotting, x by y).
         score_volume: (B, nx, ny, nz) first-stage scores.
         score_axes: the first stage's (xs, ys, zs) axes.
@@ -618,11 +639,13 @@ class LocalizationResult:
 
 def _contrast(res: ScoreResult, method: str) -> torch.Tensor:
     """(B,) how much better the best first-grid candidate explains the photo than no occluder at
-    all: a log Bayes factor (evidence) or a captured-fraction ratio (projection)."""
+    all: a log Bayes factor (evidence), a log likelihood ratio (profile) or a captured-fraction
+    ratio (projection)."""
     ok = res.shadow[None] > 1e-12 if res.shadow.ndim == 1 else res.shadow > 1e-12
-    v = res.score if method == "evidence" else res.fraction
+    ratio = method == "projection"
+    v = res.fraction if ratio else res.score
     top = torch.where(ok, v, torch.full_like(v, -math.inf)).amax(1)
-    c = top - res.free if method == "evidence" else top / res.free_fraction.clamp_min(1e-300)
+    c = top / res.free_fraction.clamp_min(1e-300) if ratio else top - res.free
     return torch.where(torch.isfinite(c), c, torch.zeros_like(c))
 
 
@@ -781,11 +804,11 @@ def localize(
             )
     low = _LOW_CONTRAST[method]
     reliable = contrast >= low
-    what = (
-        "log Bayes factor over no occluder"
-        if method == "evidence"
-        else "captured-fraction ratio over no occluder"
-    )
+    what = {
+        "evidence": "log Bayes factor over no occluder",
+        "profile": "log likelihood ratio over no occluder",
+        "projection": "captured-fraction ratio over no occluder",
+    }[method]
     for j in torch.nonzero(~reliable).flatten().tolist():
         warnings.warn(
             f"localize: photo {j} shows no clear occluder shadow (score contrast, {what} = "

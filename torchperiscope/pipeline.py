@@ -35,6 +35,7 @@ __all__ = [
     "run",
     "reconstruct",
     "simulate",
+    "simulate_from_config",
     "crb",
     "build_geometry",
     "build_occluder",
@@ -110,14 +111,19 @@ def localize_options(cfg: Config) -> dict:
 
 def refine_options(cfg: Config) -> dict:
     """Keyword arguments of :func:`~torchperiscope.localization.refine` from ``cfg.refine`` (the
-    schedule) and the scoring options of ``cfg.localize`` (the same score as the search)."""
+    schedule) and the scoring options of ``cfg.localize`` (the same score as the search unless
+    ``refine.method`` / ``refine.background`` say otherwise)."""
     R = cfg.refine
+    score = _score_options(cfg)
+    for key in ("method", "background"):
+        if getattr(R, key) is not None:
+            score[key] = getattr(R, key)
     return dict(
         widths=R.widths,
         model_scene=R.scene_resolutions,
         model_wall=R.wall_resolutions,
         iterations=list(R.iterations),
-        **_score_options(cfg),
+        **score,
     )
 
 
@@ -163,15 +169,31 @@ def _stage_photo(ctx) -> dict:
             for w in p.meta["warnings"]:
                 warnings.warn(f"{cfg.photo.path}: {w}", stacklevel=2)
         return {"photo": p.image.float(), "valid": p.valid, "meta": _jsonable(p.meta)}
+    sim, gt, truth = simulate_from_config(cfg)
+    H, W = cfg.photo.resolution
+    return {
+        "photo": sim.photo[0].float(),
+        "valid": torch.ones(1, H, W, dtype=torch.bool),
+        "truth_scene": gt.float(),
+        "true_position": list(map(float, truth)),
+        "meta": _jsonable(sim.meta),
+    }
+
+
+def simulate_from_config(cfg: Config):
+    """The photo that ``cfg.simulate`` describes (float64, (1, C, H, W) in ``sim.photo``), rendered as
+    the pipeline does: returns (:class:`~torchperiscope.simulate.SimulatedPhoto`, truth scene
+    (3, h, w), true pose (``simulate.position`` or ``occluder.position``))."""
     from .simulate import simulate_photo
 
     s = cfg.simulate
+    if s is None:
+        raise PeriscopeError("simulate: the config has no simulate section")
     gt = load_scene_image(s.scene, s.resolution)
     truth = s.position or cfg.occluder.position
-    geom = build_geometry(cfg, scene=s.resolution)
     sim = simulate_photo(
         gt[None],
-        geom,
+        build_geometry(cfg, scene=s.resolution),
         build_occluder(cfg),
         pose_tensor(cfg, truth),
         photo_resolution=s.photo_resolution,
@@ -182,14 +204,7 @@ def _stage_photo(ctx) -> dict:
         poisson_peak=s.poisson_peak,
         generator=torch.Generator().manual_seed(s.seed),
     )
-    H, W = cfg.photo.resolution
-    return {
-        "photo": sim.photo[0].float(),
-        "valid": torch.ones(1, H, W, dtype=torch.bool),
-        "truth_scene": gt.float(),
-        "true_position": list(map(float, truth)),
-        "meta": _jsonable(sim.meta),
-    }
+    return sim, gt, truth
 
 
 def _stage_localize(ctx) -> dict:
@@ -282,9 +297,14 @@ def _stage_refine(ctx) -> dict:
     )
     position = [float(v) for v in res.position[0, :3]]
     f, _ = _solve(cfg, ctx["photo"]["photo"], ctx["photo"]["valid"], position)
-    return {"position": position, "scene": f, "refined": True, "seconds": dict(res.timings),
-            "loss": res.history["loss"].double().flatten(),
-            "trajectory": res.history["position"].double().reshape(-1, 3)}
+    return {
+        "position": position,
+        "scene": f,
+        "refined": True,
+        "seconds": dict(res.timings),
+        "loss": res.history["loss"].double().flatten(),
+        "trajectory": res.history["position"].double().reshape(-1, 3),
+    }
 
 
 def _stage_evaluate(ctx) -> dict:
@@ -370,8 +390,11 @@ def _stage_report(ctx) -> dict:
         )
         traj = ctx["refine"]["trajectory"].numpy()
         tp = ctx["photo"].get("true_position")
-        curves = ({"|error| [mm]": 1e3 * np.linalg.norm(traj - np.asarray(tp), axis=1)} if tp else
-                  {f"{k} - start [mm]": 1e3 * (traj[:, i] - traj[0, i]) for i, k in enumerate("xyz")})
+        curves = (
+            {"|error| [mm]": 1e3 * np.linalg.norm(traj - np.asarray(tp), axis=1)}
+            if tp
+            else {f"{k} - start [mm]": 1e3 * (traj[:, i] - traj[0, i]) for i, k in enumerate("xyz")}
+        )
         figs["refine_pose"] = plotting.figure_curves(curves, xlabel="evaluation", ylabel="mm", logy=False)
     if "score_map" in ctx["localize"]:
         ax = ctx["localize"]["score_axes"]
