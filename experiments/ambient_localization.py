@@ -118,7 +118,7 @@ def _plot(rows, seeds) -> None:
         ("refined_mm", "refined", 1.0),
         ("from_truth_mm", "refined from the truth", 0.6),
     ]
-    fig, ax = plt.subplots(figsize=(8, 3.6))
+    fig, ax = plt.subplots(figsize=(10, 3.6))
     n = len(SETUPS) * len(keys)
     w = 0.8 / n
     for j, name in enumerate(SETUPS):
@@ -135,7 +135,7 @@ def _plot(rows, seeds) -> None:
     ax.axhline(5, color="k", lw=0.6, ls=":")
     ax.set_xticks(np.arange(len(seeds)) + 0.4 - w / 2, [f"layout {s}" for s in seeds])
     ax.set_ylabel("occluder error [mm]")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.set_title("SBR 1 (three random lamps), search box centre 2 cm off; target 5 mm", fontsize=9)
     fig.tight_layout()
     RESULTS.mkdir(parents=True, exist_ok=True)
