@@ -10,7 +10,8 @@ wall area-binned to 126^2, 45 dB. Then :func:`~torchperiscope.localization.local
 settings (the pipeline's calls); error after each search stage and each refinement width.
 
 Run:  python experiments/chair_localization.py [--quick]   (--quick: a coarser simulation)
-Writes results/chair_localization.json and results/chair_localization.png.
+Writes results/chair_localization.json and results/chair_localization.png (``--seed N`` > 0, another
+noise realization: results/chair_localization_seedN.*).
 """
 
 from __future__ import annotations
@@ -67,6 +68,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="a 32^2 truth, 4 x 4 sources, 252^2 wall")
     ap.add_argument("--set", nargs="*", default=[], help="config overrides, e.g. localize.grid=[7,7,7]")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (1 on a shared machine)")
+    ap.add_argument("--seed", type=int, default=0, help="noise seed of the simulated photo")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -77,7 +79,8 @@ def main() -> None:
     truth = np.asarray(cfg.occluder.position, dtype=float)
     err = lambda p: 1e3 * float(np.linalg.norm(np.asarray(p, dtype=float).ravel()[:3] - truth))  # noqa: E731
 
-    photo, t_sim = simulate(cfg, args.truth, args.sources, args.fine_wall)
+    photo, t_sim = simulate(cfg, args.truth, args.sources, args.fine_wall, args.seed)
+    name = "chair_localization" + (f"_seed{args.seed}" if args.seed else "")
     print(
         f"simulated {args.truth}^2 x {args.sources}^2 sources -> {args.fine_wall}^2 -> 126^2 ({t_sim:.0f} s)"
     )
@@ -92,7 +95,7 @@ def main() -> None:
         rows, ["stage", "model", "evaluations", "seconds", "error_mm"], {"seconds": ".2f", "error_mm": ".2f"}
     )
     write_json(
-        "chair_localization.json",
+        f"{name}.json",
         dict(
             simulation=dict(
                 truth=args.truth,
@@ -101,6 +104,7 @@ def main() -> None:
                 snr_db=45.0,
                 emitter=list(cfg.model.emitter),
                 seconds=t_sim,
+                seed=args.seed,
             ),
             overrides=args.set,
             truth=truth.tolist(),
@@ -112,10 +116,10 @@ def main() -> None:
             refine_trajectory_mm=[err(p) for p in ref.history["position"][:, 0]],
         ),
     )
-    _plot(photo, loc, ref, rows, truth, err)
+    _plot(photo, loc, ref, rows, truth, err, name)
 
 
-def _plot(photo, loc, ref, rows, truth, err) -> None:
+def _plot(photo, loc, ref, rows, truth, err, name: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -147,7 +151,7 @@ def _plot(photo, loc, ref, rows, truth, err) -> None:
     )
     fig.tight_layout()
     RESULTS.mkdir(parents=True, exist_ok=True)
-    fig.savefig(RESULTS / "chair_localization.png", dpi=120)
+    fig.savefig(RESULTS / f"{name}.png", dpi=120)
 
 
 if __name__ == "__main__":

@@ -98,7 +98,8 @@ __all__ = [
 
 _ELEMENTS = 1 << 26  # float64 elements per chunk of candidate matrices (512 MiB)
 # contrast below which an estimate is called unreliable: a log Bayes factor of 10 of the best first-grid
-# candidate over the model without an occluder (evidence), or their captured-fraction ratio (projection)
+# candidate over the model without an occluder (evidence; a log likelihood ratio for profile), or their
+# captured-fraction ratio (projection)
 _LOW_CONTRAST = {"evidence": 10.0, "profile": 10.0, "projection": 1.02}
 
 
