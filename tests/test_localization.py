@@ -27,18 +27,22 @@ def photo():
     """The Table 1 card in the D11 geometry: a 40 x 40 truth rendered with 4 x 4 sources per pixel
     on a 252^2 wall binned to 126^2, 45 dB (the model uses 2 x 2 sources on 16^2 - 32^2 scenes)."""
     g = d11((20, 20), (126, 126))
-    gt = builtin_scene("shapes", (40, 40))[None]
-    sim = simulate_photo(
-        gt,
+    return g, _card_photo(g, 40, 252, 4)
+
+
+def _card_photo(g, truth: int, fine: int, sources: int) -> torch.Tensor:
+    """Table 1's card in ``g``: a ``truth``^2 shapes scene, ``sources``^2 per pixel, a ``fine``^2
+    wall binned to ``g``'s, 45 dB (seed 0)."""
+    return simulate_photo(
+        builtin_scene("shapes", (truth, truth))[None],
         g,
         card(0.05),
         pose(*TRUTH),
-        photo_resolution=(252, 252),
-        quadrature=4,
+        photo_resolution=(fine, fine),
+        quadrature=sources,
         snr_db=45,
         generator=torch.Generator().manual_seed(0),
-    )
-    return g, sim.photo
+    ).photo
 
 
 def _err_mm(p, truth=TRUTH):
@@ -293,17 +297,8 @@ def test_a_background_that_absorbs_the_smooth_transport_still_scores():
     ``A^T A - (U^T A)^T (U^T A)`` is rounding error of A^T A (Cholesky failed here before the
     ridge at that rounding level): finite scores, and the shadowing pose still beats none."""
     g = d11((8, 8), (32, 32))
-    sim = simulate_photo(
-        builtin_scene("shapes", (16, 16))[None],
-        g,
-        card(0.05),
-        pose(*TRUTH),
-        photo_resolution=(64, 64),
-        quadrature=2,
-        snr_db=45,
-        generator=torch.Generator().manual_seed(0),
-    )
+    y = _card_photo(g, 16, 64, 2)
     for method in ("evidence", "profile"):
-        res = localization_score(sim.photo, g, card(0.05), pose(*TRUTH), method=method, background=8)
+        res = localization_score(y, g, card(0.05), pose(*TRUTH), method=method, background=8)
         assert bool(torch.isfinite(res.score).all()) and bool(torch.isfinite(res.free).all())
         assert float(res.score[0, 0]) > float(res.free[0])
