@@ -55,7 +55,7 @@ localize:
   wall_resolution: [63, 63]       # a free background needs the finer wall (pose CRB 16-20 mm at 32^2, 1.6 mm at 63^2)
   quadrature: 2
   method: profile                 # no Occam factor: with a free background it biases the pose (experiments/ambient_localization.py)
-  background: 4                   # ambient model: degree of the wall polynomial projected out (lamp light is not quadratic)
+  background: 6                   # ambient model: degree of the wall polynomial projected out (lamp light is not quadratic)
   rank: 10
 refine:
   enabled: true
@@ -64,7 +64,7 @@ refine:
   wall_resolutions: [[42, 42], [63, 63]]
   iterations: [8, 4]              # L-BFGS iterations per width
   method: null                    # the refinement's score (null: localize.method)
-  background: 6                   # lamp light minus a degree-6 polynomial is < 0.1 sigma per pixel (degree 4: up to 0.33)
+  background: null                # as localize: lamp light minus a degree-6 polynomial is < 0.1 sigma per pixel (degree 4: up to 0.33)
 analysis:
   cfov: true
   crb: false

@@ -9,8 +9,8 @@ pose (the refinement model's own bias). Setups:
 
 * ``evidence, bg 2``: the evidence score with a free quadratic background, the 16^2 x 32^2
   search (configs/ambient.yaml before the profile score);
-* ``profile, bg 4 / 6``: configs/ambient.yaml as shipped: the profile score (no Occam factor),
-  the 16^2 x 63^2 search with a free quartic background, the refinement with degree 6.
+* ``profile, bg 6``: configs/ambient.yaml as shipped: the profile score (no Occam factor) and a
+  free degree-6 background, the 16^2 x 63^2 search.
 
 Run:  python experiments/ambient_localization.py [--seeds 0,1,2,3]
 Writes results/ambient_localization.json and results/ambient_localization.png.
@@ -48,7 +48,7 @@ SETUPS = {
         "refine.method=null",
         "refine.background=null",
     ],
-    "profile, bg 4 / 6": [],
+    "profile, bg 6": [],
 }
 
 

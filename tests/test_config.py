@@ -53,9 +53,9 @@ def test_shipped_config_values():
     )
     ambient = load_config(CONFIGS / "ambient.yaml")
     assert ambient.simulate.sbr == 1.0
-    assert ambient.localize.background == 4 and syn.localize.background == 0  # the ambient-light model
+    assert ambient.localize.background == 6 and syn.localize.background == 0  # the ambient-light model
     assert (ambient.localize.method, syn.localize.method) == ("profile", "evidence")
-    assert (ambient.refine.background, syn.refine.background) == (6, None)  # None: as localize
+    assert ambient.refine.background is None and syn.refine.background is None  # None: as localize
     assert ambient.solver.background == 2 and syn.solver.background == 0
     no_ambient = replace(
         ambient,

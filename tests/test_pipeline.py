@@ -205,13 +205,13 @@ def test_localize_and_refine_options_come_from_the_config():
         ["localize.method=projection", "localize.rank=7", "refine.iterations=[3, 2]"],
     )
     loc, ref = pipeline.localize_options(cfg), pipeline.refine_options(cfg)
-    assert (loc["method"], loc["rank"], loc["background"]) == ("projection", 7, 4)
+    assert (loc["method"], loc["rank"], loc["background"]) == ("projection", 7, 6)
     assert loc["grid"] == cfg.localize.grid and loc["emitter"] == cfg.model.emitter
-    assert (ref["method"], ref["background"], ref["iterations"]) == ("projection", 6, [3, 2])  # refine's own
+    assert (ref["method"], ref["background"], ref["iterations"]) == ("projection", 6, [3, 2])
     assert ref["widths"] == cfg.refine.widths
-    own = replace(cfg, refine=replace(cfg.refine, method="evidence", background=None))
+    own = replace(cfg, refine=replace(cfg.refine, method="evidence", background=4))
     mine = pipeline.refine_options(own)
-    assert (mine["method"], mine["background"]) == ("evidence", 4)  # None: localize's
+    assert (mine["method"], mine["background"]) == ("evidence", 4)  # refine's own
     assert pipeline.localize_options(own)["method"] == "projection"  # the search keeps its own
     box = cfg.occluder.search
     assert pipeline.search_box(cfg) == {"x": box.x, "y": box.y, "z": box.z}

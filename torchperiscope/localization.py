@@ -12,8 +12,8 @@ data and model alike, so it is a free nuisance, not fitted by the scene: ``y~ = 
 ``K = P T A`` (``T`` = identity or ``D``, ``P`` the projector orthogonal to the background).
 Projecting out more than the constant also removes part of the shadow's own low-frequency signal:
 on the Table 1 photo without ambient light the refined estimate is 0.9 mm off with degree 0 and
-6 mm with degree 2, so use a background only when the room is lit (configs/ambient.yaml: degree 4
-for the search, 6 for the refinement, with ``method="profile"``).
+6 mm with degree 2, so use a background only when the room is lit (configs/ambient.yaml: degree 6
+with ``method="profile"``).
 With ``G = K^T K`` and ``z = K^T y~`` (both per candidate, ``N x N`` and ``N x C``):
 
 * ``method="projection"`` -- eq. 10 as published: ``||U_K^T y~||^2`` with ``U_K`` the top-``K``
