@@ -360,6 +360,9 @@ class SolverConfig(_Section):
     background: int | None = _value(0, _optional(_integer(0)))
 
 
+_SCORE_METHODS = ("evidence", "profile", "projection")  # torchperiscope.localization's scores
+
+
 @dataclass(frozen=True)
 class LocalizeConfig(_Section):
     """Occluder localization (eq. 10, :func:`torchperiscope.localization.localize`): the first grid
@@ -376,7 +379,7 @@ class LocalizeConfig(_Section):
     scene_resolution: tuple = _value((16, 16), _resolution_or_list)
     wall_resolution: tuple = _value((32, 32), _resolution_or_list)
     quadrature: int = _value(2, _integer(1))
-    method: str = _value("evidence", _choice("evidence", "profile", "projection"))
+    method: str = _value("evidence", _choice(*_SCORE_METHODS))
     background: int | None = _value(0, _optional(_integer(0)))
     rank: int = _value(10, _integer(1))
 
@@ -404,7 +407,7 @@ class RefineConfig(_Section):
     iterations: tuple[int, ...] = _value(
         (8, 4), _tuple(_integer(1), None, "a list of iteration caps, one per width")
     )
-    method: str | None = _value(None, _optional(_choice("evidence", "profile", "projection")))
+    method: str | None = _value(None, _optional(_choice(*_SCORE_METHODS)))
     background: int | None = _value(None, _optional(_integer(0)))
 
     def _validate(self, name: str) -> None:

@@ -221,8 +221,8 @@ class _Method:
 
 
 def _check_method(method, alpha, rank, threshold) -> _Method:
-    if method not in ("evidence", "profile", "projection"):
-        raise PeriscopeError(f"method: expected 'evidence', 'profile' or 'projection', got {method!r}")
+    if method not in _LOW_CONTRAST:
+        raise PeriscopeError(f"method: expected one of {', '.join(map(repr, _LOW_CONTRAST))}, got {method!r}")
     check_positive(alpha, "alpha")
     if not isinstance(rank, int) or rank < 1:
         raise PeriscopeError(f"rank: expected an integer >= 1, got {rank!r}")
@@ -302,10 +302,10 @@ def _scores_from_A(A, data: _Data, photos: Sequence[int], group: int | None, R, 
     # Numerically semidefinite (degenerate poses; a high-degree background that absorbs nearly all of
     # a smooth A, where G = A^T A - (U^T A)^T (U^T A) keeps only rounding error of the larger A^T A):
     # a ridge at that rounding level, relative to A^T A's own scale, never to what is left of it.
-    eye = torch.eye(N, dtype=A.dtype, device=A.device)
     for jitter in (1e-10, 1e-8):
         if not bool((info != 0).any()):
             break
+        eye = torch.eye(N, dtype=A.dtype, device=A.device)
         L, info = torch.linalg.cholesky_ex(Gr + jitter * g0[:, None, None] * eye)
     if bool((info != 0).any()):
         raise PeriscopeError(
