@@ -60,9 +60,10 @@ localize:
 refine:
   enabled: true
   widths: [0.5, 0.25]             # soft widths (model-wall pixels), annealed
-  scene_resolutions: [[24, 24], [32, 32]]
-  wall_resolutions: [[42, 42], [63, 63]]
+  scene_resolutions: [[16, 16], [16, 16]]   # the search's model: finer scenes flatten the pose score once a free background has taken its smooth part
+  wall_resolutions: [[63, 63], [63, 63]]
   iterations: [8, 4]              # L-BFGS iterations per width
+  spread: [0.003]                 # 7 starts (the estimate, +-3 mm along x, y, z), the best-scoring end kept: the score is rippled by the scene grid (experiments/ambient_localization.py)
   method: null                    # the refinement's score (null: localize.method)
   background: null                # as localize: lamp light minus a degree-6 polynomial is < 0.1 sigma per pixel (degree 4: up to 0.33)
 analysis:

@@ -53,6 +53,7 @@ refine:
   scene_resolutions: [[24, 24], [32, 32]]
   wall_resolutions: [[42, 42], [63, 63]]
   iterations: [8, 4]              # L-BFGS iterations per width
+  spread: []                     # extra starts at +-s (m) along x, y, z, the best-scoring end kept
   method: null                    # the refinement's score (null: localize.method)
   background: null                # and ambient model (null: localize.background)
 analysis:

@@ -9,11 +9,19 @@ pose (the refinement model's own bias). Setups:
 
 * ``evidence, bg 2``: the evidence score with a free quadratic background, the 16^2 x 32^2
   search (configs/ambient.yaml before the profile score);
-* ``profile, bg 6``: configs/ambient.yaml as shipped: the profile score (no Occam factor) and a
-  free degree-6 background, the 16^2 x 63^2 search.
+* ``profile, bg 6, 32^2 refine``: the profile score (no Occam factor), a free degree-6
+  background, the 16^2 x 63^2 search, one refinement start on 24^2 x 42^2 then 32^2 x 63^2;
+* ``profile, bg 6``: configs/ambient.yaml as shipped: the same search, then seven refinement
+  starts (``refine.spread`` 3 mm) on the search's 16^2 x 63^2 model, the best-scoring end kept.
+
+It also scans the shipped score along x and z through the true pose on the first layout, with
+16^2 and 32^2 scene models (results/ambient_ripple.png): translating a card parallel to the wall
+is the same as shifting the scene by ``D / (D - y)`` times as much, so a piecewise-constant scene
+model scores a lattice of poses (period: one scene patch, mapped back) where its patch edges meet
+the scene's own edges.
 
 Run:  python experiments/ambient_localization.py [--seeds 0,1,2,3]
-Writes results/ambient_localization.json and results/ambient_localization.png.
+Writes results/ambient_localization.{json,png} and results/ambient_ripple.png.
 """
 
 from __future__ import annotations
@@ -28,7 +36,7 @@ from _common import RESULTS, machine, print_table, write_json
 from table1 import OFFSET, TRUTH, _box
 
 from torchperiscope.config import load_config
-from torchperiscope.localization import localize, refine
+from torchperiscope.localization import localization_score, localize, refine
 from torchperiscope.pipeline import (
     build_geometry,
     build_occluder,
@@ -40,6 +48,11 @@ from torchperiscope.pipeline import (
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "ambient.yaml"
 BOX = _box(TRUTH + OFFSET, 0.05)  # Table 1's offset box: centre 2 cm from the truth
+OLD_REFINE = [
+    "refine.scene_resolutions=[[24, 24], [32, 32]]",
+    "refine.wall_resolutions=[[42, 42], [63, 63]]",
+    "refine.spread=[]",
+]
 SETUPS = {
     "evidence, bg 2": [
         "localize.method=evidence",
@@ -47,9 +60,12 @@ SETUPS = {
         "localize.wall_resolution=[32, 32]",
         "refine.method=null",
         "refine.background=null",
+        *OLD_REFINE,
     ],
+    "profile, bg 6, 32^2 refine": OLD_REFINE,
     "profile, bg 6": [],
 }
+RIPPLE_MM = np.arange(-12.0, 12.01, 1.0)  # offsets from the truth along one axis
 
 
 def _err(p) -> float:
@@ -85,6 +101,8 @@ def main() -> None:
                     t_localize=t1 - t0,
                     t_refine=t2 - t1,
                     position=ref.position[0].tolist(),
+                    ends_mm=[_err(e) for e in ref.ends[0]],
+                    end_scores=ref.end_scores[0].tolist(),
                 )
             )
             r = rows[-1]
@@ -103,8 +121,56 @@ def main() -> None:
             f"{name}: median refined {np.median([r['refined_mm'] for r in mine]):.1f} mm, "
             f"median from the truth {np.median([r['from_truth_mm'] for r in mine]):.1f} mm"
         )
-    write_json("ambient_localization.json", dict(rows=rows, truth=TRUTH.tolist(), box=BOX, setups=SETUPS))
+    ripple = _ripple(seeds[0])
+    write_json(
+        "ambient_localization.json",
+        dict(rows=rows, truth=TRUTH.tolist(), box=BOX, setups=SETUPS, ripple=ripple),
+    )
     _plot(rows, seeds)
+    _plot_ripple(ripple)
+
+
+def _ripple(seed: int) -> dict:
+    """The shipped refinement score (its last width) along x and along z through the true pose,
+    relative to each curve's maximum, for 16^2 and 32^2 scene models on the 63^2 wall."""
+    cfg = load_config(CONFIG, [f"simulate.seed={seed}"])
+    sim, _, _ = simulate_from_config(cfg)
+    g, occ, opts = build_geometry(cfg), build_occluder(cfg), refine_options(cfg)
+    score = {k: opts[k] for k in ("method", "background", "quadrature", "emitter")}
+    out = dict(seed=seed, offsets_mm=RIPPLE_MM.tolist(), width=opts["widths"][-1], curves={})
+    for axis, name in ((0, "x"), (2, "z")):
+        P = np.tile(TRUTH, (len(RIPPLE_MM), 1))
+        P[:, axis] += RIPPLE_MM * 1e-3
+        for n in (16, 32):
+            gm = g.with_resolution(scene=(n, n), wall=(63, 63))
+            s = localization_score(sim.photo, gm, occ, torch.from_numpy(P), width=out["width"], **score)
+            s = s.score[0]
+            out["curves"][f"{name}, {n}^2 scene"] = (s - s.max()).tolist()
+    return out
+
+
+def _plot_ripple(ripple: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4), sharey=False)
+    for ax, name in zip(axes, "xz", strict=True):
+        for k, (label, v) in enumerate((k, v) for k, v in ripple["curves"].items() if k.startswith(name)):
+            ax.plot(ripple["offsets_mm"], v, "o-", ms=3, color=f"C{k}", label=label.split(", ")[1])
+        ax.axvline(0, color="k", lw=0.6, ls=":")
+        ax.set_xlabel(f"{name} - true {name} [mm]")
+        ax.set_ylabel("profile score - max [log units]")
+        ax.legend(fontsize=8)
+    fig.suptitle(
+        f"Pose score through the truth (layout {ripple['seed']}, SBR 1, bg 6, width {ripple['width']:g}): "
+        "the scene grid's lattice",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    fig.savefig(RESULTS / "ambient_ripple.png", dpi=130)
+    plt.close(fig)
 
 
 def _plot(rows, seeds) -> None:

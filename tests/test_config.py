@@ -56,6 +56,7 @@ def test_shipped_config_values():
     assert ambient.localize.background == 6 and syn.localize.background == 0  # the ambient-light model
     assert (ambient.localize.method, syn.localize.method) == ("profile", "evidence")
     assert ambient.refine.background is None and syn.refine.background is None  # None: as localize
+    assert ambient.refine.spread == (0.003,) and syn.refine.spread == ()  # seven starts / one
     assert ambient.solver.background == 2 and syn.solver.background == 0
     no_ambient = replace(
         ambient,
@@ -109,6 +110,8 @@ def test_defaults_and_plain_dict():
         ({"photo": {"corners": [[1, 2]]}}, "photo.corners: expected 4 pixel positions"),
         ({"photo": {"white_balance": [1, 0, 1]}}, "photo.white_balance[1]: expected a finite number > 0"),
         ({"refine": {"widths": []}}, "refine.widths: expected a non-empty list"),
+        ({"refine": {"spread": [0.003, -0.01]}}, "refine.spread[1]: expected a finite number > 0"),
+        ({"refine": {"spread": 0.003}}, "refine.spread: expected a list of distances"),
         (
             {"localize": {"widths": [4, 1], "wall_resolution": [[32, 32], [63, 63], [126, 126]]}},
             "localize.wall_resolution: expected one [rows, columns] or one per width (2), got 3",

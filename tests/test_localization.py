@@ -123,6 +123,43 @@ def test_refine_recovers_a_perturbed_pose(photo):
     assert res.history["width"].dtype == torch.float64 and set(res.history["width"].tolist()) == {0.5}
 
 
+def test_refinement_of_a_batch_equals_refining_each_photo(photo):
+    """Photos are refined with their own optimizers: a batch gives each photo's single-run result
+    (one shared L-BFGS would couple them through its line search and stopping rule)."""
+    g, y = photo
+    off = torch.tensor([[0.003, -0.003, 0.002], [-0.002, 0.001, -0.003]], dtype=torch.float64)
+    starts = pose(*TRUTH) + off
+    kw = dict(model_scene=(12, 12), model_wall=(32, 32), widths=(0.5,), iterations=4)
+    both = refine(y.expand(2, -1, -1, -1), g, card(0.05), starts, **kw)
+    for i in range(2):
+        one = refine(y, g, card(0.05), starts[i : i + 1], **kw)
+        torch.testing.assert_close(both.position[i], one.position[0], rtol=0, atol=1e-12)
+        n = len(one.history["loss"])
+        torch.testing.assert_close(both.history["loss"][:n, i], one.history["loss"][:, 0], rtol=0, atol=0)
+        assert bool(both.history["loss"][n:, i].isnan().all())  # a shorter run is padded with NaN
+    assert both.history["position"].shape == (len(both.history["width"]), 2, 3)
+
+
+def test_refinement_spread_keeps_the_best_scoring_start(photo):
+    """With ``spread`` every start runs the schedule; the kept end is the best-scoring one on the
+    last model: from 12 mm off, one start stops 2.8 mm off on this model, seven reach 1.4 mm."""
+    g, y = photo
+    start = pose(*TRUTH) + torch.tensor([[0.0, 0.0, 0.012]], dtype=torch.float64)
+    kw = dict(model_scene=(24, 24), model_wall=(42, 42), widths=(0.5,), iterations=6)
+    one = refine(y, g, card(0.05), start, **kw)
+    many = refine(y, g, card(0.05), start, spread=0.008, **kw)
+    assert many.starts.shape == (1, 7, 3) and many.ends.shape == (1, 7, 3) and many.end_scores.shape == (1, 7)
+    torch.testing.assert_close(many.starts[0, 0], start[0])
+    k = int(many.chosen[0])
+    assert k == int(many.end_scores[0].argmax())
+    torch.testing.assert_close(many.position[0], many.ends[0, k])
+    # start 0 is the single run
+    torch.testing.assert_close(many.ends[0, 0], one.position[0], rtol=0, atol=1e-12)
+    assert _err_mm(many.position) < 2.0 < 2.5 < _err_mm(one.position)
+    with pytest.raises(PeriscopeError, match="spread"):
+        refine(y, g, card(0.05), start, spread=-0.003, **kw)
+
+
 def test_refinement_gradient_matches_finite_differences(photo):
     g, y = photo
     gm = g.with_resolution(scene=(10, 10), wall=(21, 21))

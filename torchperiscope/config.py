@@ -139,6 +139,13 @@ def _range(v: Any, name: str) -> tuple[float, float]:
     return check_range([_number(x, f"{name}[{i}]") for i, x in enumerate(v)], name)
 
 
+def _spreads(v: Any, name: str) -> tuple[float, ...]:
+    """A possibly empty list of positive distances (m)."""
+    if not isinstance(v, list | tuple):
+        raise PeriscopeError(f"{name}: expected a list of distances in metres (may be empty), got {v!r}")
+    return tuple(_positive(x, f"{name}[{i}]") for i, x in enumerate(v))
+
+
 _resolution = _tuple(_integer(1), 2, "[rows, columns] (positive integers)")
 _resolutions = _tuple(_resolution, None, "a list of [rows, columns], one per width")
 
@@ -397,8 +404,9 @@ class LocalizeConfig(_Section):
 class RefineConfig(_Section):
     """Joint pose refinement (:func:`torchperiscope.localization.refine`): L-BFGS on the same score
     through the soft visibility, one stage per soft width (model wall pixels, annealed), each with
-    its model resolutions and iteration cap. ``method`` and ``background``: the refinement's own
-    score and ambient model (null: those of ``localize``)."""
+    its model resolutions and iteration cap. ``spread`` (m): extra starts at +-s along x, y, z
+    around the estimate, the best-scoring end kept ([]: the estimate only). ``method`` and
+    ``background``: the refinement's own score and ambient model (null: those of ``localize``)."""
 
     enabled: bool = _value(True, _bool)
     widths: tuple[float, ...] = _value((0.5, 0.25), _tuple(_positive, None, "a non-empty list of widths"))
@@ -407,6 +415,7 @@ class RefineConfig(_Section):
     iterations: tuple[int, ...] = _value(
         (8, 4), _tuple(_integer(1), None, "a list of iteration caps, one per width")
     )
+    spread: tuple[float, ...] = _value((), _spreads)
     method: str | None = _value(None, _optional(_choice(*_SCORE_METHODS)))
     background: int | None = _value(None, _optional(_integer(0)))
 

@@ -50,10 +50,20 @@ the best point, one stage per soft width (annealed: the first, blurred model wid
 basin beyond the grid spacing), on a cheap model (:class:`SearchStage`); the last stage's estimate
 is the maximum of a quadratic fitted to its grid (sub-grid accuracy).
 
-**Refinement** (:func:`refine`): from the localization estimate, maximize the same evidence on
+**Refinement** (:func:`refine`): from the localization estimate, maximize the same score on
 finer models through the soft visibility, annealing the soft width, with ``torch.optim.LBFGS`` on
-the pose (scaled to millimetres). The objective, its gradient norm and the pose trajectory are
-recorded. The scene is then recovered at the refined pose by TV-FISTA (eq. 11).
+the pose (scaled to millimetres), one optimizer per photo and start (``spread``: extra starts, the
+best-scoring end kept). The objective, its gradient norm and the pose trajectory are recorded.
+The scene is then recovered at the refined pose by TV-FISTA (eq. 11).
+
+**Why the pose score is rippled.** Translating a planar occluder parallel to the wall by ``d``
+casts the same shadows as shifting the scene by ``d D / (D - y)`` (``y`` the occluder's depth):
+only the scene rectangle's edges, the radiometric falloff and the prior tell the two apart. A
+piecewise-constant scene model can shift only by whole patches, so its score is a lattice of
+optima one patch apart (mapped back: 11 mm in x and 8.6 mm in z for Table 1's card on a 16^2
+scene), up to ~1700 log units deep under ambient light (experiments/ambient_localization.py).
+Finer scenes shrink the lattice but flatten what is left once a free background has taken the
+falloff's smooth part.
 
 Example:
     >>> import torch
@@ -428,7 +438,6 @@ def localization_score(
     meth = _check_method(method, alpha, rank, threshold)
     B = check_shape(photo, ["B", "C", "H", "W"], "photo")["B"]
     check_finite(photo, "photo")
-    photo = photo.to(torch.float64)
     if valid is not None:
         check_shape(valid, ["*", 1, *photo.shape[-2:]], "valid")
         if valid.shape[0] not in (1, B):
@@ -439,7 +448,9 @@ def localization_score(
     if not shared and poses.shape[0] != B:
         raise PeriscopeError(f"poses: expected (P, 3) or ({B}, P, 3), got {tuple(poses.shape)}")
     cache = {} if _cache is None else _cache
-    key = ("data", geometry, differencing, background)
+    pid = (id(photo), id(valid))  # data entries belong to this photo batch (a cache may serve several)
+    photo = photo.to(torch.float64)
+    key = ("data", pid, geometry, differencing, background)
     if key not in cache:
         cache[key] = _prepare(photo, valid, geometry.wall.resolution, differencing, background)
     data = cache[key]
@@ -463,7 +474,7 @@ def localization_score(
     R = cache[rkey]
     mu = None
     if meth.method != "projection":
-        mkey = ("mu", geometry, differencing, background, quadrature, meth.alpha, tuple(emitter))
+        mkey = ("mu", pid, geometry, differencing, background, quadrature, meth.alpha, tuple(emitter))
         if mkey not in cache:
             cache[mkey] = _mu(T, data, R, meth.alpha)
         mu = cache[mkey]
@@ -850,15 +861,25 @@ class RefinementResult:
     """What :func:`refine` did, per photo.
 
     Attributes:
-        position: (B, 3) (or (B, 6)) refined poses.
-        history: ``loss`` (steps, B) objective per evaluation, ``position`` (steps, B, 3),
-            ``width`` (steps,), ``grad_norm`` (steps, B).
-        timings: seconds per phase.
+        position: (B, 3) (or (B, 6)) refined poses: per photo, the end of the start that scores
+            best on the last width's model.
+        history: the chosen start's run per photo: ``loss`` (steps, B) objective per evaluation,
+            ``position`` (steps, B, 3), ``grad_norm`` (steps, B), ``width`` (steps,). Photos are
+            refined independently, so their runs differ in length: each width's block is as long
+            as its longest run, and a photo's shorter run is padded with NaN.
+        timings: seconds per phase (each width summed over photos and starts, ``select``, ``pose``).
+        starts: (B, S, 3) the starts (the estimate first), ``ends`` (B, S, 3) where they ended,
+            ``end_scores`` (B, S) their scores on the last width's model (higher is better; NaN
+            with a single start, which is not scored again) and ``chosen`` (B,) the index kept.
     """
 
     position: torch.Tensor
     history: dict
     timings: dict
+    starts: torch.Tensor | None = None
+    ends: torch.Tensor | None = None
+    end_scores: torch.Tensor | None = None
+    chosen: torch.Tensor | None = None
 
 
 def _per_width(res, n: int, name: str) -> list[tuple[int, int]]:
@@ -875,6 +896,82 @@ def _per_width(res, n: int, name: str) -> list[tuple[int, int]]:
     return res
 
 
+def _start_offsets(spread, dtype, device) -> torch.Tensor:
+    """(S, 3) start offsets (m): zero, then +-s along x, y and z for each ``s`` in ``spread``."""
+    spread = [spread] if isinstance(spread, (int, float)) else list(spread)
+    rows = [torch.zeros(3, dtype=dtype, device=device)]
+    eye = torch.eye(3, dtype=dtype, device=device)
+    for s in spread:
+        check_positive(s, "spread")
+        rows += [sign * float(s) * eye[i] for i in range(3) for sign in (-1.0, 1.0)]
+    return torch.stack(rows)
+
+
+def _lbfgs_schedule(photo, valid, geometry, occluder, start, rest, schedule, tol, radius, kw, timings):
+    """One photo (1, C, H, W), one start (1, 3): L-BFGS per width of ``schedule`` ((width, model
+    geometry, iterations), ...), each within ``radius`` mm of its own start. Returns the end (1, 3)
+    and the run's history (lists)."""
+    scale = 1e-3  # optimize in millimetres: gradients and steps of order one
+    hist = dict(loss=[], position=[], width=[], grad_norm=[])
+    for wd, g, its in schedule:
+        t0 = time.perf_counter()
+        # theta = start + radius tanh(u / radius) (mm): a smooth trust region around this width's start
+        u = torch.zeros_like(start, requires_grad=True)
+        opt = torch.optim.LBFGS(
+            [u],
+            lr=1.0,
+            max_iter=its,
+            max_eval=2 * its + 2,
+            tolerance_change=tol / scale,
+            tolerance_grad=1e-9,
+            history_size=10,
+            line_search_fn="strong_wolfe",
+        )
+
+        def theta(u=u, start=start):
+            return start + scale * radius * torch.tanh(u / radius)
+
+        def closure(wd=wd, theta=theta, opt=opt, u=u, g=g):
+            opt.zero_grad()
+            th = theta()
+            loss = refinement_objective(
+                torch.cat([th, rest], -1), photo, g, occluder, valid=valid, width=wd, **kw
+            ).sum()
+            loss.backward()
+            hist["loss"].append(float(loss.detach()))
+            hist["position"].append(th.detach()[0].clone())
+            hist["width"].append(float(wd))
+            hist["grad_norm"].append(float(u.grad.norm()))
+            return loss
+
+        opt.step(closure)
+        start = theta().detach()
+        timings[f"width {wd:g}"] = timings.get(f"width {wd:g}", 0.0) + time.perf_counter() - t0
+    return start, hist
+
+
+def _stack_histories(runs: list[dict], widths) -> dict:
+    """Per-photo run histories -> (steps, B) tensors, each width's block padded with NaN."""
+    nan3 = torch.full((3,), float("nan"), dtype=torch.float64)
+    cols: dict = dict(loss=[], position=[], grad_norm=[], width=[])
+    for wd in widths:
+        blocks = [[i for i, v in enumerate(r["width"]) if v == float(wd)] for r in runs]
+        for k in range(max(len(ix) for ix in blocks)):
+            at = [(r, ix[k]) if k < len(ix) else (None, None) for r, ix in zip(runs, blocks, strict=True)]
+            cols["width"].append(float(wd))
+            for key in ("loss", "grad_norm"):
+                cols[key].append([float("nan") if r is None else r[key][i] for r, i in at])
+            pos = [nan3 if r is None else r["position"][i].cpu() for r, i in at]
+            cols["position"].append(torch.stack(pos))
+    B, f64 = len(runs), torch.float64
+    return dict(
+        loss=torch.tensor(cols["loss"], dtype=f64).reshape(-1, B),
+        position=torch.stack(cols["position"]) if cols["position"] else torch.zeros(0, B, 3, dtype=f64),
+        width=torch.tensor(cols["width"], dtype=f64),
+        grad_norm=torch.tensor(cols["grad_norm"], dtype=f64).reshape(-1, B),
+    )
+
+
 def refine(
     photo: torch.Tensor,
     geometry: Geometry,
@@ -886,6 +983,7 @@ def refine(
     model_wall=((42, 42), (63, 63)),
     widths: Sequence[float] = (0.5, 0.25),
     iterations: int | Sequence[int] = (8, 4),
+    spread: float | Sequence[float] = (),
     tol: float = 1e-5,
     max_step: float = 0.01,
     quadrature: int = 2,
@@ -904,9 +1002,15 @@ def refine(
     at that width's model resolutions ``model_scene`` x ``model_wall`` (a (rows, cols) pair, or one
     per width: coarse models first, they are cheap), stopping when a step moves less than ``tol``
     metres; a step is bounded smoothly by ``max_step`` metres per width
-    (``theta = start + r tanh(u / r)``). All photos are refined together (their objectives add up
-    and do not interact). The scene is marginalized in the objective; recover it at the refined
-    pose with TV-FISTA (:func:`torchperiscope.solvers.tv_fista`, as the pipeline does).
+    (``theta = start + r tanh(u / r)``).
+
+    Every photo is refined on its own (its own optimizer and line search: a photo's result does not
+    depend on the rest of the batch). ``spread`` (metres, one value or several) adds starts at
+    ``+-s`` along x, y and z around the estimate; every start runs the whole schedule and the end
+    that scores best on the last width's model is kept (a wider net where the search's estimate
+    lies outside the refinement model's basin). The scene is marginalized in the objective;
+    recover it at the refined pose with TV-FISTA (:func:`torchperiscope.solvers.tv_fista`, as the
+    pipeline does).
     """
     _check_occluder(occluder)
     b = check_shape(photo, ["B", "C", "H", "W"], "photo")
@@ -916,6 +1020,10 @@ def refine(
     pose = check_pose(torch.as_tensor(pose, dtype=torch.float64)).to(photo.device)
     if pose.shape[0] != B:
         raise PeriscopeError(f"pose: expected one pose per photo, ({B}, 3|6), got {tuple(pose.shape)}")
+    if valid is not None:
+        check_shape(valid, ["*", 1, *photo.shape[-2:]], "valid")
+        if valid.shape[0] not in (1, B):
+            raise PeriscopeError(f"valid: expected batch 1 or {B}, got {valid.shape[0]}")
     if not widths:
         raise PeriscopeError("widths: expected a non-empty sequence of soft widths")
     for wd in widths:
@@ -927,71 +1035,75 @@ def refine(
         raise PeriscopeError(
             f"iterations: expected an integer >= 1 or one per width ({n}), got {iterations!r}"
         )
-    scale = 1e-3  # optimize in millimetres: gradients and steps of order one
-    radius = check_positive(max_step, "max_step") / scale
-    start = pose[:, :3].clone()
-    rest = pose[:, 3:]
-    hist = dict(loss=[], position=[], width=[], grad_norm=[])
-    timings = {}
-    cache: dict = {}
-    # scoring options shared by every width (the same cache of data, priors and transport setups)
+    radius = check_positive(max_step, "max_step") / 1e-3
+    offsets = _start_offsets(spread, torch.float64, photo.device)
+    schedule = [
+        (float(wd), geometry.with_resolution(scene=ms, wall=mw), its)
+        for wd, ms, mw, its in zip(widths, scenes, walls, iters, strict=True)
+    ]
+    # scoring options shared by every width and photo (one cache: transport setups are shared, the
+    # data entries are keyed by the photo tensor)
     kw = dict(
-        valid=valid,
         method=method,
         differencing=differencing,
         background=background,
         alpha=alpha,
         emitter=emitter,
         quadrature=quadrature,
-        _cache=cache,
+        _cache={},
     )
+    timings: dict = {}
     t_all = time.perf_counter()
-    for wd, ms, mw, its in zip(widths, scenes, walls, iters, strict=True):
-        t0 = time.perf_counter()
-        g = geometry.with_resolution(scene=ms, wall=mw)
-        # theta = start + radius tanh(u / radius) (mm): a smooth trust region around this width's start
-        u = torch.zeros(B, 3, dtype=torch.float64, device=photo.device, requires_grad=True)
-        opt = torch.optim.LBFGS(
-            [u],
-            lr=1.0,
-            max_iter=its,
-            max_eval=2 * its + 2,
-            tolerance_change=tol / scale,
-            tolerance_grad=1e-9,
-            history_size=10,
-            line_search_fn="strong_wolfe",
-        )
-
-        def theta(u=u, start=start):
-            return start + scale * radius * torch.tanh(u / radius)
-
-        def closure(wd=wd, theta=theta, opt=opt, u=u, g=g):
-            opt.zero_grad()
-            th = theta()
-            loss_b = refinement_objective(torch.cat([th, rest], -1), photo, g, occluder, width=wd, **kw)
-            loss = loss_b.sum()
-            loss.backward()
-            hist["loss"].append(loss_b.detach().clone())
-            hist["position"].append(th.detach().clone())
-            hist["width"].append(float(wd))
-            hist["grad_norm"].append(u.grad.norm(dim=1).clone())
-            return loss
-
-        opt.step(closure)
-        start = theta().detach()
-        timings[f"width {wd:g}"] = time.perf_counter() - t0
+    starts = pose[:, None, :3] + offsets
+    ends, end_scores, chosen, runs = [], [], [], []
+    for i in range(B):
+        y_i = photo[i : i + 1]
+        v_i = None if valid is None else valid[i : i + 1] if valid.shape[0] == B else valid
+        rest = pose[i : i + 1, 3:]
+        got = [
+            _lbfgs_schedule(y_i, v_i, geometry, occluder, s[None], rest, schedule, tol, radius, kw, timings)
+            for s in starts[i]
+        ]
+        e = torch.cat([g[0] for g in got])
+        sc = torch.full((len(e),), float("nan"), dtype=torch.float64, device=photo.device)
+        if len(e) > 1:  # one start: nothing to choose, no extra evaluation
+            t0 = time.perf_counter()
+            wd, g_last, _ = schedule[-1]
+            with torch.no_grad():
+                sc = localization_score(
+                    y_i,
+                    g_last,
+                    occluder,
+                    torch.cat([e, rest.expand(len(e), -1)], -1)[None],
+                    valid=v_i,
+                    visibility="soft",
+                    width=wd,
+                    **kw,
+                ).score[0]
+            timings["select"] = timings.get("select", 0.0) + time.perf_counter() - t0
+        k = int(sc.argmax()) if len(e) > 1 else 0
+        ends.append(e)
+        end_scores.append(sc)
+        chosen.append(k)
+        runs.append(got[k][1])
         if verbose:
             print(
-                f"refine width {wd:g}: {start.tolist()} ({timings[f'width {wd:g}']:.2f} s, "
-                f"{len(hist['loss'])} evaluations so far)"
+                f"refine photo {i}: {len(e)} start(s), kept {k} at {e[k].tolist()} "
+                f"(score {float(sc[k]):.1f}; {sum(len(g[1]['loss']) for g in got)} evaluations)"
             )
-    position = torch.cat([start, rest], -1)
+    ends_t = torch.stack(ends)
+    chosen_t = torch.tensor(chosen, dtype=torch.long, device=photo.device)
+    position = torch.cat([ends_t[torch.arange(B, device=photo.device), chosen_t], pose[:, 3:]], -1)
     timings["pose"] = time.perf_counter() - t_all
-    hist = {
-        k: (torch.stack(v) if v and isinstance(v[0], torch.Tensor) else torch.tensor(v, dtype=torch.float64))
-        for k, v in hist.items()
-    }
-    return RefinementResult(position, hist, timings)
+    return RefinementResult(
+        position,
+        _stack_histories(runs, [s[0] for s in schedule]),
+        timings,
+        starts=starts,
+        ends=ends_t,
+        end_scores=torch.stack(end_scores),
+        chosen=chosen_t,
+    )
 
 
 class OccluderLocalizer(torch.nn.Module):

@@ -123,6 +123,7 @@ def refine_options(cfg: Config) -> dict:
         model_scene=R.scene_resolutions,
         model_wall=R.wall_resolutions,
         iterations=list(R.iterations),
+        spread=R.spread,
         **score,
     )
 
@@ -304,6 +305,11 @@ def _stage_refine(ctx) -> dict:
         "seconds": dict(res.timings),
         "loss": res.history["loss"].double().flatten(),
         "trajectory": res.history["position"].double().reshape(-1, 3),
+        "starts": [
+            {"start": a.tolist(), "end": e.tolist(), "score": float(v) if bool(v.isfinite()) else None}
+            for a, e, v in zip(res.starts[0], res.ends[0], res.end_scores[0], strict=True)
+        ],
+        "chosen_start": int(res.chosen[0]),
     }
 
 
@@ -385,8 +391,9 @@ def _stage_report(ctx) -> dict:
     figs["solver"] = plotting.figure_curves(curves)
     if "loss" in ctx["refine"]:
         loss = ctx["refine"]["loss"].numpy()
+        label = f"-score ({cfg.refine.method or cfg.localize.method})"
         figs["refine"] = plotting.figure_curves(
-            {"-log evidence": loss - loss[0]}, xlabel="evaluation", ylabel="objective - start", logy=False
+            {label: loss - loss[0]}, xlabel="evaluation", ylabel="objective - start", logy=False
         )
         traj = ctx["refine"]["trajectory"].numpy()
         tp = ctx["photo"].get("true_position")
@@ -424,7 +431,9 @@ def _summary(ctx) -> dict:
         "scene_shape": list(ctx["refine"]["scene"].shape),
         "metrics": ev.get("metrics", {}),
         "localization": {k: v for k, v in ctx["localize"].items() if k not in ("score_map", "score_axes")},
-        "refinement": {k: ctx["refine"][k] for k in ("refined", "seconds") if k in ctx["refine"]},
+        "refinement": {
+            k: v for k, v in ctx["refine"].items() if k in ("refined", "seconds", "starts", "chosen_start")
+        },
         "report": str(ctx["run"].root),
     }
 
