@@ -20,7 +20,11 @@ is the same as shifting the scene by ``D / (D - y)`` times as much, so a piecewi
 model scores a lattice of poses (period: one scene patch, mapped back) where its patch edges meet
 the scene's own edges.
 
-Run:  python experiments/ambient_localization.py [--seeds 0,1,2,3]
+``--redraws N`` repeats the shipped setup (localize + refine) on N more noise draws per layout
+(the same clean photo and lamps, Gaussian noise of the same sigma from generator seeds 11, 12, ...),
+so the fraction within 5 mm is not one draw's luck.
+
+Run:  python experiments/ambient_localization.py [--seeds 0,1,2,3] [--redraws 4]
 Writes results/ambient_localization.{json,png} and results/ambient_ripple.png.
 """
 
@@ -75,9 +79,10 @@ def _err(p) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="0,1,2,3", help="lamp layouts (simulate.seed), comma-separated")
+    ap.add_argument("--redraws", type=int, default=0, help="extra noise draws per layout (shipped setup)")
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
-    rows = []
+    rows, redraws = [], []
     for seed in seeds:
         cfg = load_config(CONFIG, [f"occluder.search={BOX}", f"simulate.seed={seed}"])
         occ = build_occluder(cfg)
@@ -112,6 +117,7 @@ def main() -> None:
                 f"({r['t_localize']:.0f} + {r['t_refine']:.0f} s)",
                 flush=True,
             )
+        redraws += _redraws(cfg, sim, args.redraws)
     cols = ["seed", "setup", "loc_mm", "refined_mm", "from_truth_mm", "t_localize", "t_refine"]
     print(f"\nSBR 1, box centre 2 cm off ({machine()})")
     print_table(rows, cols, {c: ".1f" for c in cols[2:]})
@@ -121,13 +127,43 @@ def main() -> None:
             f"{name}: median refined {np.median([r['refined_mm'] for r in mine]):.1f} mm, "
             f"median from the truth {np.median([r['from_truth_mm'] for r in mine]):.1f} mm"
         )
+    if redraws:
+        print(f"\nShipped setup on {args.redraws} more noise draws per layout")
+        fmt = {"loc_mm": ".1f", "refined_mm": ".1f"}
+        print_table(redraws, ["seed", "noise", "loc_mm", "refined_mm"], fmt)
+        ok = sum(r["refined_mm"] <= 5.0 for r in redraws)
+        print(f"within 5 mm: {ok} of {len(redraws)}")
     ripple = _ripple(seeds[0])
     write_json(
         "ambient_localization.json",
-        dict(rows=rows, truth=TRUTH.tolist(), box=BOX, setups=SETUPS, ripple=ripple),
+        dict(rows=rows, redraws=redraws, truth=TRUTH.tolist(), box=BOX, setups=SETUPS, ripple=ripple),
     )
-    _plot(rows, seeds)
+    _plot(rows, seeds, redraws)
     _plot_ripple(ripple)
+
+
+def _redraws(cfg, sim, n: int) -> list[dict]:
+    """The shipped setup on ``n`` fresh noise draws of ``sim``'s clean photo and lamps."""
+    g, occ = build_geometry(cfg), build_occluder(cfg)
+    out = []
+    for k in range(n):
+        gen = torch.Generator().manual_seed(11 + k)
+        noise = sim.sigma * torch.randn(sim.clean.shape, generator=gen, dtype=sim.clean.dtype)
+        y = sim.clean + sim.ambient + noise
+        loc = localize(y, g, occ, search_box(cfg), **localize_options(cfg))
+        ref = refine(y, g, occ, loc.position, **refine_options(cfg))
+        out.append(
+            dict(
+                seed=cfg.simulate.seed,
+                noise=11 + k,
+                loc_mm=_err(loc.position),
+                refined_mm=_err(ref.position),
+                offset_mm=(1e3 * (ref.position[0, :3].numpy() - TRUTH)).tolist(),
+            )
+        )
+        r = out[-1]
+        print(f"layout {r['seed']}, noise {r['noise']}: {r['loc_mm']:.1f} -> {r['refined_mm']:.1f} mm")
+    return out
 
 
 def _ripple(seed: int) -> dict:
@@ -173,7 +209,7 @@ def _plot_ripple(ripple: dict) -> None:
     plt.close(fig)
 
 
-def _plot(rows, seeds) -> None:
+def _plot(rows, seeds, redraws) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -198,6 +234,12 @@ def _plot(rows, seeds) -> None:
                 alpha=alpha,
                 label=f"{name}: {label}",
             )
+    if redraws:  # the shipped setup's refined error on the other noise draws, beside its bar
+        j, k = len(SETUPS) - 1, 1
+        xs = [seeds.index(r["seed"]) + (j * len(keys) + k) * w for r in redraws]
+        ax.scatter(
+            xs, [r["refined_mm"] for r in redraws], s=12, color="k", zorder=3, label="other noise draws"
+        )
     ax.axhline(5, color="k", lw=0.6, ls=":")
     ax.set_xticks(np.arange(len(seeds)) + 0.4 - w / 2, [f"layout {s}" for s in seeds])
     ax.set_ylabel("occluder error [mm]")

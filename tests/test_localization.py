@@ -130,9 +130,11 @@ def test_refinement_of_a_batch_equals_refining_each_photo(photo):
     off = torch.tensor([[0.003, -0.003, 0.002], [-0.002, 0.001, -0.003]], dtype=torch.float64)
     starts = pose(*TRUTH) + off
     kw = dict(model_scene=(12, 12), model_wall=(32, 32), widths=(0.5,), iterations=4)
-    both = refine(y.expand(2, -1, -1, -1), g, card(0.05), starts, **kw)
+    noise = torch.randn(y.shape, generator=torch.Generator().manual_seed(3), dtype=y.dtype)
+    ys = torch.cat([y, y + 0.02 * y.std() * noise])  # two different photos (cached data must not mix)
+    both = refine(ys, g, card(0.05), starts, **kw)
     for i in range(2):
-        one = refine(y, g, card(0.05), starts[i : i + 1], **kw)
+        one = refine(ys[i : i + 1], g, card(0.05), starts[i : i + 1], **kw)
         torch.testing.assert_close(both.position[i], one.position[0], rtol=0, atol=1e-12)
         n = len(one.history["loss"])
         torch.testing.assert_close(both.history["loss"][:n, i], one.history["loss"][:, 0], rtol=0, atol=0)

@@ -395,6 +395,9 @@ class ScoreResult:
     free_fraction: torch.Tensor
 
 
+_PHOTO_ENTRIES = ("data", "mu")  # cache entries of localization_score that depend on the photo
+
+
 def localization_score(
     photo: torch.Tensor,
     geometry: Geometry,
@@ -447,10 +450,9 @@ def localization_score(
     flat = check_pose(poses.reshape(-1, poses.shape[-1]).to(torch.float64), "poses")
     if not shared and poses.shape[0] != B:
         raise PeriscopeError(f"poses: expected (P, 3) or ({B}, P, 3), got {tuple(poses.shape)}")
-    cache = {} if _cache is None else _cache
-    pid = (id(photo), id(valid))  # data entries belong to this photo batch (a cache may serve several)
+    cache = {} if _cache is None else _cache  # its _PHOTO_ENTRIES belong to this photo batch
     photo = photo.to(torch.float64)
-    key = ("data", pid, geometry, differencing, background)
+    key = ("data", geometry, differencing, background)
     if key not in cache:
         cache[key] = _prepare(photo, valid, geometry.wall.resolution, differencing, background)
     data = cache[key]
@@ -474,7 +476,7 @@ def localization_score(
     R = cache[rkey]
     mu = None
     if meth.method != "projection":
-        mkey = ("mu", pid, geometry, differencing, background, quadrature, meth.alpha, tuple(emitter))
+        mkey = ("mu", geometry, differencing, background, quadrature, meth.alpha, tuple(emitter))
         if mkey not in cache:
             cache[mkey] = _mu(T, data, R, meth.alpha)
         mu = cache[mkey]
@@ -1041,8 +1043,7 @@ def refine(
         (float(wd), geometry.with_resolution(scene=ms, wall=mw), its)
         for wd, ms, mw, its in zip(widths, scenes, walls, iters, strict=True)
     ]
-    # scoring options shared by every width and photo (one cache: transport setups are shared, the
-    # data entries are keyed by the photo tensor)
+    # scoring options shared by every width and photo
     kw = dict(
         method=method,
         differencing=differencing,
@@ -1050,8 +1051,8 @@ def refine(
         alpha=alpha,
         emitter=emitter,
         quadrature=quadrature,
-        _cache={},
     )
+    shared: dict = {}  # the photo-independent cache entries (transport setups, priors)
     timings: dict = {}
     t_all = time.perf_counter()
     starts = pose[:, None, :3] + offsets
@@ -1060,6 +1061,7 @@ def refine(
         y_i = photo[i : i + 1]
         v_i = None if valid is None else valid[i : i + 1] if valid.shape[0] == B else valid
         rest = pose[i : i + 1, 3:]
+        kw["_cache"] = {k: v for k, v in shared.items() if k[0] not in _PHOTO_ENTRIES}
         got = [
             _lbfgs_schedule(y_i, v_i, geometry, occluder, s[None], rest, schedule, tol, radius, kw, timings)
             for s in starts[i]
@@ -1081,6 +1083,7 @@ def refine(
                     **kw,
                 ).score[0]
             timings["select"] = timings.get("select", 0.0) + time.perf_counter() - t0
+        shared.update(kw["_cache"])
         k = int(sc.argmax()) if len(e) > 1 else 0
         ends.append(e)
         end_scores.append(sc)
