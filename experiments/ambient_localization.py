@@ -11,8 +11,8 @@ pose (the refinement model's own bias). Setups:
   search (configs/ambient.yaml before the profile score);
 * ``profile, bg 6, 32^2 refine``: the profile score (no Occam factor), a free degree-6
   background, the 16^2 x 63^2 search, one refinement start on 24^2 x 42^2 then 32^2 x 63^2;
-* ``profile, bg 6``: configs/ambient.yaml as shipped: the same search, then seven refinement
-  starts (``refine.spread`` 3 mm) on the search's 16^2 x 63^2 model, the best-scoring end kept.
+* ``profile, bg 6``: configs/ambient.yaml as shipped: the same search, then 13 refinement starts
+  (``refine.spread`` 3 and 9 mm) on the search's 16^2 x 63^2 model, the best-scoring end kept.
 
 It also scans the shipped score along x and z through the true pose on the first layout, with
 16^2 and 32^2 scene models (results/ambient_ripple.png): translating a card parallel to the wall

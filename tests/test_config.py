@@ -56,7 +56,7 @@ def test_shipped_config_values():
     assert ambient.localize.background == 6 and syn.localize.background == 0  # the ambient-light model
     assert (ambient.localize.method, syn.localize.method) == ("profile", "evidence")
     assert ambient.refine.background is None and syn.refine.background is None  # None: as localize
-    assert ambient.refine.spread == (0.003,) and syn.refine.spread == ()  # seven starts / one
+    assert ambient.refine.spread == (0.003, 0.009) and syn.refine.spread == ()  # 13 starts / one
     assert ambient.solver.background == 2 and syn.solver.background == 0
     no_ambient = replace(
         ambient,
