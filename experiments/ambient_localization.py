@@ -108,6 +108,7 @@ def main() -> None:
                     position=ref.position[0].tolist(),
                     ends_mm=[_err(e) for e in ref.ends[0]],
                     end_scores=ref.end_scores[0].tolist(),
+                    ambiguity_mm=1e3 * float(ref.ambiguity[0]),
                 )
             )
             r = rows[-1]
@@ -129,10 +130,18 @@ def main() -> None:
         )
     if redraws:
         print(f"\nShipped setup on {args.redraws} more noise draws per layout")
-        fmt = {"loc_mm": ".1f", "refined_mm": ".1f"}
-        print_table(redraws, ["seed", "noise", "loc_mm", "refined_mm"], fmt)
+        fmt = {"loc_mm": ".1f", "refined_mm": ".1f", "ambiguity_mm": ".1f"}
+        print_table(redraws, ["seed", "noise", "loc_mm", "refined_mm", "ambiguity_mm"], fmt)
         ok = sum(r["refined_mm"] <= 5.0 for r in redraws)
         print(f"within 5 mm: {ok} of {len(redraws)}")
+    both = [r for r in rows if r["setup"] == "profile, bg 6"] + redraws
+    flagged = [r for r in both if r["ambiguity_mm"] > 2.0]
+    misses = [r for r in both if r["refined_mm"] > 5.0]
+    print(
+        f"shipped setup: {len(misses)} of {len(both)} photos > 5 mm off, {len(flagged)} flagged ambiguous "
+        f"(> 2 mm between ends within 3 log units), {sum(r['refined_mm'] > 5.0 for r in flagged)} of "
+        "them misses"
+    )
     ripple = _ripple(seeds[0])
     write_json(
         "ambient_localization.json",
@@ -159,6 +168,7 @@ def _redraws(cfg, sim, n: int) -> list[dict]:
                 loc_mm=_err(loc.position),
                 refined_mm=_err(ref.position),
                 offset_mm=(1e3 * (ref.position[0, :3].numpy() - TRUTH)).tolist(),
+                ambiguity_mm=1e3 * float(ref.ambiguity[0]),
             )
         )
         r = out[-1]

@@ -158,8 +158,24 @@ def test_refinement_spread_keeps_the_best_scoring_start(photo):
     # start 0 is the single run
     torch.testing.assert_close(many.ends[0, 0], one.position[0], rtol=0, atol=1e-12)
     assert _err_mm(many.position) < 2.0 < 2.5 < _err_mm(one.position)
+    tied = many.end_scores[0] >= many.end_scores[0, k] - 3.0
+    far = (many.ends[0][tied] - many.ends[0, k]).norm(dim=1).max()
+    torch.testing.assert_close(many.ambiguity[0], far)
+    assert bool(one.ambiguity.isnan().all()) and bool(one.end_scores.isnan().all())  # one start: not scored
     with pytest.raises(PeriscopeError, match="spread"):
         refine(y, g, card(0.05), start, spread=-0.003, **kw)
+
+
+def test_refinement_warns_when_distant_ends_tie(photo):
+    """A photo without a shadow (white noise on a constant): ends millimetres apart score within
+    3 log units, so the kept pose is reported as ambiguous, not returned silently."""
+    g, _ = photo
+    gen = torch.Generator().manual_seed(0)
+    y = 1 + 0.01 * torch.randn(1, 3, 126, 126, generator=gen, dtype=torch.float64)
+    kw = dict(model_scene=(8, 8), model_wall=(21, 21), widths=(0.5,), iterations=3)
+    with pytest.warns(UserWarning, match="does not tell these poses apart"):
+        res = refine(y, g, card(0.05), pose(*TRUTH), spread=0.005, **kw)
+    assert float(res.ambiguity[0]) > 2e-3
 
 
 def test_refinement_gradient_matches_finite_differences(photo):

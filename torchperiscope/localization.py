@@ -873,6 +873,10 @@ class RefinementResult:
         starts: (B, S, 3) the starts (the estimate first), ``ends`` (B, S, 3) where they ended,
             ``end_scores`` (B, S) their scores on the last width's model (higher is better; NaN
             with a single start, which is not scored again) and ``chosen`` (B,) the index kept.
+        ambiguity: (B,) metres from the kept end to the farthest end scoring within
+            ``_TIE`` = 3 log units of it (0: none; NaN with a single start or ``"projection"``,
+            whose scores are not log-likelihoods). Above 2 mm, :func:`refine` warns: typically
+            neighbouring points of the scene grid's pose lattice that the photo cannot tell apart.
     """
 
     position: torch.Tensor
@@ -882,6 +886,11 @@ class RefinementResult:
     ends: torch.Tensor | None = None
     end_scores: torch.Tensor | None = None
     chosen: torch.Tensor | None = None
+    ambiguity: torch.Tensor | None = None
+
+
+_TIE = 3.0  # log-likelihood units within which two refinement ends count as tied
+_AMBIGUOUS = 2e-3  # metres between tied ends above which refine warns
 
 
 def _per_width(res, n: int, name: str) -> list[tuple[int, int]]:
@@ -1056,7 +1065,7 @@ def refine(
     timings: dict = {}
     t_all = time.perf_counter()
     starts = pose[:, None, :3] + offsets
-    ends, end_scores, chosen, runs = [], [], [], []
+    ends, end_scores, chosen, runs, ambiguity = [], [], [], [], []
     for i in range(B):
         y_i = photo[i : i + 1]
         v_i = None if valid is None else valid[i : i + 1] if valid.shape[0] == B else valid
@@ -1085,6 +1094,20 @@ def refine(
             timings["select"] = timings.get("select", 0.0) + time.perf_counter() - t0
         shared.update(kw["_cache"])
         k = int(sc.argmax()) if len(e) > 1 else 0
+        dist = (e - e[k]).norm(dim=1)
+        tied = sc >= sc[k] - _TIE  # all False with NaN scores
+        amb = dist[tied].max() if len(e) > 1 and method != "projection" else dist[0] * float("nan")
+        ambiguity.append(amb)
+        if float(amb) > _AMBIGUOUS:
+            far = int(torch.where(tied, dist, -1.0).argmax())
+            pos = " and ".join(f"({', '.join(f'{v:.4f}' for v in e[j].tolist())})" for j in (k, far))
+            warnings.warn(
+                f"refine: photo {i}: the ends {pos} m, {1e3 * float(amb):.1f} mm apart, score within "
+                f"{_TIE:g} log units of each other ({float(sc[k] - sc[far]):.2f}): the photo does not "
+                "tell these poses apart (typically neighbouring points of the scene grid's pose "
+                "lattice); see RefinementResult.ambiguity",
+                stacklevel=2,
+            )
         ends.append(e)
         end_scores.append(sc)
         chosen.append(k)
@@ -1106,6 +1129,7 @@ def refine(
         ends=ends_t,
         end_scores=torch.stack(end_scores),
         chosen=chosen_t,
+        ambiguity=torch.stack(ambiguity),
     )
 
 

@@ -310,6 +310,7 @@ def _stage_refine(ctx) -> dict:
             for a, e, v in zip(res.starts[0], res.ends[0], res.end_scores[0], strict=True)
         ],
         "chosen_start": int(res.chosen[0]),
+        "ambiguity_m": float(res.ambiguity[0]) if bool(res.ambiguity[0].isfinite()) else None,
     }
 
 
@@ -432,7 +433,9 @@ def _summary(ctx) -> dict:
         "metrics": ev.get("metrics", {}),
         "localization": {k: v for k, v in ctx["localize"].items() if k not in ("score_map", "score_axes")},
         "refinement": {
-            k: v for k, v in ctx["refine"].items() if k in ("refined", "seconds", "starts", "chosen_start")
+            k: v
+            for k, v in ctx["refine"].items()
+            if k in ("refined", "seconds", "starts", "chosen_start", "ambiguity_m")
         },
         "report": str(ctx["run"].root),
     }
