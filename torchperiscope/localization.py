@@ -918,7 +918,7 @@ def _start_offsets(spread, dtype, device) -> torch.Tensor:
     return torch.stack(rows)
 
 
-def _lbfgs_schedule(photo, valid, geometry, occluder, start, rest, schedule, tol, radius, kw, timings):
+def _lbfgs_schedule(photo, valid, occluder, start, rest, schedule, tol, radius, kw, timings):
     """One photo (1, C, H, W), one start (1, 3): L-BFGS per width of ``schedule`` ((width, model
     geometry, iterations), ...), each within ``radius`` mm of its own start. Returns the end (1, 3)
     and the run's history (lists)."""
@@ -1072,7 +1072,7 @@ def refine(
         rest = pose[i : i + 1, 3:]
         kw["_cache"] = {k: v for k, v in shared.items() if k[0] not in _PHOTO_ENTRIES}
         got = [
-            _lbfgs_schedule(y_i, v_i, geometry, occluder, s[None], rest, schedule, tol, radius, kw, timings)
+            _lbfgs_schedule(y_i, v_i, occluder, s[None], rest, schedule, tol, radius, kw, timings)
             for s in starts[i]
         ]
         e = torch.cat([g[0] for g in got])
