@@ -395,6 +395,14 @@ class ScoreResult:
     free_fraction: torch.Tensor
 
 
+def _check_valid(valid, photo: torch.Tensor, B: int) -> None:
+    """``valid``: None or (B | 1, 1, H, W) like ``photo`` (B, C, H, W)."""
+    if valid is not None:
+        check_shape(valid, ["*", 1, *photo.shape[-2:]], "valid")
+        if valid.shape[0] not in (1, B):
+            raise PeriscopeError(f"valid: expected batch 1 or {B}, got {valid.shape[0]}")
+
+
 _PHOTO_ENTRIES = ("data", "mu")  # cache entries of localization_score that depend on the photo
 
 
@@ -441,10 +449,7 @@ def localization_score(
     meth = _check_method(method, alpha, rank, threshold)
     B = check_shape(photo, ["B", "C", "H", "W"], "photo")["B"]
     check_finite(photo, "photo")
-    if valid is not None:
-        check_shape(valid, ["*", 1, *photo.shape[-2:]], "valid")
-        if valid.shape[0] not in (1, B):
-            raise PeriscopeError(f"valid: expected batch 1 or {B}, got {valid.shape[0]}")
+    _check_valid(valid, photo, B)
     shared = poses.ndim == 2
     P = poses.shape[-2]
     flat = check_pose(poses.reshape(-1, poses.shape[-1]).to(torch.float64), "poses")
@@ -977,7 +982,7 @@ def _stack_histories(runs: list[dict], widths) -> dict:
     B, f64 = len(runs), torch.float64
     return dict(
         loss=torch.tensor(cols["loss"], dtype=f64).reshape(-1, B),
-        position=torch.stack(cols["position"]) if cols["position"] else torch.zeros(0, B, 3, dtype=f64),
+        position=torch.stack(cols["position"]),  # every run evaluates at least once
         width=torch.tensor(cols["width"], dtype=f64),
         grad_norm=torch.tensor(cols["grad_norm"], dtype=f64).reshape(-1, B),
     )
@@ -1031,10 +1036,7 @@ def refine(
     pose = check_pose(torch.as_tensor(pose, dtype=torch.float64)).to(photo.device)
     if pose.shape[0] != B:
         raise PeriscopeError(f"pose: expected one pose per photo, ({B}, 3|6), got {tuple(pose.shape)}")
-    if valid is not None:
-        check_shape(valid, ["*", 1, *photo.shape[-2:]], "valid")
-        if valid.shape[0] not in (1, B):
-            raise PeriscopeError(f"valid: expected batch 1 or {B}, got {valid.shape[0]}")
+    _check_valid(valid, photo, B)
     if not widths:
         raise PeriscopeError("widths: expected a non-empty sequence of soft widths")
     for wd in widths:
@@ -1096,7 +1098,8 @@ def refine(
         k = int(sc.argmax()) if len(e) > 1 else 0
         dist = (e - e[k]).norm(dim=1)
         tied = sc >= sc[k] - _TIE  # all False with NaN scores
-        amb = dist[tied].max() if len(e) > 1 and method != "projection" else dist[0] * float("nan")
+        scored = len(e) > 1 and method != "projection"  # log-likelihood units to compare
+        amb = dist[tied].max() if scored else torch.full_like(dist[0], math.nan)
         ambiguity.append(amb)
         if float(amb) > _AMBIGUOUS:
             far = int(torch.where(tied, dist, -1.0).argmax())
