@@ -7,9 +7,20 @@ import pytest
 import torch
 
 from torchperiscope._checks import PeriscopeError
-from torchperiscope.analysis import cfov_mask, cfov_polygon, crb, crb_map, plot_cfov, scene_extent
+from torchperiscope.analysis import (
+    PoseCRB,
+    cfov_mask,
+    cfov_polygon,
+    crb,
+    crb_map,
+    plot_cfov,
+    pose_crb,
+    scene_extent,
+)
 from torchperiscope.geometry import Geometry, ScenePlane, Wall, grid_quadrature
 from torchperiscope.occluders import card, card_with_bar, chair
+from torchperiscope.operators import polynomial_basis
+from torchperiscope.transport import Transport
 from torchperiscope.visibility import visibility
 
 D11_POSE = torch.tensor([[0.475, 0.570, 0.214]], dtype=torch.float64)
@@ -326,3 +337,112 @@ def test_cfov_polygon_per_part_and_batch():
     clipped = cfov_polygon(g, card_with_bar(0.075), pose[:1], clip=True)[0]
     card_only = cfov_polygon(g, card(0.075), pose[:1], clip=True)[0]
     np.testing.assert_allclose(np.sort(clipped, 0), np.sort(card_only, 0), atol=1e-12)
+
+
+# ------------------------------------------------------------------------------------- pose CRB
+
+POSE_G = Geometry(
+    ScenePlane((0.021, 0.429), (0.136, 0.4445), (6, 7)),
+    Wall(1.03, (0.521, 0.9582), (0.048, 0.4852), (18, 17)),
+)
+POSE = torch.tensor([[0.52, 0.57, 0.30]], dtype=torch.float64)
+
+
+def _pose_problem(gen):
+    f = torch.rand(1, 2, 6, 7, generator=gen, dtype=torch.float64) + 0.2
+    T = Transport(POSE_G, card(0.05), quadrature=2, visibility="soft", width=0.5, dtype=torch.float64)
+    return f, T
+
+
+def _fd(fn, h=1e-6):
+    """Central differences of fn: (1, 3) pose -> (C M,) along x, y, z: (C M, 3)."""
+    cols = []
+    for i in range(3):
+        e = torch.zeros(1, 3, dtype=torch.float64)
+        e[0, i] = h
+        cols.append((fn(POSE + e) - fn(POSE - e)) / (2 * h))
+    return torch.stack(cols, 1)
+
+
+def test_pose_crb_without_nuisances_is_the_gauss_newton_information(gen):
+    f, T = _pose_problem(gen)
+    res = pose_crb(POSE_G, card(0.05), POSE, f, 0.01, gain=False, shift=False, background=None, width=0.5)
+    J = _fd(lambda p: T(f, p).reshape(-1))
+    torch.testing.assert_close(res.fisher[0], J.T @ J / 0.01**2, rtol=1e-6, atol=0)
+    torch.testing.assert_close(
+        res.covariance[0] @ res.fisher[0], torch.eye(3, dtype=torch.float64), rtol=0, atol=1e-9
+    )
+    assert res.nuisances == 0
+    twice = pose_crb(POSE_G, card(0.05), POSE, f, 0.02, gain=False, shift=False, background=None, width=0.5)
+    torch.testing.assert_close(twice.std, 2 * res.std, rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("free_scene", [False, True])
+def test_pose_crb_nuisances_match_the_inverse_of_the_full_fisher(gen, free_scene):
+    """Profiling out the nuisances (gains or the free scene, shift, background) by projection = the
+    pose block of the inverse of the joint Fisher information, built here from finite differences."""
+    f, T = _pose_problem(gen)
+    gain = not free_scene  # the gains lie in a free scene's span
+    res = pose_crb(
+        POSE_G, card(0.05), POSE, f, 0.01, background=2, gain=gain, free_scene=free_scene, width=0.5
+    )
+    C, M = 2, 18 * 17
+    Jp = _fd(lambda p: T(f, p).reshape(-1))
+    h = 1e-6
+    shifts = []
+    for dx, dz in ((h, 0.0), (0.0, h)):
+        s = POSE_G.scene
+        moved = [
+            Geometry(
+                ScenePlane(
+                    (s.x[0] + k * dx, s.x[1] + k * dx), (s.z[0] + k * dz, s.z[1] + k * dz), s.resolution
+                ),
+                POSE_G.wall,
+            )
+            for k in (1, -1)
+        ]
+        r = [
+            Transport(g, card(0.05), quadrature=2, visibility="soft", width=0.5, dtype=torch.float64)(f, POSE)
+            for g in moved
+        ]
+        shifts.append(((r[0] - r[1]) / (2 * h)).reshape(-1))
+    y = T(f, POSE).reshape(C, M)
+    basis = polynomial_basis(18, 17, 2).reshape(-1, M).T  # (M, 6)
+    gains = torch.zeros(C * M, C, dtype=torch.float64)
+    bg = torch.zeros(C * M, C * basis.shape[1], dtype=torch.float64)
+    for c in range(C):
+        gains[c * M : (c + 1) * M, c] = y[c]
+        bg[c * M : (c + 1) * M, c * basis.shape[1] : (c + 1) * basis.shape[1]] = basis
+    A = T.matrix(POSE)[0]
+    patches = torch.block_diag(*[A] * C) if free_scene else torch.zeros(C * M, 0, dtype=torch.float64)
+    J = torch.cat([Jp, torch.stack(shifts, 1), gains if gain else gains[:, :0], bg, patches], 1)
+    full = torch.linalg.inv(J.T @ J / 0.01**2)
+    torch.testing.assert_close(res.covariance[0], full[:3, :3], rtol=1e-5, atol=0)
+    assert res.nuisances == J.shape[1] - 3
+    known = pose_crb(
+        POSE_G, card(0.05), POSE, f, 0.01, background=2, gain=gain, free_scene=free_scene, shift=False
+    )
+    assert bool((res.std > known.std).all())
+
+
+def test_pose_crb_within_is_the_rayleigh_probability():
+    s = 0.002
+    cov = torch.diag(torch.tensor([s**2, 1e-12, s**2], dtype=torch.float64))[None]
+    res = PoseCRB(cov, torch.linalg.inv(cov), cov.diagonal(dim1=-2, dim2=-1).sqrt(), 0, 1.0)
+    for r in (s, 2 * s):
+        assert abs(float(res.within(r)[0]) - (1 - math.exp(-(r**2) / (2 * s**2)))) < 0.005
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(scene=torch.ones(1, 3, 5, 7, dtype=torch.float64)), "scene: expected shape"),
+        (dict(sigma=0.0), "sigma"),
+        (dict(background=-1), "background"),
+        (dict(pose=torch.tensor([[5.0, 0.57, 0.30]], dtype=torch.float64)), "no information"),
+    ],
+)
+def test_pose_crb_bad_input(kw, match):
+    args = dict(pose=POSE, scene=torch.ones(1, 3, 6, 7, dtype=torch.float64), sigma=0.01) | kw
+    with pytest.raises(PeriscopeError, match=match):
+        pose_crb(POSE_G, card(0.05), **args)

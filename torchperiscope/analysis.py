@@ -10,6 +10,12 @@
   ``sigma^2 [(A^T A)^{-1}]_nn``. :func:`crb` evaluates it stably from the SVD of A and says which
   pixels float64 cannot resolve at all; :func:`crb_map` builds A with and without the occluder for
   a geometry and returns both maps with the CFOV.
+* **Pose CRB** -- :func:`pose_crb`: the bound on the occluder pose from one photo of a known
+  scene, with the scene's brightness, its in-plane placement and a smooth ambient background as
+  unknown nuisances. Translating an occluder parallel to the wall casts nearly the shadows of the
+  scene shifted by ``D / (D - y)`` times as much, so what is left once the scene's placement is
+  unknown is the radiometric falloff and the scene's edges -- and a free background takes most of
+  the falloff (experiments/ambient_crb.py).
 
 Scene images follow :mod:`torchperiscope.geometry`: (B, h, w), row 0 = largest z, column 0 =
 largest x (the hidden plane as seen from the wall); units are metres.
@@ -24,8 +30,9 @@ import numpy as np
 import torch
 
 from ._checks import PeriscopeError, as_batch, check_finite, check_positive, check_shape
-from .geometry import Geometry, grid_quadrature
+from .geometry import Geometry, ScenePlane, grid_quadrature
 from .occluders import Occluder, check_pose
+from .operators import polynomial_basis
 from .visibility import check_between, edge_lines, project
 
 __all__ = [
@@ -37,6 +44,8 @@ __all__ = [
     "CRBResult",
     "crb_map",
     "CRBMap",
+    "pose_crb",
+    "PoseCRB",
 ]
 
 _CHUNK_ELEMENTS = 1 << 21  # (B, sources, F, K, W) elements per chunk in cfov_mask
@@ -532,3 +541,198 @@ def crb_map(
         result=res,
         result_free=res0,
     )
+
+
+# ----------------------------------------------------------------------------------------------
+# Cramér–Rao bound of the occluder pose
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PoseCRB:
+    """Cramér–Rao bound of the occluder pose (from :func:`pose_crb`).
+
+    Attributes:
+        covariance: (B, P, P) inverse efficient Fisher information, in m^2 (rad^2 for rotations).
+        fisher: (B, P, P) efficient Fisher information (nuisances profiled out).
+        std: (B, P) ``sqrt(diag(covariance))``: m for x, y, z (rad for rotations).
+        nuisances: the number of nuisance parameters (per channel: background terms, the gain or the
+            free patches; the shared shift).
+        sigma: the noise standard deviation used.
+    """
+
+    covariance: torch.Tensor
+    fisher: torch.Tensor
+    std: torch.Tensor
+    nuisances: int
+    sigma: float
+
+    def within(self, radius: float, samples: int = 200_000, seed: int = 0) -> torch.Tensor:
+        """(B,) probability that a Gaussian error with this covariance has a translation
+        ``||(dx, dy, dz)||`` of at most ``radius`` metres (Monte Carlo, ``samples`` draws from a
+        seeded generator: about +- 0.002)."""
+        radius = check_positive(radius, "radius")
+        gen = torch.Generator().manual_seed(seed)
+        C = self.covariance[:, :3, :3]
+        L = torch.linalg.cholesky(C)
+        e = torch.randn(C.shape[0], samples, 3, generator=gen, dtype=C.dtype).to(C.device) @ L.mT
+        return (e.norm(dim=-1) <= radius).to(C.dtype).mean(-1)
+
+
+def _orth(X: torch.Tensor) -> torch.Tensor:
+    """Orthonormal basis (M, r) of the columns of X (M, k), numerically dependent ones dropped."""
+    if X.shape[-1] == 0:
+        return X
+    U, S, _ = torch.linalg.svd(X, full_matrices=False)
+    return U[:, S > S[0] * 1e-12]
+
+
+def _project_out(U: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+    """X (..., M, k) minus its projection on the orthonormal columns of U (M, r)."""
+    return X - U @ (U.mT @ X)
+
+
+def _shifted(geometry: Geometry, dx: float, dz: float) -> Geometry:
+    s = geometry.scene
+    plane = ScenePlane((s.x[0] + dx, s.x[1] + dx), (s.z[0] + dz, s.z[1] + dz), s.resolution)
+    return Geometry(plane, geometry.wall)
+
+
+def pose_crb(
+    geometry: Geometry,
+    occluder: Occluder,
+    pose: torch.Tensor,
+    scene: torch.Tensor,
+    sigma: float,
+    *,
+    gain: bool = True,
+    shift: bool = True,
+    background: int | None = 6,
+    free_scene: bool = False,
+    quadrature: int = 2,
+    width: float = 0.5,
+    emitter=(0.0, 0.0),
+    step: float = 1e-6,
+) -> PoseCRB:
+    """Cramér–Rao bound of the occluder pose from one photo ``y = g_c A(theta) f_c(. - s) + b_c +
+    n`` of a known scene ``f``, per colour channel ``c``, white noise of standard deviation
+    ``sigma``.
+
+    Nuisances, estimated jointly and so costing information: a gain ``g_c`` per channel (``gain``),
+    the scene's translation ``s = (s_x, s_z)`` in its plane (``shift``; one for all channels) and a
+    polynomial background ``b_c`` of degree ``background`` per channel (None: no ambient light).
+    With ``shift=False`` the bound credits the scene's exact placement with pose information: a
+    translation of the occluder parallel to the wall is nearly a shift of the scene, and no
+    estimator of an unknown scene has that placement (a scene model on a grid fakes it: its pose
+    score is a lattice, :mod:`torchperiscope.localization`). With ``free_scene=False`` every other
+    detail of the scene is taken as known, so the bound is optimistic for an unknown scene; with
+    ``free_scene=True`` every patch value is a nuisance too (per channel): the bound of an estimator
+    that reconstructs the scene on ``geometry``'s grid, ``scene`` being only the point at which it
+    is evaluated (and with ``shift`` the grid moves with the scene, so its lattice is not counted).
+
+    The pose derivatives are exact (forward-mode autograd through the soft visibility of width
+    ``width`` wall pixels); the shift derivatives are central differences of ``step`` metres.
+
+    Args:
+        geometry: the photo's geometry (its wall resolution is the photo's pixels; scene
+            resolution that of ``scene``).
+        occluder, pose: the occluder and its true poses (B, 3|6).
+        scene: (B | 1, C, h, w) linear radiance, scene convention.
+        sigma: noise standard deviation per pixel at ``geometry.wall.resolution`` (binning k x k
+            pixels divides it by k), in the units of the rendered photo.
+        quadrature, emitter: transport model (:class:`~torchperiscope.transport.Transport`).
+
+    Returns:
+        :class:`PoseCRB`.
+
+    Example:
+        >>> from torchperiscope.geometry import Geometry, ScenePlane, Wall
+        >>> from torchperiscope.occluders import card
+        >>> g = Geometry(ScenePlane((0.021, 0.429), (0.136, 0.4445), (10, 10)),
+        ...              Wall(1.03, (0.521, 0.9582), (0.048, 0.4852), (32, 32)))
+        >>> f = torch.rand(1, 3, 10, 10, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+        >>> pose = torch.tensor([[0.52, 0.57, 0.30]], dtype=torch.float64)
+        >>> known = pose_crb(g, card(0.05), pose, f, 1e-4, shift=False, background=None)
+        >>> free = pose_crb(g, card(0.05), pose, f, 1e-4)
+        >>> bool((free.std > known.std).all())
+        True
+    """
+    from .transport import Transport
+
+    if not isinstance(geometry, Geometry):
+        raise PeriscopeError(f"geometry: expected a Geometry, got {type(geometry).__name__}")
+    if not isinstance(occluder, Occluder):
+        raise PeriscopeError(f"occluder: expected an Occluder, got {type(occluder).__name__}")
+    pose = check_pose(pose).to(torch.float64)
+    B, P = pose.shape
+    dims = check_shape(scene, ["S", "C", *geometry.scene.resolution], "scene")
+    if dims["S"] not in (1, B):
+        raise PeriscopeError(f"scene: expected batch 1 or {B} (the pose batch), got {dims['S']}")
+    check_finite(scene, "scene")
+    sigma = check_positive(sigma, "sigma")
+    step = check_positive(step, "step")
+    if background is not None and (not isinstance(background, int) or background < 0):
+        raise PeriscopeError(f"background: expected None or an integer degree >= 0, got {background!r}")
+    scene = scene.to(device=pose.device, dtype=torch.float64)
+    kw = dict(
+        quadrature=quadrature,
+        visibility="soft",
+        width=width,
+        emitter=emitter,
+        dtype=torch.float64,
+        device=pose.device,
+    )
+    T = Transport(geometry, occluder, **kw)
+    moved = (
+        [
+            (
+                Transport(_shifted(geometry, *d), occluder, **kw),
+                Transport(_shifted(geometry, *(-v for v in d)), occluder, **kw),
+            )
+            for d in ((step, 0.0), (0.0, step))
+        ]
+        if shift
+        else []
+    )
+    H, W = geometry.wall.resolution
+    C = dims["C"]
+    basis = (
+        polynomial_basis(H, W, background, True, torch.float64, pose.device).reshape(-1, H * W).T
+        if background is not None
+        else torch.zeros(H * W, 0, dtype=torch.float64, device=pose.device)
+    )
+    M = H * W
+    eye = torch.eye(P, dtype=torch.float64, device=pose.device)
+    fisher = torch.zeros(B, P, P, dtype=torch.float64, device=pose.device)
+    nuis = 0
+    for b in range(B):
+        f = scene[b : b + 1] if dims["S"] > 1 else scene
+        th = pose[b : b + 1]
+        J = torch.stack(
+            [torch.func.jvp(lambda p, f=f: T(f, p), (th,), (eye[i : i + 1],))[1][0] for i in range(P)], -1
+        ).reshape(C, M, P)
+        # nuisances shared by the channels' blocks (the background; the scene's patches when free) ...
+        S0 = torch.cat([basis, T.matrix(th)[0]], 1) if free_scene else basis
+        # ... and those coupling or singling out channels (C, M, k1): the gains, the common shift
+        S1 = (
+            [T(f, th)[0].reshape(C, M, 1) * torch.eye(C, dtype=torch.float64, device=pose.device)[:, None, :]]
+            if gain
+            else []
+        )
+        S1 += [((plus(f, th) - minus(f, th)) / (2 * step))[0].reshape(C, M, 1) for plus, minus in moved]
+        S1 = torch.cat(S1, -1) if S1 else torch.zeros(C, M, 0, dtype=torch.float64, device=pose.device)
+        J, S1 = _project_out(_orth(S0), J), _project_out(_orth(S0), S1)
+        U1 = _orth(S1.reshape(C * M, -1))
+        J = _project_out(U1, J.reshape(C * M, P))
+        fisher[b] = J.T @ J / sigma**2
+        nuis = C * S0.shape[1] + S1.shape[-1]
+    fisher = 0.5 * (fisher + fisher.mT)
+    evals = torch.linalg.eigvalsh(fisher)
+    if bool((evals[:, 0] <= evals[:, -1] * 1e-14).any()):
+        raise PeriscopeError(
+            "pose_crb: the photo carries no information on some pose direction (singular Fisher "
+            "information); the occluder casts no usable shadow here"
+        )
+    cov = torch.linalg.inv(fisher)
+    cov = 0.5 * (cov + cov.mT)
+    return PoseCRB(cov, fisher, cov.diagonal(dim1=-2, dim2=-1).sqrt(), nuis, sigma)
