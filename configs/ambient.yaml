@@ -1,5 +1,8 @@
 # paper_synthetic.yaml with ambient light: a smooth background term at signal-to-background ratio
 # 1.0 added to the simulated photo (simulate.sbr). Everything else as configs/paper_synthetic.yaml.
+# A free background also takes the information that tells a translation of the card parallel to
+# the wall from a shift of the scene (pose CRB with a free scene: tens of cm, experiments/ambient_crb.py);
+# with an ambient frame (the scene dark) use configs/ambient_frame.yaml.
 # Run:  torchperiscope run configs/ambient.yaml
 scene:
   x: [0.021, 0.429]
@@ -17,6 +20,7 @@ occluder:
   search: {x: [0.45, 0.57], y: [0.50, 0.62], z: [0.25, 0.37]}   # localize in this box (the truth is off its grid points)
 photo:
   path: null                      # simulated
+  ambient: null                   # an ambient frame (same camera and exposure, the hidden scene dark), subtracted
   resolution: [126, 126]
   corners: null
   white_balance: null

@@ -16,6 +16,7 @@ occluder:
   search: {x: [0.1, 0.6], y: [0.1, 0.6], z: [0.0, 0.3]}   # the published coarse search box
 photo:
   path: null
+  ambient: null                   # an ambient frame (same camera and exposure, the hidden scene dark), subtracted
   resolution: [126, 126]   # 1008 x 1008 Bayer-binned photo, binned 8x
   corners: null
   white_balance: null

@@ -19,6 +19,7 @@ occluder:
   search: {x: [0.45, 0.57], y: [0.50, 0.62], z: [0.25, 0.37]}   # localize in this box (the truth is off its grid points)
 photo:
   path: null                      # simulated
+  ambient: null                   # an ambient frame (same camera and exposure, the hidden scene dark), subtracted
   resolution: [126, 126]
   corners: null
   white_balance: null

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from torchperiscope._checks import PeriscopeError
-from torchperiscope.camera import _srgb_decode, bin_area, load_photo, rectify
+from torchperiscope.camera import _srgb_decode, bin_area, load_photo, rectify, subtract_ambient
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 DNG = DATA / "Blackmagic.dng"
@@ -329,3 +329,18 @@ def test_corners_outside_the_photo_leave_no_valid_pixel(tmp_path):
     f = _save_npy(tmp_path / "p.npy", np.ones((9, 11, 3)))
     with pytest.raises(PeriscopeError, match="p.npy: no valid pixel left after rectification and binning"):
         load_photo(f, corners=[[100, 100], [110, 100], [110, 110], [100, 110]])
+
+
+def test_subtract_ambient_frame():
+    gen = torch.Generator().manual_seed(0)
+    signal = torch.rand(3, 8, 9, generator=gen)
+    frame = 2 * torch.rand(3, 8, 9, generator=gen)
+    out, sbr = subtract_ambient(signal + frame, frame)
+    torch.testing.assert_close(out, signal, rtol=0, atol=1e-6)
+    assert abs(sbr - float(signal.double().mean() / frame.double().mean())) < 1e-6
+    with pytest.raises(PeriscopeError, match=r"dark.npy: expected shape \(3, 8, 9\)"):
+        subtract_ambient(signal, frame[:, :4], "dark.npy")
+    with pytest.raises(PeriscopeError, match="as bright as the photo .* swapped"):
+        subtract_ambient(frame, signal + frame)
+    with pytest.raises(PeriscopeError, match="ambient frame: expected finite values"):
+        subtract_ambient(signal, torch.full_like(frame, float("nan")))

@@ -11,7 +11,7 @@ from torchperiscope._checks import PeriscopeError
 from torchperiscope.config import Config, apply_overrides, load_config
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-NAMES = ["paper_synthetic", "d11", "chair", "ambient", "crb"]
+NAMES = ["paper_synthetic", "d11", "chair", "ambient", "ambient_frame", "crb"]
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -129,6 +129,14 @@ def test_defaults_and_plain_dict():
         ({"simulate": {"scene": "builtin:x", "photo_resolution": [100, 200]}}, "simulate.photo_resolution"),
         ({"simulate": {"scene": "builtin:x", "position": [0.5, 2.0, 0.2]}}, "simulate.position: y = 2.0"),
         ({"solver": 3}, "solver: expected a mapping, got 3"),
+        (
+            {"simulate": {"scene": "builtin:x", "ambient_frame": 1}},
+            "simulate.ambient_frame: expected true or false",
+        ),
+        (
+            {"simulate": {"scene": "builtin:x", "ambient_frame": True}},
+            "simulate.ambient_frame: needs ambient light",
+        ),
     ],
 )
 def test_invalid_values_name_the_field(data, message):
@@ -182,19 +190,23 @@ def test_bad_overrides(item, message):
 def test_paths_relative_to_the_config_file(tmp_path, monkeypatch):
     (tmp_path / "data").mkdir()
     (tmp_path / "data" / "photo.npy").write_bytes(b"")
+    (tmp_path / "data" / "dark.npy").write_bytes(b"")
     (tmp_path / "data" / "part.obj").write_text("v 0 0 0\n")
     (tmp_path / "scene.png").write_bytes(b"")
     cfg_file = tmp_path / "data" / "cfg.yaml"
     cfg_file.write_text(
-        "photo: {path: photo.npy}\noccluder: {mesh: part.obj}\nsimulate: {scene: ../scene.png}\n"
+        "photo: {path: photo.npy, ambient: dark.npy}\noccluder: {mesh: part.obj}\nsimulate: null\n"
     )
+    sim_file = tmp_path / "data" / "sim.yaml"
+    sim_file.write_text("occluder: {mesh: part.obj}\nsimulate: {scene: ../scene.png}\n")
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     monkeypatch.chdir(elsewhere)
     cfg = load_config(cfg_file)
     assert Path(cfg.photo.path) == tmp_path / "data" / "photo.npy"
+    assert Path(cfg.photo.ambient) == tmp_path / "data" / "dark.npy"
     assert Path(cfg.occluder.mesh) == tmp_path / "data" / "part.obj"
-    assert Path(cfg.simulate.scene).resolve() == tmp_path / "scene.png"
+    assert Path(load_config(sim_file).simulate.scene).resolve() == tmp_path / "scene.png"
     (elsewhere / "other.npy").write_bytes(b"")  # overrides are relative to the working directory
     assert Path(load_config(cfg_file, ["photo.path=other.npy"]).photo.path) == elsewhere / "other.npy"
     assert load_config(cfg_file, ["occluder.mesh=chair"]).occluder.mesh == "chair"
@@ -207,6 +219,19 @@ def test_missing_input_files_are_named(tmp_path):
         load_config(cfg_file)
     with pytest.raises(PeriscopeError, match=r"photo.path: photo .*nope.npy not found"):
         Config.from_dict({"photo": {"path": str(tmp_path / "nope.npy")}})
+    with pytest.raises(PeriscopeError, match=r"photo.ambient: photo .*dark.npy not found"):
+        Config.from_dict({"photo": {"ambient": str(tmp_path / "dark.npy")}})
+
+
+def test_a_measured_ambient_frame_goes_with_a_loaded_photo(tmp_path):
+    (tmp_path / "dark.npy").write_bytes(b"")
+    with pytest.raises(
+        PeriscopeError, match="photo.ambient: a measured ambient frame goes with a loaded photo"
+    ):
+        load_config(CONFIGS / "ambient.yaml", [f"photo.ambient={tmp_path / 'dark.npy'}"])
+    frame = load_config(CONFIGS / "ambient_frame.yaml")
+    assert frame.simulate.ambient_frame and frame.simulate.sbr == 1.0 and frame.photo.ambient is None
+    assert not load_config(CONFIGS / "ambient.yaml").simulate.ambient_frame
 
 
 def test_bad_files(tmp_path):

@@ -11,6 +11,7 @@ import torch
 from _setups import SHARED
 
 from torchperiscope import pipeline
+from torchperiscope._checks import PeriscopeError
 from torchperiscope.cli import main
 from torchperiscope.config import load_config
 
@@ -81,6 +82,16 @@ def test_interrupted_run_resumes_without_recomputing(tmp_path, monkeypatch):
     assert all(s["skipped"] for s in again["stages"].values())
 
 
+def test_run_folders_are_tied_to_the_source(tmp_path, monkeypatch):
+    """A run folder written by other code is recomputed, not resumed with stale stages."""
+    cfg = tiny(tmp_path / "run")
+    first = pipeline.run(cfg, tmp_path / "run")
+    assert first["code"] == pipeline._source_hash() and len(first["code"]) == 64
+    assert all(s["skipped"] for s in pipeline.run(cfg, tmp_path / "run")["stages"].values())
+    monkeypatch.setattr(pipeline, "_source_hash", lambda: "edited")
+    assert not any(s["skipped"] for s in pipeline.run(cfg, tmp_path / "run")["stages"].values())
+
+
 def test_reconstruct_a_simulated_photo_file(tmp_path):
     cfg = tiny(tmp_path / "r")
     pipeline.simulate(cfg, Path("builtin:shapes"), tmp_path / "photo.npy")
@@ -103,6 +114,37 @@ def test_reconstruct_a_simulated_photo_file(tmp_path):
     res = json.loads((tmp_path / "rec" / "result.json").read_text())
     assert np.load(res["scene_path"]).shape == (3, 9, 11)
     assert "psnr" not in res["metrics"]  # no ground truth for a photo file
+
+
+def test_photo_stage_subtracts_an_ambient_frame(tmp_path):
+    """A loaded photo minus its loaded ambient frame, and the simulated equivalent."""
+    gen = np.random.default_rng(0)
+    signal = gen.random((21, 21, 3)).astype(np.float32)
+    dark = (0.5 + gen.random((21, 21, 3))).astype(np.float32)
+    np.save(tmp_path / "photo.npy", signal + dark)
+    np.save(tmp_path / "dark.npy", dark)
+    cfg = load_config(
+        CONFIGS / "paper_synthetic.yaml",
+        [
+            *TINY,
+            "simulate=null",
+            f"photo.path={tmp_path / 'photo.npy'}",
+            f"photo.ambient={tmp_path / 'dark.npy'}",
+        ],
+    )
+    out = pipeline._stage_photo({"cfg": cfg})
+    np.testing.assert_allclose(out["photo"].permute(1, 2, 0).numpy(), signal, atol=1e-6)
+    assert bool(out["valid"].all())
+    assert abs(out["meta"]["ambient_frame"]["sbr_measured"] - signal.mean() / dark.mean()) < 1e-5
+    np.save(tmp_path / "small.npy", dark[:20])
+    bad = replace(cfg, photo=replace(cfg.photo, ambient=str(tmp_path / "small.npy")))
+    with pytest.raises(PeriscopeError, match=r"small.npy: resolution \(21, 21\) exceeds"):
+        pipeline._stage_photo({"cfg": bad})
+    sim_cfg = tiny(tmp_path / "s", ["simulate.sbr=1.0", "simulate.ambient_frame=true"])
+    sim_out = pipeline._stage_photo({"cfg": sim_cfg})
+    sim, _, _ = pipeline.simulate_from_config(sim_cfg)
+    torch.testing.assert_close(sim_out["photo"], (sim.photo - sim.ambient_frame)[0].float())
+    assert abs(sim_out["meta"]["sbr_measured"] - 1.0) < 0.05
 
 
 def _bad_inputs(tmp_path):

@@ -104,6 +104,15 @@ def test_config_change_recomputes_from_the_first_affected_stage(tmp_path, gen):
     assert p.calls == {"a": 4, "b": 6, "c": 6}
 
 
+def test_other_code_recomputes_everything(tmp_path, gen):
+    p = Pipeline(gen)
+    assert Runner(tmp_path, p.stages(), CONFIG, callbacks=[], code="v1").run()["code"] == "v1"
+    Runner(tmp_path, p.stages(), CONFIG, callbacks=[], code="v1").run()
+    assert p.calls == {"a": 1, "b": 1, "c": 1}
+    Runner(tmp_path, p.stages(), CONFIG, callbacks=[], code="v2").run()
+    assert p.calls == {"a": 2, "b": 2, "c": 2}
+
+
 def test_missing_stage_file_means_not_done(tmp_path, gen):
     p = Pipeline(gen)
     Runner(tmp_path, p.stages(), CONFIG, callbacks=[]).run()

@@ -84,3 +84,19 @@ def test_bin_photo_integer_and_fractional():
     x = torch.arange(36.0).reshape(1, 1, 6, 6)
     torch.testing.assert_close(bin_photo(x, (3, 3)), torch.nn.functional.avg_pool2d(x, 2))
     assert bin_photo(x, (4, 4)).shape == (1, 1, 4, 4)
+
+
+def test_ambient_frame_is_the_ambient_light_with_its_own_noise():
+    g = d11((9, 11), (21, 21))
+    gt = builtin_scene("shapes", (18, 22))[None]
+    kw = dict(photo_resolution=(63, 63), quadrature=2, snr_db=40, sbr=1.0)
+    p = pose(0.5, 0.57, 0.3)
+    plain = simulate_photo(gt, g, card(0.05), p, generator=torch.Generator().manual_seed(3), **kw)
+    gen = torch.Generator().manual_seed(3)
+    sim = simulate_photo(gt, g, card(0.05), p, generator=gen, ambient_frame=True, **kw)
+    assert plain.ambient_frame is None
+    torch.testing.assert_close(sim.photo, plain.photo, rtol=0, atol=0)  # the frame's noise comes after
+    n1, n2 = sim.photo - sim.clean - sim.ambient, sim.ambient_frame - sim.ambient
+    assert abs(float(n2.std()) / sim.sigma - 1) < 0.05  # the same camera: the same read noise
+    assert abs(float((n1 * n2).mean()) / sim.sigma**2) < 0.05  # independent of the photo's
+    assert sim.meta["ambient_frame"] and not plain.meta["ambient_frame"]

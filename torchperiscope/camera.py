@@ -48,7 +48,7 @@ import torch
 from torchperiscope._checks import PeriscopeError, check_finite, check_shape
 from torchperiscope.geometry import area_matrix
 
-__all__ = ["Photo", "load_photo", "rectify", "bin_area", "RAW_SUFFIXES"]
+__all__ = ["Photo", "load_photo", "subtract_ambient", "rectify", "bin_area", "RAW_SUFFIXES"]
 
 RAW_SUFFIXES = frozenset(
     ".dng .nef .nrw .cr2 .cr3 .crw .arw .srf .sr2 .raf .orf .rw2 .pef .srw .3fr .iiq .erf .kdc .dcr "
@@ -150,6 +150,11 @@ def load_photo(
         meta["corners"] = [[float(v) for v in c] for c in corners]
         meta["rectified_shape"] = list(image.shape[-2:])
     if resolution is not None:
+        if resolution[0] > image.shape[-2] or resolution[1] > image.shape[-1]:
+            raise PeriscopeError(
+                f"{path}: resolution {tuple(resolution)} exceeds the photo's {tuple(image.shape[-2:])} "
+                "(binning cannot upsample)"
+            )
         image, valid = bin_area(image, valid, resolution)
     if not bool(valid.any()):
         raise PeriscopeError(f"{path}: no valid pixel left after rectification and binning")
@@ -408,3 +413,24 @@ def _channels_first(arr: np.ndarray, path: Path) -> torch.Tensor:
             f"{path}: expected an RGB array of shape (H, W, 3) or (3, H, W), got {arr.shape}"
         )
     return torch.from_numpy(np.ascontiguousarray(arr, dtype=np.float64))
+
+
+def subtract_ambient(photo: torch.Tensor, frame: torch.Tensor, name: str = "ambient frame"):
+    """``photo - frame`` for a linear photo (..., C, H, W) and its *ambient frame* (the same camera,
+    exposure and framing with the hidden scene dark), and the measured signal-to-background ratio
+    ``mean(photo - frame) / mean(frame)``.
+
+    The difference keeps the noise of both (its variance is the sum) but no ambient light, so the
+    dark-room model applies (no free background beyond a constant). Raises :class:`PeriscopeError`
+    naming ``name`` when the shapes differ or the frame holds as much light as the photo (the scene
+    was not dark, or the two are swapped).
+    """
+    check_shape(frame, list(photo.shape), name)
+    check_finite(frame, name)
+    p, f = float(photo.double().mean()), float(frame.double().mean())
+    if not p - f > 0:
+        raise PeriscopeError(
+            f"{name}: as bright as the photo on average ({f:.4g} against {p:.4g}): the hidden scene "
+            "was not dark, or photo and frame are swapped"
+        )
+    return photo - frame, (p - f) / max(f, 1e-300)

@@ -5,9 +5,10 @@ required; ``simulate`` and ``occluder.search`` are optional sections (``None`` w
 Unknown keys are rejected with the dotted key named and close matches suggested. Lengths are metres
 in the world frame (x right, y depth: scene plane y = 0, wall y = ``wall.depth``, z up).
 
-Input paths (``photo.path``, ``occluder.mesh`` when not a preset, ``simulate.scene`` when not
-``builtin:NAME``) are resolved to absolute paths and must exist: relative to the YAML file's folder
-when they come from a file, to the working directory when they come from an override or a dict.
+Input paths (``photo.path``, ``photo.ambient``, ``occluder.mesh`` when not a preset,
+``simulate.scene`` when not ``builtin:NAME``) are resolved to absolute paths and must exist:
+relative to the YAML file's folder when they come from a file, to the working directory when they
+come from an override or a dict.
 ``output.dir`` is kept as written (relative to the working directory).
 
 Example:
@@ -296,9 +297,13 @@ class OccluderConfig(_Section):
 
 @dataclass(frozen=True)
 class PhotoConfig(_Section):
-    """Photo input (see :func:`torchperiscope.camera.load_photo`); ``path`` None when simulating."""
+    """Photo input (see :func:`torchperiscope.camera.load_photo`); ``path`` None when simulating.
+    ``ambient``: an optional ambient frame -- the same camera, exposure and framing with the hidden
+    scene dark -- loaded like the photo and subtracted from it (a measured ambient field instead of
+    a fitted one; then the dark-room settings apply, configs/ambient_frame.yaml)."""
 
     path: str | None = _value(None, _optional(_photo_path))
+    ambient: str | None = _value(None, _optional(_photo_path))
     resolution: tuple[int, int] = _value((126, 126), _resolution)
     corners: tuple[tuple[float, float], ...] | None = _value(
         None, _optional(_tuple(_tuple(_number, 2, "[x, y]"), 4, "4 pixel positions [x, y] (TL, TR, BR, BL)"))
@@ -336,7 +341,9 @@ class ModelConfig(_Section):
 
 @dataclass(frozen=True)
 class SimulateConfig(_Section):
-    """Synthetic photo: scene source, grids, noise (``snr_db`` None = noiseless), true pose."""
+    """Synthetic photo: scene source, grids, noise (``snr_db`` None = noiseless), true pose;
+    ``ambient_frame``: also simulate an ambient frame (``sbr``'s light alone, its own noise) and
+    subtract it from the photo, as ``photo.ambient`` does for a measured one."""
 
     scene: str = _required(_scene_source)
     resolution: tuple[int, int] = _value((100, 100), _resolution)
@@ -350,6 +357,7 @@ class SimulateConfig(_Section):
     )
     position: tuple[float, float, float] | None = _value(None, _optional(_vec3))
     seed: int = _value(0, _integer(0))
+    ambient_frame: bool = _value(False, _bool)
 
 
 @dataclass(frozen=True)
@@ -485,6 +493,13 @@ class Config(_Section):
             inside(lo, "occluder.search.y")
             inside(hi, "occluder.search.y")
         sim = self.simulate
+        if sim is not None and self.photo.ambient is not None:
+            raise PeriscopeError(
+                "photo.ambient: a measured ambient frame goes with a loaded photo (photo.path); a "
+                "simulated run takes one with simulate.ambient_frame: true"
+            )
+        if sim is not None and sim.ambient_frame and sim.sbr is None:
+            raise PeriscopeError("simulate.ambient_frame: needs ambient light to measure (simulate.sbr)")
         if sim is not None:
             if sim.position is not None:
                 inside(sim.position[1], "simulate.position")
@@ -504,7 +519,7 @@ _Dumper.add_representer(list, lambda d, v: d.represent_sequence("tag:yaml.org,20
 
 
 # ---------------------------------------------------------------- loading and overrides
-_INPUT_PATHS = (("photo", "path"), ("occluder", "mesh"), ("simulate", "scene"))
+_INPUT_PATHS = (("photo", "path"), ("photo", "ambient"), ("occluder", "mesh"), ("simulate", "scene"))
 
 
 def _resolve_input_paths(data: dict[str, Any], base: Path) -> None:

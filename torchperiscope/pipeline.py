@@ -5,7 +5,9 @@ Stages, run by :class:`~torchperiscope.runner.Runner` in a resumable run folder:
     photo -> localize -> reconstruct -> refine -> evaluate -> report
 
 * ``photo``: :func:`~torchperiscope.camera.load_photo`, or :func:`~torchperiscope.simulate.simulate_photo`
-  when the config has a ``simulate`` section (a finer model than the inversion).
+  when the config has a ``simulate`` section (a finer model than the inversion); minus the ambient
+  frame (``photo.ambient`` or ``simulate.ambient_frame``, :func:`~torchperiscope.camera.subtract_ambient`)
+  when there is one.
 * ``localize``: subspace-projection search inside ``occluder.search`` (skipped without one: the
   configured ``occluder.position`` is taken as known).
 * ``reconstruct``: TV-FISTA on the differenced photo (eq. 11) at the occluder estimate.
@@ -19,6 +21,7 @@ Stages, run by :class:`~torchperiscope.runner.Runner` in a resumable run folder:
 
 from __future__ import annotations
 
+import hashlib
 import math
 import warnings
 from pathlib import Path
@@ -28,6 +31,7 @@ import numpy as np
 import torch
 
 from ._checks import PeriscopeError
+from .camera import load_photo, subtract_ambient
 from .config import Config
 from .geometry import Geometry, ScenePlane, Wall
 
@@ -136,8 +140,6 @@ def load_scene_image(source: str, resolution) -> torch.Tensor:
 
     if source.startswith("builtin:"):
         return builtin_scene(source.split(":", 1)[1], resolution)
-    from .camera import load_photo
-
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the 8-bit warning is about photos of the wall, not scenes
         img = load_photo(source, dtype=torch.float64).image
@@ -153,31 +155,44 @@ def _device_dtype(cfg: Config):
 
 
 # ------------------------------------------------------------------------------------------ stages
+def _load(cfg: Config, path: str):
+    """``path`` through :func:`~torchperiscope.camera.load_photo` with the config's photo settings
+    (it warns, naming the file, about what it met)."""
+    return load_photo(
+        path,
+        resolution=cfg.photo.resolution,
+        corners=cfg.photo.corners,
+        white_balance=cfg.photo.white_balance,
+        camera_matrix=cfg.photo.camera_matrix,
+        saturation=cfg.photo.saturation,
+    )
+
+
 def _stage_photo(ctx) -> dict:
     cfg: Config = ctx["cfg"]
     if cfg.simulate is None:
-        from .camera import load_photo
-
-        p = load_photo(
-            cfg.photo.path,
-            resolution=cfg.photo.resolution,
-            corners=cfg.photo.corners,
-            white_balance=cfg.photo.white_balance,
-            camera_matrix=cfg.photo.camera_matrix,
-            saturation=cfg.photo.saturation,
-        )
-        if p.meta.get("warnings"):
-            for w in p.meta["warnings"]:
-                warnings.warn(f"{cfg.photo.path}: {w}", stacklevel=2)
-        return {"photo": p.image.float(), "valid": p.valid, "meta": _jsonable(p.meta)}
+        p = _load(cfg, cfg.photo.path)
+        out = {"photo": p.image.float(), "valid": p.valid, "meta": _jsonable(p.meta)}
+        if cfg.photo.ambient is not None:
+            a = _load(cfg, cfg.photo.ambient)
+            out["photo"], sbr = subtract_ambient(
+                out["photo"], a.image.float(), f"photo.ambient {cfg.photo.ambient}"
+            )
+            out["valid"] = out["valid"] & a.valid
+            out["meta"]["ambient_frame"] = {"sbr_measured": sbr, **_jsonable(a.meta)}
+        return out
     sim, gt, truth = simulate_from_config(cfg)
     H, W = cfg.photo.resolution
+    photo, meta = sim.photo[0], _jsonable(sim.meta)
+    if sim.ambient_frame is not None:
+        photo, sbr = subtract_ambient(photo, sim.ambient_frame[0], "simulate.ambient_frame")
+        meta["sbr_measured"] = sbr
     return {
-        "photo": sim.photo[0].float(),
+        "photo": photo.float(),
         "valid": torch.ones(1, H, W, dtype=torch.bool),
         "truth_scene": gt.float(),
         "true_position": list(map(float, truth)),
-        "meta": _jsonable(sim.meta),
+        "meta": meta,
     }
 
 
@@ -204,6 +219,7 @@ def simulate_from_config(cfg: Config):
         sbr=s.sbr,
         poisson_peak=s.poisson_peak,
         generator=torch.Generator().manual_seed(s.seed),
+        ambient_frame=s.ambient_frame,
     )
     return sim, gt, truth
 
@@ -476,7 +492,16 @@ def run(cfg: Config, out_dir: Path) -> dict:
         return stage
 
     stages = [Stage(name, wrap(fn), deps) for name, fn, deps in _STAGES]
-    return Runner(Path(out_dir), stages, cfg.to_dict(), summarize=_summary).run()
+    return Runner(Path(out_dir), stages, cfg.to_dict(), summarize=_summary, code=_source_hash()).run()
+
+
+def _source_hash() -> str:
+    """SHA-256 of the package's Python source (its files in name order): a run folder resumes
+    only the stages that this exact code wrote."""
+    h = hashlib.sha256()
+    for path in sorted(Path(__file__).parent.glob("*.py")):
+        h.update(path.name.encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()
 
 
 def reconstruct(photo_path: Path, cfg: Config, out_dir: Path) -> dict:

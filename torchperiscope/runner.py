@@ -16,9 +16,10 @@ matplotlib figures. Run folder layout::
 
 Every file is written atomically (temporary file in the same folder, then ``os.replace``) and the
 marker last, so a stage without a marker is not finished. Resuming: a stage is skipped, and its
-outputs reloaded, when its marker exists, its fingerprint (stage name + the config values named by
-``Stage.depends``; the whole config when None) matches, and every upstream stage was itself reused;
-from the first stage whose inputs changed on, everything is recomputed.
+outputs reloaded, when its marker exists, its fingerprint (stage name, the runner's ``code``
+identifier, and the config values named by ``Stage.depends``; the whole config when None) matches,
+and every upstream stage was itself reused; from the first stage whose inputs changed on,
+everything is recomputed.
 
 Example:
     >>> import tempfile
@@ -204,6 +205,8 @@ class Runner:
         callbacks: hooks; None = ``[PrintProgress()]``, ``[]`` = silent.
         summarize: optional ``fn(context) -> dict`` merged into ``result.json`` after the last
             stage (e.g. the keys a downstream tool reads).
+        code: identifies the code the stages run (e.g. a hash of its source); part of every
+            fingerprint, so stages another version of the code wrote are recomputed, not reused.
     """
 
     def __init__(
@@ -213,8 +216,10 @@ class Runner:
         config: Mapping[str, Any],
         callbacks: Sequence[Callback] | None = None,
         summarize: Callable[[dict[str, Any]], Mapping[str, Any]] | None = None,
+        code: str = "",
     ) -> None:
         self.summarize = summarize
+        self.code = str(code)
         self.folder = folder if isinstance(folder, RunFolder) else RunFolder(folder)
         self.stages = list(stages)
         self.config = dict(config)
@@ -233,7 +238,9 @@ class Runner:
         selected: Any = self.config
         if stage.depends is not None:
             selected = {key: _get_dotted(self.config, key, stage.name) for key in stage.depends}
-        text = json.dumps({"stage": stage.name, "config": selected}, sort_keys=True, default=str)
+        text = json.dumps(
+            {"stage": stage.name, "code": self.code, "config": selected}, sort_keys=True, default=str
+        )
         return hashlib.sha256(text.encode()).hexdigest()
 
     def run(self) -> dict[str, Any]:
@@ -292,6 +299,7 @@ class Runner:
         result = {
             "status": "ok",
             "config_hash": hashlib.sha256(config_text.encode()).hexdigest(),
+            "code": self.code,
             "seconds": time.perf_counter() - start,
             "folder": str(folder.root),
             "timings": {name: rec["seconds"] for name, rec in records.items()},

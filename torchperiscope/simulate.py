@@ -104,6 +104,7 @@ class SimulatedPhoto:
     ambient: torch.Tensor  # the ambient term added (zeros without)
     sigma: float
     meta: dict = field(default_factory=dict)
+    ambient_frame: torch.Tensor | None = None  # the ambient light alone, its own noise (ambient_frame=True)
 
 
 def simulate_photo(
@@ -119,6 +120,7 @@ def simulate_photo(
     sbr: float | None = None,
     poisson_peak: float | None = None,
     generator: torch.Generator | None = None,
+    ambient_frame: bool = False,
     dtype=torch.float64,
 ) -> SimulatedPhoto:
     """Render ground-truth scenes (B, C, hg, wg) (radiance on ``geometry.scene``'s rectangle, the
@@ -131,6 +133,10 @@ def simulate_photo(
     noise are added. The noise is set by the signal (``snr_db`` and ``poisson_peak`` of the photo
     without ambient light, :func:`add_noise`): one camera at one exposure, so switching the ambient
     light on adds its shot noise (with ``poisson_peak``) but leaves the read noise as it was.
+
+    ``ambient_frame``: also take the *ambient frame* -- the same camera and exposure with the hidden
+    scene dark, i.e. the ambient light alone with noise of its own (drawn after the photo's, so the
+    photo is the same either way) -- in ``SimulatedPhoto.ambient_frame``.
     """
     check_shape(scene, ["B", "C", "h", "w"], "scene")
     check_finite(scene, "scene")
@@ -151,6 +157,7 @@ def simulate_photo(
         level = clean.mean((-2, -1), keepdim=True).mean(1, keepdim=True) / float(sbr)
         amb = level * ambient_field(clean.shape, generator, dtype)
     photo, sigma = add_noise(clean + amb, snr_db, generator, poisson_peak, reference=clean)
+    frame = add_noise(amb, snr_db, generator, poisson_peak, reference=clean)[0] if ambient_frame else None
     meta = dict(
         photo_resolution=(Hf, Wf),
         quadrature=quadrature,
@@ -160,8 +167,9 @@ def simulate_photo(
         poisson_peak=poisson_peak,
         sigma=sigma,
         scene_resolution=tuple(scene.shape[-2:]),
+        ambient_frame=ambient_frame,
     )
-    return SimulatedPhoto(photo, clean, amb, sigma, meta)
+    return SimulatedPhoto(photo, clean, amb, sigma, meta, frame)
 
 
 def _disk(zz, xx, cz, cx, r):

@@ -1,0 +1,81 @@
+# paper_synthetic.yaml in a lit room, with an ambient frame: the same ambient light as
+# configs/ambient.yaml (three lamps, SBR 1) and a second exposure of the wall with the hidden scene
+# dark (simulate.ambient_frame; for photographs, photo.ambient), subtracted from the photo. What is
+# left is the dark-room problem with the noise of both frames, so the dark-room settings apply: a
+# free background fitted instead (configs/ambient.yaml) takes the information that tells a
+# translation of the occluder from a shift of the scene (experiments/ambient_crb.py).
+# Run:  torchperiscope run configs/ambient_frame.yaml
+scene:
+  x: [0.021, 0.429]
+  z: [0.136, 0.4445]
+  resolution: [50, 50]
+wall:
+  depth: 1.03
+  x: [0.521, 0.9582]
+  z: [0.048, 0.4852]
+occluder:
+  mesh: card
+  size: 0.05
+  position: [0.52, 0.57, 0.30]    # the true pose, also the simulation's (simulate.position: null)
+  rotation: null
+  search: {x: [0.45, 0.57], y: [0.50, 0.62], z: [0.25, 0.37]}   # localize in this box (the truth is off its grid points)
+photo:
+  path: null                      # simulated
+  ambient: null                   # simulated here (simulate.ambient_frame); for a photo, its ambient frame
+  resolution: [126, 126]
+  corners: null
+  white_balance: null
+  camera_matrix: null
+  saturation: 0.98
+model:
+  quadrature: 6                   # sources per scene patch (the published 6 x 6; 4 x 4 loses 0.65 dB at 50^2, 2 dB at 25^2)
+  emitter: [0, 0]                 # Lambertian scene
+  visibility: hard
+  soft_width: 1.0
+  dtype: float32
+  device: auto
+simulate:
+  scene: builtin:shapes           # a torchperiscope.simulate.BUILTIN_SCENES name, or an image path
+  resolution: [100, 100]
+  photo_resolution: [1008, 1008]
+  quadrature: 8
+  snr_db: 45
+  sbr: 1.0
+  poisson_peak: null
+  emitter: null
+  position: null
+  seed: 0
+  ambient_frame: true              # also take the ambient frame (the scene dark) and subtract it
+solver:
+  lam: 0.001                     # normalized TV weight: within 0.3 dB of the best at 25^2-50^2 (experiments/fig5_fig7_reconstruction.py)
+  iterations: 200                 # within 0.01 dB of 500 at 50^2 (2.4 s vs 11 s)
+  tol: 1.0e-5
+  monotone: false
+  differencing: true
+  upper_bound: null
+  background: 0                   # ambient model: degree of the smooth wall polynomial left free (0: a constant; 2 in a lit room)
+localize:
+  grid: [7, 7, 7]                 # first grid over occluder.search
+  widths: [4.0, 1.5, 0.75]        # one annealed stage per soft width (model-wall pixels)
+  scene_resolution: [16, 16]      # the cheap search model
+  wall_resolution: [32, 32]       # one [rows, columns], or one per width: [[32, 32], [32, 32], [63, 63]]
+  quadrature: 2
+  method: evidence                # or profile (no Occam factor: lit rooms, configs/ambient.yaml) or projection (eq. 10 as published)
+  background: 0                   # ambient model: degree of the wall polynomial projected out (0: a constant)
+  rank: 10
+refine:
+  enabled: true
+  widths: [0.5, 0.25]             # soft widths (model-wall pixels), annealed
+  scene_resolutions: [[24, 24], [32, 32]]
+  wall_resolutions: [[42, 42], [63, 63]]
+  iterations: [8, 4]              # L-BFGS iterations per width
+  spread: []                     # extra starts at +-s (m) along x, y, z, the best-scoring end kept
+  method: null                    # the refinement's score (null: localize.method)
+  background: null                # and ambient model (null: localize.background)
+analysis:
+  cfov: true
+  crb: false
+  crb_resolution: [10, 10]
+  noise_sigma: 1.0
+output:
+  dir: runs/ambient_frame
