@@ -223,12 +223,7 @@ def test_missing_input_files_are_named(tmp_path):
         Config.from_dict({"photo": {"ambient": str(tmp_path / "dark.npy")}})
 
 
-def test_a_measured_ambient_frame_goes_with_a_loaded_photo(tmp_path):
-    (tmp_path / "dark.npy").write_bytes(b"")
-    with pytest.raises(
-        PeriscopeError, match="photo.ambient: a measured ambient frame goes with a loaded photo"
-    ):
-        load_config(CONFIGS / "ambient.yaml", [f"photo.ambient={tmp_path / 'dark.npy'}"])
+def test_ambient_frame_configs():
     frame = load_config(CONFIGS / "ambient_frame.yaml")
     assert frame.simulate.ambient_frame and frame.simulate.sbr == 1.0 and frame.photo.ambient is None
     assert not load_config(CONFIGS / "ambient.yaml").simulate.ambient_frame

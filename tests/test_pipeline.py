@@ -147,6 +147,53 @@ def test_photo_stage_subtracts_an_ambient_frame(tmp_path):
     assert abs(sim_out["meta"]["sbr_measured"] - 1.0) < 0.05
 
 
+def test_reconstruct_with_an_ambient_frame(tmp_path):
+    """``reconstruct PHOTO --ambient FRAME`` subtracts the frame; a simulated run refuses one."""
+    cfg = tiny(tmp_path / "r")
+    pipeline.simulate(cfg, Path("builtin:shapes"), tmp_path / "photo.npy")
+    photo = np.load(tmp_path / "photo.npy")
+    frame = np.full_like(photo, 2 * photo.mean())  # ambient light at SBR 0.5
+    np.save(tmp_path / "lit.npy", photo + frame)
+    np.save(tmp_path / "dark.npy", frame)
+    args = ["--config", str(CONFIGS / "paper_synthetic.yaml"), "--out", str(tmp_path / "rec")]
+    tiny_set = sum((["--set", t] for t in TINY), [])
+    assert (
+        main(
+            [
+                "reconstruct",
+                str(tmp_path / "lit.npy"),
+                "--ambient",
+                str(tmp_path / "dark.npy"),
+                *args,
+                *tiny_set,
+            ]
+        )
+        == 0
+    )
+    res = json.loads((tmp_path / "rec" / "result.json").read_text())
+    meta = res["stages"]["photo"]["values"]["meta"]
+    assert abs(meta["ambient_frame"]["sbr_measured"] - 0.5) < 1e-4
+    assert (
+        main(
+            [
+                "reconstruct",
+                str(tmp_path / "photo.npy"),
+                *args[:2],
+                "--out",
+                str(tmp_path / "plain"),
+                *tiny_set,
+            ]
+        )
+        == 0
+    )
+    plain = np.load(json.loads((tmp_path / "plain" / "result.json").read_text())["scene_path"])
+    np.testing.assert_allclose(np.load(res["scene_path"]), plain, rtol=0, atol=1e-4 * np.abs(plain).max())
+    with pytest.raises(
+        PeriscopeError, match="photo.ambient: a measured ambient frame goes with a loaded photo"
+    ):
+        pipeline._stage_photo({"cfg": tiny(tmp_path / "s", [f"photo.ambient={tmp_path / 'dark.npy'}"])})
+
+
 def _bad_inputs(tmp_path):
     dng = SHARED / "data" / "Blackmagic.dng"
     cases = {}

@@ -3,17 +3,17 @@
 ::
 
     torchperiscope run CONFIG [--set KEY=VALUE ...] [--out DIR] [--print-config]
-    torchperiscope reconstruct PHOTO --config CONFIG --out DIR [--set ...]
+    torchperiscope reconstruct PHOTO --config CONFIG --out DIR [--ambient FRAME] [--set ...]
     torchperiscope simulate CONFIG --scene IMAGE --out PHOTO.npy [--set ...]
     torchperiscope crb CONFIG [--out DIR] [--set ...]
 
 Every command takes ``--set`` (dotted overrides, values read as YAML), ``--print-config`` (print
 the resolved config as YAML and exit) and ``--debug`` (traceback on errors). Command-line values
 are folded into the config before validation: ``--out DIR`` sets ``output.dir``, ``reconstruct``'s
-PHOTO sets ``photo.path``, ``simulate``'s IMAGE (a path or ``builtin:NAME``) sets
-``simulate.scene`` (creating the section with defaults when absent). The physics lives in
-``torchperiscope.pipeline`` (imported only when a command runs), whose functions return a dict;
-its ``"report"`` entry, when present, is the path printed on success.
+PHOTO sets ``photo.path`` (and FRAME ``photo.ambient``), ``simulate``'s IMAGE (a path or
+``builtin:NAME``) sets ``simulate.scene`` (creating the section with defaults when absent). The
+physics lives in ``torchperiscope.pipeline`` (imported only when a command runs), whose functions
+return a dict; its ``"report"`` entry, when present, is the path printed on success.
 
 Exit status: 0 success, 2 bad input (config, overrides, files: ``PeriscopeError`` or YAML errors),
 1 other I/O errors (``OSError``), 130 interrupted; errors are one line on stderr,
@@ -74,6 +74,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("photo", type=Path, metavar="PHOTO")
     p.add_argument("--config", type=Path, required=True, metavar="CONFIG")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="run folder")
+    p.add_argument(
+        "--ambient",
+        type=Path,
+        metavar="FRAME",
+        help="ambient frame: the same camera and exposure with the hidden scene dark, subtracted",
+    )
     p.set_defaults(func=_reconstruct)
 
     p = sub.add_parser("simulate", parents=[common], help="render a synthetic photo of the wall")
@@ -105,8 +111,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as e:  # a bug or an unforeseen input: still one line (--debug for the traceback)
         if args.debug:
             traceback.print_exc()
-        print(f"{PROG}: error: internal {type(e).__name__}: {' '.join(str(e).split())} "
-              "(rerun with --debug for the traceback)", file=sys.stderr)
+        print(
+            f"{PROG}: error: internal {type(e).__name__}: {' '.join(str(e).split())} "
+            "(rerun with --debug for the traceback)",
+            file=sys.stderr,
+        )
         return 1
 
 
@@ -147,7 +156,8 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _reconstruct(args: argparse.Namespace) -> int:
-    cfg = _config(args, f"photo.path={_quoted(args.photo)}", f"output.dir={_quoted(args.out)}")
+    frame = [f"photo.ambient={_quoted(args.ambient)}"] if args.ambient else []
+    cfg = _config(args, f"photo.path={_quoted(args.photo)}", f"output.dir={_quoted(args.out)}", *frame)
     if args.print_config:
         return _print_config(cfg)
     out = Path(cfg.output.dir)

@@ -493,11 +493,6 @@ class Config(_Section):
             inside(lo, "occluder.search.y")
             inside(hi, "occluder.search.y")
         sim = self.simulate
-        if sim is not None and self.photo.ambient is not None:
-            raise PeriscopeError(
-                "photo.ambient: a measured ambient frame goes with a loaded photo (photo.path); a "
-                "simulated run takes one with simulate.ambient_frame: true"
-            )
         if sim is not None and sim.ambient_frame and sim.sbr is None:
             raise PeriscopeError("simulate.ambient_frame: needs ambient light to measure (simulate.sbr)")
         if sim is not None:

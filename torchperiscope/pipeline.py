@@ -181,6 +181,12 @@ def _stage_photo(ctx) -> dict:
             out["valid"] = out["valid"] & a.valid
             out["meta"]["ambient_frame"] = {"sbr_measured": sbr, **_jsonable(a.meta)}
         return out
+    if cfg.photo.ambient is not None:
+        raise PeriscopeError(
+            "photo.ambient: a measured ambient frame goes with a loaded photo (photo.path, or "
+            "`torchperiscope reconstruct PHOTO --ambient FRAME`); a simulated run takes one with "
+            "simulate.ambient_frame: true"
+        )
     sim, gt, truth = simulate_from_config(cfg)
     H, W = cfg.photo.resolution
     photo, meta = sim.photo[0], _jsonable(sim.meta)
