@@ -12,7 +12,14 @@ pose (the refinement model's own bias). Setups:
 * ``profile, bg 6, 32^2 refine``: the profile score (no Occam factor), a free degree-6
   background, the 16^2 x 63^2 search, one refinement start on 24^2 x 42^2 then 32^2 x 63^2;
 * ``profile, bg 6``: configs/ambient.yaml as shipped: the same search, then 13 refinement starts
-  (``refine.spread`` 3 and 9 mm) on the search's 16^2 x 63^2 model, the best-scoring end kept.
+  (``refine.spread`` 3 and 9 mm) on the search's 16^2 x 63^2 model, the best-scoring end kept;
+* ``ambient frame``: configs/ambient_frame.yaml: the same photo minus an ambient frame (the same
+  lamps with the scene dark, its own noise), then the dark-room settings of Table 1.
+
+A free background costs the information that tells a translation of the card parallel to the wall
+from a shift of the scene: the pose CRB with the scene free and a degree-6 background is tens of
+centimetres along x and z (experiments/ambient_crb.py), so the first three setups are decided by
+their scene grids' lattices, not by the data; the ambient frame gives that information back.
 
 It also scans the shipped score along x and z through the true pose on the first layout, with
 16^2 and 32^2 scene models (results/ambient_ripple.png): translating a card parallel to the wall
@@ -20,8 +27,9 @@ is the same as shifting the scene by ``D / (D - y)`` times as much, so a piecewi
 model scores a lattice of poses (period: one scene patch, mapped back) where its patch edges meet
 the scene's own edges.
 
-``--redraws N`` repeats the shipped setup (localize + refine) on N more noise draws per layout
-(the same clean photo and lamps, Gaussian noise of the same sigma from generator seeds 11, 12, ...),
+``--redraws N`` repeats the shipped setup and the ambient-frame setup (localize + refine) on N more
+noise draws per layout (the same clean photo and lamps, Gaussian noise of the same sigma from
+generator seeds 11, 12, ...; for the frame setup, photo and frame, seeds 100 (layout + 1) + 11, ...),
 so the fraction within 5 mm is not one draw's luck.
 
 Run:  python experiments/ambient_localization.py [--seeds 0,1,2,3] [--redraws 4]
@@ -51,24 +59,30 @@ from torchperiscope.pipeline import (
 )
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "ambient.yaml"
+FRAME = CONFIG.with_name("ambient_frame.yaml")
 BOX = _box(TRUTH + OFFSET, 0.05)  # Table 1's offset box: centre 2 cm from the truth
 OLD_REFINE = [
     "refine.scene_resolutions=[[24, 24], [32, 32]]",
     "refine.wall_resolutions=[[42, 42], [63, 63]]",
     "refine.spread=[]",
 ]
-SETUPS = {
-    "evidence, bg 2": [
-        "localize.method=evidence",
-        "localize.background=2",
-        "localize.wall_resolution=[32, 32]",
-        "refine.method=null",
-        "refine.background=null",
-        *OLD_REFINE,
-    ],
-    "profile, bg 6, 32^2 refine": OLD_REFINE,
-    "profile, bg 6": [],
+SETUPS = {  # name: (config, overrides)
+    "evidence, bg 2": (
+        CONFIG,
+        [
+            "localize.method=evidence",
+            "localize.background=2",
+            "localize.wall_resolution=[32, 32]",
+            "refine.method=null",
+            "refine.background=null",
+            *OLD_REFINE,
+        ],
+    ),
+    "profile, bg 6, 32^2 refine": (CONFIG, OLD_REFINE),
+    "profile, bg 6": (CONFIG, []),
+    "ambient frame": (FRAME, []),
 }
+REDRAWN = ("profile, bg 6", "ambient frame")
 RIPPLE_MM = np.arange(-12.0, 12.01, 1.0)  # offsets from the truth along one axis
 
 
@@ -79,23 +93,25 @@ def _err(p) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="0,1,2,3", help="lamp layouts (simulate.seed), comma-separated")
-    ap.add_argument("--redraws", type=int, default=0, help="extra noise draws per layout (shipped setup)")
+    ap.add_argument("--redraws", type=int, default=0, help="extra noise draws per layout (REDRAWN setups)")
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
     rows, redraws = [], []
     for seed in seeds:
-        cfg = load_config(CONFIG, [f"occluder.search={BOX}", f"simulate.seed={seed}"])
+        # the frame config simulates the same photo as configs/ambient.yaml, and the frame after it
+        cfg = load_config(FRAME, [f"occluder.search={BOX}", f"simulate.seed={seed}"])
         occ = build_occluder(cfg)
         sim, _, _ = simulate_from_config(cfg)
-        for name, overrides in SETUPS.items():
-            c = load_config(CONFIG, [f"occluder.search={BOX}", f"simulate.seed={seed}", *overrides])
+        for name, (path, overrides) in SETUPS.items():
+            c = load_config(path, [f"occluder.search={BOX}", f"simulate.seed={seed}", *overrides])
+            y = sim.photo - sim.ambient_frame if c.simulate.ambient_frame else sim.photo
             g = build_geometry(c)
             t0 = time.perf_counter()
-            loc = localize(sim.photo, g, occ, search_box(c), **localize_options(c))
+            loc = localize(y, g, occ, search_box(c), **localize_options(c))
             t1 = time.perf_counter()
-            ref = refine(sim.photo, g, occ, loc.position, **refine_options(c))
+            ref = refine(y, g, occ, loc.position, **refine_options(c))
             t2 = time.perf_counter()
-            own = refine(sim.photo, g, occ, torch.from_numpy(TRUTH[None].copy()), **refine_options(c))
+            own = refine(y, g, occ, torch.from_numpy(TRUTH[None].copy()), **refine_options(c))
             rows.append(
                 dict(
                     seed=seed,
@@ -118,7 +134,10 @@ def main() -> None:
                 f"({r['t_localize']:.0f} + {r['t_refine']:.0f} s)",
                 flush=True,
             )
-        redraws += _redraws(cfg, sim, args.redraws)
+        for name in REDRAWN:
+            path, overrides = SETUPS[name]
+            c = load_config(path, [f"occluder.search={BOX}", f"simulate.seed={seed}", *overrides])
+            redraws += _redraws(c, sim, args.redraws, name)
     cols = ["seed", "setup", "loc_mm", "refined_mm", "from_truth_mm", "t_localize", "t_refine"]
     print(f"\nSBR 1, box centre 2 cm off ({machine()})")
     print_table(rows, cols, {c: ".1f" for c in cols[2:]})
@@ -129,12 +148,17 @@ def main() -> None:
             f"median from the truth {np.median([r['from_truth_mm'] for r in mine]):.1f} mm"
         )
     if redraws:
-        print(f"\nShipped setup on {args.redraws} more noise draws per layout")
+        print(f"\n{' and '.join(REDRAWN)} on {args.redraws} more noise draws per layout")
         fmt = {"loc_mm": ".1f", "refined_mm": ".1f", "ambiguity_mm": ".1f"}
-        print_table(redraws, ["seed", "noise", "loc_mm", "refined_mm", "ambiguity_mm"], fmt)
-        ok = sum(r["refined_mm"] <= 5.0 for r in redraws)
-        print(f"within 5 mm: {ok} of {len(redraws)}")
-    both = [r for r in rows if r["setup"] == "profile, bg 6"] + redraws
+        print_table(redraws, ["setup", "seed", "noise", "loc_mm", "refined_mm", "ambiguity_mm"], fmt)
+    for name in REDRAWN:
+        mine = [r for r in rows if r["setup"] == name] + [r for r in redraws if r["setup"] == name]
+        ok = sum(r["refined_mm"] <= 5.0 for r in mine)
+        med = np.median([r["refined_mm"] for r in mine])
+        print(f"{name}: {ok} of {len(mine)} photos within 5 mm, median {med:.1f} mm")
+    both = [r for r in rows if r["setup"] == "profile, bg 6"] + [
+        r for r in redraws if r["setup"] == "profile, bg 6"
+    ]
     flagged = [r for r in both if r["ambiguity_mm"] > 2.0]
     misses = [r for r in both if r["refined_mm"] > 5.0]
     print(
@@ -145,26 +169,41 @@ def main() -> None:
     ripple = _ripple(seeds[0])
     write_json(
         "ambient_localization.json",
-        dict(rows=rows, redraws=redraws, truth=TRUTH.tolist(), box=BOX, setups=SETUPS, ripple=ripple),
+        dict(
+            rows=rows,
+            redraws=redraws,
+            truth=TRUTH.tolist(),
+            box=BOX,
+            setups={k: [p.name, o] for k, (p, o) in SETUPS.items()},
+            ripple=ripple,
+        ),
     )
     _plot(rows, seeds, redraws)
     _plot_ripple(ripple)
 
 
-def _redraws(cfg, sim, n: int) -> list[dict]:
-    """The shipped setup on ``n`` fresh noise draws of ``sim``'s clean photo and lamps."""
+def _redraws(cfg, sim, n: int, name: str) -> list[dict]:
+    """Setup ``name`` (config ``cfg``) on ``n`` fresh noise draws of ``sim``'s clean photo and lamps
+    (and of its ambient frame, when ``cfg`` takes one: photo minus frame does not depend on the
+    lamps, so there each layout draws its own noise, seeds 100 (layout + 1) + 11, ...)."""
     g, occ = build_geometry(cfg), build_occluder(cfg)
+    base = 100 * (cfg.simulate.seed + 1) + 11 if cfg.simulate.ambient_frame else 11
     out = []
     for k in range(n):
-        gen = torch.Generator().manual_seed(11 + k)
+        gen = torch.Generator().manual_seed(base + k)
         noise = sim.sigma * torch.randn(sim.clean.shape, generator=gen, dtype=sim.clean.dtype)
         y = sim.clean + sim.ambient + noise
+        if cfg.simulate.ambient_frame:
+            y = y - (
+                sim.ambient + sim.sigma * torch.randn(sim.clean.shape, generator=gen, dtype=sim.clean.dtype)
+            )
         loc = localize(y, g, occ, search_box(cfg), **localize_options(cfg))
         ref = refine(y, g, occ, loc.position, **refine_options(cfg))
         out.append(
             dict(
+                setup=name,
                 seed=cfg.simulate.seed,
-                noise=11 + k,
+                noise=base + k,
                 loc_mm=_err(loc.position),
                 refined_mm=_err(ref.position),
                 offset_mm=(1e3 * (ref.position[0, :3].numpy() - TRUTH)).tolist(),
@@ -172,7 +211,9 @@ def _redraws(cfg, sim, n: int) -> list[dict]:
             )
         )
         r = out[-1]
-        print(f"layout {r['seed']}, noise {r['noise']}: {r['loc_mm']:.1f} -> {r['refined_mm']:.1f} mm")
+        print(
+            f"{name}, layout {r['seed']}, noise {r['noise']}: {r['loc_mm']:.1f} -> {r['refined_mm']:.1f} mm"
+        )
     return out
 
 
@@ -244,15 +285,16 @@ def _plot(rows, seeds, redraws) -> None:
                 alpha=alpha,
                 label=f"{name}: {label}",
             )
-    if redraws:  # the shipped setup's refined error on the other noise draws, beside its bar
-        j, k = len(SETUPS) - 1, 1
-        xs = [seeds.index(r["seed"]) + (j * len(keys) + k) * w for r in redraws]
-        ax.scatter(
-            xs, [r["refined_mm"] for r in redraws], s=12, color="k", zorder=3, label="other noise draws"
-        )
+    for name in REDRAWN:  # the refined error on the other noise draws, beside the setup's bar
+        j, k = list(SETUPS).index(name), 1
+        mine = [r for r in redraws if r["setup"] == name]
+        xs = [seeds.index(r["seed"]) + (j * len(keys) + k) * w for r in mine]
+        label = "other noise draws" if name == REDRAWN[0] else None
+        ax.scatter(xs, [r["refined_mm"] for r in mine], s=12, color="k", zorder=3, label=label)
     ax.axhline(5, color="k", lw=0.6, ls=":")
+    ax.set_yscale("log")
     ax.set_xticks(np.arange(len(seeds)) + 0.4 - w / 2, [f"layout {s}" for s in seeds])
-    ax.set_ylabel("occluder error [mm]")
+    ax.set_ylabel("occluder error [mm] (log)")
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.set_title("SBR 1 (three random lamps), search box centre 2 cm off; target 5 mm", fontsize=9)
     fig.tight_layout()

@@ -10,7 +10,9 @@ refined pose, and seconds per stage. Setups:
 * ``published box``: the published coarse search box x [0.1, 0.6], y [0.1, 0.6], z [0, 0.3];
 * ``12 cm box``: ``configs/paper_synthetic.yaml`` as shipped (truth between grid points);
 * ``offset, SBR 1``: ``configs/ambient.yaml`` (ambient light at SBR 1), a 10 cm box whose centre
-  is 2 cm from the truth.
+  is 2 cm from the truth;
+* ``offset, SBR 1, ambient frame``: the same photo minus an ambient frame (the lamps alone, their
+  own noise), ``configs/ambient_frame.yaml`` (the dark-room settings), the same box.
 
 Run:  python experiments/table1.py [--quick]   (--quick: 50^2 only)
 Writes results/table1.json and results/table1.png.
@@ -63,6 +65,7 @@ SETUPS = {
     ),
     "12 cm box": ("paper_synthetic.yaml", []),
     "offset, SBR 1": ("ambient.yaml", [f"occluder.search={_box(TRUTH + OFFSET, 0.05)}"]),
+    "offset, SBR 1, ambient frame": ("ambient_frame.yaml", [f"occluder.search={_box(TRUTH + OFFSET, 0.05)}"]),
 }
 
 
