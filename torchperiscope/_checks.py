@@ -45,7 +45,8 @@ def check_shape(x: torch.Tensor, dims: Sequence[str | int], name: str) -> dict[s
             bound[d] = s
             ok = True
         if not ok:
-            raise PeriscopeError(f"{name}: expected shape {spec} with {bound}, got {tuple(x.shape)}")
+            sizes = f" with {bound}" if bound else ""
+            raise PeriscopeError(f"{name}: expected shape {spec}{sizes}, got {tuple(x.shape)}")
     return bound
 
 

@@ -721,7 +721,8 @@ def pose_crb(
         )
         S1 += [((plus(f, th) - minus(f, th)) / (2 * step))[0].reshape(C, M, 1) for plus, minus in moved]
         S1 = torch.cat(S1, -1) if S1 else torch.zeros(C, M, 0, dtype=torch.float64, device=pose.device)
-        J, S1 = _project_out(_orth(S0), J), _project_out(_orth(S0), S1)
+        U0 = _orth(S0)
+        J, S1 = _project_out(U0, J), _project_out(U0, S1)
         U1 = _orth(S1.reshape(C * M, -1))
         J = _project_out(U1, J.reshape(C * M, P))
         fisher[b] = J.T @ J / sigma**2
