@@ -99,14 +99,63 @@ def main() -> None:
                         f"{r['seconds']:.0f} s",
                         flush=True,
                     )
+    frames = _frame_rows(sim, g0, occ, pose, truth, photo_res)
     print(f"\nPose CRB, Table 1 card, SBR 1 noise (sigma {sim.sigma:.3g} per 126^2 pixel); {machine()}")
     cols = ["wall", "scene", "background", "placement", "sd_x_mm", "sd_y_mm", "sd_z_mm", "p_within"]
     print_table(rows, cols, {c: ".2f" for c in cols[4:]})
+    print("\nWith an ambient frame subtracted (the noise of both frames), scene free, placement free")
+    print_table(frames, ["wall", "scene", "frame", *cols[4:]], {c: ".2f" for c in cols[4:]})
     write_json(
         "ambient_crb.json",
-        dict(rows=rows, truth=TRUTH.tolist(), sigma_126=sim.sigma, radius_m=RADIUS, config=str(CONFIG.name)),
+        dict(
+            rows=rows,
+            frames=frames,
+            truth=TRUTH.tolist(),
+            sigma_126=sim.sigma,
+            radius_m=RADIUS,
+            config=str(CONFIG.name),
+        ),
     )
     _plot(rows)
+
+
+def _frame_rows(sim, g0, occ, pose, truth, photo_res) -> list[dict]:
+    """The bound after subtracting an ambient frame: twice the noise variance, a free constant per
+    channel, and the frame's lamp light either exact or with a free amplitude per channel (the
+    lamps drifted between the exposures)."""
+    out = []
+    for wall in WALLS:
+        sigma = math.sqrt(2) * sim.sigma * photo_res / wall
+        lamps = area_resample(sim.ambient, (wall, wall))[0][:, None]  # (C, 1, H, W)
+        for n in (16, 32):
+            g = g0.with_resolution(scene=(n, n), wall=(wall, wall))
+            f = area_resample(truth, (n, n))
+            for label, extra in (("exact", None), ("free amplitude", lamps)):
+                res = pose_crb(
+                    g,
+                    occ,
+                    pose,
+                    f,
+                    sigma,
+                    background=0,
+                    free_scene=True,
+                    gain=False,
+                    nuisance=extra,
+                    width=0.5,
+                )
+                sd = 1e3 * res.std[0]
+                out.append(
+                    dict(
+                        wall=f"{wall}^2",
+                        scene=f"free {n}^2",
+                        frame=label,
+                        sd_x_mm=float(sd[0]),
+                        sd_y_mm=float(sd[1]),
+                        sd_z_mm=float(sd[2]),
+                        p_within=float(res.within(RADIUS)[0]),
+                    )
+                )
+    return out
 
 
 def _plot(rows) -> None:

@@ -425,6 +425,17 @@ def test_pose_crb_nuisances_match_the_inverse_of_the_full_fisher(gen, free_scene
     assert bool((res.std > known.std).all())
 
 
+def test_pose_crb_nuisance_images_are_free_per_channel(gen):
+    """Wall images given as ``nuisance`` cost what the same polynomial as ``background`` costs."""
+    f, _ = _pose_problem(gen)
+    poly = polynomial_basis(18, 17, 2)[None].expand(2, -1, -1, -1)  # (C, 6, H, W)
+    by_degree = pose_crb(POSE_G, card(0.05), POSE, f, 0.01, background=2)
+    by_image = pose_crb(POSE_G, card(0.05), POSE, f, 0.01, background=None, nuisance=poly)
+    torch.testing.assert_close(by_image.covariance, by_degree.covariance, rtol=1e-8, atol=0)
+    with pytest.raises(PeriscopeError, match="nuisance: expected shape"):
+        pose_crb(POSE_G, card(0.05), POSE, f, 0.01, nuisance=poly[:1])
+
+
 def test_pose_crb_within_is_the_rayleigh_probability():
     s = 0.002
     cov = torch.diag(torch.tensor([s**2, 1e-12, s**2], dtype=torch.float64))[None]

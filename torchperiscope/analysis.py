@@ -609,6 +609,7 @@ def pose_crb(
     shift: bool = True,
     background: int | None = 6,
     free_scene: bool = False,
+    nuisance: torch.Tensor | None = None,
     quadrature: int = 2,
     width: float = 0.5,
     emitter=(0.0, 0.0),
@@ -640,6 +641,8 @@ def pose_crb(
         scene: (B | 1, C, h, w) linear radiance, scene convention.
         sigma: noise standard deviation per pixel at ``geometry.wall.resolution`` (binning k x k
             pixels divides it by k), in the units of the rendered photo.
+        nuisance: optional (C, K, H, W) more wall images per channel with free amplitudes (e.g. an
+            ambient frame whose brightness may have drifted).
         quadrature, emitter: transport model (:class:`~torchperiscope.transport.Transport`).
 
     Returns:
@@ -673,6 +676,13 @@ def pose_crb(
     step = check_positive(step, "step")
     if background is not None and (not isinstance(background, int) or background < 0):
         raise PeriscopeError(f"background: expected None or an integer degree >= 0, got {background!r}")
+    H, W = geometry.wall.resolution
+    C = dims["C"]
+    extra = torch.zeros(C, 0, H * W, dtype=torch.float64, device=pose.device)
+    if nuisance is not None:
+        check_shape(nuisance, [C, "K", H, W], "nuisance")
+        check_finite(nuisance, "nuisance")
+        extra = nuisance.to(device=pose.device, dtype=torch.float64).flatten(-2)
     scene = scene.to(device=pose.device, dtype=torch.float64)
     kw = dict(
         quadrature=quadrature,
@@ -694,8 +704,6 @@ def pose_crb(
         if shift
         else []
     )
-    H, W = geometry.wall.resolution
-    C = dims["C"]
     basis = (
         polynomial_basis(H, W, background, True, torch.float64, pose.device).reshape(-1, H * W).T
         if background is not None
@@ -703,6 +711,7 @@ def pose_crb(
     )
     M = H * W
     eye = torch.eye(P, dtype=torch.float64, device=pose.device)
+    eye_c = torch.eye(C, dtype=torch.float64, device=pose.device)
     fisher = torch.zeros(B, P, P, dtype=torch.float64, device=pose.device)
     nuis = 0
     for b in range(B):
@@ -713,14 +722,14 @@ def pose_crb(
         ).reshape(C, M, P)
         # nuisances shared by the channels' blocks (the background; the scene's patches when free) ...
         S0 = torch.cat([basis, T.matrix(th)[0]], 1) if free_scene else basis
-        # ... and those coupling or singling out channels (C, M, k1): the gains, the common shift
-        S1 = (
-            [T(f, th)[0].reshape(C, M, 1) * torch.eye(C, dtype=torch.float64, device=pose.device)[:, None, :]]
-            if gain
-            else []
-        )
+        # ... and those coupling or singling out channels (C, M, k1): the gains and ``nuisance``
+        # images (one channel each), the common shift
+        own = extra.mT  # (C, M, K) images that each weigh on their own channel only
+        if gain:
+            own = torch.cat([T(f, th)[0].reshape(C, M, 1), own], -1)
+        S1 = [(own[..., None] * eye_c[:, None, None, :]).reshape(C, M, -1)]
         S1 += [((plus(f, th) - minus(f, th)) / (2 * step))[0].reshape(C, M, 1) for plus, minus in moved]
-        S1 = torch.cat(S1, -1) if S1 else torch.zeros(C, M, 0, dtype=torch.float64, device=pose.device)
+        S1 = torch.cat(S1, -1)
         U0 = _orth(S0)
         J, S1 = _project_out(U0, J), _project_out(U0, S1)
         U1 = _orth(S1.reshape(C * M, -1))
