@@ -94,8 +94,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="0,1,2,3", help="lamp layouts (simulate.seed), comma-separated")
     ap.add_argument("--redraws", type=int, default=0, help="extra noise draws per layout (REDRAWN setups)")
+    ap.add_argument("--drift", action="store_true", help="only the ambient frame under lamp drift")
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
+    if args.drift:
+        return _drift(seeds)
     rows, redraws = [], []
     for seed in seeds:
         # the frame config simulates the same photo as configs/ambient.yaml, and the frame after it
@@ -180,6 +183,39 @@ def main() -> None:
     )
     _plot(rows, seeds, redraws)
     _plot_ripple(ripple)
+
+
+def _drift(seeds) -> None:
+    """The ambient-frame setup with the frame's lamps dimmer by ``e`` (its noise unchanged)."""
+    rows = []
+    for seed in seeds:
+        base = [f"occluder.search={BOX}", f"simulate.seed={seed}"]
+        sim, _, _ = simulate_from_config(load_config(FRAME, base))
+        noise = sim.ambient_frame - sim.ambient
+        for e in (0.0, 0.01, 0.03, 0.1):
+            y = sim.photo - ((1 - e) * sim.ambient + noise)
+            for bg in (0, 2):
+                c = load_config(FRAME, [*base, f"localize.background={bg}", f"solver.background={bg}"])
+                g, occ = build_geometry(c), build_occluder(c)
+                loc = localize(y, g, occ, search_box(c), **localize_options(c))
+                ref = refine(y, g, occ, loc.position, **refine_options(c))
+                rows.append(
+                    dict(
+                        seed=seed,
+                        drift=e,
+                        background=bg,
+                        loc_mm=_err(loc.position),
+                        refined_mm=_err(ref.position),
+                    )
+                )
+                r = rows[-1]
+                what = f"layout {seed}, drift {e:.0%}, background {bg}"
+                print(f"{what}: {r['loc_mm']:.1f} -> {r['refined_mm']:.1f} mm")
+    print(f"\nAmbient frame under lamp drift ({machine()})")
+    print_table(
+        rows, ["seed", "drift", "background", "loc_mm", "refined_mm"], {"loc_mm": ".1f", "refined_mm": ".1f"}
+    )
+    write_json("ambient_drift.json", dict(rows=rows, truth=TRUTH.tolist(), box=BOX))
 
 
 def _redraws(cfg, sim, n: int, name: str) -> list[dict]:
