@@ -22,6 +22,7 @@ occluder:
 photo:
   path: null                      # simulated
   ambient: null                   # simulated here (simulate.ambient_frame); for a photo, its ambient frame
+  ambient_drift: false            # true: the frame's channels also a free nuisance (lights that drift; costs accuracy when they do not)
   resolution: [126, 126]
   corners: null
   white_balance: null

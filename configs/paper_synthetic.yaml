@@ -20,6 +20,7 @@ occluder:
 photo:
   path: null                      # simulated
   ambient: null                   # an ambient frame (same camera and exposure, the hidden scene dark), subtracted
+  ambient_drift: false            # true: the frame's channels also a free nuisance (lights that drift; costs accuracy when they do not)
   resolution: [126, 126]
   corners: null
   white_balance: null

@@ -108,13 +108,14 @@ def main() -> None:
         for name, (path, overrides) in SETUPS.items():
             c = load_config(path, [f"occluder.search={BOX}", f"simulate.seed={seed}", *overrides])
             y = sim.photo - sim.ambient_frame if c.simulate.ambient_frame else sim.photo
+            fk = _frame_kw(c, sim.ambient_frame)
             g = build_geometry(c)
             t0 = time.perf_counter()
-            loc = localize(y, g, occ, search_box(c), **localize_options(c))
+            loc = localize(y, g, occ, search_box(c), **fk, **localize_options(c))
             t1 = time.perf_counter()
-            ref = refine(y, g, occ, loc.position, **refine_options(c))
+            ref = refine(y, g, occ, loc.position, **fk, **refine_options(c))
             t2 = time.perf_counter()
-            own = refine(y, g, occ, torch.from_numpy(TRUTH[None].copy()), **refine_options(c))
+            own = refine(y, g, occ, torch.from_numpy(TRUTH[None].copy()), **fk, **refine_options(c))
             rows.append(
                 dict(
                     seed=seed,
@@ -186,36 +187,51 @@ def main() -> None:
 
 
 def _drift(seeds) -> None:
-    """The ambient-frame setup with the frame's lamps dimmer by ``e`` (its noise unchanged)."""
+    """The ambient-frame setup with the frame's lamps dimmer by ``e`` (its noise unchanged): the
+    frame subtracted only (the shipped ``photo.ambient_drift: false``; also with a free quadratic),
+    or its channels a free nuisance too (``true``)."""
+    variants = {
+        "subtracted, constant": ([], 0),
+        "subtracted, quadratic": ([], 2),
+        "free amplitude, constant": (["photo.ambient_drift=true"], 0),
+    }
     rows = []
     for seed in seeds:
         base = [f"occluder.search={BOX}", f"simulate.seed={seed}"]
         sim, _, _ = simulate_from_config(load_config(FRAME, base))
         noise = sim.ambient_frame - sim.ambient
         for e in (0.0, 0.01, 0.03, 0.1):
-            y = sim.photo - ((1 - e) * sim.ambient + noise)
-            for bg in (0, 2):
-                c = load_config(FRAME, [*base, f"localize.background={bg}", f"solver.background={bg}"])
+            frame = (1 - e) * sim.ambient + noise
+            for name, (over, bg) in variants.items():
+                c = load_config(FRAME, [*base, *over, f"localize.background={bg}"])
                 g, occ = build_geometry(c), build_occluder(c)
-                loc = localize(y, g, occ, search_box(c), **localize_options(c))
-                ref = refine(y, g, occ, loc.position, **refine_options(c))
+                kw = _frame_kw(c, frame)
+                loc = localize(sim.photo - frame, g, occ, search_box(c), **kw, **localize_options(c))
+                ref = refine(sim.photo - frame, g, occ, loc.position, **kw, **refine_options(c))
                 rows.append(
                     dict(
                         seed=seed,
                         drift=e,
-                        background=bg,
+                        variant=name,
                         loc_mm=_err(loc.position),
                         refined_mm=_err(ref.position),
                     )
                 )
                 r = rows[-1]
-                what = f"layout {seed}, drift {e:.0%}, background {bg}"
+                what = f"layout {seed}, drift {e:.0%}, {name}"
                 print(f"{what}: {r['loc_mm']:.1f} -> {r['refined_mm']:.1f} mm")
     print(f"\nAmbient frame under lamp drift ({machine()})")
     print_table(
-        rows, ["seed", "drift", "background", "loc_mm", "refined_mm"], {"loc_mm": ".1f", "refined_mm": ".1f"}
+        rows, ["seed", "drift", "variant", "loc_mm", "refined_mm"], {"loc_mm": ".1f", "refined_mm": ".1f"}
     )
     write_json("ambient_drift.json", dict(rows=rows, truth=TRUTH.tolist(), box=BOX))
+
+
+def _frame_kw(cfg, frame) -> dict:
+    """The ambient frame's channels as free nuisance images when ``cfg`` takes a frame and
+    ``photo.ambient_drift`` is on (as the pipeline does)."""
+    take = cfg.simulate.ambient_frame and cfg.photo.ambient_drift
+    return dict(nuisance=frame) if take else {}
 
 
 def _redraws(cfg, sim, n: int, name: str) -> list[dict]:
@@ -229,12 +245,14 @@ def _redraws(cfg, sim, n: int, name: str) -> list[dict]:
         gen = torch.Generator().manual_seed(base + k)
         noise = sim.sigma * torch.randn(sim.clean.shape, generator=gen, dtype=sim.clean.dtype)
         y = sim.clean + sim.ambient + noise
+        fk = {}
         if cfg.simulate.ambient_frame:
-            y = y - (
-                sim.ambient + sim.sigma * torch.randn(sim.clean.shape, generator=gen, dtype=sim.clean.dtype)
+            frame = sim.ambient + sim.sigma * torch.randn(
+                sim.clean.shape, generator=gen, dtype=sim.clean.dtype
             )
-        loc = localize(y, g, occ, search_box(cfg), **localize_options(cfg))
-        ref = refine(y, g, occ, loc.position, **refine_options(cfg))
+            y, fk = y - frame, _frame_kw(cfg, frame)
+        loc = localize(y, g, occ, search_box(cfg), **fk, **localize_options(cfg))
+        ref = refine(y, g, occ, loc.position, **fk, **refine_options(cfg))
         out.append(
             dict(
                 setup=name,

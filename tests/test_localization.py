@@ -250,6 +250,36 @@ def test_scores_are_batched_over_photos_and_poses(photo):
     assert both.score.shape == (2, 3) and both.channel.shape == (2, 3, 3)
 
 
+def test_nuisance_images_are_projected_out_of_the_score(photo):
+    """A wall image added to each channel with any amplitude leaves the score unchanged once it is
+    a ``nuisance`` (per photo: a batch of two photos with their own images = each photo alone)."""
+    g, y = photo
+    gm = g.with_resolution(scene=(8, 8), wall=(16, 16))
+    P = torch.tensor([TRUTH, (0.50, 0.55, 0.28)], dtype=torch.float64)
+    gen = torch.Generator().manual_seed(5)
+    lamps = torch.rand(2, 3, *y.shape[-2:], generator=gen, dtype=torch.float64)
+    y2 = torch.cat([y, y.flip(-1)])
+    amp = torch.tensor([[0.3, -0.2, 0.5], [1.0, 0.1, -0.4]], dtype=torch.float64)[..., None, None]
+    lit = y2 + amp * lamps.mean(1, keepdim=True) * float(y.mean())
+    kw = dict(method="profile", background=0, nuisance=lamps.mean(1, keepdim=True))
+    clean = localization_score(y2, gm, card(0.05), P, **kw).score
+    torch.testing.assert_close(
+        localization_score(lit, gm, card(0.05), P, **kw).score, clean, rtol=1e-9, atol=1e-6
+    )
+    alone = localization_score(y2[1:], gm, card(0.05), P, **{**kw, "nuisance": kw["nuisance"][1:]}).score
+    torch.testing.assert_close(clean[1:], alone, rtol=1e-12, atol=1e-9)
+    plain = localization_score(lit, gm, card(0.05), P, method="profile", background=0).score
+    assert float((plain - clean).abs().max()) > 1.0  # without the nuisance the lamps do change it
+    with pytest.raises(PeriscopeError, match="nuisance: expected batch 1 or 2"):
+        localization_score(
+            y2,
+            gm,
+            card(0.05),
+            P,
+            nuisance=lamps[:, None].expand(2, 3, 3, -1, -1).reshape(6, 3, *y.shape[-2:]),
+        )
+
+
 def test_a_photo_without_shadow_information_warns():
     g = d11((10, 10), (32, 32))
     with pytest.warns(UserWarning, match="no clear occluder shadow"):

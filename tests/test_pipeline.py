@@ -140,10 +140,17 @@ def test_photo_stage_subtracts_an_ambient_frame(tmp_path):
     bad = replace(cfg, photo=replace(cfg.photo, ambient=str(tmp_path / "small.npy")))
     with pytest.raises(PeriscopeError, match=r"small.npy: resolution \(21, 21\) exceeds"):
         pipeline._stage_photo({"cfg": bad})
-    sim_cfg = tiny(tmp_path / "s", ["simulate.sbr=1.0", "simulate.ambient_frame=true"])
+    assert "ambient" not in out  # subtracted only, by default
+    drifting = replace(cfg, photo=replace(cfg.photo, ambient_drift=True))
+    frame = pipeline._stage_photo({"cfg": drifting})["ambient"]  # a free nuisance too
+    assert torch.equal(frame, torch.from_numpy(dark).permute(2, 0, 1))
+    sim_cfg = tiny(
+        tmp_path / "s", ["simulate.sbr=1.0", "simulate.ambient_frame=true", "photo.ambient_drift=true"]
+    )
     sim_out = pipeline._stage_photo({"cfg": sim_cfg})
     sim, _, _ = pipeline.simulate_from_config(sim_cfg)
     torch.testing.assert_close(sim_out["photo"], (sim.photo - sim.ambient_frame)[0].float())
+    torch.testing.assert_close(sim_out["ambient"], sim.ambient_frame[0].float())
     assert abs(sim_out["meta"]["sbr_measured"] - 1.0) < 0.05
 
 
@@ -257,27 +264,37 @@ def test_device_cpu_tensors():
     assert cfg.model.torch_device() == torch.device("cpu")
 
 
+SMALL_SEARCH = [
+    "scene.resolution=[12, 12]",
+    "photo.resolution=[63, 63]",
+    "simulate.resolution=[40, 40]",
+    "simulate.photo_resolution=[126, 126]",
+    "simulate.quadrature=4",
+    "model.quadrature=2",
+    "solver.iterations=60",
+    "localize.grid=[5, 5, 5]",
+    "refine.widths=[0.5]",
+    "refine.scene_resolutions=[[16, 16]]",
+    "refine.wall_resolutions=[[32, 32]]",
+    "refine.iterations=[4]",
+]
+
+
+def test_run_with_a_drifting_ambient_frame(tmp_path):
+    """SBR 1, an ambient frame, and its channels a free nuisance in every stage (photo.ambient_drift)."""
+    extra = ["simulate.sbr=1.0", "simulate.ambient_frame=true", "photo.ambient_drift=true"]
+    cfg = load_config(
+        CONFIGS / "paper_synthetic.yaml", [*SMALL_SEARCH, *extra, f"output.dir={tmp_path / 'r'}"]
+    )
+    res = pipeline.run(cfg, tmp_path / "r")
+    assert res["localization"]["reliable"] and res["metrics"]["occluder_error_m"] < 0.015
+    assert np.isfinite(res["metrics"]["tikhonov"]["psnr"])
+
+
 def test_run_localizes_and_refines_when_a_search_box_is_given(tmp_path):
     """Search box -> localize -> refine: the estimate, its score contrast, per-stage positions and the
     score map land in result.json and the figures (a small photo: coarse accuracy only)."""
-    cfg = load_config(
-        CONFIGS / "paper_synthetic.yaml",
-        [
-            "scene.resolution=[12, 12]",
-            "photo.resolution=[63, 63]",
-            "simulate.resolution=[40, 40]",
-            "simulate.photo_resolution=[126, 126]",
-            "simulate.quadrature=4",
-            "model.quadrature=2",
-            "solver.iterations=60",
-            "localize.grid=[5, 5, 5]",
-            "refine.widths=[0.5]",
-            "refine.scene_resolutions=[[16, 16]]",
-            "refine.wall_resolutions=[[32, 32]]",
-            "refine.iterations=[4]",
-            f"output.dir={tmp_path / 'r'}",
-        ],
-    )
+    cfg = load_config(CONFIGS / "paper_synthetic.yaml", [*SMALL_SEARCH, f"output.dir={tmp_path / 'r'}"])
     res = json.loads(json.dumps(pipeline.run(cfg, tmp_path / "r"), default=str))
     loc = res["localization"]
     assert loc["localized"] and loc["reliable"] and loc["score_contrast"] > 10

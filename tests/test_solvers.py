@@ -545,6 +545,28 @@ def test_background_nuisance_is_ignored_exactly(gen):
         tv_fista(op, y, 0.01, background=-1)
 
 
+def test_nuisance_images_are_ignored_exactly(gen):
+    """Wall images given as ``nuisance`` (one set per photo) with any amplitude per photo and
+    channel change nothing, in TV-FISTA and in the closed forms."""
+    op, y, _ = _setup(gen, noise=0.02)
+    frames = torch.rand(2, 3, H, W, generator=gen, dtype=F64)  # e.g. each photo's ambient frame
+    amp = torch.randn(2, 3, 3, generator=gen, dtype=F64)  # (photo, channel, image)
+    y2 = y + torch.einsum("bck,bkhw->bchw", amp, frames)
+    common = {"nuisance": frames, "max_iter": 3000, "tol": 1e-12}
+    f1, h1 = tv_fista(op, y, 0.01, **common)
+    f2, h2 = tv_fista(op, y2, 0.01, **common)
+    assert h1.converged and h2.converged
+    torch.testing.assert_close(f2, f1, rtol=0, atol=1e-8 * float(f1.abs().max()))
+    n1 = NormalEquations(op, y, nuisance=frames)(1e-3)
+    torch.testing.assert_close(
+        NormalEquations(op, y2, nuisance=frames)(1e-3), n1, rtol=0, atol=1e-9 * float(n1.abs().max())
+    )
+    with pytest.raises(PeriscopeError, match="nuisance: expected shape"):
+        tv_fista(op, y, 0.01, nuisance=frames[:, :, :-1])
+    with pytest.raises(PeriscopeError, match="nuisance: expected batch 1 or 2"):
+        tv_fista(op, y, 0.01, nuisance=torch.cat([frames, frames]))
+
+
 def test_background_model_recovers_the_scene_under_lamp_light():
     """Ambient light from lamps (not a polynomial) at SBR 0.5, same camera noise (45 dB of the
     signal), the finer simulation of the quality test: differencing alone loses several dB,

@@ -300,10 +300,15 @@ class PhotoConfig(_Section):
     """Photo input (see :func:`torchperiscope.camera.load_photo`); ``path`` None when simulating.
     ``ambient``: an optional ambient frame -- the same camera, exposure and framing with the hidden
     scene dark -- loaded like the photo and subtracted from it (a measured ambient field instead of
-    a fitted one; then the dark-room settings apply, configs/ambient_frame.yaml)."""
+    a fitted one; then the dark-room settings apply, configs/ambient_frame.yaml). ``ambient_drift``:
+    when the frame's light may differ from the photo's by a factor per channel (lamps that drift,
+    exposure), its channel images are also a free nuisance of the localization and the solvers
+    (true); false (the default) only subtracts it, which is more accurate when the lights are
+    steady (experiments/ambient_localization.py --drift)."""
 
     path: str | None = _value(None, _optional(_photo_path))
     ambient: str | None = _value(None, _optional(_photo_path))
+    ambient_drift: bool = _value(False, _bool)
     resolution: tuple[int, int] = _value((126, 126), _resolution)
     corners: tuple[tuple[float, float], ...] | None = _value(
         None, _optional(_tuple(_tuple(_number, 2, "[x, y]"), 4, "4 pixel positions [x, y] (TL, TR, BR, BL)"))

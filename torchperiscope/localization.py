@@ -170,7 +170,7 @@ class _Data:
         return -div2d(grad2d(X) * (we * we))
 
 
-def _prepare(photo, valid, wall_res, differencing: bool, background: int | None) -> _Data:
+def _prepare(photo, valid, wall_res, differencing: bool, background: int | None, nuisance=None) -> _Data:
     y, w = _bin_masked(photo, valid, wall_res)
     B, C, H, W = y.shape
     M = H * W
@@ -178,9 +178,18 @@ def _prepare(photo, valid, wall_res, differencing: bool, background: int | None)
         basis = torch.zeros(0, H, W, dtype=y.dtype, device=y.device)
     else:
         basis = polynomial_basis(H, W, int(background), not differencing, y.dtype, y.device)
+    extra = None
+    if nuisance is not None:  # (B | 1, K, H, W) at the model wall; one mask group per photo when B
+        extra = area_resample(nuisance.to(y.dtype), (H, W))
+        if extra.shape[0] > 1 and w.shape[0] == 1:
+            w = w.expand(B, -1, -1, -1)
     Us, ms, ybars, yys, yts, Qs = [], [], [], [], [], []
     for b in range(w.shape[0]):
         wb = w[b, 0]
+        if extra is not None:
+            basis_b = torch.cat([basis, extra[b if extra.shape[0] > 1 else 0]])
+        else:
+            basis_b = basis
         if differencing:
             we = edge_weights(wb)
             t = lambda X, we=we: (grad2d(X) * we).flatten(-3)  # noqa: E731
@@ -190,8 +199,8 @@ def _prepare(photo, valid, wall_res, differencing: bool, background: int | None)
             t = lambda X, wb=wb: (X * wb).flatten(-2)  # noqa: E731
             tT = lambda Z, wb=wb: Z.reshape(*Z.shape[:-1], H, W).mul(wb).flatten(-2)  # noqa: E731
             rows = int((wb > 0).sum())
-        if basis.shape[0]:  # the solver's nuisance projector, in the transformed data space
-            tb = t(basis)  # (nb, m)
+        if basis_b.shape[0]:  # the solver's nuisance projector, in the transformed data space
+            tb = t(basis_b)  # (nb, m)
             Q = Complement(tb, tb.shape[1:]).Q  # (m, nb), dependent directions zeroed
             Q = Q[:, Q.abs().amax(0) > 0]
         else:
@@ -420,6 +429,7 @@ def localization_score(
     method: str = "evidence",
     differencing: bool = False,
     background: int | None = 0,
+    nuisance: torch.Tensor | None = None,
     alpha: float = 0.1,
     rank: int = 10,
     threshold: float | None = None,
@@ -443,6 +453,9 @@ def localization_score(
             or the published rule when ``threshold`` is given).
         differencing: score ``D y`` against ``D A`` (eq. 11's differencing) instead of ``y``.
         background: degree of the polynomial background projected out (None: none).
+        nuisance: optional (B | 1, K, H0, W0) wall images at the photo's resolution with free
+            coefficients per photo and channel, projected out with the background (e.g. an
+            ambient frame's channels, whose brightness may have drifted since the photo).
         alpha: prior precision relative to the data (evidence), > 0.
         quadrature, visibility, width, emitter: transport model (``width`` in model wall pixels).
         chunk: candidates per batch (default: bounded memory).
@@ -461,9 +474,14 @@ def localization_score(
         raise PeriscopeError(f"poses: expected (P, 3) or ({B}, P, 3), got {tuple(poses.shape)}")
     cache = {} if _cache is None else _cache  # its _PHOTO_ENTRIES belong to this photo batch
     photo = photo.to(torch.float64)
-    key = ("data", geometry, differencing, background)
+    if nuisance is not None:
+        check_shape(nuisance, ["*", "K", *photo.shape[-2:]], "nuisance")
+        check_finite(nuisance, "nuisance")
+        if nuisance.shape[0] not in (1, B):
+            raise PeriscopeError(f"nuisance: expected batch 1 or {B}, got {nuisance.shape[0]}")
+    key = ("data", geometry, differencing, background, nuisance is not None)
     if key not in cache:
-        cache[key] = _prepare(photo, valid, geometry.wall.resolution, differencing, background)
+        cache[key] = _prepare(photo, valid, geometry.wall.resolution, differencing, background, nuisance)
     data = cache[key]
     tkey = ("T", geometry, quadrature, visibility, float(width), tuple(emitter), id(occluder))
     if tkey not in cache:
@@ -485,7 +503,16 @@ def localization_score(
     R = cache[rkey]
     mu = None
     if meth.method != "projection":
-        mkey = ("mu", geometry, differencing, background, quadrature, meth.alpha, tuple(emitter))
+        mkey = (
+            "mu",
+            geometry,
+            differencing,
+            background,
+            nuisance is not None,
+            quadrature,
+            meth.alpha,
+            tuple(emitter),
+        )
         if mkey not in cache:
             cache[mkey] = _mu(T, data, R, meth.alpha)
         mu = cache[mkey]
@@ -693,6 +720,7 @@ def localize(
     method: str = "evidence",
     differencing: bool = False,
     background: int | None = 0,
+    nuisance: torch.Tensor | None = None,
     alpha: float = 0.1,
     rank: int = 10,
     threshold: float | None = None,
@@ -748,6 +776,7 @@ def localize(
         method=method,
         differencing=differencing,
         background=background,
+        nuisance=nuisance,
         alpha=alpha,
         emitter=emitter,
         rank=rank,
@@ -1010,6 +1039,7 @@ def refine(
     method: str = "evidence",
     differencing: bool = False,
     background: int | None = 0,
+    nuisance: torch.Tensor | None = None,
     alpha: float = 0.1,
     emitter=(0.0, 0.0),
     verbose: bool = False,
@@ -1075,6 +1105,9 @@ def refine(
     for i in range(B):
         y_i = photo[i : i + 1]
         v_i = None if valid is None else valid[i : i + 1] if valid.shape[0] == B else valid
+        kw["nuisance"] = (
+            None if nuisance is None else nuisance[i : i + 1] if nuisance.shape[0] == B else nuisance
+        )
         rest = pose[i : i + 1, 3:]
         kw["_cache"] = {k: v for k, v in shared.items() if k[0] not in _PHOTO_ENTRIES}
         got = [

@@ -180,6 +180,8 @@ def _stage_photo(ctx) -> dict:
             )
             out["valid"] = out["valid"] & a.valid
             out["meta"]["ambient_frame"] = {"sbr_measured": sbr, **_jsonable(a.meta)}
+            if cfg.photo.ambient_drift:
+                out["ambient"] = a.image.float()
         return out
     if cfg.photo.ambient is not None:
         raise PeriscopeError(
@@ -190,16 +192,26 @@ def _stage_photo(ctx) -> dict:
     sim, gt, truth = simulate_from_config(cfg)
     H, W = cfg.photo.resolution
     photo, meta = sim.photo[0], _jsonable(sim.meta)
+    out = {}
     if sim.ambient_frame is not None:
         photo, sbr = subtract_ambient(photo, sim.ambient_frame[0], "simulate.ambient_frame")
         meta["sbr_measured"] = sbr
+        if cfg.photo.ambient_drift:
+            out["ambient"] = sim.ambient_frame[0].float()
     return {
         "photo": photo.float(),
         "valid": torch.ones(1, H, W, dtype=torch.bool),
         "truth_scene": gt.float(),
         "true_position": list(map(float, truth)),
         "meta": meta,
+        **out,
     }
+
+
+def _nuisance(ctx) -> torch.Tensor | None:
+    """(1, C, H, W): the ambient frame's channels as free nuisance images (``photo.ambient_drift``)."""
+    a = ctx["photo"].get("ambient")
+    return None if a is None else a[None].double()
 
 
 def simulate_from_config(cfg: Config):
@@ -242,6 +254,7 @@ def _stage_localize(ctx) -> dict:
         build_occluder(cfg),
         search_box(cfg),
         valid=ctx["photo"]["valid"][None],
+        nuisance=_nuisance(ctx),
         **localize_options(cfg),
     )
     out = {
@@ -275,12 +288,13 @@ def _operator(cfg: Config, position, geom=None):
     )
 
 
-def _solve(cfg: Config, photo, valid, position):
+def _solve(cfg: Config, photo, valid, position, nuisance=None):
     from .solvers import tv_fista
 
     op = _operator(cfg, position)
     S = cfg.solver
     device, dtype = op.device, op.dtype
+    nuisance = None if nuisance is None else nuisance.to(device=device, dtype=dtype)
     f, hist = tv_fista(
         op,
         photo[None].to(device=device, dtype=dtype),
@@ -292,13 +306,15 @@ def _solve(cfg: Config, photo, valid, position):
         tol=S.tol,
         monotone=S.monotone,
         background=S.background,
+        nuisance=nuisance,
     )
     return f[0].float().cpu(), hist
 
 
 def _stage_reconstruct(ctx) -> dict:
     cfg: Config = ctx["cfg"]
-    f, hist = _solve(cfg, ctx["photo"]["photo"], ctx["photo"]["valid"], ctx["localize"]["position"])
+    photo = ctx["photo"]
+    f, hist = _solve(cfg, photo["photo"], photo["valid"], ctx["localize"]["position"], _nuisance(ctx))
     obj = torch.stack(hist.objective).double().mean((1, 2)) if hist.objective else torch.zeros(0)
     return {"scene": f, "objective": obj, "iterations": hist.n_iter, "converged": bool(hist.converged)}
 
@@ -316,10 +332,11 @@ def _stage_refine(ctx) -> dict:
         build_occluder(cfg),
         pose_tensor(cfg, start),
         valid=ctx["photo"]["valid"][None],
+        nuisance=_nuisance(ctx),
         **refine_options(cfg),
     )
     position = [float(v) for v in res.position[0, :3]]
-    f, _ = _solve(cfg, ctx["photo"]["photo"], ctx["photo"]["valid"], position)
+    f, _ = _solve(cfg, ctx["photo"]["photo"], ctx["photo"]["valid"], position, _nuisance(ctx))
     return {
         "position": position,
         "scene": f,
@@ -360,7 +377,9 @@ def _stage_evaluate(ctx) -> dict:
         m.update(compare(f, gt))
         m["localization_only"] = compare(ctx["reconstruct"]["scene"][None], gt)
         # one Gram for LS and the grid
-        normal = NormalEquations(op, y, w, cfg.solver.differencing, cfg.solver.background)
+        nu = _nuisance(ctx)
+        nu = None if nu is None else nu.to(device=op.device, dtype=op.dtype)
+        normal = NormalEquations(op, y, w, cfg.solver.differencing, cfg.solver.background, nu)
         ls = normal(0.0).cpu()
         m["least_squares"] = compare(ls, gt)
         lam, tk, _ = select_lambda(lambda lam: normal(lam).cpu(), gt.to(y.dtype), TIKHONOV_GRID)

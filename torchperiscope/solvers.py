@@ -307,6 +307,7 @@ def _build(
     gram: bool | str,
     n_iter: int,
     background: int | None = None,
+    nuisance: torch.Tensor | None = None,
 ) -> _Problem:
     """Validate inputs and assemble ``K = W D A``, its data ``z`` and ``lam_eff`` (see module docs)."""
     if not isinstance(A_op, LinearOperator) or len(A_op.in_shape) != 2 or len(A_op.out_shape) != 2:
@@ -348,14 +349,22 @@ def _build(
             what = "every pair of neighbouring pixels" if differencing else "every pixel"
             raise PeriscopeError(f"weights: exclude {what} (all weights zero) for photo {b}, channel {c}")
         T.append(Weighted(wk))
+    basis = torch.zeros(0, 1, 1, H, W, dtype=y.dtype, device=y.device)  # (k, b, c, H, W)
     if background is not None:
         if not isinstance(background, int) or isinstance(background, bool) or background < 0:
             raise PeriscopeError(f"background: expected None or a polynomial degree >= 0, got {background!r}")
         basis = polynomial_basis(H, W, background, not differencing, y.dtype, y.device)[:, None, None]
-        if basis.shape[0]:  # the nuisance through the same transform as the data: (b, c, k, *out)
-            for op in T:
-                basis = op.apply(basis)
-            T.append(Complement(basis.movedim(0, 2), basis.shape[3:]))
+    if nuisance is not None:
+        check_shape(nuisance, ["*", "K", H, W], "nuisance")
+        check_finite(nuisance, "nuisance")
+        if nuisance.shape[0] not in (1, B):
+            raise PeriscopeError(f"nuisance: expected batch 1 or {B}, got {nuisance.shape[0]}")
+        extra = nuisance.to(device=y.device, dtype=y.dtype).movedim(1, 0)[:, :, None]  # (K, b, 1, H, W)
+        basis = torch.cat([basis.expand(-1, extra.shape[1], -1, -1, -1), extra])
+    if basis.shape[0]:  # the nuisance through the same transform as the data: (b, c, k, *out)
+        for op in T:
+            basis = op.apply(basis)
+        T.append(Complement(basis.movedim(0, 2), basis.shape[3:]))
     K, z = A_op, y
     ones = torch.ones(1, 1, h, w, dtype=y.dtype, device=y.device)
     u1, k1 = A_op.apply(ones), None
@@ -433,6 +442,7 @@ def tv_fista(
     x0: torch.Tensor | None = None,
     gram: bool | str = "auto",
     background: int | None = None,
+    nuisance: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, History]:
     """Solve eq. 11 (see the module docs for the objective and the meaning of ``lam``) by FISTA.
 
@@ -480,6 +490,9 @@ def tv_fista(
         background: degree of a smooth wall polynomial that is a free nuisance (ambient light,
             light from outside the scene rectangle; see the module docs); ``None``: none beyond
             what differencing cancels (with differencing, 0 is the same).
+        nuisance: optional wall images (B | 1, K, H, W) with free coefficients per photo and
+            channel, minimized out with the polynomial (e.g. an ambient frame's channels, whose
+            brightness may have drifted since the photo).
 
     Returns:
         ``(f, history)``: the scene (B, C, h, w) in ``y``'s dtype and a :class:`History`.
@@ -513,7 +526,7 @@ def tv_fista(
         raise PeriscopeError(f"callback: expected a callable or None, got {type(callback).__name__}")
     with torch.no_grad():
         t_setup = time.perf_counter()
-        prob = _build(A_op, y, lam, weights, differencing, gram, max_iter, background)
+        prob = _build(A_op, y, lam, weights, differencing, gram, max_iter, background, nuisance)
         B, C = y.shape[:2]
         if x0 is None:
             f = torch.zeros(B, C, *A_op.in_shape, dtype=y.dtype, device=y.device)
@@ -610,7 +623,7 @@ class NormalEquations:
     solution. No box.
 
     Args:
-        A_op, y, weights, differencing, background: as in :func:`tv_fista`.
+        A_op, y, weights, differencing, background, nuisance: as in :func:`tv_fista`.
 
     Example:
         >>> from torchperiscope.operators import Dense
@@ -629,10 +642,12 @@ class NormalEquations:
         weights: torch.Tensor | None = None,
         differencing: bool = True,
         background: int | None = None,
+        nuisance: torch.Tensor | None = None,
     ):
         if not isinstance(A_op, LinearOperator):
             raise PeriscopeError(f"A_op: expected a LinearOperator, got {type(A_op).__name__}")
-        prob = _build(A_op.to(torch.float64), y.double(), 0.0, weights, differencing, False, 1, background)
+        A64 = A_op.to(torch.float64)
+        prob = _build(A64, y.double(), 0.0, weights, differencing, False, 1, background, nuisance)
         G = prob.K.gram_matrix()  # (*batch, N, N), batch () or (B | 1, C | 1): broadcasts over (B, C)
         N = G.shape[-1]
         self.mean_eig = G.diagonal(dim1=-2, dim2=-1).sum(-1) / N  # (*batch)
