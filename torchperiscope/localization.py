@@ -9,7 +9,8 @@ background ``b`` (ambient light, light from outside the scene rectangle) and whi
 The data are optionally differenced (``D y``, eq. 11), masked (``valid``), and a low-order
 polynomial background (``background`` = degree; 0 = a constant, None = none) is projected out of
 data and model alike, so it is a free nuisance, not fitted by the scene: ``y~ = P T y``,
-``K = P T A`` (``T`` = identity or ``D``, ``P`` the projector orthogonal to the background).
+``K = P T A`` (``T`` = identity or ``D``, ``P`` the projector orthogonal to the background;
+``nuisance`` wall images, e.g. an ambient frame's channels, join the polynomial there).
 Projecting out more than the constant also removes part of the shadow's own low-frequency signal:
 on the Table 1 photo without ambient light the refined estimate is 0.9 mm off with degree 0 and
 6 mm with degree 2, so use a background only when the room is lit (configs/ambient.yaml: degree 6
@@ -186,10 +187,7 @@ def _prepare(photo, valid, wall_res, differencing: bool, background: int | None,
     Us, ms, ybars, yys, yts, Qs = [], [], [], [], [], []
     for b in range(w.shape[0]):
         wb = w[b, 0]
-        if extra is not None:
-            basis_b = torch.cat([basis, extra[b if extra.shape[0] > 1 else 0]])
-        else:
-            basis_b = basis
+        basis_b = basis if extra is None else torch.cat([basis, extra[b if extra.shape[0] > 1 else 0]])
         if differencing:
             we = edge_weights(wb)
             t = lambda X, we=we: (grad2d(X) * we).flatten(-3)  # noqa: E731
