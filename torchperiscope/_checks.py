@@ -12,7 +12,15 @@ from collections.abc import Sequence
 
 import torch
 
-__all__ = ["PeriscopeError", "check_shape", "check_finite", "check_positive", "check_range", "as_batch"]
+__all__ = [
+    "PeriscopeError",
+    "check_shape",
+    "check_batch",
+    "check_finite",
+    "check_positive",
+    "check_range",
+    "as_batch",
+]
 
 
 class PeriscopeError(ValueError):
@@ -48,6 +56,13 @@ def check_shape(x: torch.Tensor, dims: Sequence[str | int], name: str) -> dict[s
             sizes = f" with {bound}" if bound else ""
             raise PeriscopeError(f"{name}: expected shape {spec}{sizes}, got {tuple(x.shape)}")
     return bound
+
+
+def check_batch(x: torch.Tensor, B: int, name: str, whose: str = "") -> None:
+    """Raise unless ``x``'s leading (batch) size is 1 (broadcast) or ``B``; ``whose`` names what
+    ``B`` counts, e.g. ``" (the pose batch)"``."""
+    if x.shape[0] not in (1, B):
+        raise PeriscopeError(f"{name}: expected batch 1 or {B}{whose}, got {x.shape[0]}")
 
 
 def check_finite(x: torch.Tensor, name: str) -> None:

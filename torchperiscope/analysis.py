@@ -29,7 +29,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from ._checks import PeriscopeError, as_batch, check_finite, check_positive, check_shape
+from ._checks import PeriscopeError, as_batch, check_batch, check_finite, check_positive, check_shape
 from .geometry import Geometry, ScenePlane, grid_quadrature
 from .occluders import Occluder, check_pose
 from .operators import polynomial_basis
@@ -669,8 +669,7 @@ def pose_crb(
     pose = check_pose(pose).to(torch.float64)
     B, P = pose.shape
     dims = check_shape(scene, ["S", "C", *geometry.scene.resolution], "scene")
-    if dims["S"] not in (1, B):
-        raise PeriscopeError(f"scene: expected batch 1 or {B} (the pose batch), got {dims['S']}")
+    check_batch(scene, B, "scene", " (the pose batch)")
     check_finite(scene, "scene")
     sigma = check_positive(sigma, "sigma")
     step = check_positive(step, "step")

@@ -92,7 +92,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from ._checks import PeriscopeError, check_finite, check_positive, check_range, check_shape
+from ._checks import PeriscopeError, check_batch, check_finite, check_positive, check_range, check_shape
 from .geometry import Geometry, area_resample
 from .occluders import Occluder, check_pose
 from .operators import Complement, div2d, edge_weights, grad2d, polynomial_basis
@@ -410,8 +410,7 @@ def _check_valid(valid, photo: torch.Tensor, B: int) -> None:
     """``valid``: None or (B | 1, 1, H, W) like ``photo`` (B, C, H, W)."""
     if valid is not None:
         check_shape(valid, ["*", 1, *photo.shape[-2:]], "valid")
-        if valid.shape[0] not in (1, B):
-            raise PeriscopeError(f"valid: expected batch 1 or {B}, got {valid.shape[0]}")
+        check_batch(valid, B, "valid")
 
 
 _PHOTO_ENTRIES = ("data", "mu")  # cache entries of localization_score that depend on the photo
@@ -475,8 +474,7 @@ def localization_score(
     if nuisance is not None:
         check_shape(nuisance, ["*", "K", *photo.shape[-2:]], "nuisance")
         check_finite(nuisance, "nuisance")
-        if nuisance.shape[0] not in (1, B):
-            raise PeriscopeError(f"nuisance: expected batch 1 or {B}, got {nuisance.shape[0]}")
+        check_batch(nuisance, B, "nuisance")
     key = ("data", geometry, differencing, background, nuisance is not None)
     if key not in cache:
         cache[key] = _prepare(photo, valid, geometry.wall.resolution, differencing, background, nuisance)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-from ._checks import PeriscopeError, check_shape
+from ._checks import check_batch, check_shape
 
 __all__ = ["psnr", "si_psnr", "ssim", "compare"]
 
@@ -17,8 +17,7 @@ __all__ = ["psnr", "si_psnr", "ssim", "compare"]
 def _pair(x: torch.Tensor, gt: torch.Tensor):
     b = check_shape(gt, ["B", "C", "h", "w"], "ground truth")
     check_shape(x, ["*", b["C"], b["h"], b["w"]], "reconstruction")
-    if x.shape[0] not in (1, b["B"]):
-        raise PeriscopeError(f"reconstruction: expected batch 1 or {b['B']}, got {x.shape[0]}")
+    check_batch(x, b["B"], "reconstruction")
     dt = torch.promote_types(x.dtype, gt.dtype)
     return x.to(dt), gt.to(dt)
 

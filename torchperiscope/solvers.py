@@ -61,7 +61,7 @@ from functools import partial
 import torch
 from torch import nn
 
-from torchperiscope._checks import PeriscopeError, check_finite, check_positive, check_shape
+from torchperiscope._checks import PeriscopeError, check_batch, check_finite, check_positive, check_shape
 from torchperiscope.operators import (
     Complement,
     Composition,
@@ -357,8 +357,7 @@ def _build(
     if nuisance is not None:
         check_shape(nuisance, ["*", "K", H, W], "nuisance")
         check_finite(nuisance, "nuisance")
-        if nuisance.shape[0] not in (1, B):
-            raise PeriscopeError(f"nuisance: expected batch 1 or {B}, got {nuisance.shape[0]}")
+        check_batch(nuisance, B, "nuisance")
         extra = nuisance.to(device=y.device, dtype=y.dtype).movedim(1, 0)[:, :, None]  # (K, b, 1, H, W)
         basis = torch.cat([basis.expand(-1, extra.shape[1], -1, -1, -1), extra])
     if basis.shape[0]:  # the nuisance through the same transform as the data: (b, c, k, *out)

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ._checks import PeriscopeError, check_finite, check_positive, check_shape
+from ._checks import PeriscopeError, check_batch, check_finite, check_positive, check_shape
 from .geometry import Geometry, Quadrature, grid_quadrature
 from .occluders import Occluder, check_pose
 from .operators import Dense, KroneckerSum, LinearOperator
@@ -506,8 +506,8 @@ def transport_operator(
 
 def _scene_pose(scene, pose, name="scene"):
     b = check_shape(scene, ["B", "C", "h", "w"], name)
-    if pose is not None and pose.shape[0] not in (1, b["B"]):
-        raise PeriscopeError(f"pose: expected batch 1 or {b['B']} (the {name} batch), got {pose.shape[0]}")
+    if pose is not None:
+        check_batch(pose, b["B"], "pose", f" (the {name} batch)")
     return b
 
 
