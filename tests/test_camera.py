@@ -6,6 +6,7 @@ import zlib
 from pathlib import Path
 
 import numpy as np
+import OpenEXR
 import pytest
 import torch
 
@@ -209,6 +210,79 @@ def test_nan_and_integer_arrays(tmp_path):
         load_photo(_save_npy(tmp_path / "nan.npy", arr))
     with pytest.raises(PeriscopeError, match="int.npy: expected a float array, got dtype int64"):
         load_photo(_save_npy(tmp_path / "int.npy", np.ones((5, 7, 3), np.int64)))
+
+
+# ---------------------------------------------------------------- renders
+def _write_exr(path: Path, channels: dict, **header) -> Path:
+    head = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage, **header}
+    with OpenEXR.File(head, channels) as f:
+        f.write(str(path))
+    return path
+
+
+def _write_pfm(path: Path, hwc: np.ndarray, little: bool = True, magic: bytes = b"PF") -> Path:
+    h, w = hwc.shape[:2]
+    rows = np.ascontiguousarray(hwc[::-1], dtype="<f4" if little else ">f4")  # PFM stores bottom row first
+    path.write_bytes(b"%s\n%d %d\n%s\n" % (magic, w, h, b"-1.0" if little else b"1.0") + rows.tobytes())
+    return path
+
+
+def test_exr_channels_layers_and_refusals(tmp_path, gen):
+    hwc = torch.rand(37, 31, 3, generator=gen).numpy()
+    photo = load_photo(_write_exr(tmp_path / "rgb.exr", {"RGB": hwc}), dtype=torch.float64)
+    assert torch.equal(photo.image, torch.from_numpy(hwc).permute(2, 0, 1).double())
+    assert photo.meta["format"] == "exr" and photo.meta["channels"] == "RGB" and bool(photo.valid.all())
+    assert photo.meta["data_window"] == [0, 0, 30, 36]
+    half = {c: hwc[..., i].astype(np.float16) for i, c in enumerate("RGB")} | {
+        "A": np.zeros((37, 31), np.float16)
+    }
+    photo = load_photo(_write_exr(tmp_path / "rgba.exr", half), dtype=torch.float64)  # alpha dropped
+    assert photo.meta["channels"] == "RGBA" and tuple(photo.image.shape) == (3, 37, 31)
+    assert float((photo.image - torch.from_numpy(hwc).permute(2, 0, 1)).abs().max()) < 1e-3  # half precision
+    layers = {
+        f"ViewLayer.{layer}.{c}": hwc[..., i] * (k + 1)
+        for k, layer in enumerate(["Normal", "Combined"])
+        for i, c in enumerate("RGB")
+    }
+    photo = load_photo(_write_exr(tmp_path / "blender.exr", layers), dtype=torch.float64)
+    assert photo.meta["channels"] == "ViewLayer.Combined" and torch.equal(
+        photo.image[0], torch.from_numpy(2 * hwc[..., 0]).double()
+    )
+    two = {f"{layer}.{c}": hwc[..., i] for layer in ["a", "b"] for i, c in enumerate("RGB")}
+    with pytest.raises(
+        PeriscopeError, match=r"two.exr: expected one RGB or RGBA layer .* found channels \['a', 'b'\]"
+    ):
+        load_photo(_write_exr(tmp_path / "two.exr", two))
+    with pytest.raises(PeriscopeError, match=r"grey.exr: expected one RGB .* found channels \['Y'\]"):
+        load_photo(_write_exr(tmp_path / "grey.exr", {"Y": hwc[..., 0]}))
+    bad = hwc.copy()
+    bad[3, 4, 1] = np.nan
+    with pytest.raises(PeriscopeError, match="nan.exr: expected finite values, found 1 NaN"):
+        load_photo(_write_exr(tmp_path / "nan.exr", {"RGB": bad}))
+    (tmp_path / "junk.exr").write_bytes(b"garbage" * 10)
+    with pytest.raises(PeriscopeError, match="junk.exr: cannot read the EXR file"):
+        load_photo(tmp_path / "junk.exr")
+
+
+def test_pfm_orientation_byte_order_and_refusals(tmp_path, gen):
+    hwc = torch.rand(37, 31, 3, generator=gen).numpy().astype(np.float32)
+    hwc[0] = 5.0  # the top row, stored last in the file
+    for little in (True, False):
+        photo = load_photo(_write_pfm(tmp_path / f"p{little}.pfm", hwc, little), dtype=torch.float64)
+        assert torch.equal(photo.image, torch.from_numpy(hwc).permute(2, 0, 1).double())
+        assert photo.meta["format"] == "pfm" and bool((photo.image[:, 0] == 5.0).all())
+    with pytest.raises(PeriscopeError, match=r"grey.pfm: unsupported Portable Float Map, grayscale \('Pf'\)"):
+        load_photo(_write_pfm(tmp_path / "grey.pfm", hwc, magic=b"Pf"))
+    cut = tmp_path / "cut.pfm"
+    cut.write_bytes(_write_pfm(tmp_path / "full.pfm", hwc).read_bytes()[:-8])
+    with pytest.raises(
+        PeriscopeError,
+        match=r"cut.pfm: truncated Portable Float Map \(13756 bytes of pixels, expected 13764\)",
+    ):
+        load_photo(cut)
+    (tmp_path / "junk.pfm").write_bytes(b"PF\nabc def\n")
+    with pytest.raises(PeriscopeError, match="junk.pfm: not a Portable Float Map"):
+        load_photo(tmp_path / "junk.pfm")
 
 
 def test_negative_values_are_clipped_and_counted(tmp_path):

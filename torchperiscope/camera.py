@@ -22,8 +22,14 @@ Formats (by file suffix):
   penumbra's faint contrast); float TIFF is linear as stored. 16-bit PNG is refused (Pillow reduces
   16-bit RGB PNG to 8 bits). RGBA drops the alpha channel. Integer data are masked at ``saturation``.
 - ``.npy``/``.npz`` float arrays, linear as stored, (H, W, 3) or (3, H, W) (channels-last wins when
-  both fit); an ``.npz`` must hold one array or one named ``image``. Float data have no known full
-  scale, so nothing is masked as saturated.
+  both fit); an ``.npz`` must hold one array or one named ``image``.
+- renders: OpenEXR ``.exr`` (half or float; the RGB or RGBA channels of the first part's data
+  window, or of its one RGB layer, or of the layer named ``Combined`` when there are several, as
+  Blender writes them; alpha dropped) and ``.pfm`` (Portable Float Map, colour ``PF``, rows stored
+  bottom-up are flipped). Linear as stored.
+
+Float data (float TIFF, arrays, renders) have no known full scale, so nothing is masked as
+saturated; NaN or Inf is refused with the count.
 
 Example:
     >>> import numpy as np, tempfile, pathlib
@@ -83,7 +89,7 @@ def load_photo(
     """Load a photo of the wall as linear RGB (see the module docstring for formats and order).
 
     Args:
-        path: RAW, TIFF, PNG, JPEG, ``.npy`` or ``.npz`` file.
+        path: RAW, TIFF, PNG, JPEG, ``.npy``, ``.npz``, ``.exr`` or ``.pfm`` file.
         resolution: working (H, W) after area binning; None keeps the (rectified) native size.
         corners: pixel positions (x = column, y = row; integer = pixel centre) of the FOV's corners,
             top-left, top-right, bottom-right, bottom-left, on the decoded grid (for RAW the
@@ -99,7 +105,7 @@ def load_photo(
         ``saturation``, ``saturated_fraction``, ``negative_fraction``, ``valid_fraction``,
         ``shape``, ``warnings`` and, when they apply, ``bayer_pattern``, ``black_level``,
         ``white_level``, ``exposure_time``, ``iso``, ``exposure_factor``, ``white_balance``,
-        ``camera_matrix``, ``corners``, ``rectified_shape``, ``cropped_to_even``.
+        ``camera_matrix``, ``corners``, ``rectified_shape``, ``cropped_to_even``, ``channels`` (EXR).
 
     Raises:
         PeriscopeError: unreadable, unsupported or corrupt file (named), NaN/Inf, wrong array
@@ -122,8 +128,10 @@ def load_photo(
         image, valid = _read_image(path, _IMAGE_SUFFIXES[suffix], float(saturation), meta)
     elif suffix in (".npy", ".npz"):
         image, valid = _read_array(path, meta)
+    elif suffix in _RENDER_READERS:
+        image, valid = _float_image(_RENDER_READERS[suffix](path, meta), path, meta)
     else:
-        supported = sorted(RAW_SUFFIXES | set(_IMAGE_SUFFIXES) | {".npy", ".npz"})
+        supported = sorted(RAW_SUFFIXES | set(_IMAGE_SUFFIXES) | set(_RENDER_READERS) | {".npy", ".npz"})
         raise PeriscopeError(
             f"{path}: unsupported photo format {suffix!r}; expected one of {' '.join(supported)}"
         )
@@ -346,21 +354,19 @@ def _read_image(
     arr = np.asarray(arr)
     if arr.ndim == 3 and arr.shape[-1] == 4:
         arr = arr[..., :3]
-    image = _channels_first(arr, path)
     meta["format"] = kind
+    if np.issubdtype(arr.dtype, np.floating):
+        return _float_image(arr, path, meta)
+    if arr.dtype not in (np.uint8, np.uint16):
+        raise PeriscopeError(f"{path}: unsupported pixel type {arr.dtype} (expected uint8, uint16 or float)")
+    image = _channels_first(arr, path)
     if arr.dtype == np.uint16:
         meta["encoding"] = "linear16"
         image = image / 65535.0
-    elif arr.dtype == np.uint8:
+    else:
         meta["encoding"] = "srgb8"
         meta["warnings"].append(_EIGHT_BIT_WARNING)
         image = torch.from_numpy(_srgb_decode(image.numpy() / 255.0))
-    elif np.issubdtype(arr.dtype, np.floating):
-        meta["encoding"] = "float"
-        check_finite(image, str(path))
-        return image, torch.ones(1, *image.shape[-2:], dtype=torch.bool)
-    else:
-        raise PeriscopeError(f"{path}: unsupported pixel type {arr.dtype} (expected uint8, uint16 or float)")
     return image, ~(image >= saturation).any(dim=0, keepdim=True)
 
 
@@ -398,10 +404,83 @@ def _read_array(path: Path, meta: dict[str, Any]) -> tuple[torch.Tensor, torch.T
         meta["format"] = "npy"
     if not np.issubdtype(arr.dtype, np.floating):
         raise PeriscopeError(f"{path}: expected a float array, got dtype {arr.dtype}")
+    return _float_image(arr, path, meta)
+
+
+def _float_image(arr: np.ndarray, path: Path, meta: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+    """A linear float array (H, W, 3) or (3, H, W): finite, no saturation mask."""
     meta["encoding"] = "float"
     image = _channels_first(arr, path)
     check_finite(image, str(path))
     return image, torch.ones(1, *image.shape[-2:], dtype=torch.bool)
+
+
+# ---------------------------------------------------------------- renders
+def _read_exr(path: Path, meta: dict[str, Any]) -> np.ndarray:
+    """(H, W, 3) from an OpenEXR file's first part (see the module docstring for the channel rule)."""
+    try:
+        import OpenEXR
+    except ImportError:
+        raise PeriscopeError(
+            f"{path}: reading .exr needs the OpenEXR package (pip install OpenEXR)"
+        ) from None
+    try:
+        with OpenEXR.File(str(path)) as f:
+            channels = {name: np.asarray(c.pixels) for name, c in f.channels().items()}
+            windows = [np.concatenate(f.header()[k]).tolist() for k in ("dataWindow", "displayWindow")]
+            parts = len(f.parts)
+    except Exception as e:  # the bindings raise RuntimeError and others for unreadable files
+        raise PeriscopeError(f"{path}: cannot read the EXR file ({type(e).__name__}: {e})") from None
+    rgb = {name: a for name, a in channels.items() if a.ndim == 3 and a.shape[-1] in (3, 4)}
+    if len(rgb) > 1:
+        rgb = {name: a for name, a in rgb.items() if name.rsplit(".", 1)[-1] == "Combined"} or rgb
+    if len(rgb) != 1:
+        found = sorted(channels)
+        raise PeriscopeError(
+            f"{path}: expected one RGB or RGBA layer (or one named 'Combined'), found channels {found}"
+        )
+    ((name, arr),) = rgb.items()
+    if parts > 1:
+        meta["warnings"].append(f"{parts} parts in the file; the first is read")
+    if windows[0] != windows[1]:
+        meta["warnings"].append(
+            f"data window {windows[0]} differs from the display window {windows[1]}; the data window is read"
+        )
+    meta.update(format="exr", channels=name, data_window=windows[0])
+    return arr[..., :3]
+
+
+def _read_pfm(path: Path, meta: dict[str, Any]) -> np.ndarray:
+    """(H, W, 3) from a colour Portable Float Map (``PF``, rows bottom-up, scale sign = byte order)."""
+    data = path.read_bytes()
+    fields, pos = [], 0
+    while len(fields) < 4 and pos < min(len(data), 256):  # magic, width, height, scale
+        end = pos
+        while end < len(data) and not data[end : end + 1].isspace():
+            end += 1
+        if end > pos:
+            fields.append(data[pos:end])
+        pos = end + 1
+    try:
+        magic, w, h, scale = fields[0], int(fields[1]), int(fields[2]), float(fields[3])
+    except (IndexError, ValueError):
+        raise PeriscopeError(f"{path}: not a Portable Float Map (a header 'PF width height scale')") from None
+    if magic != b"PF":
+        detail = "grayscale ('Pf'); expected colour 'PF'" if magic == b"Pf" else f"magic {magic[:8]!r}"
+        raise PeriscopeError(f"{path}: unsupported Portable Float Map, {detail}")
+    if w < 1 or h < 1 or scale == 0:
+        raise PeriscopeError(f"{path}: bad Portable Float Map header ({w} x {h}, scale {scale})")
+    size = w * h * 3
+    if len(data) - pos < 4 * size:
+        raise PeriscopeError(
+            f"{path}: truncated Portable Float Map ({len(data) - pos} bytes of pixels, expected {4 * size})"
+        )
+    arr = np.frombuffer(data, dtype="<f4" if scale < 0 else ">f4", count=size, offset=pos)
+    meta["format"] = "pfm"
+    return arr.reshape(h, w, 3)[::-1]
+
+
+_RENDER_READERS = {".exr": _read_exr, ".pfm": _read_pfm}
 
 
 def _channels_first(arr: np.ndarray, path: Path) -> torch.Tensor:
