@@ -1,7 +1,7 @@
 # paper_synthetic.yaml with ambient light: a smooth background term at signal-to-background ratio
 # 1.0 added to the simulated photo (simulate.sbr). Everything else as configs/paper_synthetic.yaml.
 # A free background also takes the information that tells a translation of the card parallel to
-# the wall from a shift of the scene (pose CRB with a free scene: tens of cm, experiments/ambient_crb.py);
+# the wall from a shift of the scene (pose CRB with a free scene: 5-13 cm, experiments/ambient_crb.py);
 # with an ambient frame (the scene dark) use configs/ambient_frame.yaml.
 # Run:  torchperiscope run configs/ambient.yaml
 scene:
@@ -57,7 +57,7 @@ localize:
   grid: [7, 7, 7]                 # first grid over occluder.search
   widths: [4.0, 1.5, 0.75]        # one annealed stage per soft width (model-wall pixels)
   scene_resolution: [16, 16]      # the cheap search model
-  wall_resolution: [63, 63]       # a free background needs the finer wall (pose CRB 16-20 mm at 32^2, 1.6 mm at 63^2)
+  wall_resolution: [63, 63]       # a free background needs the finer wall (the 32^2 search ended 9-30 mm off)
   quadrature: 2
   method: profile                 # no Occam factor: with a free background it biases the pose (experiments/ambient_localization.py)
   background: 6                   # ambient model: degree of the wall polynomial projected out (lamp light is not quadratic)

@@ -19,7 +19,7 @@ binning), and :func:`torchperiscope.analysis.pose_crb` with
 ``P(<= 5 mm)`` is the probability that a Gaussian error with the bound's covariance is within
 issue 4's 5 mm (translation norm).
 
-Run:  python experiments/ambient_crb.py     (about two minutes on 2 cores)
+Run:  python experiments/ambient_crb.py     (under a minute on 2 cores)
 Writes results/ambient_crb.{json,png}.
 """
 
@@ -33,7 +33,7 @@ import torch
 from _common import RESULTS, machine, print_table, write_json
 from table1 import TRUTH
 
-from torchperiscope.analysis import pose_crb
+from torchperiscope.analysis import pose_crb, rebinned_sigma
 from torchperiscope.config import load_config
 from torchperiscope.geometry import area_resample
 from torchperiscope.pipeline import build_geometry, build_occluder, simulate_from_config
@@ -56,7 +56,7 @@ def main() -> None:
     pose = torch.from_numpy(TRUTH[None].copy())
     rows = []
     for wall in WALLS:
-        sigma = sim.sigma * photo_res / wall  # k x k binning divides white noise by k
+        sigma = rebinned_sigma(sim.sigma, (photo_res, photo_res), (wall, wall))
         for model in SCENES:
             n = truth.shape[-1] if model == "known" else model
             g = g0.with_resolution(scene=(n, n), wall=(wall, wall))
@@ -125,7 +125,7 @@ def _frame_rows(sim, g0, occ, pose, truth, photo_res) -> list[dict]:
     lamps drifted between the exposures)."""
     out = []
     for wall in WALLS:
-        sigma = math.sqrt(2) * sim.sigma * photo_res / wall
+        sigma = math.sqrt(2) * rebinned_sigma(sim.sigma, (photo_res, photo_res), (wall, wall))
         lamps = area_resample(sim.ambient, (wall, wall))[0][:, None]  # (C, 1, H, W)
         for n in (16, 32):
             g = g0.with_resolution(scene=(n, n), wall=(wall, wall))

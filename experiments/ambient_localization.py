@@ -17,7 +17,7 @@ pose (the refinement model's own bias). Setups:
   lamps with the scene dark, its own noise), then the dark-room settings of Table 1.
 
 A free background costs the information that tells a translation of the card parallel to the wall
-from a shift of the scene: the pose CRB with the scene free and a degree-6 background is tens of
+from a shift of the scene: the pose CRB with the scene free and a degree-6 background is several
 centimetres along x and z (experiments/ambient_crb.py), so the first three setups are decided by
 their scene grids' lattices, not by the data; the ambient frame gives that information back.
 

@@ -13,8 +13,10 @@ from torchperiscope.analysis import (
     cfov_polygon,
     crb,
     crb_map,
+    noise_sigma,
     plot_cfov,
     pose_crb,
+    rebinned_sigma,
     scene_extent,
 )
 from torchperiscope.geometry import Geometry, ScenePlane, Wall, grid_quadrature
@@ -457,3 +459,45 @@ def test_pose_crb_bad_input(kw, match):
     args = dict(pose=POSE, scene=torch.ones(1, 3, 6, 7, dtype=torch.float64), sigma=0.01) | kw
     with pytest.raises(PeriscopeError, match=match):
         pose_crb(POSE_G, card(0.05), **args)
+
+
+def test_noise_sigma_on_a_penumbra_photo_and_its_binning(gen):
+    H, W = 67, 61
+    zz, xx = torch.meshgrid(
+        torch.linspace(0, 1, H, dtype=torch.float64),
+        torch.linspace(0, 1, W, dtype=torch.float64),
+        indexing="ij",
+    )
+    shadow = torch.sigmoid((xx - 0.4) / 0.03) * torch.sigmoid((zz - 0.5) / 0.03)  # penumbrae ~2 px wide
+    clean = (
+        torch.stack([(1 + xx + zz**2) * (1 - 0.5 * shadow)] * 3)[None]
+        * torch.tensor([1.0, 2.0, 0.5])[:, None, None]
+    )
+    truth = torch.tensor([0.01, 0.02, 0.005], dtype=torch.float64)
+    y = clean + truth[:, None, None] * torch.randn(1, 3, H, W, generator=gen, dtype=torch.float64)
+    # MAD of ~4000 residuals: ~2 % sampling sd, and the penumbrae bias it up a little
+    assert torch.allclose(noise_sigma(y)[0], truth, rtol=0.08)
+    # masked pixels (e.g. saturated) are left out: a block of junk changes nothing once masked
+    junk = y.clone()
+    junk[..., 10:30, 5:25] = 50 * torch.rand(3, 20, 20, generator=gen, dtype=torch.float64)
+    valid = torch.ones(1, 1, H, W, dtype=torch.bool)
+    valid[..., 10:30, 5:25] = False
+    assert torch.allclose(noise_sigma(junk, valid)[0], truth, rtol=0.08)
+    assert bool((noise_sigma(junk)[0] > 1.1 * truth).all())
+    # 2 x 2 binning halves white noise: the estimate on the binned photo matches rebinned_sigma
+    noise = truth[:, None, None] * torch.randn(1, 3, 2 * H, 2 * W, generator=gen, dtype=torch.float64)
+    binned = torch.nn.functional.avg_pool2d(noise, 2)
+    expected = rebinned_sigma(noise_sigma(noise), (2 * H, 2 * W), (H, W))
+    assert torch.allclose(noise_sigma(binned), expected, rtol=0.05)
+    assert rebinned_sigma(1.0, (126, 126), (63, 63)) == 0.5
+
+
+def test_noise_sigma_refuses_bad_input():
+    with pytest.raises(PeriscopeError, match=r"photo: expected at least 3 x 3 pixels, got 2 x 9"):
+        noise_sigma(torch.ones(1, 3, 2, 9))
+    with pytest.raises(PeriscopeError, match="photo: expected finite values"):
+        noise_sigma(torch.full((1, 3, 9, 9), float("nan")))
+    with pytest.raises(PeriscopeError, match=r"valid: expected batch 1 or 2"):
+        noise_sigma(torch.ones(2, 3, 9, 9), torch.ones(3, 1, 9, 9, dtype=torch.bool))
+    with pytest.raises(PeriscopeError, match="fewer than 25 valid"):
+        noise_sigma(torch.ones(1, 3, 9, 9), torch.zeros(1, 1, 9, 9, dtype=torch.bool))

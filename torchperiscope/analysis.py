@@ -15,7 +15,8 @@
   unknown nuisances. Translating an occluder parallel to the wall casts nearly the shadows of the
   scene shifted by ``D / (D - y)`` times as much, so what is left once the scene's placement is
   unknown is the radiometric falloff and the scene's edges -- and a free background takes most of
-  the falloff (experiments/ambient_crb.py).
+  the falloff (experiments/ambient_crb.py). :func:`noise_sigma` estimates the photo's noise level
+  for it, and :func:`rebinned_sigma` carries that level to another wall resolution.
 
 Scene images follow :mod:`torchperiscope.geometry`: (B, h, w), row 0 = largest z, column 0 =
 largest x (the hidden plane as seen from the wall); units are metres.
@@ -46,6 +47,8 @@ __all__ = [
     "CRBMap",
     "pose_crb",
     "PoseCRB",
+    "noise_sigma",
+    "rebinned_sigma",
 ]
 
 _CHUNK_ELEMENTS = 1 << 21  # (B, sources, F, K, W) elements per chunk in cfov_mask
@@ -577,6 +580,57 @@ class PoseCRB:
         L = torch.linalg.cholesky(C)
         e = torch.randn(C.shape[0], samples, 3, generator=gen, dtype=C.dtype).to(C.device) @ L.mT
         return (e.norm(dim=-1) <= radius).to(C.dtype).mean(-1)
+
+
+def noise_sigma(photo: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Robust per-channel estimate (B, C) of a photo's white-noise standard deviation per pixel.
+
+    The residual ``r = y - (mean of the 4 neighbours)`` at pixels whose 5-point stencil is valid has
+    variance ``1.25 sigma^2`` under white noise, and a wall photo is smooth but for its penumbrae,
+    so ``sigma = 1.4826 MAD(r) / sqrt(1.25)``: the median ignores the edges' minority. Smooth
+    curvature and unresolved texture bias it up, never down, for noise that is not white (a
+    demosaiced or compressed photo) it is a typical level, for shot noise a mid-brightness one.
+
+    Args:
+        photo: (B, C, H, W) linear photos, H, W >= 3.
+        valid: optional (B | 1, 1, H, W) bool mask of usable pixels.
+
+    Example:
+        >>> gen = torch.Generator().manual_seed(0)
+        >>> y = 0.01 * torch.randn(1, 3, 101, 99, generator=gen, dtype=torch.float64)
+        >>> s = noise_sigma(y + torch.linspace(0, 1, 99, dtype=torch.float64))
+        >>> bool(((s - 0.01).abs() < 0.0005).all())
+        True
+    """
+    dims = check_shape(photo, ["B", "C", "H", "W"], "photo")
+    if dims["H"] < 3 or dims["W"] < 3:
+        raise PeriscopeError(f"photo: expected at least 3 x 3 pixels, got {dims['H']} x {dims['W']}")
+    check_finite(photo, "photo")
+    y = photo.double()
+    r = y[..., 1:-1, 1:-1] - 0.25 * (
+        y[..., :-2, 1:-1] + y[..., 2:, 1:-1] + y[..., 1:-1, :-2] + y[..., 1:-1, 2:]
+    )
+    keep = torch.ones_like(r[:1, :1], dtype=torch.bool)
+    if valid is not None:
+        check_shape(valid, ["S", 1, dims["H"], dims["W"]], "valid")
+        check_batch(valid, dims["B"], "valid", " (the photo batch)")
+        v = valid.bool()
+        keep = (
+            v[..., 1:-1, 1:-1] & v[..., :-2, 1:-1] & v[..., 2:, 1:-1] & v[..., 1:-1, :-2] & v[..., 1:-1, 2:]
+        )
+    keep = keep.expand_as(r).flatten(-2)
+    if int(keep.sum(-1).min()) < 25:
+        raise PeriscopeError("photo: fewer than 25 valid 3 x 3 neighbourhoods to estimate the noise from")
+    r = torch.where(keep, r.flatten(-2), torch.nan)
+    dev = (r - r.nanmedian(-1, keepdim=True).values).abs()
+    return 1.4826 * dev.nanmedian(-1).values / math.sqrt(1.25)
+
+
+def rebinned_sigma(sigma, source: tuple[int, int], target: tuple[int, int]):
+    """White noise of standard deviation ``sigma`` per pixel of a ``source`` (H, W) photo, per pixel
+    once area-binned to ``target`` (h, w): ``sigma sqrt(h w / (H W))`` (k x k binning divides it by
+    k). Works on floats and tensors."""
+    return sigma * math.sqrt(target[0] * target[1] / (source[0] * source[1]))
 
 
 def _orth(X: torch.Tensor) -> torch.Tensor:

@@ -65,7 +65,7 @@ optima one patch apart (mapped back: 11 mm in x and 8.6 mm in z for Table 1's ca
 scene), up to ~1700 log units deep under ambient light (experiments/ambient_localization.py).
 Finer scenes shrink the lattice but flatten what is left once a free background has taken the
 falloff's smooth part. The lattice is the grid's, not the photo's: with the scene free and its
-placement free, a degree-6 background leaves a pose CRB of tens of centimetres along x and z
+placement free, a degree-6 background leaves a pose CRB of several centimetres along x and z
 (:func:`torchperiscope.analysis.pose_crb`, experiments/ambient_crb.py), so under such a background
 the estimate parallel to the wall follows the scene grid. A measured ambient frame
 (:func:`torchperiscope.camera.subtract_ambient`) gives the information back.
