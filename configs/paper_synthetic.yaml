@@ -75,5 +75,6 @@ analysis:
   crb: false
   crb_resolution: [10, 10]
   noise_sigma: 1.0
+  pose_crb: true                  # the estimated pose's Cramér–Rao bound (noise estimated from the photo); warns when it exceeds 5 mm
 output:
   dir: runs/paper_synthetic

@@ -303,6 +303,35 @@ def test_run_localizes_and_refines_when_a_search_box_is_given(tmp_path):
     assert {f"report-figure_{k}.png" for k in ("score_map", "refine", "refine_pose")} <= {
         p.name for p in (tmp_path / "r" / "figures").iterdir()
     }
+    # the pose's Cramér–Rao bound on the refinement's model, the noise estimated from the photo
+    crb = res["pose_crb"]
+    assert crb["model"] == {"scene": [16, 16], "wall": [32, 32], "background": 0, "width": 0.5}
+    sigma = pipeline.simulate_from_config(cfg)[0].sigma
+    assert np.allclose(crb["noise_sigma_photo"], sigma, rtol=0.1)
+    assert crb["noise_sigma_model"] == pytest.approx(
+        np.sqrt(np.mean(np.square(crb["noise_sigma_photo"]))) * 32 / 63
+    )
+    assert all(0 < v < 0.005 for v in crb["std_m"]) and "warning" not in crb
+
+
+def test_pose_crb_warns_when_a_free_background_takes_the_pose(tmp_path):
+    """SBR 1 with a degree-6 background fitted: the photo no longer pins the position parallel to
+    the wall down, and the run says so (it does not fail)."""
+    extra = ["simulate.sbr=1.0", "localize.background=6", "localize.method=profile", "refine.enabled=false"]
+    cfg = load_config(
+        CONFIGS / "paper_synthetic.yaml", [*SMALL_SEARCH, *extra, f"output.dir={tmp_path / 'r'}"]
+    )
+    with pytest.warns(
+        UserWarning, match=r"pose_crb: the photo bounds the occluder position only to .* degree-6"
+    ):
+        res = pipeline.run(cfg, tmp_path / "r")
+    crb = res["pose_crb"]
+    assert (
+        crb["model"]["background"] == 6
+        and crb["model"]["scene"] == [16, 16]
+        and crb["model"]["wall"] == [32, 32]
+    )
+    assert max(crb["std_m"][0], crb["std_m"][2]) > 0.005 and "ambient frame" in crb["warning"]
 
 
 def test_localize_and_refine_options_come_from_the_config():

@@ -770,9 +770,12 @@ def pose_crb(
     for b in range(B):
         f = scene[b : b + 1] if dims["S"] > 1 else scene
         th = pose[b : b + 1]
-        J = torch.stack(
-            [torch.func.jvp(lambda p, f=f: T(f, p), (th,), (eye[i : i + 1],))[1][0] for i in range(P)], -1
-        ).reshape(C, M, P)
+
+        # all P tangents in one vmapped forward-mode pass (about half the time of P separate jvps)
+        def tangent(v, f=f, th=th):
+            return torch.func.jvp(lambda p: T(f, p), (th,), (v[None],))[1][0]
+
+        J = torch.func.vmap(tangent)(eye).reshape(P, C, M).permute(1, 2, 0)
         # nuisances shared by the channels' blocks (the background; the scene's patches when free) ...
         S0 = torch.cat([basis, T.matrix(th)[0]], 1) if free_scene else basis
         # ... and those coupling or singling out channels (C, M, k1): the gains and ``nuisance``

@@ -442,12 +442,15 @@ class RefineConfig(_Section):
 
 @dataclass(frozen=True)
 class AnalysisConfig(_Section):
-    """Computable field of view, Cramér–Rao bound (grid size, noise standard deviation)."""
+    """Computable field of view, Cramér–Rao bound of the scene (grid size, noise standard
+    deviation) and of the estimated occluder pose (``pose_crb``: its noise is estimated from the
+    photo)."""
 
     cfov: bool = _value(True, _bool)
     crb: bool = _value(False, _bool)
     crb_resolution: tuple[int, int] = _value((10, 10), _resolution)
     noise_sigma: float = _value(1.0, _positive)
+    pose_crb: bool = _value(True, _bool)
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import time
 import warnings
 from pathlib import Path
 from typing import Any
@@ -390,6 +391,8 @@ def _stage_evaluate(ctx) -> dict:
             m["localization_error_m"] = float(np.linalg.norm(np.subtract(ctx["localize"]["position"], tp)))
         out["truth_at_resolution"] = gt[0].float()
         out["baseline_least_squares"], out["baseline_tikhonov"] = ls[0].float(), tk[0].float()
+    if cfg.analysis.pose_crb and cfg.occluder.search is not None:
+        out["pose_crb"] = _pose_uncertainty(ctx, position)
     if cfg.analysis.crb:
         from .analysis import crb_map
 
@@ -403,6 +406,80 @@ def _stage_evaluate(ctx) -> dict:
         )
         out["crb_occluded"], out["crb_unoccluded"] = cm.occluded[0].float(), cm.unoccluded[0].float()
         out["crb_summary"] = _jsonable(cm.summary()[0])
+    return out
+
+
+POSE_CRB_WARNING_M = 0.005  # warn when the photo bounds a translation component less tightly
+
+
+def _pose_uncertainty(ctx, position) -> dict:
+    """The Cramér–Rao bound of the estimated pose (:func:`~torchperiscope.analysis.pose_crb`) on the
+    model of the estimate's last stage (the refinement's, else the search's), at the estimate and
+    the recovered scene, with what that model left free: a gain per channel, every scene patch and
+    the scene's placement, the wall polynomial, the drift images; a configured rotation is held
+    fixed, as in the search. The noise level is estimated from the photo
+    (:func:`~torchperiscope.analysis.noise_sigma`). Warns when a translation's 1-sd bound exceeds
+    ``POSE_CRB_WARNING_M``: the photo does not pin the pose down, whatever the optimizer did."""
+    from .analysis import noise_sigma, pose_crb, rebinned_sigma
+    from .geometry import area_resample
+
+    cfg: Config = ctx["cfg"]
+    L, R = cfg.localize, cfg.refine
+    if ctx["refine"]["refined"]:
+        scene_res, wall_res, width = R.scene_resolutions[-1], R.wall_resolutions[-1], R.widths[-1]
+        background = refine_options(cfg)["background"]
+    else:
+        scene_res, wall_res, width = L.scene_resolution, L.wall_resolution, L.widths[-1]
+        background = L.background
+    per_width = isinstance(wall_res[0], list | tuple)  # localize.wall_resolution: one pair or one per width
+    scene_res, wall_res = tuple(scene_res), tuple(wall_res[-1] if per_width else wall_res)
+    photo, valid = ctx["photo"]["photo"][None].double(), ctx["photo"]["valid"][None]
+    sigma_photo = noise_sigma(photo, valid)[0]
+    sigma = rebinned_sigma(float(sigma_photo.square().mean().sqrt()), tuple(photo.shape[-2:]), wall_res)
+    g = build_geometry(cfg, scene=scene_res, wall=wall_res)
+    nu = _nuisance(ctx)
+    if nu is not None:
+        nu = area_resample(nu, wall_res)[0]
+        nu = nu[None].expand(nu.shape[0], -1, -1, -1)  # each channel: all K images free
+    scene = area_resample(ctx["refine"]["scene"][None].double(), scene_res)
+    t0 = time.perf_counter()
+    try:
+        res = pose_crb(
+            g,
+            build_occluder(cfg),
+            pose_tensor(cfg, position),
+            scene,
+            sigma,
+            background=background,
+            free_scene=True,
+            nuisance=nu,
+            quadrature=L.quadrature,
+            width=width,
+            emitter=cfg.model.emitter,
+        )
+    except PeriscopeError as e:
+        warnings.warn(f"pose_crb: not computed ({e})", UserWarning, stacklevel=2)
+        return {"error": str(e)}
+    cov = torch.linalg.inv(res.fisher[0, :3, :3])  # the translation, the rotation held fixed
+    std = cov.diagonal().sqrt()
+    out = {
+        "std_m": std.tolist(),
+        "noise_sigma_photo": sigma_photo.tolist(),
+        "noise_sigma_model": sigma,
+        "model": {"scene": list(scene_res), "wall": list(wall_res), "background": background, "width": width},
+        "seconds": time.perf_counter() - t0,
+    }
+    if float(std.max()) > POSE_CRB_WARNING_M:
+        bg = f", a degree-{background} ambient background" if background else ""
+        hint = "; an ambient frame (photo.ambient) removes the background instead" if background else ""
+        sd = " / ".join(f"{1e3 * v:.1f}" for v in std.tolist())
+        message = (
+            f"pose_crb: the photo bounds the occluder position only to {sd} mm (x / y / z, 1 sd; "
+            f"Cramér–Rao bound with the scene, its placement{bg} unknown): the estimate may be off "
+            f"by that much{hint}"
+        )
+        warnings.warn(message, UserWarning, stacklevel=2)
+        out["warning"] = message
     return out
 
 
@@ -472,6 +549,7 @@ def _summary(ctx) -> dict:
         "scene_path": ctx["report"]["scene_path"],
         "scene_shape": list(ctx["refine"]["scene"].shape),
         "metrics": ev.get("metrics", {}),
+        "pose_crb": ev.get("pose_crb"),
         "localization": {k: v for k, v in ctx["localize"].items() if k not in ("score_map", "score_axes")},
         "refinement": {
             k: v
