@@ -67,7 +67,7 @@ refine:
   widths: [0.5, 0.25]             # soft widths (model-wall pixels), annealed
   scene_resolutions: [[16, 16], [16, 16]]   # the search's model: finer scenes flatten the pose score once a free background has taken its smooth part
   wall_resolutions: [[63, 63], [63, 63]]
-  iterations: [8, 4]              # L-BFGS iterations per width
+  iterations: [8, 4]              # L-BFGS iterations per width (8 at the last width moves between lattice points: 2.9 / 2.4 / 2.7 -> 2.6 / 2.6 / 3.6 mm on layouts 0-2)
   spread: [0.003, 0.009]          # 13 starts (the estimate, +-3 and +-9 mm along x, y, z: 9 mm ~ one step of the 16^2 scene grid's pose lattice), the best-scoring end kept (experiments/ambient_localization.py)
   method: null                    # the refinement's score (null: localize.method)
   background: null                # as localize: lamp light minus a degree-6 polynomial is < 0.1 sigma per pixel (degree 4: up to 0.33)

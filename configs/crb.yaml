@@ -52,7 +52,7 @@ refine:
   widths: [0.5, 0.25]             # soft widths (model-wall pixels), annealed
   scene_resolutions: [[24, 24], [32, 32]]
   wall_resolutions: [[42, 42], [63, 63]]
-  iterations: [8, 4]              # L-BFGS iterations per width
+  iterations: [8, 8]              # L-BFGS iterations per width (converged: 4 at the last width stopped 0.7 mm short)
   spread: []                     # extra starts at +-s (m) along x, y, z, the best-scoring end kept
   method: null                    # the refinement's score (null: localize.method)
   background: null                # and ambient model (null: localize.background)

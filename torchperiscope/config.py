@@ -426,7 +426,7 @@ class RefineConfig(_Section):
     scene_resolutions: tuple[tuple[int, int], ...] = _value(((24, 24), (32, 32)), _resolutions)
     wall_resolutions: tuple[tuple[int, int], ...] = _value(((42, 42), (63, 63)), _resolutions)
     iterations: tuple[int, ...] = _value(
-        (8, 4), _tuple(_integer(1), None, "a list of iteration caps, one per width")
+        (8, 8), _tuple(_integer(1), None, "a list of iteration caps, one per width")
     )
     spread: tuple[float, ...] = _value((), _spreads)
     method: str | None = _value(None, _optional(_choice(*_SCORE_METHODS)))

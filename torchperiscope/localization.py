@@ -1027,7 +1027,7 @@ def refine(
     model_scene=((24, 24), (32, 32)),
     model_wall=((42, 42), (63, 63)),
     widths: Sequence[float] = (0.5, 0.25),
-    iterations: int | Sequence[int] = (8, 4),
+    iterations: int | Sequence[int] = (8, 8),
     spread: float | Sequence[float] = (),
     tol: float = 1e-5,
     max_step: float = 0.01,
