@@ -100,3 +100,46 @@ def test_ambient_frame_is_the_ambient_light_with_its_own_noise():
     assert abs(float(n2.std()) / sim.sigma - 1) < 0.05  # the same camera: the same read noise
     assert abs(float((n1 * n2).mean()) / sim.sigma**2) < 0.05  # independent of the photo's
     assert sim.meta["ambient_frame"] and not plain.meta["ambient_frame"]
+
+
+def test_lamps_behind_the_occluder_cast_its_shadow():
+    """A lamp 0.73 m from the wall, straight behind a fronto-parallel 5 cm card 0.46 m from it,
+    shadows a square magnified (D - y_lamp) / (y_card - y_lamp) times; a lamp nearer the wall than
+    the card, or photos simulated with lamp_shadows=False, are not shadowed."""
+    from torchperiscope.simulate import _lamp_visibility
+    from torchperiscope.visibility import project
+
+    g = d11((9, 11), (63, 61))
+    xs, zs = g.wall.grid()
+    span = (float(xs[-1] - xs[0]), float(zs[0] - zs[-1]))
+    centre = (0.7396, 0.57, 0.2666)
+    p = pose(centre[0] - 0.025, 0.57, centre[2] - 0.025)
+    y_lamp = 0.30
+    lx = torch.tensor([[(centre[0] - float(xs[0])) / span[0]] * 2], dtype=torch.float64)
+    lz = torch.tensor([[(centre[2] - float(zs[-1])) / span[1]] * 2], dtype=torch.float64)
+    ld = torch.tensor([[(1.03 - y_lamp) / span[0], 0.2]], dtype=torch.float64)
+    vis = _lamp_visibility((g, card(0.05), p), lx, lz, ld, (63, 61))
+    t = (1.03 - y_lamp) / (0.57 - y_lamp)
+    fov = (0.9582 - 0.521) * (0.4852 - 0.048)
+    assert abs(float(1 - vis[0, 0].mean()) / ((0.05 * t) ** 2 / fov) - 1) < 0.01
+    assert bool((vis[0, 1] == 1).all())
+    # the projection from an off-plane source lies on the line through the source and the vertex
+    src = torch.tensor([0.6, y_lamp, 0.1], dtype=torch.float64)
+    v = torch.tensor([[0.7, 0.57, 0.3]], dtype=torch.float64)
+    k = (1.03 - y_lamp) / (0.57 - y_lamp)
+    line = torch.stack([src[0] + k * (v[0, 0] - src[0]), src[2] + k * (v[0, 2] - src[2])])
+    torch.testing.assert_close(project(v, src, 1.03)[0], line)
+    # simulate_photo's lamps (its first random draws): layout 20 has a lamp behind this card
+    gt = builtin_scene("shapes", (18, 22))[None]
+    kw = dict(photo_resolution=(63, 61), quadrature=2, snr_db=None, sbr=1.0)
+    on = simulate_photo(gt, g, card(0.05), p, generator=torch.Generator().manual_seed(20), **kw)
+    gen = torch.Generator().manual_seed(20)
+    off = simulate_photo(gt, g, card(0.05), p, generator=gen, lamp_shadows=False, **kw)
+    level = on.clean.mean() / 1.0
+    def field(**kw):
+        return level * ambient_field((1, 3, 63, 61), torch.Generator().manual_seed(20), **kw)
+
+    torch.testing.assert_close(on.ambient, field(shadows=(g, card(0.05), p)))
+    torch.testing.assert_close(off.ambient, field())
+    assert float((on.ambient - off.ambient).abs().max() / level) > 0.05
+    assert on.meta["lamp_shadows"] and not off.meta["lamp_shadows"]

@@ -348,7 +348,8 @@ class ModelConfig(_Section):
 class SimulateConfig(_Section):
     """Synthetic photo: scene source, grids, noise (``snr_db`` None = noiseless), true pose;
     ``ambient_frame``: also simulate an ambient frame (``sbr``'s light alone, its own noise) and
-    subtract it from the photo, as ``photo.ambient`` does for a measured one."""
+    subtract it from the photo, as ``photo.ambient`` does for a measured one; ``lamp_shadows``: the
+    occluder shadows the ambient lamps farther from the wall than it."""
 
     scene: str = _required(_scene_source)
     resolution: tuple[int, int] = _value((100, 100), _resolution)
@@ -363,6 +364,7 @@ class SimulateConfig(_Section):
     position: tuple[float, float, float] | None = _value(None, _optional(_vec3))
     seed: int = _value(0, _integer(0))
     ambient_frame: bool = _value(False, _bool)
+    lamp_shadows: bool = _value(True, _bool)
 
 
 @dataclass(frozen=True)

@@ -239,6 +239,7 @@ def simulate_from_config(cfg: Config):
         poisson_peak=s.poisson_peak,
         generator=torch.Generator().manual_seed(s.seed),
         ambient_frame=s.ambient_frame,
+        lamp_shadows=s.lamp_shadows,
     )
     return sim, gt, truth
 

@@ -44,12 +44,19 @@ def ambient_field(
     dtype=torch.float64,
     variation: float = 0.3,
     lamps: int = 3,
+    shadows: tuple | None = None,
 ):
     """A smooth positive ambient field of mean 1, shape (B, C, H, W): the irradiance that ``lamps``
     isotropic point lamps outside the hidden scene (random positions 0.3-1.5 wall widths in front
     of the wall, up to one wall width beyond its edges; random colours) cast on the Lambertian wall,
     ``d / r^3`` per lamp, rescaled to relative peak-to-peak ``variation``. Physically shaped, so it is
-    *not* in the low-order polynomial background that the localization projects out."""
+    *not* in the low-order polynomial background that the localization projects out.
+
+    ``shadows``: optional ``(geometry, occluder, pose)`` (pose (B | 1, 3 | 6)). The lamps are then
+    placed in that world (the field's wall units mapped onto ``geometry.wall``'s pixel centres) and
+    the occluder shadows each lamp that is farther from the wall than it (hard shadows integrated
+    over each wall pixel; of a 3D mesh, only the faces wholly nearer the wall than the lamp); the
+    same random draws, so the lamps are where they are without it."""
     B, C, H, W = shape
     z = torch.linspace(1, 0, H, dtype=dtype)[:, None]  # wall coordinates in wall widths, row 0 on top
     x = torch.linspace(0, 1, W, dtype=dtype)[None, :]
@@ -57,11 +64,49 @@ def ambient_field(
     lx, lz, ld = 3 * u[..., 0] - 1, 3 * u[..., 1] - 1, 0.3 + 1.2 * u[..., 2]  # (B, lamps)
     r2 = (x - lx[..., None, None]) ** 2 + (z - lz[..., None, None]) ** 2 + ld[..., None, None] ** 2
     E = ld[..., None, None] / r2**1.5  # (B, lamps, H, W)
+    if shadows is not None:
+        E = E * _lamp_visibility(shadows, lx, lz, ld, (H, W))
     colour = 0.5 + torch.rand(B, C, lamps, generator=generator, dtype=dtype)
     field_ = torch.einsum("bcl,blhw->bchw", colour, E / E.mean((-2, -1), keepdim=True))
     span = (field_.amax((-2, -1), keepdim=True) - field_.amin((-2, -1), keepdim=True)).clamp_min(1e-12)
     field_ = 1 + variation * (field_ - field_.mean((-2, -1), keepdim=True)) / span
     return field_ / field_.mean((-2, -1), keepdim=True)
+
+
+def _lamp_visibility(shadows, lx, lz, ld, shape) -> torch.Tensor:
+    """(B, lamps, H, W) visibility of lamps at wall-unit positions through the posed occluder."""
+    from .geometry import Geometry
+    from .visibility import visibility
+
+    geometry, occluder, pose = shadows
+    if not isinstance(geometry, Geometry) or tuple(geometry.wall.resolution) != tuple(shape):
+        raise PeriscopeError(
+            f"shadows: expected (Geometry with a {shape[0]} x {shape[1]} wall, occluder, pose)"
+        )
+    wall = geometry.wall
+    xs, zs = wall.grid(lx.dtype, lx.device)  # pixel centres: x ascending, z descending
+    span = (xs[-1] - xs[0], zs[0] - zs[-1])
+    lamp = torch.stack([xs[0] + lx * span[0], wall.depth - ld * span[0], zs[-1] + lz * span[1]], -1)
+    V = occluder.vertices(pose.to(lx.dtype))  # (B | 1, F, K, 3)
+    B, L = lx.shape
+    out = torch.ones(B, L, *shape, dtype=lx.dtype, device=lx.device)
+    for b in range(B):
+        Vb = V[b if V.shape[0] > 1 else 0]
+        for i in range(L):
+            faces = (Vb[..., 1] > lamp[b, i, 1]).all(-1)  # wholly nearer the wall than the lamp
+            if bool(faces.any()):
+                vis = visibility(
+                    Vb[faces][None],
+                    lamp[b, i][None],
+                    xs,
+                    zs,
+                    wall.depth,
+                    wall.pixel_size,
+                    mode="soft",
+                    width=0.05,
+                )
+                out[b, i] = vis[0, 0]
+    return out
 
 
 def add_noise(
@@ -121,6 +166,7 @@ def simulate_photo(
     poisson_peak: float | None = None,
     generator: torch.Generator | None = None,
     ambient_frame: bool = False,
+    lamp_shadows: bool = True,
     dtype=torch.float64,
 ) -> SimulatedPhoto:
     """Render ground-truth scenes (B, C, hg, wg) (radiance on ``geometry.scene``'s rectangle, the
@@ -137,6 +183,9 @@ def simulate_photo(
     ``ambient_frame``: also take the *ambient frame* -- the same camera and exposure with the hidden
     scene dark, i.e. the ambient light alone with noise of its own (drawn after the photo's, so the
     photo is the same either way) -- in ``SimulatedPhoto.ambient_frame``.
+
+    ``lamp_shadows``: the occluder also shadows the ambient lamps that are farther from the wall
+    than it (:func:`ambient_field`'s ``shadows``; False: every lamp lights the whole wall).
     """
     check_shape(scene, ["B", "C", "h", "w"], "scene")
     check_finite(scene, "scene")
@@ -155,7 +204,8 @@ def simulate_photo(
     if sbr is not None:
         check_positive(sbr, "sbr")
         level = clean.mean((-2, -1), keepdim=True).mean(1, keepdim=True) / float(sbr)
-        amb = level * ambient_field(clean.shape, generator, dtype)
+        shadows = (geometry, occluder, pose) if lamp_shadows else None
+        amb = level * ambient_field(clean.shape, generator, dtype, shadows=shadows)
     photo, sigma = add_noise(clean + amb, snr_db, generator, poisson_peak, reference=clean)
     frame = add_noise(amb, snr_db, generator, poisson_peak, reference=clean)[0] if ambient_frame else None
     meta = dict(
@@ -168,6 +218,7 @@ def simulate_photo(
         sigma=sigma,
         scene_resolution=tuple(scene.shape[-2:]),
         ambient_frame=ambient_frame,
+        lamp_shadows=lamp_shadows,
     )
     return SimulatedPhoto(photo, clean, amb, sigma, meta, frame)
 

@@ -40,9 +40,10 @@ def check_between(vertices: torch.Tensor, depth: float, name: str = "occluder") 
 
 def project(vertices: torch.Tensor, sources: torch.Tensor, depth: float) -> torch.Tensor:
     """Central projection onto the wall: vertices (..., V, 3), sources (..., 3) broadcastable over
-    the leading dims, both world metres, sources on y = 0 -> wall (x, z) of shape (..., V, 2)."""
-    t = depth / vertices[..., 1]  # (..., V); y > 0 checked by callers
+    the leading dims, both world metres, each source farther from the wall than the vertices
+    (y_source < y_vertex; the scene's sources lie on y = 0) -> wall (x, z) of shape (..., V, 2)."""
     s = sources[..., None, :]
+    t = (depth - s[..., 1]) / (vertices[..., 1] - s[..., 1])  # (..., V); ordering checked by callers
     x = s[..., 0] + (vertices[..., 0] - s[..., 0]) * t
     z = s[..., 2] + (vertices[..., 2] - s[..., 2]) * t
     return torch.stack([x, z], dim=-1)
@@ -164,7 +165,7 @@ def visibility(
 
     Args:
         vertices: (B, F, K, 3) posed occluder polygons, world metres (:meth:`Occluder.vertices`).
-        sources: (S, 3) points on y = 0.
+        sources: (S, 3) points farther from the wall than every vertex (y = 0: the scene plane).
         wall_x: (W,) and wall_z: (H,) wall sample coordinates (m).
         pixel_size: (dz, dx) wall pixel size in metres (the unit of ``width``).
     Returns:
