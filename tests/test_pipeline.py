@@ -318,6 +318,7 @@ def test_pose_crb_warns_when_a_free_background_takes_the_pose(tmp_path):
     """SBR 1 with a degree-6 background fitted: the photo no longer pins the position parallel to
     the wall down, and the run says so (it does not fail)."""
     extra = ["simulate.sbr=1.0", "localize.background=6", "localize.method=profile", "refine.enabled=false"]
+    extra += ["localize.wall_resolution=[[32, 32], [32, 32], [32, 32]]"]  # one per width: the last counts
     cfg = load_config(
         CONFIGS / "paper_synthetic.yaml", [*SMALL_SEARCH, *extra, f"output.dir={tmp_path / 'r'}"]
     )

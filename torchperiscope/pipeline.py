@@ -432,8 +432,10 @@ def _pose_uncertainty(ctx, position) -> dict:
     else:
         scene_res, wall_res, width = L.scene_resolution, L.wall_resolution, L.widths[-1]
         background = L.background
-    per_width = isinstance(wall_res[0], list | tuple)  # localize.wall_resolution: one pair or one per width
-    scene_res, wall_res = tuple(scene_res), tuple(wall_res[-1] if per_width else wall_res)
+    # localize's resolutions: one pair, or one per width (the last is the estimate's)
+    scene_res, wall_res = (
+        tuple(r[-1] if isinstance(r[0], list | tuple) else r) for r in (scene_res, wall_res)
+    )
     photo, valid = ctx["photo"]["photo"][None].double(), ctx["photo"]["valid"][None]
     sigma_photo = noise_sigma(photo, valid)[0]
     sigma = rebinned_sigma(float(sigma_photo.square().mean().sqrt()), tuple(photo.shape[-2:]), wall_res)
