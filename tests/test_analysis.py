@@ -13,6 +13,7 @@ from torchperiscope.analysis import (
     cfov_polygon,
     crb,
     crb_map,
+    fit_chi2,
     noise_sigma,
     plot_cfov,
     pose_crb,
@@ -501,3 +502,37 @@ def test_noise_sigma_refuses_bad_input():
         noise_sigma(torch.ones(2, 3, 9, 9), torch.ones(3, 1, 9, 9, dtype=torch.bool))
     with pytest.raises(PeriscopeError, match="fewer than 25 valid"):
         noise_sigma(torch.ones(1, 3, 9, 9), torch.zeros(1, 1, 9, 9, dtype=torch.bool))
+
+
+def test_fit_chi2_is_one_for_the_model_and_large_for_what_it_misses(gen):
+    """A photo the model can produce (its scene, a quadratic background) plus white noise: reduced
+    chi-square ~1 per channel; an unmodelled sharp patch of light: far above 1; a pose whose
+    shadow leaves the wall (rank-deficient model) stays exact against numpy's SVD solver."""
+    g = Geometry(
+        ScenePlane((0.021, 0.429), (0.136, 0.4445), (7, 9)),
+        Wall(1.03, (0.521, 0.9582), (0.048, 0.4852), (41, 37)),
+    )
+    occ, p = card(0.05), torch.tensor([[0.6, 0.57, 0.25]], dtype=torch.float64)
+    A = Transport(g, occ, quadrature=2, visibility="soft", width=0.5, dtype=torch.float64)
+    f = torch.rand(1, 3, 7, 9, generator=gen, dtype=torch.float64)
+    clean = A(f, p) + 0.3 * polynomial_basis(41, 37, 2, True, torch.float64)[[0, 1, 5]].sum(0)
+    sigma = 1e-3 * float(clean.abs().mean())
+    y = clean + sigma * torch.randn(clean.shape, generator=gen, dtype=torch.float64)
+    chi = fit_chi2(y, g, occ, p, sigma, background=2)
+    assert torch.allclose(chi, torch.ones(3, dtype=torch.float64), atol=0.08)  # m - p ~ 1450: sd ~0.04
+    lit = y.clone()
+    lit[..., 5:9, 20:25] += 20 * sigma  # a patch of light the model has no column for
+    assert bool((fit_chi2(lit, g, occ, p, sigma, background=2) > 3).all())
+    far = torch.tensor([[0.40, 0.90, 0.05]], dtype=torch.float64)  # the shadow mostly off the wall
+    X = torch.cat(
+        [A.matrix(far)[0], polynomial_basis(41, 37, 2, True, torch.float64).flatten(-2).T], 1
+    ).numpy()
+    X, Y = X / np.linalg.norm(X, axis=0), y[0].flatten(-2).T.numpy()
+    s = np.linalg.svd(X, compute_uv=False)
+    rank = int(np.sum(s > 1e-10 * s[0]))
+    assert rank < X.shape[1] and s[-1] < 1e-14 * s[0]  # numerically rank-deficient
+    rss = ((Y - X @ np.linalg.lstsq(X, Y, rcond=1e-10)[0]) ** 2).sum(0)
+    got = fit_chi2(y, g, occ, far, sigma, background=2).numpy()
+    assert np.allclose(got, rss / (sigma**2 * (X.shape[0] - rank)), rtol=1e-6)
+    with pytest.raises(PeriscopeError, match=r"photo: expected shape \(1, C, H, W\), got \(2, 3, 41, 37\)"):
+        fit_chi2(torch.cat([y, y]), g, occ, p, sigma)

@@ -312,6 +312,9 @@ def test_run_localizes_and_refines_when_a_search_box_is_given(tmp_path):
         np.sqrt(np.mean(np.square(crb["noise_sigma_photo"]))) * 32 / 63
     )
     assert all(0 < v < 0.005 for v in crb["std_m"]) and "warning" not in crb
+    # the model explains the photo down to the noise (the MAD estimate runs ~15 % high on this
+    # small 63^2 photo, hence below 1)
+    assert all(0.5 < v < 1.5 for v in crb["fit_chi2"]) and "fit_warning" not in crb
 
 
 def test_pose_crb_warns_when_a_free_background_takes_the_pose(tmp_path):
@@ -333,6 +336,19 @@ def test_pose_crb_warns_when_a_free_background_takes_the_pose(tmp_path):
         and crb["model"]["wall"] == [32, 32]
     )
     assert max(crb["std_m"][0], crb["std_m"][2]) > 0.005 and "ambient frame" in crb["warning"]
+
+
+def test_a_photo_the_model_cannot_explain_is_flagged(tmp_path):
+    """Light the model has no term for (a bright patch on the wall): the run finishes, and says
+    that the fit leaves far more than the noise (reduced chi-square) so the estimate is suspect."""
+    cfg = load_config(CONFIGS / "paper_synthetic.yaml", [*SMALL_SEARCH, f"output.dir={tmp_path / 'r'}"])
+    pipeline.simulate(cfg, Path("builtin:shapes"), tmp_path / "photo.npy")
+    photo = np.load(tmp_path / "photo.npy")
+    photo[10:20, 30:40] += 0.2 * photo.mean()  # a lamp's sharp spot
+    np.save(tmp_path / "photo.npy", photo)
+    with pytest.warns(UserWarning, match=r"pose_crb: the model explains the photo only to .* the noise"):
+        res = pipeline.reconstruct(tmp_path / "photo.npy", cfg, tmp_path / "rec")
+    assert max(res["pose_crb"]["fit_chi2"]) > 4 and "suspect" in res["pose_crb"]["fit_warning"]
 
 
 def test_localize_and_refine_options_come_from_the_config():

@@ -16,7 +16,9 @@
   scene shifted by ``D / (D - y)`` times as much, so what is left once the scene's placement is
   unknown is the radiometric falloff and the scene's edges -- and a free background takes most of
   the falloff (experiments/ambient_crb.py). :func:`noise_sigma` estimates the photo's noise level
-  for it, and :func:`rebinned_sigma` carries that level to another wall resolution.
+  for it, and :func:`rebinned_sigma` carries that level to another wall resolution;
+  :func:`fit_chi2` says whether the model explains the photo down to that noise at all (the bound
+  assumes it does).
 
 Scene images follow :mod:`torchperiscope.geometry`: (B, h, w), row 0 = largest z, column 0 =
 largest x (the hidden plane as seen from the wall); units are metres.
@@ -49,6 +51,7 @@ __all__ = [
     "PoseCRB",
     "noise_sigma",
     "rebinned_sigma",
+    "fit_chi2",
 ]
 
 _CHUNK_ELEMENTS = 1 << 21  # (B, sources, F, K, W) elements per chunk in cfov_mask
@@ -631,6 +634,77 @@ def rebinned_sigma(sigma, source: tuple[int, int], target: tuple[int, int]):
     once area-binned to ``target`` (h, w): ``sigma sqrt(h w / (H W))`` (k x k binning divides it by
     k). Works on floats and tensors."""
     return sigma * math.sqrt(target[0] * target[1] / (source[0] * source[1]))
+
+
+def fit_chi2(
+    photo: torch.Tensor,
+    geometry: Geometry,
+    occluder: Occluder,
+    pose: torch.Tensor,
+    sigma: float,
+    *,
+    valid: torch.Tensor | None = None,
+    background: int | None = 0,
+    nuisance: torch.Tensor | None = None,
+    quadrature: int = 2,
+    width: float = 0.5,
+    emitter=(0.0, 0.0),
+) -> torch.Tensor:
+    """Reduced chi-square (C,) of the least-squares fit of one photo by the model at ``pose``:
+    ``RSS_c / (sigma^2 (m - p))`` per channel, with the scene free on ``geometry``'s grid, a free
+    wall polynomial of degree ``background`` (None: none) and free amplitudes of ``nuisance``
+    images; ``m`` valid pixels, ``p`` free parameters. About 1 when the model explains the photo
+    down to white noise of standard deviation ``sigma``; well above 1 when it misses structure
+    (geometry, occluder, emitter profile, light it does not model), and then :func:`pose_crb`'s
+    bound, which assumes the model, is optimistic.
+
+    Args:
+        photo: (1, C, H, W), area-binned to ``geometry.wall.resolution`` inside.
+        geometry, occluder, pose: the model and a pose (1, 3 | 6).
+        sigma: noise standard deviation per pixel of ``geometry.wall.resolution``.
+        valid: optional (1, 1, H, W) bool mask at the photo's resolution.
+        nuisance: optional (1, K, H, W) wall images at the photo's resolution.
+    """
+    from .camera import bin_area
+    from .geometry import area_resample
+    from .transport import transport_matrix
+
+    dims = check_shape(photo, [1, "C", "H", "W"], "photo")
+    check_finite(photo, "photo")
+    sigma = check_positive(sigma, "sigma")
+    res = geometry.wall.resolution
+    y, v = bin_area(photo[0].double(), None if valid is None else valid[0], res)
+    A = transport_matrix(
+        geometry,
+        occluder,
+        pose,
+        quadrature=quadrature,
+        visibility="soft",
+        width=width,
+        emitter=emitter,
+        dtype=torch.float64,
+        device=y.device,
+    )[0]
+    cols = [A]
+    if background is not None:
+        cols.append(polynomial_basis(*res, background, True, torch.float64, y.device).flatten(-2).T)
+    if nuisance is not None:
+        check_shape(nuisance, [1, "K", dims["H"], dims["W"]], "nuisance")
+        cols.append(area_resample(nuisance.double(), res)[0].flatten(-2).T)
+    keep = v.flatten()
+    X, Y = torch.cat(cols, 1)[keep], y.flatten(-2).T[keep]  # (m, p), (m, C)
+    # the range of X from an SVD of its unit-norm columns (poses whose shadow leaves the wall make
+    # X rank-deficient, condition ~1e15: a QR-based lstsq then returns rounding noise)
+    X = X / X.norm(dim=0).clamp_min(torch.finfo(X.dtype).tiny)
+    U, S, _ = torch.linalg.svd(X, full_matrices=False)
+    U = U[:, S > S[0] * 1e-10]
+    rss = (Y - U @ (U.T @ Y)).square().sum(0)
+    dof = X.shape[0] - U.shape[1]
+    if dof < 1:
+        raise PeriscopeError(
+            f"fit_chi2: {X.shape[0]} valid pixels leave no degrees of freedom for {X.shape[1]} unknowns"
+        )
+    return rss / (sigma**2 * dof)
 
 
 def _orth(X: torch.Tensor) -> torch.Tensor:

@@ -411,6 +411,7 @@ def _stage_evaluate(ctx) -> dict:
 
 
 POSE_CRB_WARNING_M = 0.005  # warn when the photo bounds a translation component less tightly
+FIT_CHI2_WARNING = 4.0  # warn when the model's residual RMS exceeds twice the noise
 
 
 def _pose_uncertainty(ctx, position) -> dict:
@@ -420,8 +421,10 @@ def _pose_uncertainty(ctx, position) -> dict:
     the scene's placement, the wall polynomial, the drift images; a configured rotation is held
     fixed, as in the search. The noise level is estimated from the photo
     (:func:`~torchperiscope.analysis.noise_sigma`). Warns when a translation's 1-sd bound exceeds
-    ``POSE_CRB_WARNING_M``: the photo does not pin the pose down, whatever the optimizer did."""
-    from .analysis import noise_sigma, pose_crb, rebinned_sigma
+    ``POSE_CRB_WARNING_M``: the photo does not pin the pose down, whatever the optimizer did; and,
+    from :func:`~torchperiscope.analysis.fit_chi2` on the same model, when the model leaves more
+    than ``FIT_CHI2_WARNING`` times the noise variance unexplained."""
+    from .analysis import fit_chi2, noise_sigma, pose_crb, rebinned_sigma
     from .geometry import area_resample
 
     cfg: Config = ctx["cfg"]
@@ -440,12 +443,24 @@ def _pose_uncertainty(ctx, position) -> dict:
     sigma_photo = noise_sigma(photo, valid)[0]
     sigma = rebinned_sigma(float(sigma_photo.square().mean().sqrt()), tuple(photo.shape[-2:]), wall_res)
     g = build_geometry(cfg, scene=scene_res, wall=wall_res)
+    model = dict(quadrature=L.quadrature, width=width, emitter=cfg.model.emitter)
+    t0 = time.perf_counter()
     nu = _nuisance(ctx)
+    chi2 = fit_chi2(
+        photo,
+        g,
+        build_occluder(cfg),
+        pose_tensor(cfg, position),
+        sigma,
+        valid=valid,
+        background=background,
+        nuisance=nu,
+        **model,
+    )
     if nu is not None:
         nu = area_resample(nu, wall_res)[0]
         nu = nu[None].expand(nu.shape[0], -1, -1, -1)  # each channel: all K images free
     scene = area_resample(ctx["refine"]["scene"][None].double(), scene_res)
-    t0 = time.perf_counter()
     try:
         res = pose_crb(
             g,
@@ -456,9 +471,7 @@ def _pose_uncertainty(ctx, position) -> dict:
             background=background,
             free_scene=True,
             nuisance=nu,
-            quadrature=L.quadrature,
-            width=width,
-            emitter=cfg.model.emitter,
+            **model,
         )
     except PeriscopeError as e:
         warnings.warn(f"pose_crb: not computed ({e})", UserWarning, stacklevel=2)
@@ -470,8 +483,19 @@ def _pose_uncertainty(ctx, position) -> dict:
         "noise_sigma_photo": sigma_photo.tolist(),
         "noise_sigma_model": sigma,
         "model": {"scene": list(scene_res), "wall": list(wall_res), "background": background, "width": width},
+        "fit_chi2": chi2.tolist(),
         "seconds": time.perf_counter() - t0,
     }
+    if float(chi2.max()) > FIT_CHI2_WARNING:
+        worst = float(chi2.max())
+        message = (
+            f"pose_crb: the model explains the photo only to {math.sqrt(worst):.1f} x the noise per "
+            f"pixel (reduced chi-square {worst:.3g} at the estimate): it misses structure in the photo "
+            "(geometry, occluder, emitter profile, unmodelled light), so the estimate and its bound "
+            "are suspect"
+        )
+        warnings.warn(message, UserWarning, stacklevel=2)
+        out["fit_warning"] = message
     if float(std.max()) > POSE_CRB_WARNING_M:
         bg = f", a degree-{background} ambient background" if background else ""
         hint = "; an ambient frame (photo.ambient) removes the background instead" if background else ""
