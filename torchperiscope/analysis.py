@@ -667,24 +667,14 @@ def fit_chi2(
     """
     from .camera import bin_area
     from .geometry import area_resample
-    from .transport import transport_matrix
+    from .transport import Transport
 
     dims = check_shape(photo, [1, "C", "H", "W"], "photo")
     check_finite(photo, "photo")
     sigma = check_positive(sigma, "sigma")
     res = geometry.wall.resolution
     y, v = bin_area(photo[0].double(), None if valid is None else valid[0], res)
-    A = transport_matrix(
-        geometry,
-        occluder,
-        pose,
-        quadrature=quadrature,
-        visibility="soft",
-        width=width,
-        emitter=emitter,
-        dtype=torch.float64,
-        device=y.device,
-    )[0]
+    A = Transport(geometry, occluder, **_soft_model(quadrature, width, emitter, y.device)).matrix(pose)[0]
     cols = [A]
     if background is not None:
         cols.append(polynomial_basis(*res, background, True, torch.float64, y.device).flatten(-2).T)
@@ -705,6 +695,18 @@ def fit_chi2(
             f"fit_chi2: {X.shape[0]} valid pixels leave no degrees of freedom for {X.shape[1]} unknowns"
         )
     return rss / (sigma**2 * dof)
+
+
+def _soft_model(quadrature, width: float, emitter, device) -> dict:
+    """Transport options of the bounds' models: soft visibility of ``width`` pixels, float64."""
+    return dict(
+        quadrature=quadrature,
+        visibility="soft",
+        width=width,
+        emitter=emitter,
+        dtype=torch.float64,
+        device=device,
+    )
 
 
 def _orth(X: torch.Tensor) -> torch.Tensor:
@@ -811,14 +813,7 @@ def pose_crb(
         check_finite(nuisance, "nuisance")
         extra = nuisance.to(device=pose.device, dtype=torch.float64).flatten(-2)
     scene = scene.to(device=pose.device, dtype=torch.float64)
-    kw = dict(
-        quadrature=quadrature,
-        visibility="soft",
-        width=width,
-        emitter=emitter,
-        dtype=torch.float64,
-        device=pose.device,
-    )
+    kw = _soft_model(quadrature, width, emitter, pose.device)
     T = Transport(geometry, occluder, **kw)
     moved = (
         [
