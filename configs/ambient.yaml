@@ -1,7 +1,7 @@
 # paper_synthetic.yaml with ambient light: a smooth background term at signal-to-background ratio
 # 1.0 added to the simulated photo (simulate.sbr). Everything else as configs/paper_synthetic.yaml.
 # A free background also takes the information that tells a translation of the card parallel to
-# the wall from a shift of the scene (pose CRB with a free scene: 5-13 cm, experiments/ambient_crb.py);
+# the wall from a shift of the scene (pose CRB with a free scene: 4-13 cm, experiments/ambient_crb.py);
 # with an ambient frame (the scene dark) use configs/ambient_frame.yaml.
 # Run:  torchperiscope run configs/ambient.yaml
 scene:
