@@ -536,3 +536,24 @@ def test_fit_chi2_is_one_for_the_model_and_large_for_what_it_misses(gen):
     assert np.allclose(got, rss / (sigma**2 * (X.shape[0] - rank)), rtol=1e-6)
     with pytest.raises(PeriscopeError, match=r"photo: expected shape \(1, C, H, W\), got \(2, 3, 41, 37\)"):
         fit_chi2(torch.cat([y, y]), g, occ, p, sigma)
+
+
+def test_fit_chi2_with_a_wall_gain_explains_vignetting(gen):
+    """The model's photo times a smooth gain (8 % across the wall), plus noise: reduced chi-square
+    far above 1 without a gain, ~1 with ``gain=2`` (its columns come from the channel's own fit, so
+    the photo's noise is not fitted: ~1 on the plain photo too)."""
+    g = Geometry(
+        ScenePlane((0.021, 0.429), (0.136, 0.4445), (7, 9)),
+        Wall(1.03, (0.521, 0.9582), (0.048, 0.4852), (41, 37)),
+    )
+    occ, p = card(0.05), torch.tensor([[0.6, 0.57, 0.25]], dtype=torch.float64)
+    A = Transport(g, occ, quadrature=2, visibility="soft", width=0.5, dtype=torch.float64)
+    clean = A(0.5 + torch.rand(1, 3, 7, 9, generator=gen, dtype=torch.float64), p)
+    q = polynomial_basis(41, 37, 2, False, torch.float64)  # z, z^2, x, xz, x^2
+    vignetted = clean * (1 - 0.04 * (q[1] + q[4]))
+    sigma = 2e-4 * float(clean.abs().mean())
+    noise = sigma * torch.randn(clean.shape, generator=gen, dtype=torch.float64)
+    assert bool((fit_chi2(vignetted + noise, g, occ, p, sigma) > 3).all())
+    for y in (vignetted + noise, clean + noise):
+        chi = fit_chi2(y, g, occ, p, sigma, gain=2)
+        assert torch.allclose(chi, torch.ones(3, dtype=torch.float64), atol=0.1)

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from torchperiscope._checks import PeriscopeError
-from torchperiscope.camera import _srgb_decode, bin_area, load_photo, rectify, subtract_ambient
+from torchperiscope.camera import _srgb_decode, bin_area, flat_field, load_photo, rectify, subtract_ambient
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 DNG = DATA / "Blackmagic.dng"
@@ -418,3 +418,28 @@ def test_subtract_ambient_frame():
         subtract_ambient(frame, signal + frame)
     with pytest.raises(PeriscopeError, match="ambient frame: expected finite values"):
         subtract_ambient(signal, torch.full_like(frame, float("nan")))
+
+
+def test_flat_field_divides_out_the_relative_response():
+    """The photo of a vignetted camera divided by its flat (any overall brightness) is the light on
+    the wall, in the photo's units; a dark corner of the flat becomes invalid; bad flats are named."""
+    gen = torch.Generator().manual_seed(0)
+    wall = torch.rand(3, 8, 9, generator=gen)
+    zz, xx = torch.meshgrid(torch.linspace(-1, 1, 8), torch.linspace(-1, 1, 9), indexing="ij")
+    response = 1 - 0.2 * (xx**2 + zz**2)  # 0.6 in the corners
+    flat = 7.0 * response.expand(3, -1, -1).clone()
+    out, valid, info = flat_field(wall * response, flat)
+    mean = float(response.mean())
+    torch.testing.assert_close(out, wall * mean, rtol=1e-5, atol=1e-6)
+    assert bool(valid.all()) and info["invalidated_fraction"] == 0
+    lo, hi = float(response.min()) / mean, float(response.max()) / mean
+    assert abs(info["gain_min"][0] - lo) < 1e-5 and abs(info["gain_max"][0] - hi) < 1e-5
+    flat[:, 0, 0] = 0.0  # dust, or beyond the lens's image circle
+    out, valid, info = flat_field(wall * response, flat)
+    assert not bool(valid[0, 0, 0]) and int((~valid).sum()) == 1 and float(out[:, 0, 0].abs().max()) == 0
+    with pytest.raises(PeriscopeError, match=r"flat.npy: expected shape \(3, 8, 9\)"):
+        flat_field(wall, flat[:, :4], name="flat.npy")
+    with pytest.raises(PeriscopeError, match="flat frame: a channel holds no light"):
+        flat_field(wall, torch.zeros_like(flat))
+    with pytest.raises(PeriscopeError, match="flat frame: expected finite values"):
+        flat_field(wall, torch.full_like(flat, float("inf")))

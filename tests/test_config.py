@@ -112,6 +112,20 @@ def test_defaults_and_plain_dict():
         ({"refine": {"widths": []}}, "refine.widths: expected a non-empty list"),
         ({"refine": {"spread": [0.003, -0.01]}}, "refine.spread[1]: expected a finite number > 0"),
         ({"refine": {"spread": 0.003}}, "refine.spread: expected a list of distances"),
+        ({"refine": {"max_step": 0}}, "refine.max_step: expected a finite number > 0"),
+        ({"localize": {"gain": 0}}, "localize.gain: expected an integer >= 1, got 0"),
+        (
+            {"localize": {"gain": 2, "method": "projection"}},
+            "localize.method: projection has no scene fit to carry localize.gain",
+        ),
+        (
+            {"localize": {"gain": 2}, "refine": {"method": "projection"}},
+            "refine.method: projection has no scene fit",
+        ),
+        (
+            {"simulate": {"scene": "builtin:x", "vignetting": -1}},
+            "simulate.vignetting: expected a finite number > 0",
+        ),
         (
             {"localize": {"widths": [4, 1], "wall_resolution": [[32, 32], [63, 63], [126, 126]]}},
             "localize.wall_resolution: expected one [rows, columns] or one per width (2), got 3",

@@ -237,6 +237,78 @@ def test_scores_match_their_closed_forms(method):
     torch.testing.assert_close(got.score[0, 0], expect, rtol=1e-10, atol=1e-8)
 
 
+@pytest.mark.parametrize("method", ["evidence", "profile"])
+def test_the_wall_gain_is_one_gauss_newton_step(method):
+    """``gain``: the columns ``q_k * (A f0)`` (monomials of degree 1-2 times the scene fit ``f0``
+    without a gain, background projected out) join the model with free amplitudes: the score is the
+    direct augmented least squares', with ``m`` lowered by their number, and ``ScoreResult.gain``
+    holds their amplitudes."""
+    from torchperiscope.operators import polynomial_basis
+    from torchperiscope.transport import Transport
+
+    g = d11((4, 5), (12, 11))
+    gen = torch.Generator().manual_seed(4)
+    y = torch.rand(1, 3, 12, 11, dtype=torch.float64, generator=gen)
+    p = pose(0.52, 0.57, 0.30)
+    kw = dict(quadrature=2, visibility="soft", width=0.5, dtype=torch.float64)
+    A = Transport(g, card(0.05), **kw).matrix(p)[0]
+    A0 = Transport(g, None, **kw).matrix()[0]
+    B = polynomial_basis(12, 11, 0).flatten(1).T  # the constant background
+    Pm = torch.eye(132, dtype=torch.float64) - B @ torch.linalg.pinv(B)
+    q = polynomial_basis(12, 11, 2, constant=False).flatten(1)  # (5, M)
+    eye = lambda n: torch.eye(n, dtype=torch.float64)  # noqa: E731
+    Dz = torch.kron(torch.diff(eye(4), dim=0), eye(5))
+    Dx = torch.kron(eye(4), torch.diff(eye(5), dim=0))
+    R = Dz.T @ Dz + Dx.T @ Dx
+    mu = 0.1 * (Pm @ A0).square().sum(0).mean() / R.diagonal().mean()
+    K = Pm @ A
+    m = 132 - 1 - 5
+    zeros = lambda n, k: torch.zeros(n, k, dtype=torch.float64)  # noqa: E731
+    reg = torch.cat([mu.sqrt() * Dz, mu.sqrt() * Dx])
+    expect, amplitudes = 0.0, []
+    for c in range(3):
+        yt = Pm @ y[0, c].flatten()
+        rhs = torch.cat([yt, torch.zeros(len(reg), dtype=torch.float64)])[:, None]
+        f0 = torch.linalg.lstsq(torch.cat([K, reg]), rhs).solution[:, 0]
+        N = Pm @ (q * (A @ f0)).T  # (M, 5)
+        design = torch.cat([torch.cat([K, N], 1), torch.cat([reg, zeros(len(reg), 5)], 1)])
+        sol = torch.linalg.lstsq(design, rhs).solution[:, 0]
+        f, a = sol[:20], sol[20:]
+        rss = (yt - K @ f - N @ a).square().sum() + mu * f @ R @ f
+        expect = expect - 0.5 * m * torch.log(rss / m)
+        amplitudes.append(a)
+    if method == "evidence":
+        expect = expect - 1.5 * torch.linalg.slogdet(K.T @ K + mu * R).logabsdet
+    got = localization_score(y, g, card(0.05), p, method=method, background=0, gain=2, width=0.5)
+    torch.testing.assert_close(got.score[0, 0], expect, rtol=1e-10, atol=1e-8)
+    torch.testing.assert_close(got.gain[0, 0], torch.stack(amplitudes), rtol=1e-7, atol=1e-10)
+
+
+def test_the_wall_gain_recovers_vignetting(photo):
+    """A photo times a smooth gain (up to 5.5 % across the wall, degree 2): with ``gain=2`` the
+    gain fitted at the truth moves by that gain to within a fifth of its amplitude (the one
+    Gauss-Newton step is first-order; the fit on the plain photo is not 1 either, the coarse
+    model's falloff differs from the finer render's by ~1 %), and no candidate's score moves by more
+    than 25 log units; without the gain the truth's score drops by 2000."""
+    from torchperiscope.localization import gain_image
+
+    g, y = photo
+    gm = g.with_resolution(scene=(16, 16), wall=(32, 32))
+    P = torch.tensor([TRUTH, (0.50, 0.55, 0.28), (0.53, 0.60, 0.31)], dtype=torch.float64)
+    coef = torch.tensor([-0.02, 0.01, 0.03, -0.01, -0.015], dtype=torch.float64)  # z, z^2, x, xz, x^2
+    applied = gain_image(coef, 2, (126, 126), (126, 126))
+    plain = localization_score(y, gm, card(0.05), P, gain=2)
+    vign = localization_score(y * applied, gm, card(0.05), P, gain=2)
+    moved = gain_image(vign.gain[0, 0], 2, (32, 32), (126, 126)) / gain_image(
+        plain.gain[0, 0], 2, (32, 32), (126, 126)
+    )
+    assert float((moved - applied).abs().max()) < 0.2 * float((applied - 1).abs().max())
+    assert float((vign.score - plain.score).abs().max()) < 25
+    trusted = localization_score(y, gm, card(0.05), P[:1])
+    fooled = localization_score(y * applied, gm, card(0.05), P[:1])
+    assert float(trusted.score - fooled.score) > 2000
+
+
 def test_scores_are_batched_over_photos_and_poses(photo):
     g, y = photo
     gm = g.with_resolution(scene=(8, 8), wall=(16, 16))

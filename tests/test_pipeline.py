@@ -2,6 +2,7 @@
 
 import json
 import shutil
+import warnings
 from dataclasses import replace
 from pathlib import Path
 
@@ -135,7 +136,7 @@ def test_photo_stage_subtracts_an_ambient_frame(tmp_path):
     out = pipeline._stage_photo({"cfg": cfg})
     np.testing.assert_allclose(out["photo"].permute(1, 2, 0).numpy(), signal, atol=1e-6)
     assert bool(out["valid"].all())
-    assert abs(out["meta"]["ambient_frame"]["sbr_measured"] - signal.mean() / dark.mean()) < 1e-5
+    assert abs(out["meta"]["sbr_measured"] - signal.mean() / dark.mean()) < 1e-5
     np.save(tmp_path / "small.npy", dark[:20])
     bad = replace(cfg, photo=replace(cfg.photo, ambient=str(tmp_path / "small.npy")))
     with pytest.raises(PeriscopeError, match=r"small.npy: resolution \(21, 21\) exceeds"):
@@ -152,6 +153,33 @@ def test_photo_stage_subtracts_an_ambient_frame(tmp_path):
     torch.testing.assert_close(sim_out["photo"], (sim.photo - sim.ambient_frame)[0].float())
     torch.testing.assert_close(sim_out["ambient"], sim.ambient_frame[0].float())
     assert abs(sim_out["meta"]["sbr_measured"] - 1.0) < 0.05
+
+
+def test_photo_stage_divides_by_a_flat_frame(tmp_path):
+    """``photo.flat`` (``reconstruct PHOTO --flat FLAT``): the photo, after its ambient frame, is
+    divided by the normalised flat, whose dark pixels become invalid; a simulated run refuses a
+    measured flat (it takes simulate.flat_frame)."""
+    gen = np.random.default_rng(1)
+    signal = gen.random((21, 21, 3)).astype(np.float32)
+    dark = (0.5 + gen.random((21, 21, 3))).astype(np.float32)
+    zz, xx = np.meshgrid(np.linspace(-1, 1, 21), np.linspace(-1, 1, 21), indexing="ij")
+    response = (1 - 0.3 * (xx**2 + zz**2))[..., None].astype(np.float32)
+    np.save(tmp_path / "photo.npy", (signal + dark) * response)
+    np.save(tmp_path / "dark.npy", dark * response)
+    flat = 5 * np.repeat(response, 3, axis=2)
+    flat[0, 0] = 0  # beyond the image circle
+    np.save(tmp_path / "flat.npy", flat)
+    paths = [f"photo.path={tmp_path / 'photo.npy'}", f"photo.ambient={tmp_path / 'dark.npy'}"]
+    cfg = load_config(CONFIGS / "paper_synthetic.yaml", [*TINY, "simulate=null", *paths])
+    cfg = replace(cfg, photo=replace(cfg.photo, flat=str(tmp_path / "flat.npy")))
+    out = pipeline._stage_photo({"cfg": cfg})
+    scale = float(response.reshape(-1)[1:].mean())  # the flat's mean over its valid pixels
+    got = out["photo"].permute(1, 2, 0).numpy()
+    np.testing.assert_allclose(got.reshape(-1, 3)[1:], (signal * scale).reshape(-1, 3)[1:], rtol=1e-4)
+    assert not bool(out["valid"][0, 0, 0]) and int((~out["valid"]).sum()) == 1
+    assert out["meta"]["flat_field"]["invalidated_fraction"] == pytest.approx(1 / 441)
+    with pytest.raises(PeriscopeError, match="photo.flat: a measured flat frame goes with a loaded photo"):
+        pipeline._stage_photo({"cfg": tiny(tmp_path / "s", [f"photo.flat={tmp_path / 'flat.npy'}"])})
 
 
 def test_reconstruct_with_an_ambient_frame(tmp_path):
@@ -179,7 +207,7 @@ def test_reconstruct_with_an_ambient_frame(tmp_path):
     )
     res = json.loads((tmp_path / "rec" / "result.json").read_text())
     meta = res["stages"]["photo"]["values"]["meta"]
-    assert abs(meta["ambient_frame"]["sbr_measured"] - 0.5) < 1e-4
+    assert abs(meta["sbr_measured"] - 0.5) < 1e-4
     assert (
         main(
             [
@@ -305,7 +333,7 @@ def test_run_localizes_and_refines_when_a_search_box_is_given(tmp_path):
     }
     # the pose's Cramér–Rao bound on the refinement's model, the noise estimated from the photo
     crb = res["pose_crb"]
-    assert crb["model"] == {"scene": [16, 16], "wall": [32, 32], "background": 0, "width": 0.5}
+    assert crb["model"] == {"scene": [16, 16], "wall": [32, 32], "background": 0, "gain": None, "width": 0.5}
     sigma = pipeline.simulate_from_config(cfg)[0].sigma
     assert np.allclose(crb["noise_sigma_photo"], sigma, rtol=0.1)
     assert crb["noise_sigma_model"] == pytest.approx(
@@ -315,6 +343,36 @@ def test_run_localizes_and_refines_when_a_search_box_is_given(tmp_path):
     # the model explains the photo down to the noise (the MAD estimate runs ~15 % high on this
     # small 63^2 photo, hence below 1)
     assert all(0.5 < v < 1.5 for v in crb["fit_chi2"]) and "fit_warning" not in crb
+
+
+def test_vignetting_is_divided_out_by_a_flat_frame_or_fitted_as_a_wall_gain(tmp_path):
+    """A camera 0.8 m from the wall (cos^4 vignetting to 0.76 in the corners): trusted, the
+    photometry moves the estimate by centimetres (measured: 120 mm); its flat frame
+    (simulate.flat_frame, as photo.flat) brings it back (2.8 mm), a free degree-2 wall gain
+    (localize.gain) bounds the damage (24 mm: without the falloff's information this coarse
+    model's depth is biased) and its fit sees the falloff (the scene takes part of it: 0.65 for
+    0.76 here)."""
+    from torchperiscope.simulate import vignetting
+
+    base = [*SMALL_SEARCH, "simulate.vignetting=0.8"]
+    runs = {}
+    for name, extra in {
+        "trusted": [],
+        "flat": ["simulate.flat_frame=true"],
+        "gain": ["localize.gain=2", "refine.max_step=0.04"],
+    }.items():
+        cfg = load_config(CONFIGS / "paper_synthetic.yaml", [*base, *extra, f"output.dir={tmp_path / name}"])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            runs[name] = pipeline.run(cfg, tmp_path / name)
+    err = {k: r["metrics"]["occluder_error_m"] for k, r in runs.items()}
+    assert err["trusted"] > 0.08 and err["flat"] < 0.005 and err["gain"] < 0.03, err
+    assert runs["flat"]["stages"]["photo"]["values"]["meta"]["flat_field"]["gain_min"][0] < 0.85
+    fitted = runs["gain"]["stages"]["refine"]["values"]["wall_gain"]
+    v = vignetting(pipeline.build_geometry(cfg), 0.8)
+    ratio = [lo / hi for lo, hi in zip(fitted["min"], fitted["max"], strict=True)]
+    assert all(0.55 < r < 0.9 for r in ratio), (ratio, float(v.min()))  # measured 0.65 against 0.76
+    assert runs["gain"]["pose_crb"]["model"]["gain"] == 2
 
 
 def test_pose_crb_warns_when_a_free_background_takes_the_pose(tmp_path):

@@ -1,11 +1,20 @@
 """Synthetic photographs: resampling, noise level, ambient level, reproducibility, finer model."""
 
+import pytest
 import torch
 from _setups import d11, pose
 
+from torchperiscope._checks import PeriscopeError
 from torchperiscope.geometry import area_resample
 from torchperiscope.occluders import card
-from torchperiscope.simulate import add_noise, ambient_field, bin_photo, builtin_scene, simulate_photo
+from torchperiscope.simulate import (
+    add_noise,
+    ambient_field,
+    bin_photo,
+    builtin_scene,
+    simulate_photo,
+    vignetting,
+)
 from torchperiscope.transport import render
 
 
@@ -143,3 +152,26 @@ def test_lamps_behind_the_occluder_cast_its_shadow():
     torch.testing.assert_close(off.ambient, field())
     assert float((on.ambient - off.ambient).abs().max() / level) > 0.05
     assert on.meta["lamp_shadows"] and not off.meta["lamp_shadows"]
+
+
+def test_vignetting_is_cos4_and_the_flat_frame_measures_it():
+    """cos^4 of the angle from the camera axis (1 on the axis, (d^2 / (d^2 + r^2))^2 at a corner of
+    the D11 field of view); the simulated photo carries it and its flat frame (16 exposures at the
+    photo's SNR) measures it to its noise."""
+    g = d11((10, 10), (32, 32))
+    v = vignetting(g, 1.5)
+    r2 = 2 * (0.4372 / 2 - 0.4372 / 64) ** 2  # a corner pixel's centre
+    assert abs(float(v[0, 0]) - (1.5**2 / (1.5**2 + r2)) ** 2) < 1e-12
+    assert abs(float(v.max()) - 1) < 1e-4 and torch.allclose(v, v.flip(0)) and torch.allclose(v, v.flip(1))
+    scene = builtin_scene("shapes", (10, 10))[None]
+    kw = dict(photo_resolution=(64, 64), quadrature=2, generator=None)
+    plain = simulate_photo(scene, g, card(0.05), pose(0.52, 0.57, 0.30), snr_db=None, **kw)
+    sim = simulate_photo(
+        scene, g, card(0.05), pose(0.52, 0.57, 0.30), snr_db=45, vignetting_distance=1.5, flat_frame=True,
+        **{**kw, "generator": torch.Generator().manual_seed(1)},
+    )
+    torch.testing.assert_close(sim.clean, plain.clean * v)
+    assert float((sim.flat_frame[0] - v).std()) < 2 * 10 ** (-45 / 20) / 4
+    with pytest.raises(PeriscopeError, match="vignetting: expected a finite number > 0"):
+        vignetting(g, 0.0)
+

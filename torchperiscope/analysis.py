@@ -646,6 +646,7 @@ def fit_chi2(
     valid: torch.Tensor | None = None,
     background: int | None = 0,
     nuisance: torch.Tensor | None = None,
+    gain: int | None = None,
     quadrature: int = 2,
     width: float = 0.5,
     emitter=(0.0, 0.0),
@@ -664,6 +665,9 @@ def fit_chi2(
         sigma: noise standard deviation per pixel of ``geometry.wall.resolution``.
         valid: optional (1, 1, H, W) bool mask at the photo's resolution.
         nuisance: optional (1, K, H, W) wall images at the photo's resolution.
+        gain: degree of a free smooth wall gain multiplying the model, linearized about the fit
+            without it (the columns ``x^i z^j`` times the fitted image, per channel; as
+            :func:`torchperiscope.localization.localization_score`'s ``gain``).
     """
     from .camera import bin_area
     from .geometry import area_resample
@@ -683,18 +687,30 @@ def fit_chi2(
         cols.append(area_resample(nuisance.double(), res)[0].flatten(-2).T)
     keep = v.flatten()
     X, Y = torch.cat(cols, 1)[keep], y.flatten(-2).T[keep]  # (m, p), (m, C)
-    # the range of X from an SVD of its unit-norm columns (poses whose shadow leaves the wall make
-    # X rank-deficient, condition ~1e15: a QR-based lstsq then returns rounding noise)
+    U = _unit_range(X)
+    fitted = U @ (U.T @ Y)
+    rss, rank = (Y - fitted).square().sum(0), torch.full((Y.shape[1],), U.shape[1])
+    if gain is not None:  # per channel: the gain's columns come from that channel's fit
+        q = polynomial_basis(*res, gain, False, torch.float64, y.device).flatten(-2).T[keep]  # (m, nq)
+        for c in range(Y.shape[1]):
+            Uc = _unit_range(torch.cat([X, q * fitted[:, c : c + 1]], 1))
+            rss[c] = (Y[:, c] - Uc @ (Uc.T @ Y[:, c])).square().sum()
+            rank[c] = Uc.shape[1]
+    dof = X.shape[0] - rank
+    if bool((dof < 1).any()):
+        raise PeriscopeError(
+            f"fit_chi2: {X.shape[0]} valid pixels leave no degrees of freedom for {int(rank.max())} unknowns"
+        )
+    return rss / (sigma**2 * dof.to(rss.dtype))
+
+
+def _unit_range(X: torch.Tensor) -> torch.Tensor:
+    """Orthonormal basis of the range of X (m, p), from an SVD of its unit-norm columns (poses whose
+    shadow leaves the wall make X rank-deficient, condition ~1e15: a QR-based lstsq then returns
+    rounding noise)."""
     X = X / X.norm(dim=0).clamp_min(torch.finfo(X.dtype).tiny)
     U, S, _ = torch.linalg.svd(X, full_matrices=False)
-    U = U[:, S > S[0] * 1e-10]
-    rss = (Y - U @ (U.T @ Y)).square().sum(0)
-    dof = X.shape[0] - U.shape[1]
-    if dof < 1:
-        raise PeriscopeError(
-            f"fit_chi2: {X.shape[0]} valid pixels leave no degrees of freedom for {X.shape[1]} unknowns"
-        )
-    return rss / (sigma**2 * dof)
+    return U[:, S > S[0] * 1e-10]
 
 
 def _soft_model(quadrature, width: float, emitter, device) -> dict:

@@ -54,7 +54,7 @@ import torch
 from torchperiscope._checks import PeriscopeError, check_finite, check_shape
 from torchperiscope.geometry import area_matrix
 
-__all__ = ["Photo", "load_photo", "subtract_ambient", "rectify", "bin_area", "RAW_SUFFIXES"]
+__all__ = ["Photo", "load_photo", "subtract_ambient", "flat_field", "rectify", "bin_area", "RAW_SUFFIXES"]
 
 RAW_SUFFIXES = frozenset(
     ".dng .nef .nrw .cr2 .cr3 .crw .arw .srf .sr2 .raf .orf .rw2 .pef .srw .3fr .iiq .erf .kdc .dcr "
@@ -513,3 +513,46 @@ def subtract_ambient(photo: torch.Tensor, frame: torch.Tensor, name: str = "ambi
             "was not dark, or photo and frame are swapped"
         )
     return photo - frame, (p - f) / max(f, 1e-300)
+
+
+FLAT_MIN = 0.05  # flat-field pixels below this fraction of the frame's mean are invalid (dust, lens edge)
+
+
+def flat_field(
+    photo: torch.Tensor, flat: torch.Tensor, valid: torch.Tensor | None = None, name: str = "flat frame"
+):
+    """Divide a linear photo (C, H, W) by its camera's *flat-field frame*, the relative response of
+    each pixel (lens vignetting, sensor non-uniformity).
+
+    ``flat`` (C, H, W) is a photo of a uniform target (a light panel, or an evenly lit diffuser
+    over the lens) through the same lens, aperture and focus, loaded like the photo (same
+    ``corners`` and ``resolution``); each channel is normalised to mean 1 over the pixels that stay
+    valid, so the photo keeps its units. Pixels whose flat is below ``FLAT_MIN`` of that mean are marked
+    invalid. Average several flat exposures: the flat's noise multiplies the photo.
+
+    Returns ``(corrected (C, H, W), valid (1, H, W), info)`` with ``info`` = the flat's gain range
+    per channel (``min``, ``max``) and the fraction of pixels it invalidated. Raises
+    :class:`PeriscopeError` naming ``name`` when the shapes differ or the frame holds no light.
+    """
+    check_shape(flat, list(photo.shape), name)
+    check_finite(flat, name)
+    v = torch.ones(1, *photo.shape[-2:], dtype=torch.bool, device=photo.device) if valid is None else valid
+    check_shape(v, [1, *photo.shape[-2:]], "valid")
+    f = flat.double()
+    ok = v
+    for _ in range(2):  # the mean over the pixels that stay valid
+        mean = (f * ok).flatten(1).sum(1) / ok.sum().clamp_min(1)  # (C,)
+        if not bool((mean > 0).all()):
+            raise PeriscopeError(f"{name}: a channel holds no light (mean {mean.tolist()})")
+        rel = f / mean[:, None, None]
+        ok = v & (rel >= FLAT_MIN).all(0, keepdim=True)
+    if not bool(ok.any()):
+        raise PeriscopeError(f"{name}: no pixel at {FLAT_MIN:g} of the frame's mean or above")
+    out = torch.where(ok, photo.double() / rel.clamp_min(FLAT_MIN), torch.zeros((), dtype=torch.float64))
+    relv = rel[:, ok[0]]
+    info = {
+        "gain_min": relv.amin(1).tolist(),
+        "gain_max": relv.amax(1).tolist(),
+        "invalidated_fraction": float((v & ~ok).double().mean()),
+    }
+    return out.to(photo.dtype), ok, info

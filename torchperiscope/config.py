@@ -304,10 +304,15 @@ class PhotoConfig(_Section):
     when the frame's light may differ from the photo's by a factor per channel (lamps that drift,
     exposure), its channel images are also a free nuisance of the localization and the solvers
     (true); false (the default) only subtracts it, which is more accurate when the lights are
-    steady (experiments/ambient_localization.py --drift)."""
+    steady (experiments/ambient_localization.py --drift). ``flat``: an optional flat-field frame
+    of the camera (the same lens, aperture and focus, of a uniform target), loaded like the photo;
+    the photo (after the ambient frame) is divided by it (:func:`torchperiscope.camera.flat_field`).
+    Lens vignetting of a few per cent otherwise moves the dark-room estimate by centimetres
+    (experiments/mismatch.py)."""
 
     path: str | None = _value(None, _optional(_photo_path))
     ambient: str | None = _value(None, _optional(_photo_path))
+    flat: str | None = _value(None, _optional(_photo_path))
     ambient_drift: bool = _value(False, _bool)
     resolution: tuple[int, int] = _value((126, 126), _resolution)
     corners: tuple[tuple[float, float], ...] | None = _value(
@@ -349,7 +354,10 @@ class SimulateConfig(_Section):
     """Synthetic photo: scene source, grids, noise (``snr_db`` None = noiseless), true pose;
     ``ambient_frame``: also simulate an ambient frame (``sbr``'s light alone, its own noise) and
     subtract it from the photo, as ``photo.ambient`` does for a measured one; ``lamp_shadows``: the
-    occluder shadows the ambient lamps farther from the wall than it."""
+    occluder shadows the ambient lamps farther from the wall than it; ``vignetting``: the camera's
+    distance from the wall (m) for its natural cos^4 vignetting (null: none;
+    :func:`torchperiscope.simulate.vignetting`); ``flat_frame``: also simulate the camera's
+    flat-field frame and divide the photo by it, as ``photo.flat`` does for a measured one."""
 
     scene: str = _required(_scene_source)
     resolution: tuple[int, int] = _value((100, 100), _resolution)
@@ -365,6 +373,8 @@ class SimulateConfig(_Section):
     seed: int = _value(0, _integer(0))
     ambient_frame: bool = _value(False, _bool)
     lamp_shadows: bool = _value(True, _bool)
+    vignetting: float | None = _value(None, _optional(_positive))
+    flat_frame: bool = _value(False, _bool)
 
 
 @dataclass(frozen=True)
@@ -392,7 +402,12 @@ class LocalizeConfig(_Section):
     ``scene_resolution`` x ``wall_resolution`` model (one pair, or a list with one per width),
     sources per patch, the score ``method``, the ambient-light model (``background``: degree of the
     wall polynomial projected out; 0 = a constant, 2 for rooms with ambient light), ``rank`` for
-    ``method: projection``."""
+    ``method: projection``; ``gain``: degree of a free smooth wall gain multiplying the scene's
+    light (lens vignetting, uneven wall albedo; null: the photometry is trusted), used by the
+    search, the refinement and the scene recovery. A photo that is not flat-fielded
+    (``photo.flat``) needs it: a few per cent of vignetting otherwise moves the estimate by
+    centimetres, at the price of a coarser estimate when the photometry is right
+    (experiments/mismatch.py; needs ``method`` evidence or profile)."""
 
     grid: tuple[int, int, int] = _value((7, 7, 7), _tuple(_integer(1), 3, "[nx, ny, nz] (positive integers)"))
     widths: tuple[float, ...] = _value(
@@ -404,6 +419,7 @@ class LocalizeConfig(_Section):
     method: str = _value("evidence", _choice(*_SCORE_METHODS))
     background: int | None = _value(0, _optional(_integer(0)))
     rank: int = _value(10, _integer(1))
+    gain: int | None = _value(None, _optional(_integer(1)))
 
     def _validate(self, name: str) -> None:
         n = len(self.widths)
@@ -420,8 +436,9 @@ class RefineConfig(_Section):
     """Joint pose refinement (:func:`torchperiscope.localization.refine`): L-BFGS on the same score
     through the soft visibility, one stage per soft width (model wall pixels, annealed), each with
     its model resolutions and iteration cap. ``spread`` (m): extra starts at +-s along x, y, z
-    around the estimate, the best-scoring end kept ([]: the estimate only). ``method`` and
-    ``background``: the refinement's own score and ambient model (null: those of ``localize``)."""
+    around the estimate, the best-scoring end kept ([]: the estimate only). ``max_step`` (m): how
+    far one width may move a start. ``method`` and ``background``: the refinement's own score and
+    ambient model (null: those of ``localize``)."""
 
     enabled: bool = _value(True, _bool)
     widths: tuple[float, ...] = _value((0.5, 0.25), _tuple(_positive, None, "a non-empty list of widths"))
@@ -431,6 +448,7 @@ class RefineConfig(_Section):
         (8, 8), _tuple(_integer(1), None, "a list of iteration caps, one per width")
     )
     spread: tuple[float, ...] = _value((), _spreads)
+    max_step: float = _value(0.01, _positive)
     method: str | None = _value(None, _optional(_choice(*_SCORE_METHODS)))
     background: int | None = _value(None, _optional(_integer(0)))
 
@@ -489,6 +507,13 @@ class Config(_Section):
 
     def _validate(self, name: str) -> None:
         depth = self.wall.depth
+        if self.localize.gain is not None:
+            for key, method in (("localize", self.localize.method), ("refine", self.refine.method)):
+                if method == "projection":
+                    raise PeriscopeError(
+                        f"{key}.method: projection has no scene fit to carry localize.gain; use "
+                        "evidence or profile"
+                    )
 
         def inside(y: float, what: str) -> None:
             if not 0.0 < y < depth:
@@ -524,7 +549,13 @@ _Dumper.add_representer(list, lambda d, v: d.represent_sequence("tag:yaml.org,20
 
 
 # ---------------------------------------------------------------- loading and overrides
-_INPUT_PATHS = (("photo", "path"), ("photo", "ambient"), ("occluder", "mesh"), ("simulate", "scene"))
+_INPUT_PATHS = (
+    ("photo", "path"),
+    ("photo", "ambient"),
+    ("photo", "flat"),
+    ("occluder", "mesh"),
+    ("simulate", "scene"),
+)
 
 
 def _resolve_input_paths(data: dict[str, Any], base: Path) -> None:

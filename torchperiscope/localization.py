@@ -103,6 +103,7 @@ __all__ = [
     "default_stages",
     "ScoreResult",
     "localization_score",
+    "gain_image",
     "LocalizationResult",
     "localize",
     "refinement_objective",
@@ -160,6 +161,14 @@ class _Data:
         if not self.differencing:
             return (X * w).flatten(-2)
         return (grad2d(X) * edge_weights(w)).flatten(-3)
+
+    def tT(self, Z: torch.Tensor, b: int | None) -> torch.Tensor:
+        """``T^T`` on data-space vectors (..., m) of photo ``b``'s mask -> wall images (..., H W)."""
+        H, W = self.y.shape[-2:]
+        w = (self.w if b is None or self.w.shape[0] == 1 else self.w[b : b + 1])[0, 0]
+        if not self.differencing:
+            return (Z.reshape(*Z.shape[:-1], H, W) * w).flatten(-2)
+        return -div2d(Z.reshape(*Z.shape[:-1], 2, H, W) * edge_weights(w)).flatten(-2)
 
     def tt(self, X: torch.Tensor, b: int | None) -> torch.Tensor:
         """``T^T T`` on wall images (..., H, W) of photo ``b`` (None: the shared mask)."""
@@ -239,9 +248,10 @@ class _Method:
     oversample: int = 30
     power: int = 1
     seed: int = 0
+    gain: int | None = None
 
 
-def _check_method(method, alpha, rank, threshold) -> _Method:
+def _check_method(method, alpha, rank, threshold, gain=None) -> _Method:
     if method not in _LOW_CONTRAST:
         raise PeriscopeError(f"method: expected one of {', '.join(map(repr, _LOW_CONTRAST))}, got {method!r}")
     check_positive(alpha, "alpha")
@@ -249,7 +259,14 @@ def _check_method(method, alpha, rank, threshold) -> _Method:
         raise PeriscopeError(f"rank: expected an integer >= 1, got {rank!r}")
     if threshold is not None and not 0 < float(threshold) < 1:
         raise PeriscopeError(f"threshold: expected a number in (0, 1) or None, got {threshold!r}")
-    return _Method(method, float(alpha), rank, threshold)
+    if gain is not None:
+        if isinstance(gain, bool) or not isinstance(gain, int) or gain < 1:
+            raise PeriscopeError(f"gain: expected None or a polynomial degree >= 1, got {gain!r}")
+        if method == "projection":
+            raise PeriscopeError(
+                "gain: needs method 'evidence' or 'profile' (the projection score has no scene fit)"
+            )
+    return _Method(method, float(alpha), rank, threshold, gain=gain)
 
 
 def _mu(T: Transport, data: _Data, R: torch.Tensor, alpha: float) -> torch.Tensor:
@@ -297,12 +314,12 @@ class _Gram(torch.autograd.Function):
 def _scores_from_A(A, data: _Data, photos: Sequence[int], group: int | None, R, mu, meth: _Method):
     """Scores of candidate matrices A (P, M, N) for the photos ``photos`` (sharing mask ``group``).
 
-    Returns (score (P, b', C), fraction (P, b'))."""
+    Returns (score (P, b', C), fraction (P, b'), gain coefficients (P, b', C, nq) or None)."""
     P, M, N = A.shape
     H, W = data.y.shape[-2:]
     gi = 0 if group is None or data.w.shape[0] == 1 else group
     if meth.method == "projection":
-        return _projection(A, data, photos, group, meth)
+        return (*_projection(A, data, photos, group, meth), None)
     if data.differencing:
         cols = A.mT.reshape(P * N, H, W)
         G = data.tt(cols, None if group is None else group).reshape(P, N, M) @ A  # (T^T T A)^T A
@@ -335,13 +352,46 @@ def _scores_from_A(A, data: _Data, photos: Sequence[int], group: int | None, R, 
         )
     x = torch.cholesky_solve(z, L)
     cap = (z * x).sum(1)  # (P, b' C)
-    rss = (yy[None] - cap).clamp_min(1e-300 + 1e-14 * yy[None])
-    logdet = 2 * torch.log(L.diagonal(dim1=-2, dim2=-1)).sum(-1)  # (P,)
+    rss = yy[None] - cap
     m = data.m[gi]
+    a = None
+    if meth.gain is not None:
+        drop, a = _gain_capture(A, x, L, data, photos, group, meth.gain)
+        rss, m = rss - drop, m - a.shape[-1]
+    rss = rss.clamp_min(1e-300 + 1e-14 * yy[None])
+    logdet = 2 * torch.log(L.diagonal(dim1=-2, dim2=-1)).sum(-1)  # (P,)
     occam = logdet[:, None] if meth.method == "evidence" else 0.0
     score = -0.5 * (m * torch.log(rss / m) + occam)
     frac = cap.reshape(P, bp, C).sum(-1) / yy.reshape(bp, C).sum(-1).clamp_min(1e-300)
-    return score.reshape(P, bp, C), frac
+    return score.reshape(P, bp, C), frac, None if a is None else a.reshape(P, bp, C, -1)
+
+
+def _gain_capture(A, x, L, data: _Data, photos, group, degree: int):
+    """What a free smooth wall gain ``1 + sum_k a_k q_k`` (monomials of degree 1..``degree``, per
+    photo and channel) multiplying each candidate's model removes from its residual sum of squares.
+
+    The model ``g * (A f)`` is bilinear; this is one Gauss-Newton step from ``g = 1`` about the
+    candidate's own scene fit ``x``: the columns ``q_k * (A x)`` join ``K`` with free amplitudes
+    (exact to first order in ``a``, i.e. for gains within some per cent of 1), eliminated by their
+    Schur complement against the prior-regularized scene. Returns (drop (P, b' C), the gain
+    coefficients (P, b' C, nq) in :func:`polynomial_basis` order)."""
+    P, M, N = A.shape
+    H, W = data.y.shape[-2:]
+    gi = 0 if group is None or data.w.shape[0] == 1 else group
+    q = polynomial_basis(H, W, degree, False, A.dtype, A.device)  # (nq, H, W)
+    Q = data.Q[gi]
+    model = (A @ x).mT.reshape(P, -1, 1, H, W)  # (P, b' C, 1, H, W): each fit's wall image
+    cols = data.t(torch.cat([model, model * q], 2), group)  # (P, b' C, 1 + nq, m)
+    if Q.shape[1]:
+        cols = cols - (cols @ Q) @ Q.T
+    fit, Nq = cols[:, :, 0], cols[:, :, 1:]
+    yt = data.yt[list(photos)]
+    r = yt.reshape(1, -1, yt.shape[-1]) - fit  # (P, b' C, m) the scene fit's residual
+    NK = data.tT(Nq, group) @ A[:, None]  # (P, b' C, nq, N) = N^T K
+    S = Nq @ Nq.mT - NK @ torch.cholesky_solve(NK.mT, L[:, None])  # (P, b' C, nq, nq)
+    b = (Nq @ r[..., None])[..., 0]  # (P, b' C, nq)
+    a = torch.linalg.solve(S, b[..., None])[..., 0]
+    return (b * a).sum(-1), a
 
 
 def _projection(A, data: _Data, photos, group, meth: _Method):
@@ -396,7 +446,9 @@ class ScoreResult:
     """Scores of candidate poses: ``score`` (B, P) (the sum over channels, higher is better),
     ``channel`` (B, P, C), ``fraction`` (B, P) captured fraction in [0, 1], ``shadow`` (P,) or
     (B, P) relative shadow energy of each candidate (0: its shadow misses the field of view);
-    ``free`` (B,) and ``free_fraction`` (B,): the same for the model without an occluder."""
+    ``free`` (B,) and ``free_fraction`` (B,): the same for the model without an occluder;
+    ``gain`` (B, P, C, nq): with a free wall gain, its fitted coefficients per candidate
+    (:func:`gain_image` turns them into the gain), else None."""
 
     score: torch.Tensor
     channel: torch.Tensor
@@ -404,6 +456,7 @@ class ScoreResult:
     shadow: torch.Tensor
     free: torch.Tensor
     free_fraction: torch.Tensor
+    gain: torch.Tensor | None = None
 
 
 def _check_valid(valid, photo: torch.Tensor, B: int) -> None:
@@ -427,6 +480,7 @@ def localization_score(
     differencing: bool = False,
     background: int | None = 0,
     nuisance: torch.Tensor | None = None,
+    gain: int | None = None,
     alpha: float = 0.1,
     rank: int = 10,
     threshold: float | None = None,
@@ -453,6 +507,9 @@ def localization_score(
         nuisance: optional (B | 1, K, H0, W0) wall images at the photo's resolution with free
             coefficients per photo and channel, projected out with the background (e.g. an
             ambient frame's channels, whose brightness may have drifted since the photo).
+        gain: degree of a free smooth wall gain ``1 + sum_k a_k x^i z^j`` (``1 <= i + j <= gain``,
+            per photo and channel) multiplying the model (lens vignetting, uneven wall albedo; None:
+            the photo's photometry is trusted). See the module docs for what it costs.
         alpha: prior precision relative to the data (evidence), > 0.
         quadrature, visibility, width, emitter: transport model (``width`` in model wall pixels).
         chunk: candidates per batch (default: bounded memory).
@@ -460,7 +517,7 @@ def localization_score(
     Returns:
         :class:`ScoreResult` with ``score`` (B, P).
     """
-    meth = _check_method(method, alpha, rank, threshold)
+    meth = _check_method(method, alpha, rank, threshold, gain)
     B = check_shape(photo, ["B", "C", "H", "W"], "photo")["B"]
     check_finite(photo, "photo")
     _check_valid(valid, photo, B)
@@ -517,10 +574,12 @@ def localization_score(
         cache[fkey] = _free_transport(T).matrix()[0]
     A0 = cache[fkey]
     M, N = geometry.M, geometry.N
-    chunk = chunk or max(1, _ELEMENTS // (3 * M * N + 2 * N * N))
     C = photo.shape[1]
+    ng = 0 if gain is None else (gain + 1) * (gain + 2) // 2
+    chunk = chunk or max(1, _ELEMENTS // (3 * M * N + 2 * N * N + 2 * B * C * ng * (2 * M + N)))
     score = torch.empty(B, P, C, dtype=torch.float64, device=photo.device)
     frac = torch.empty(B, P, dtype=torch.float64, device=photo.device)
+    coef = None if gain is None else torch.empty(B, P, C, ng - 1, dtype=torch.float64, device=photo.device)
     shadow = torch.empty(flat.shape[0], dtype=torch.float64, device=photo.device)
     per_mask = data.w.shape[0] > 1
     if shared and not per_mask:
@@ -543,17 +602,42 @@ def localization_score(
                 )[0, :, 0] / A0.norm().clamp_min(1e-300)
                 shadow[rows] = sh
                 done.update(dict.fromkeys(rows))
-            s, fr = _scores_from_A(A, data, photos, grp, R, mu, meth)
+            s, fr, a = _scores_from_A(A, data, photos, grp, R, mu, meth)
             p0 = rows[0] - sl.start
             score[photos, p0 : p0 + len(rows)] = s.transpose(0, 1)
             frac[photos, p0 : p0 + len(rows)] = fr.T
+            if a is not None:
+                coef[photos, p0 : p0 + len(rows)] = a.transpose(0, 1)
     shadow = shadow if shared else shadow.reshape(B, P)
     free = torch.empty(B, dtype=torch.float64, device=photo.device)
     free_frac = torch.empty(B, dtype=torch.float64, device=photo.device)
     for photos, _, grp in groups:
-        s0, f0 = _scores_from_A(A0[None], data, photos, grp, R, mu, meth)
+        s0, f0, _ = _scores_from_A(A0[None], data, photos, grp, R, mu, meth)
         free[photos], free_frac[photos] = s0[0].sum(-1), f0[0]
-    return ScoreResult(score.sum(-1), score, frac, shadow, free, free_frac)
+    return ScoreResult(score.sum(-1), score, frac, shadow, free, free_frac, coef)
+
+
+def gain_image(coefficients: torch.Tensor, degree: int, model_wall, resolution) -> torch.Tensor:
+    """The wall gain ``1 + sum_k a_k x^i z^j`` (..., H, W) at ``resolution`` from coefficients
+    (..., nq) fitted on a model wall of ``model_wall`` (rows, cols) pixels (:class:`ScoreResult`'s
+    ``gain``): the monomials are evaluated at the same physical positions, whatever the
+    resolution."""
+    (Hm, Wm), (H, W) = model_wall, resolution
+    dt, dev = coefficients.dtype, coefficients.device
+
+    def coord(n_model, n):  # pixel centres of the n-grid in the model grid's [-1, 1] coordinates
+        c = (torch.arange(n, dtype=dt, device=dev) + 0.5) * (n_model / n) - 0.5
+        return 2 * c / max(n_model - 1, 1) - 1
+
+    z = coord(Hm, H)[:, None].expand(H, W)  # polynomial_basis's row coordinate
+    x = coord(Wm, W)[None, :].expand(H, W)
+    q = torch.stack([x**i * z**j for i in range(degree + 1) for j in range(degree + 1 - i) if i + j > 0])
+    if coefficients.ndim < 1 or coefficients.shape[-1] != q.shape[0]:
+        raise PeriscopeError(
+            f"coefficients: expected shape (..., {q.shape[0]}) for degree {degree}, got "
+            f"{tuple(coefficients.shape)}"
+        )
+    return 1 + torch.einsum("...k,khw->...hw", coefficients, q)
 
 
 # ----------------------------------------------------------------------------------------- search
@@ -717,6 +801,7 @@ def localize(
     differencing: bool = False,
     background: int | None = 0,
     nuisance: torch.Tensor | None = None,
+    gain: int | None = None,
     alpha: float = 0.1,
     rank: int = 10,
     threshold: float | None = None,
@@ -773,6 +858,7 @@ def localize(
         differencing=differencing,
         background=background,
         nuisance=nuisance,
+        gain=gain,
         alpha=alpha,
         emitter=emitter,
         rank=rank,
@@ -1036,6 +1122,7 @@ def refine(
     differencing: bool = False,
     background: int | None = 0,
     nuisance: torch.Tensor | None = None,
+    gain: int | None = None,
     alpha: float = 0.1,
     emitter=(0.0, 0.0),
     verbose: bool = False,
@@ -1089,6 +1176,7 @@ def refine(
         method=method,
         differencing=differencing,
         background=background,
+        gain=gain,
         alpha=alpha,
         emitter=emitter,
         quadrature=quadrature,

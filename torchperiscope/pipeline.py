@@ -7,7 +7,8 @@ Stages, run by :class:`~torchperiscope.runner.Runner` in a resumable run folder:
 * ``photo``: :func:`~torchperiscope.camera.load_photo`, or :func:`~torchperiscope.simulate.simulate_photo`
   when the config has a ``simulate`` section (a finer model than the inversion); minus the ambient
   frame (``photo.ambient`` or ``simulate.ambient_frame``, :func:`~torchperiscope.camera.subtract_ambient`)
-  when there is one.
+  when there is one, then divided by the flat-field frame (``photo.flat`` or
+  ``simulate.flat_frame``, :func:`~torchperiscope.camera.flat_field`) when there is one.
 * ``localize``: subspace-projection search inside ``occluder.search`` (skipped without one: the
   configured ``occluder.position`` is taken as known).
 * ``reconstruct``: TV-FISTA on the differenced photo (eq. 11) at the occluder estimate.
@@ -32,7 +33,7 @@ import numpy as np
 import torch
 
 from ._checks import PeriscopeError
-from .camera import load_photo, subtract_ambient
+from .camera import flat_field, load_photo, subtract_ambient
 from .config import Config
 from .geometry import Geometry, ScenePlane, Wall
 
@@ -96,7 +97,13 @@ def search_box(cfg: Config) -> dict:
 
 def _score_options(cfg: Config) -> dict:
     L = cfg.localize
-    return dict(quadrature=L.quadrature, method=L.method, background=L.background, emitter=cfg.model.emitter)
+    return dict(
+        quadrature=L.quadrature,
+        method=L.method,
+        background=L.background,
+        gain=L.gain,
+        emitter=cfg.model.emitter,
+    )
 
 
 def localize_options(cfg: Config) -> dict:
@@ -129,6 +136,7 @@ def refine_options(cfg: Config) -> dict:
         model_wall=R.wall_resolutions,
         iterations=list(R.iterations),
         spread=R.spread,
+        max_step=R.max_step,
         **score,
     )
 
@@ -174,39 +182,50 @@ def _stage_photo(ctx) -> dict:
     if cfg.simulate is None:
         p = _load(cfg, cfg.photo.path)
         out = {"photo": p.image.float(), "valid": p.valid, "meta": _jsonable(p.meta)}
+        frame = flat = None
         if cfg.photo.ambient is not None:
             a = _load(cfg, cfg.photo.ambient)
-            out["photo"], sbr = subtract_ambient(
-                out["photo"], a.image.float(), f"photo.ambient {cfg.photo.ambient}"
-            )
+            frame, frame_name = a.image.float(), f"photo.ambient {cfg.photo.ambient}"
             out["valid"] = out["valid"] & a.valid
-            out["meta"]["ambient_frame"] = {"sbr_measured": sbr, **_jsonable(a.meta)}
-            if cfg.photo.ambient_drift:
-                out["ambient"] = a.image.float()
-        return out
-    if cfg.photo.ambient is not None:
-        raise PeriscopeError(
-            "photo.ambient: a measured ambient frame goes with a loaded photo (photo.path, or "
-            "`torchperiscope reconstruct PHOTO --ambient FRAME`); a simulated run takes one with "
-            "simulate.ambient_frame: true"
-        )
-    sim, gt, truth = simulate_from_config(cfg)
-    H, W = cfg.photo.resolution
-    photo, meta = sim.photo[0], _jsonable(sim.meta)
-    out = {}
-    if sim.ambient_frame is not None:
-        photo, sbr = subtract_ambient(photo, sim.ambient_frame[0], "simulate.ambient_frame")
+            out["meta"]["ambient_frame"] = _jsonable(a.meta)
+        if cfg.photo.flat is not None:
+            f = _load(cfg, cfg.photo.flat)
+            flat, flat_name = f.image.float(), f"photo.flat {cfg.photo.flat}"
+            out["valid"] = out["valid"] & f.valid
+            out["meta"]["flat_frame"] = _jsonable(f.meta)
+    else:
+        for key in ("ambient", "flat"):
+            if getattr(cfg.photo, key) is not None:
+                raise PeriscopeError(
+                    f"photo.{key}: a measured {key} frame goes with a loaded photo (photo.path, or "
+                    f"`torchperiscope reconstruct PHOTO --{key} FRAME`); a simulated run takes one with "
+                    f"simulate.{key}_frame: true"
+                )
+        sim, gt, truth = simulate_from_config(cfg)
+        H, W = cfg.photo.resolution
+        out = {
+            "photo": sim.photo[0],
+            "valid": torch.ones(1, H, W, dtype=torch.bool),
+            "truth_scene": gt.float(),
+            "true_position": list(map(float, truth)),
+            "meta": _jsonable(sim.meta),
+        }
+        frame, frame_name = sim.ambient_frame, "simulate.ambient_frame"
+        flat, flat_name = sim.flat_frame, "simulate.flat_frame"
+        frame, flat = (None if v is None else v[0] for v in (frame, flat))
+    photo, meta = out["photo"], out["meta"]
+    if frame is not None:
+        photo, sbr = subtract_ambient(photo, frame.to(photo.dtype), frame_name)
         meta["sbr_measured"] = sbr
-        if cfg.photo.ambient_drift:
-            out["ambient"] = sim.ambient_frame[0].float()
-    return {
-        "photo": photo.float(),
-        "valid": torch.ones(1, H, W, dtype=torch.bool),
-        "truth_scene": gt.float(),
-        "true_position": list(map(float, truth)),
-        "meta": meta,
-        **out,
-    }
+    if flat is not None:
+        photo, out["valid"], info = flat_field(photo, flat.to(photo.dtype), out["valid"], flat_name)
+        meta["flat_field"] = info
+        if frame is not None:
+            frame = flat_field(frame.to(photo.dtype), flat.to(photo.dtype), out["valid"], flat_name)[0]
+    out["photo"] = photo.float()
+    if frame is not None and cfg.photo.ambient_drift:
+        out["ambient"] = frame.float()
+    return out
 
 
 def _nuisance(ctx) -> torch.Tensor | None:
@@ -240,6 +259,8 @@ def simulate_from_config(cfg: Config):
         generator=torch.Generator().manual_seed(s.seed),
         ambient_frame=s.ambient_frame,
         lamp_shadows=s.lamp_shadows,
+        vignetting_distance=s.vignetting,
+        flat_frame=s.flat_frame,
     )
     return sim, gt, truth
 
@@ -290,9 +311,57 @@ def _operator(cfg: Config, position, geom=None):
     )
 
 
-def _solve(cfg: Config, photo, valid, position, nuisance=None):
+def _last_model(cfg: Config, refined: bool):
+    """(scene, wall, soft width, background, method) of the model that made an estimate: the
+    refinement's last width when ``refined``, else the search's last stage."""
+    L, R = cfg.localize, cfg.refine
+    if refined:
+        opts = refine_options(cfg)
+        scene_res, wall_res, width = R.scene_resolutions[-1], R.wall_resolutions[-1], R.widths[-1]
+        background, method = opts["background"], opts["method"]
+    else:
+        scene_res, wall_res, width = L.scene_resolution, L.wall_resolution, L.widths[-1]
+        background, method = L.background, L.method
+    # localize's resolutions: one pair, or one per width (the last is the estimate's)
+    scene_res, wall_res = (
+        tuple(r[-1] if isinstance(r[0], list | tuple) else r) for r in (scene_res, wall_res)
+    )
+    return scene_res, wall_res, width, background, method
+
+
+def _wall_gain(cfg: Config, photo, valid, position, nuisance, refined: bool):
+    """The free wall gain (``localize.gain``) fitted at ``position`` on the estimate's model, at the
+    photo's resolution (C, H, W), or None without one."""
+    degree = cfg.localize.gain
+    if degree is None:
+        return None
+    from .localization import gain_image, localization_score
+
+    scene_res, wall_res, width, background, method = _last_model(cfg, refined)
+    res = localization_score(
+        photo[None].double(),
+        build_geometry(cfg, scene=scene_res, wall=wall_res),
+        build_occluder(cfg),
+        pose_tensor(cfg, position)[None],
+        valid=valid[None],
+        nuisance=nuisance,
+        gain=degree,
+        method=method,
+        background=background,
+        quadrature=cfg.localize.quadrature,
+        emitter=cfg.model.emitter,
+        visibility="soft",
+        width=width,
+    )
+    return gain_image(res.gain[0, 0], degree, wall_res, tuple(photo.shape[-2:]))
+
+
+def _solve(cfg: Config, photo, valid, position, nuisance=None, gain=None):
+    """TV-FISTA at ``position``; a fitted wall ``gain`` (C, H, W) divides the photo first."""
     from .solvers import tv_fista
 
+    if gain is not None:
+        photo = photo / gain.to(photo.dtype).clamp_min(0.05)
     op = _operator(cfg, position)
     S = cfg.solver
     device, dtype = op.device, op.dtype
@@ -313,12 +382,27 @@ def _solve(cfg: Config, photo, valid, position, nuisance=None):
     return f[0].float().cpu(), hist
 
 
+def _gain_summary(gain) -> dict:
+    """The fitted wall gain's range per channel, for result.json."""
+    if gain is None:
+        return {}
+    return {"wall_gain": {"min": gain.amin((1, 2)).tolist(), "max": gain.amax((1, 2)).tolist()}}
+
+
 def _stage_reconstruct(ctx) -> dict:
     cfg: Config = ctx["cfg"]
     photo = ctx["photo"]
-    f, hist = _solve(cfg, photo["photo"], photo["valid"], ctx["localize"]["position"], _nuisance(ctx))
+    position = ctx["localize"]["position"]
+    gain = _wall_gain(cfg, photo["photo"], photo["valid"], position, _nuisance(ctx), refined=False)
+    f, hist = _solve(cfg, photo["photo"], photo["valid"], position, _nuisance(ctx), gain)
     obj = torch.stack(hist.objective).double().mean((1, 2)) if hist.objective else torch.zeros(0)
-    return {"scene": f, "objective": obj, "iterations": hist.n_iter, "converged": bool(hist.converged)}
+    return {
+        "scene": f,
+        "objective": obj,
+        "iterations": hist.n_iter,
+        "converged": bool(hist.converged),
+        **_gain_summary(gain),
+    }
 
 
 def _stage_refine(ctx) -> dict:
@@ -338,11 +422,14 @@ def _stage_refine(ctx) -> dict:
         **refine_options(cfg),
     )
     position = [float(v) for v in res.position[0, :3]]
-    f, _ = _solve(cfg, ctx["photo"]["photo"], ctx["photo"]["valid"], position, _nuisance(ctx))
+    photo, valid = ctx["photo"]["photo"], ctx["photo"]["valid"]
+    gain = _wall_gain(cfg, photo, valid, position, _nuisance(ctx), refined=True)
+    f, _ = _solve(cfg, photo, valid, position, _nuisance(ctx), gain)
     return {
         "position": position,
         "scene": f,
         "refined": True,
+        **_gain_summary(gain),
         "seconds": dict(res.timings),
         "loss": res.history["loss"].double().flatten(),
         "trajectory": res.history["position"].double().reshape(-1, 3),
@@ -426,19 +513,11 @@ def _pose_uncertainty(ctx, position) -> dict:
     than ``FIT_CHI2_WARNING`` times the noise variance unexplained."""
     from .analysis import fit_chi2, noise_sigma, pose_crb, rebinned_sigma
     from .geometry import area_resample
+    from .operators import polynomial_basis
 
     cfg: Config = ctx["cfg"]
-    L, R = cfg.localize, cfg.refine
-    if ctx["refine"]["refined"]:
-        scene_res, wall_res, width = R.scene_resolutions[-1], R.wall_resolutions[-1], R.widths[-1]
-        background = refine_options(cfg)["background"]
-    else:
-        scene_res, wall_res, width = L.scene_resolution, L.wall_resolution, L.widths[-1]
-        background = L.background
-    # localize's resolutions: one pair, or one per width (the last is the estimate's)
-    scene_res, wall_res = (
-        tuple(r[-1] if isinstance(r[0], list | tuple) else r) for r in (scene_res, wall_res)
-    )
+    L = cfg.localize
+    scene_res, wall_res, width, background, _ = _last_model(cfg, ctx["refine"]["refined"])
     photo, valid = ctx["photo"]["photo"][None].double(), ctx["photo"]["valid"][None]
     sigma_photo = noise_sigma(photo, valid)[0]
     sigma = rebinned_sigma(float(sigma_photo.square().mean().sqrt()), tuple(photo.shape[-2:]), wall_res)
@@ -455,11 +534,16 @@ def _pose_uncertainty(ctx, position) -> dict:
         valid=valid,
         background=background,
         nuisance=nu,
+        gain=L.gain,
         **model,
     )
     if nu is not None:
         nu = area_resample(nu, wall_res)[0]
-        nu = nu[None].expand(nu.shape[0], -1, -1, -1)  # each channel: all K images free
+        nu = nu[None].expand(photo.shape[1], -1, -1, -1)  # each channel: all K images free
+    if L.gain is not None:  # a free wall gain, linearized at the photo: q_k * photo_c per channel
+        binned = area_resample(photo, wall_res)[0]
+        gain_nu = polynomial_basis(*wall_res, L.gain, False, photo.dtype) * binned[:, None]
+        nu = gain_nu if nu is None else torch.cat([nu, gain_nu], 1)
     scene = area_resample(ctx["refine"]["scene"][None].double(), scene_res)
     try:
         res = pose_crb(
@@ -482,7 +566,13 @@ def _pose_uncertainty(ctx, position) -> dict:
         "std_m": std.tolist(),
         "noise_sigma_photo": sigma_photo.tolist(),
         "noise_sigma_model": sigma,
-        "model": {"scene": list(scene_res), "wall": list(wall_res), "background": background, "width": width},
+        "model": {
+            "scene": list(scene_res),
+            "wall": list(wall_res),
+            "background": background,
+            "gain": L.gain,
+            "width": width,
+        },
         "fit_chi2": chi2.tolist(),
         "seconds": time.perf_counter() - t0,
     }
@@ -498,6 +588,7 @@ def _pose_uncertainty(ctx, position) -> dict:
         out["fit_warning"] = message
     if float(std.max()) > POSE_CRB_WARNING_M:
         bg = f", a degree-{background} ambient background" if background else ""
+        bg += f", a degree-{L.gain} wall gain" if L.gain is not None else ""
         hint = "; an ambient frame (photo.ambient) removes the background instead" if background else ""
         sd = " / ".join(f"{1e3 * v:.1f}" for v in std.tolist())
         message = (

@@ -3,8 +3,8 @@
 To avoid the inverse crime, :func:`simulate_photo` renders on a finer model than an inversion
 uses: a fine ground-truth grid, many sources per ground-truth pixel, a fine wall grid that is then
 area-binned to the working resolution (pixel integration instead of centre sampling), an optional
-emitter profile, a smooth ambient term at a target signal-to-background ratio (SBR) and Gaussian or
-Poisson-Gaussian noise at a target SNR.
+emitter profile, a smooth ambient term at a target signal-to-background ratio (SBR), optional lens
+vignetting, and Gaussian or Poisson-Gaussian noise at a target SNR.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ __all__ = [
     "bin_photo",
     "ambient_field",
     "add_noise",
+    "vignetting",
     "simulate_photo",
     "SimulatedPhoto",
     "builtin_scene",
@@ -150,6 +151,23 @@ class SimulatedPhoto:
     sigma: float
     meta: dict = field(default_factory=dict)
     ambient_frame: torch.Tensor | None = None  # the ambient light alone, its own noise (ambient_frame=True)
+    flat_frame: torch.Tensor | None = None  # the camera's flat field, its own noise (flat_frame=True)
+
+
+FLAT_EXPOSURES = 16  # a simulated flat-field frame averages this many exposures
+
+
+def vignetting(geometry: Geometry, distance: float, dtype=torch.float64, device=None) -> torch.Tensor:
+    """Natural (cos^4) vignetting (H, W) of a camera at ``distance`` metres from the centre of the
+    field of view on the wall, its axis along the wall's normal, on ``geometry.wall``'s pixels:
+    ``cos^4`` of the angle between the axis and each wall pixel, 1 on the axis. At 1.5 m the
+    corners of the 0.437 m D11 field of view get 0.92, at 0.8 m 0.76; real lenses add optical
+    vignetting to this, so it is the least a photo has."""
+    d = check_positive(distance, "vignetting")
+    w = geometry.wall
+    x, z = w.grid(dtype, device)
+    r2 = (x[None] - sum(w.x) / 2) ** 2 + (z[:, None] - sum(w.z) / 2) ** 2
+    return (d * d / (d * d + r2)) ** 2
 
 
 def simulate_photo(
@@ -167,6 +185,8 @@ def simulate_photo(
     generator: torch.Generator | None = None,
     ambient_frame: bool = False,
     lamp_shadows: bool = True,
+    vignetting_distance: float | None = None,
+    flat_frame: bool = False,
     dtype=torch.float64,
 ) -> SimulatedPhoto:
     """Render ground-truth scenes (B, C, hg, wg) (radiance on ``geometry.scene``'s rectangle, the
@@ -186,6 +206,12 @@ def simulate_photo(
 
     ``lamp_shadows``: the occluder also shadows the ambient lamps that are farther from the wall
     than it (:func:`ambient_field`'s ``shadows``; False: every lamp lights the whole wall).
+
+    ``vignetting_distance``: the camera's natural vignetting (:func:`vignetting`) multiplies all the
+    light it records (scene and ambient; ``clean`` and ``ambient`` include it). ``flat_frame``: also
+    take the camera's flat field (that vignetting on a uniform target of mean 1, the mean of
+    ``FLAT_EXPOSURES`` exposures with noise at ``snr_db`` each) in ``SimulatedPhoto.flat_frame``,
+    as :func:`torchperiscope.camera.flat_field` takes.
     """
     check_shape(scene, ["B", "C", "h", "w"], "scene")
     check_finite(scene, "scene")
@@ -206,8 +232,16 @@ def simulate_photo(
         level = clean.mean((-2, -1), keepdim=True).mean(1, keepdim=True) / float(sbr)
         shadows = (geometry, occluder, pose) if lamp_shadows else None
         amb = level * ambient_field(clean.shape, generator, dtype, shadows=shadows)
+    vig = torch.ones((), dtype=dtype)
+    if vignetting_distance is not None:
+        vig = vignetting(geometry, vignetting_distance, dtype, clean.device)
+        clean, amb = clean * vig, amb * vig
     photo, sigma = add_noise(clean + amb, snr_db, generator, poisson_peak, reference=clean)
     frame = add_noise(amb, snr_db, generator, poisson_peak, reference=clean)[0] if ambient_frame else None
+    flat = None
+    if flat_frame:  # the mean of FLAT_EXPOSURES exposures at snr_db each
+        flat_snr = None if snr_db is None else float(snr_db) + 10 * math.log10(FLAT_EXPOSURES)
+        flat = add_noise(vig.expand_as(clean).clone(), flat_snr, generator)[0]
     meta = dict(
         photo_resolution=(Hf, Wf),
         quadrature=quadrature,
@@ -219,8 +253,10 @@ def simulate_photo(
         scene_resolution=tuple(scene.shape[-2:]),
         ambient_frame=ambient_frame,
         lamp_shadows=lamp_shadows,
+        vignetting_distance=vignetting_distance,
+        flat_frame=flat_frame,
     )
-    return SimulatedPhoto(photo, clean, amb, sigma, meta, frame)
+    return SimulatedPhoto(photo, clean, amb, sigma, meta, frame, flat)
 
 
 def _disk(zz, xx, cz, cx, r):
