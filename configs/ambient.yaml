@@ -22,6 +22,7 @@ photo:
   path: null                      # simulated
   ambient: null                   # an ambient frame (same camera and exposure, the hidden scene dark), subtracted
   ambient_drift: false            # true: the frame's channels also a free nuisance (lights that drift; costs accuracy when they do not)
+  flat: null                      # the camera's flat-field frame (same lens, aperture, focus; a uniform target), divided out
   resolution: [126, 126]
   corners: null
   white_balance: null
@@ -63,6 +64,7 @@ localize:
   method: profile                 # no Occam factor: with a free background it biases the pose (experiments/ambient_localization.py)
   background: 6                   # ambient model: degree of the wall polynomial projected out (lamp light is not quadratic)
   rank: 10
+  gain: null                      # degree of a free smooth wall gain (2) for photos not flat-fielded: vignetting, uneven wall (experiments/mismatch.py)
 refine:
   enabled: true
   widths: [0.5, 0.25]             # soft widths (model-wall pixels), annealed
@@ -70,6 +72,7 @@ refine:
   wall_resolutions: [[63, 63], [63, 63]]
   iterations: [8, 4]              # L-BFGS iterations per width (8 at the last width moves between lattice points: 2.9 / 2.4 / 2.7 -> 2.6 / 2.6 / 3.6 mm on layouts 0-2)
   spread: [0.003, 0.009]          # 13 starts (the estimate, +-3 and +-9 mm along x, y, z: 9 mm ~ one step of the 16^2 scene grid's pose lattice), the best-scoring end kept (experiments/ambient_localization.py)
+  max_step: 0.01                  # metres one width may move a start (0.04 with localize.gain: its coarse models are biased in depth)
   method: null                    # the refinement's score (null: localize.method)
   background: null                # as localize: lamp light minus a degree-6 polynomial is < 0.1 sigma per pixel (degree 4: up to 0.33)
 analysis:

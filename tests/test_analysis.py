@@ -14,6 +14,7 @@ from torchperiscope.analysis import (
     crb,
     crb_map,
     fit_chi2,
+    gain_test,
     noise_sigma,
     plot_cfov,
     pose_crb,
@@ -557,3 +558,7 @@ def test_fit_chi2_with_a_wall_gain_explains_vignetting(gen):
     for y in (vignetted + noise, clean + noise):
         chi = fit_chi2(y, g, occ, p, sigma, gain=2)
         assert torch.allclose(chi, torch.ones(3, dtype=torch.float64), atol=0.1)
+    # the likelihood-ratio test: the gain's 15 terms explain the vignetting, not the noise
+    plain, vign = gain_test(clean + noise, g, occ, p, sigma), gain_test(vignetted + noise, g, occ, p, sigma)
+    assert plain.dof == 5 and plain.p_value > 1e-3 and float(plain.delta.sum()) < 60
+    assert vign.p_value < 1e-12 and torch.allclose(vign.chi2, fit_chi2(vignetted + noise, g, occ, p, sigma))

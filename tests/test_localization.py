@@ -178,11 +178,13 @@ def test_refinement_warns_when_distant_ends_tie(photo):
     assert float(res.ambiguity[0]) > 2e-3
 
 
-def test_refinement_gradient_matches_finite_differences(photo):
+@pytest.mark.parametrize("gain", [None, 2])
+def test_refinement_gradient_matches_finite_differences(photo, gain):
+    """Through the soft visibility, the scene fit and (with ``gain``) the gain's Gauss-Newton step."""
     g, y = photo
     gm = g.with_resolution(scene=(10, 10), wall=(21, 21))
     p = pose(0.5213, 0.5688, 0.3021).requires_grad_(True)
-    kw = dict(width=1.0, quadrature=2)
+    kw = dict(width=1.0, quadrature=2, gain=gain)
     refinement_objective(p, y, gm, card(0.05), **kw).sum().backward()
     h = 1e-6
     fd = []

@@ -343,6 +343,7 @@ def test_run_localizes_and_refines_when_a_search_box_is_given(tmp_path):
     # the model explains the photo down to the noise (the MAD estimate runs ~15 % high on this
     # small 63^2 photo, hence below 1)
     assert all(0.5 < v < 1.5 for v in crb["fit_chi2"]) and "fit_warning" not in crb
+    assert crb["gain_test"]["p_value"] > 1e-4 and "photometry_warning" not in crb
 
 
 def test_vignetting_is_divided_out_by_a_flat_frame_or_fitted_as_a_wall_gain(tmp_path):
@@ -372,7 +373,11 @@ def test_vignetting_is_divided_out_by_a_flat_frame_or_fitted_as_a_wall_gain(tmp_
     v = vignetting(pipeline.build_geometry(cfg), 0.8)
     ratio = [lo / hi for lo, hi in zip(fitted["min"], fitted["max"], strict=True)]
     assert all(0.55 < r < 0.9 for r in ratio), (ratio, float(v.min()))  # measured 0.65 against 0.76
-    assert runs["gain"]["pose_crb"]["model"]["gain"] == 2
+    assert runs["gain"]["pose_crb"]["model"]["gain"] == 2 and "gain_test" not in runs["gain"]["pose_crb"]
+    # trusted, the wrong pose fits well (reduced chi-square ~1), but a wall gain explains more: warned
+    trusted = runs["trusted"]["pose_crb"]
+    assert trusted["gain_test"]["p_value"] < 1e-4 and "photometry_warning" in trusted
+    assert "photometry_warning" not in runs["flat"]["pose_crb"]
 
 
 def test_pose_crb_warns_when_a_free_background_takes_the_pose(tmp_path):

@@ -52,6 +52,8 @@ __all__ = [
     "noise_sigma",
     "rebinned_sigma",
     "fit_chi2",
+    "gain_test",
+    "GainTest",
 ]
 
 _CHUNK_ELEMENTS = 1 << 21  # (B, sources, F, K, W) elements per chunk in cfov_mask
@@ -669,13 +671,69 @@ def fit_chi2(
             without it (the columns ``x^i z^j`` times the fitted image, per channel; as
             :func:`torchperiscope.localization.localization_score`'s ``gain``).
     """
+    sigma = check_positive(sigma, "sigma")
+    rss, dof, _ = _fits(
+        photo, geometry, occluder, pose, valid, background, nuisance, gain, quadrature, width, emitter
+    )
+    return rss[-1] / (sigma**2 * dof[-1])
+
+
+@dataclass
+class GainTest:
+    """Does a smooth wall gain explain what the model leaves in the photo? (:func:`gain_test`)
+
+    ``chi2`` (C,): reduced chi-square of the fit without a gain (:func:`fit_chi2`); ``delta`` (C,):
+    the drop of chi-square (in noise variances, not reduced) when the gain's ``dof`` terms per
+    channel join; ``p_value``: the chance of a drop at least as large over all channels if the
+    photo had no such gain (chi-square with ``C * dof`` degrees of freedom)."""
+
+    chi2: torch.Tensor
+    delta: torch.Tensor
+    dof: int
+    p_value: float
+
+
+def gain_test(
+    photo: torch.Tensor,
+    geometry: Geometry,
+    occluder: Occluder,
+    pose: torch.Tensor,
+    sigma: float,
+    *,
+    degree: int = 2,
+    valid: torch.Tensor | None = None,
+    background: int | None = 0,
+    nuisance: torch.Tensor | None = None,
+    quadrature: int = 2,
+    width: float = 0.5,
+    emitter=(0.0, 0.0),
+) -> GainTest:
+    """Likelihood-ratio test of a free smooth wall gain of ``degree`` (as :func:`fit_chi2`'s
+    ``gain``) at ``pose``: lens vignetting or an uneven wall that the photo was not corrected for.
+    Arguments as :func:`fit_chi2`. A small ``p_value`` says the photometry is off, and with it the
+    pose: a model that trusts the falloff reads a few per cent of vignetting as centimetres of
+    occluder position, and at that wrong pose the fit looks good (reduced chi-square near 1) while
+    the gain still explains significantly more (experiments/mismatch.py)."""
+    sigma = check_positive(sigma, "sigma")
+    rss, dof, nq = _fits(
+        photo, geometry, occluder, pose, valid, background, nuisance, degree, quadrature, width, emitter
+    )
+    delta = (rss[0] - rss[1]) / sigma**2
+    k = photo.shape[1] * nq
+    p = float(torch.special.gammaincc(torch.tensor(k / 2, dtype=torch.float64), delta.sum().clamp_min(0) / 2))
+    return GainTest(rss[0] / (sigma**2 * dof[0]), delta, nq, p)
+
+
+def _fits(photo, geometry, occluder, pose, valid, background, nuisance, gain, quadrature, width, emitter):
+    """Least-squares fits of one photo at ``pose`` (see :func:`fit_chi2`): residual sums of squares
+    and degrees of freedom per channel, (k, C) each, k = 1 without ``gain`` and 2 with it (the fit
+    without the gain first), and the number of gain terms per channel."""
     from .camera import bin_area
     from .geometry import area_resample
     from .transport import Transport
 
     dims = check_shape(photo, [1, "C", "H", "W"], "photo")
     check_finite(photo, "photo")
-    sigma = check_positive(sigma, "sigma")
     res = geometry.wall.resolution
     y, v = bin_area(photo[0].double(), None if valid is None else valid[0], res)
     A = Transport(geometry, occluder, **_soft_model(quadrature, width, emitter, y.device)).matrix(pose)[0]
@@ -689,19 +747,23 @@ def fit_chi2(
     X, Y = torch.cat(cols, 1)[keep], y.flatten(-2).T[keep]  # (m, p), (m, C)
     U = _unit_range(X)
     fitted = U @ (U.T @ Y)
-    rss, rank = (Y - fitted).square().sum(0), torch.full((Y.shape[1],), U.shape[1])
+    rss, rank = [(Y - fitted).square().sum(0)], [torch.full((Y.shape[1],), U.shape[1])]
+    nq = 0
     if gain is not None:  # per channel: the gain's columns come from that channel's fit
         q = polynomial_basis(*res, gain, False, torch.float64, y.device).flatten(-2).T[keep]  # (m, nq)
+        nq = q.shape[1]
+        rss.append(torch.empty_like(rss[0]))
+        rank.append(torch.empty_like(rank[0]))
         for c in range(Y.shape[1]):
             Uc = _unit_range(torch.cat([X, q * fitted[:, c : c + 1]], 1))
-            rss[c] = (Y[:, c] - Uc @ (Uc.T @ Y[:, c])).square().sum()
-            rank[c] = Uc.shape[1]
-    dof = X.shape[0] - rank
+            rss[1][c] = (Y[:, c] - Uc @ (Uc.T @ Y[:, c])).square().sum()
+            rank[1][c] = Uc.shape[1]
+    dof = X.shape[0] - torch.stack(rank)
     if bool((dof < 1).any()):
         raise PeriscopeError(
-            f"fit_chi2: {X.shape[0]} valid pixels leave no degrees of freedom for {int(rank.max())} unknowns"
+            f"fit_chi2: {X.shape[0]} valid pixels leave no degrees of freedom for {int(dof.min())} unknowns"
         )
-    return rss / (sigma**2 * dof.to(rss.dtype))
+    return torch.stack(rss), dof.to(torch.float64), nq
 
 
 def _unit_range(X: torch.Tensor) -> torch.Tensor:

@@ -39,6 +39,18 @@ With ``G = K^T K`` and ``z = K^T y~`` (both per candidate, ``N x N`` and ``N x C
   refined from the truth with ``background`` 4, evidence drifts 18 mm, profile 2.1 mm. Without
   ambient light the data term dominates and evidence is the better choice (Table 1).
 
+**Photometry.** Without a background beyond the constant, much of the pose information is in
+the radiometric falloff of the unoccluded light across the wall, so a smooth *multiplicative*
+error -- lens vignetting, an unevenly white wall -- is read as occluder position: on Table 1's
+photo, cos^4 vignetting of a camera 1.5 m from the wall (0.92 in the corners) moves the estimate
+10 cm (a card near the scene casts a broad shadow that mimics the falloff; the fit is as good as at
+the truth). Divide the camera's flat field out (:func:`torchperiscope.camera.flat_field`) or set
+``gain`` (degree ``d``): a free wall gain ``1 + sum_k a_k x^i z^j`` (``1 <= i + j <= d``, per photo
+and channel) multiplies each candidate's model, one Gauss-Newton step about its own scene fit.
+That takes the falloff's information away, so a coarse scene grid then biases the depth (16^2:
++20 mm, 32^2: +5 mm on Table 1's photo) and the estimate is a centimetre off rather than a
+millimetre, but it no longer depends on the photometry (experiments/mismatch.py).
+
 The model's soft visibility integrates each shadow edge over the wall pixel (see
 :mod:`torchperiscope.visibility`), as the binned photo does: with pixel-centre sampling the score
 jumps whenever an edge crosses a pixel centre and its maximum lands pixels away from the truth.

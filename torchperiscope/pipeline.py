@@ -499,6 +499,7 @@ def _stage_evaluate(ctx) -> dict:
 
 POSE_CRB_WARNING_M = 0.005  # warn when the photo bounds a translation component less tightly
 FIT_CHI2_WARNING = 4.0  # warn when the model's residual RMS exceeds twice the noise
+GAIN_TEST_P_WARNING = 1e-4  # warn when a degree-2 wall gain explains this significantly more
 
 
 def _pose_uncertainty(ctx, position) -> dict:
@@ -510,8 +511,11 @@ def _pose_uncertainty(ctx, position) -> dict:
     (:func:`~torchperiscope.analysis.noise_sigma`). Warns when a translation's 1-sd bound exceeds
     ``POSE_CRB_WARNING_M``: the photo does not pin the pose down, whatever the optimizer did; and,
     from :func:`~torchperiscope.analysis.fit_chi2` on the same model, when the model leaves more
-    than ``FIT_CHI2_WARNING`` times the noise variance unexplained."""
-    from .analysis import fit_chi2, noise_sigma, pose_crb, rebinned_sigma
+    than ``FIT_CHI2_WARNING`` times the noise variance unexplained; and when the photometry is
+    trusted (no ``localize.gain``), from :func:`~torchperiscope.analysis.gain_test`, when a degree-2
+    wall gain would explain significantly more (p below ``GAIN_TEST_P_WARNING``): vignetting or an
+    uneven wall, which such a model reads as occluder position."""
+    from .analysis import fit_chi2, gain_test, noise_sigma, pose_crb, rebinned_sigma
     from .geometry import area_resample
     from .operators import polynomial_basis
 
@@ -525,18 +529,14 @@ def _pose_uncertainty(ctx, position) -> dict:
     model = dict(quadrature=L.quadrature, width=width, emitter=cfg.model.emitter)
     t0 = time.perf_counter()
     nu = _nuisance(ctx)
-    chi2 = fit_chi2(
-        photo,
-        g,
-        build_occluder(cfg),
-        pose_tensor(cfg, position),
-        sigma,
-        valid=valid,
-        background=background,
-        nuisance=nu,
-        gain=L.gain,
-        **model,
-    )
+    fit = dict(valid=valid, background=background, nuisance=nu, **model)
+    args = (photo, g, build_occluder(cfg), pose_tensor(cfg, position), sigma)
+    test = None
+    if L.gain is None:  # the photometry is trusted: test it
+        test = gain_test(*args, **fit)
+        chi2 = test.chi2
+    else:
+        chi2 = fit_chi2(*args, gain=L.gain, **fit)
     if nu is not None:
         nu = area_resample(nu, wall_res)[0]
         nu = nu[None].expand(photo.shape[1], -1, -1, -1)  # each channel: all K images free
@@ -576,6 +576,19 @@ def _pose_uncertainty(ctx, position) -> dict:
         "fit_chi2": chi2.tolist(),
         "seconds": time.perf_counter() - t0,
     }
+    if test is not None:
+        out["gain_test"] = {"delta_chi2": test.delta.tolist(), "dof": test.dof, "p_value": test.p_value}
+        if test.p_value < GAIN_TEST_P_WARNING:
+            terms = photo.shape[1] * test.dof
+            message = (
+                f"photometry: a smooth wall gain explains significantly more of the photo at the "
+                f"estimate (chi-square drop {float(test.delta.sum()):.0f} for {terms} terms, p = "
+                f"{test.p_value:.1g}): lens vignetting or an uneven wall that the model reads as "
+                "occluder position; divide the camera's flat field out (photo.flat) or fit the gain "
+                "(localize.gain: 2)"
+            )
+            warnings.warn(message, UserWarning, stacklevel=2)
+            out["photometry_warning"] = message
     if float(chi2.max()) > FIT_CHI2_WARNING:
         worst = float(chi2.max())
         message = (
@@ -672,7 +685,7 @@ def _summary(ctx) -> dict:
         "refinement": {
             k: v
             for k, v in ctx["refine"].items()
-            if k in ("refined", "seconds", "starts", "chosen_start", "ambiguity_m")
+            if k in ("refined", "seconds", "starts", "chosen_start", "ambiguity_m", "wall_gain")
         },
         "report": str(ctx["run"].root),
     }
