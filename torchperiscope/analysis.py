@@ -713,7 +713,9 @@ def gain_test(
     Arguments as :func:`fit_chi2`. A small ``p_value`` says the photometry is off, and with it the
     pose: a model that trusts the falloff reads a few per cent of vignetting as centimetres of
     occluder position, and at that wrong pose the fit looks good (reduced chi-square near 1) while
-    the gain still explains significantly more (experiments/mismatch.py)."""
+    the gain still explains significantly more (experiments/mismatch.py). A pose off the truth
+    leaves a smooth residual too, so the test also fires there with the photometry right (a
+    simulated D11 photo: p = 0 at an estimate 11.7 mm off, 0.97 at the truth)."""
     sigma = check_positive(sigma, "sigma")
     rss, dof, nq = _fits(
         photo, geometry, occluder, pose, valid, background, nuisance, degree, quadrature, width, emitter

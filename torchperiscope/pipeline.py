@@ -502,6 +502,12 @@ FIT_CHI2_WARNING = 4.0  # warn when the model's residual RMS exceeds twice the n
 GAIN_TEST_P_WARNING = 1e-4  # warn when a degree-2 wall gain explains this significantly more
 
 
+def _warn(out: dict, key: str, message: str) -> None:
+    """Warn (pointing at the stage that called the check) and keep the message in ``out[key]``."""
+    warnings.warn(message, UserWarning, stacklevel=3)
+    out[key] = message
+
+
 def _pose_uncertainty(ctx, position) -> dict:
     """The Cramér–Rao bound of the estimated pose (:func:`~torchperiscope.analysis.pose_crb`) on the
     model of the estimate's last stage (the refinement's, else the search's), at the estimate and
@@ -584,11 +590,10 @@ def _pose_uncertainty(ctx, position) -> dict:
                 f"photometry: a smooth wall gain explains significantly more of the photo at the "
                 f"estimate (chi-square drop {float(test.delta.sum()):.0f} for {terms} terms, p = "
                 f"{test.p_value:.1g}): lens vignetting or an uneven wall that the model reads as "
-                "occluder position; divide the camera's flat field out (photo.flat) or fit the gain "
-                "(localize.gain: 2)"
+                "occluder position (divide the camera's flat field out, photo.flat, or fit the gain, "
+                "localize.gain: 2), or an estimate off the truth, which leaves such a residual too"
             )
-            warnings.warn(message, UserWarning, stacklevel=2)
-            out["photometry_warning"] = message
+            _warn(out, "photometry_warning", message)
     if float(chi2.max()) > FIT_CHI2_WARNING:
         worst = float(chi2.max())
         message = (
@@ -597,8 +602,7 @@ def _pose_uncertainty(ctx, position) -> dict:
             "(geometry, occluder, emitter profile, unmodelled light), so the estimate and its bound "
             "are suspect"
         )
-        warnings.warn(message, UserWarning, stacklevel=2)
-        out["fit_warning"] = message
+        _warn(out, "fit_warning", message)
     if float(std.max()) > POSE_CRB_WARNING_M:
         bg = f", a degree-{background} ambient background" if background else ""
         bg += f", a degree-{L.gain} wall gain" if L.gain is not None else ""
@@ -609,8 +613,7 @@ def _pose_uncertainty(ctx, position) -> dict:
             f"Cramér–Rao bound with the scene, its placement{bg} unknown): the estimate may be off "
             f"by that much{hint}"
         )
-        warnings.warn(message, UserWarning, stacklevel=2)
-        out["warning"] = message
+        _warn(out, "warning", message)
     return out
 
 

@@ -1,0 +1,116 @@
+"""Localization in the D11 setup (an LCD scene, cos^1 x cos^18 emitter, the 7.5 cm card on its bar),
+simulated: which first blur the search can afford with a directional emitter.
+
+Each case simulates a D11 photo (``configs/d11.yaml`` plus a ``simulate`` section: a 58 x 72
+builtin truth, 8 x 8 sources per truth pixel, a 1008^2 wall binned to 126^2, 45 dB, the emitter
+of the model) and runs ``localize`` + ``refine`` over the published search box with the search's
+soft widths as shipped (``[1.5, 1.5, 0.75, 0.5]`` model-wall pixels) and as Table 1's Lambertian
+card uses them (``[4, 4, 1.5, 0.75]``): a blurred model is not the binned photo, and with the
+LCD's strong vertical falloff the 4-pixel blur prefers poses centimetres away.
+
+Run:  python experiments/d11_localization.py
+Writes results/d11_localization.json and results/d11_localization.png.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+from _common import RESULTS, machine, print_table, write_json
+
+from torchperiscope.config import load_config
+from torchperiscope.localization import localize, refine
+from torchperiscope.pipeline import (
+    build_geometry,
+    build_occluder,
+    localize_options,
+    refine_options,
+    search_box,
+    simulate_from_config,
+)
+
+CONFIG = Path(__file__).resolve().parents[1] / "configs" / "d11.yaml"
+SIMULATE = ["simulate.scene=builtin:shapes", "simulate.resolution=[58, 72]"]
+CASES = {  # name: extra overrides
+    "shapes, measured pose": [],
+    "shapes, noise seed 1": ["simulate.seed=1"],
+    "shapes at (0.50, 0.60, 0.25)": ["simulate.position=[0.50, 0.60, 0.25]"],
+    "shapes at (0.40, 0.45, 0.12)": ["simulate.position=[0.40, 0.45, 0.12]"],
+    "rings, measured pose": ["simulate.scene=builtin:rings"],
+}
+SCHEDULES = {
+    "shipped [1.5, 1.5, 0.75, 0.5]": [],
+    "Table 1's [4, 4, 1.5, 0.75]": ["localize.widths=[4, 4, 1.5, 0.75]"],
+}
+
+
+def main() -> None:
+    rows = []
+    for case, extra in CASES.items():
+        for schedule, widths in SCHEDULES.items():
+            cfg = load_config(CONFIG, [*SIMULATE, *extra, *widths])
+            g, occ = build_geometry(cfg), build_occluder(cfg)
+            sim, _, truth = simulate_from_config(cfg)
+            err = lambda p, t=truth: 1e3 * float(np.linalg.norm(np.asarray(p, dtype=float).ravel()[:3] - t))  # noqa: E731
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                t0 = time.perf_counter()
+                loc = localize(sim.photo, g, occ, search_box(cfg), **localize_options(cfg))
+                t1 = time.perf_counter()
+                ref = refine(sim.photo, g, occ, loc.position, **refine_options(cfg))
+                t2 = time.perf_counter()
+            rows.append(
+                dict(
+                    case=case,
+                    schedule=schedule,
+                    stages_mm=[err(st["best"][0]) for st in loc.stages],
+                    loc_mm=err(loc.position[0]),
+                    refined_mm=err(ref.position[0]),
+                    t_localize=t1 - t0,
+                    t_refine=t2 - t1,
+                    truth=list(map(float, truth)),
+                )
+            )
+            r = rows[-1]
+            print(
+                f"{case}, {schedule}: {r['loc_mm']:.1f} -> {r['refined_mm']:.1f} mm ({t2 - t0:.0f} s)",
+                flush=True,
+            )
+    print(f"\nD11 localization, simulated ({machine()})")
+    print_table(
+        rows,
+        ["case", "schedule", "loc_mm", "refined_mm", "t_localize", "t_refine"],
+        {c: ".1f" for c in ("loc_mm", "refined_mm", "t_localize", "t_refine")},
+    )
+    write_json("d11_localization.json", dict(rows=rows))
+    _plot(rows)
+
+
+def _plot(rows) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cases = list(dict.fromkeys(r["case"] for r in rows))
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    for j, schedule in enumerate(SCHEDULES):
+        vals = [
+            next(r["refined_mm"] for r in rows if r["case"] == c and r["schedule"] == schedule) for c in cases
+        ]
+        ax.bar(np.arange(len(cases)) + 0.4 * j, vals, 0.4, color=f"C{j}", label=schedule)
+    ax.set_xticks(np.arange(len(cases)) + 0.2, cases, rotation=20, ha="right", fontsize=8)
+    ax.set_yscale("log")
+    ax.axhline(5, color="k", lw=0.6, ls=":")
+    ax.set_ylabel("error after refinement (mm)")
+    ax.set_title("D11, simulated: the search's first soft width", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(RESULTS / "d11_localization.png", dpi=120)
+
+
+if __name__ == "__main__":
+    main()
