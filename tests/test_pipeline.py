@@ -380,6 +380,17 @@ def test_vignetting_is_divided_out_by_a_flat_frame_or_fitted_as_a_wall_gain(tmp_
     assert "photometry_warning" not in runs["flat"]["pose_crb"]
 
 
+def test_a_constant_photo_finishes_without_a_pose_bound(tmp_path):
+    """A constant photo (e.g. a photo divided by itself as its flat): the search warns that there
+    is no shadow, there is no noise to bound the pose with, and the run still finishes."""
+    np.save(tmp_path / "grey.npy", np.full((63, 63, 3), 0.3, np.float32))
+    extra = ["simulate=null", "refine.enabled=false", f"output.dir={tmp_path / 'r'}"]
+    cfg = load_config(CONFIGS / "paper_synthetic.yaml", [*SMALL_SEARCH, *extra])
+    with pytest.warns(UserWarning, match="pose_crb: not computed .the photo shows no noise"):
+        res = pipeline.reconstruct(tmp_path / "grey.npy", cfg, tmp_path / "r")
+    assert "error" in res["pose_crb"] and res["localization"]["reliable"] is False
+
+
 def test_pose_crb_warns_when_a_free_background_takes_the_pose(tmp_path):
     """SBR 1 with a degree-6 background fitted: the photo no longer pins the position parallel to
     the wall down, and the run says so (it does not fail)."""

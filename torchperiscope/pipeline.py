@@ -531,6 +531,10 @@ def _pose_uncertainty(ctx, position) -> dict:
     photo, valid = ctx["photo"]["photo"][None].double(), ctx["photo"]["valid"][None]
     sigma_photo = noise_sigma(photo, valid)[0]
     sigma = rebinned_sigma(float(sigma_photo.square().mean().sqrt()), tuple(photo.shape[-2:]), wall_res)
+    if not sigma > 0:  # a noise-free photo (simulated without noise, or constant): no bound to give
+        message = "pose_crb: not computed (the photo shows no noise to bound the pose with)"
+        warnings.warn(message, UserWarning, stacklevel=2)
+        return {"error": message, "noise_sigma_photo": sigma_photo.tolist()}
     g = build_geometry(cfg, scene=scene_res, wall=wall_res)
     model = dict(quadrature=L.quadrature, width=width, emitter=cfg.model.emitter)
     t0 = time.perf_counter()

@@ -96,11 +96,13 @@ def figure_curves(curves: dict, xlabel="iteration", ylabel="objective", logy=Tru
     """Line plots ``{label: sequence}``."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(5, 3.5))
+    positive = True
     for label, ys in curves.items():
         ys = np.asarray(ys, dtype=float)
         if ys.size:
             ax.plot(np.arange(1, ys.size + 1), ys, label=label)
-    if logy:
+            positive &= bool((ys[np.isfinite(ys)] > 0).all())
+    if logy and positive:  # a log axis only for positive curves (an objective can reach 0 or below)
         ax.set_yscale("log")
     ax.set(xlabel=xlabel, ylabel=ylabel)
     ax.grid(True, alpha=0.3)
