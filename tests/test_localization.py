@@ -309,6 +309,15 @@ def test_the_wall_gain_recovers_vignetting(photo):
     trusted = localization_score(y, gm, card(0.05), P[:1])
     fooled = localization_score(y * applied, gm, card(0.05), P[:1])
     assert float(trusted.score - fooled.score) > 2000
+    # the same with differencing and a mask (the gain's columns go through T and the projector)
+    valid = torch.ones(1, 1, 126, 126, dtype=torch.bool)
+    valid[..., 10:20, 30:50] = False
+    kw = dict(differencing=True, valid=valid)
+    moved = localization_score(y * applied, gm, card(0.05), P, gain=2, **kw).score
+    moved = moved - localization_score(y, gm, card(0.05), P, gain=2, **kw).score
+    unmodelled = localization_score(y * applied, gm, card(0.05), P, **kw).score
+    unmodelled = unmodelled - localization_score(y, gm, card(0.05), P, **kw).score
+    assert float(moved.abs().max()) < 25 and float(unmodelled.abs().min()) > 500
 
 
 def test_scores_are_batched_over_photos_and_poses(photo):
