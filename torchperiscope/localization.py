@@ -402,7 +402,11 @@ def _gain_capture(A, x, L, data: _Data, photos, group, degree: int):
     NK = data.tT(Nq, group) @ A[:, None]  # (P, b' C, nq, N) = N^T K
     S = Nq @ Nq.mT - NK @ torch.cholesky_solve(NK.mT, L[:, None])  # (P, b' C, nq, nq)
     b = (Nq @ r[..., None])[..., 0]  # (P, b' C, nq)
-    a = torch.linalg.solve(S, b[..., None])[..., 0]
+    # a ridge at rounding level: a gain direction that the scene or a nuisance already spans
+    ridge = 1e-12 * S.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1e-300)[..., None, None]
+    a = torch.linalg.solve(S + ridge * torch.eye(S.shape[-1], dtype=S.dtype, device=S.device), b[..., None])[
+        ..., 0
+    ]
     return (b * a).sum(-1), a
 
 
