@@ -107,7 +107,7 @@ import torch
 from ._checks import PeriscopeError, check_batch, check_finite, check_positive, check_range, check_shape
 from .geometry import Geometry, area_resample
 from .occluders import Occluder, check_pose
-from .operators import Complement, div2d, edge_weights, grad2d, polynomial_basis
+from .operators import Complement, div2d, edge_weights, grad2d, monomials, polynomial_basis
 from .transport import Transport
 
 __all__ = [
@@ -647,7 +647,7 @@ def gain_image(coefficients: torch.Tensor, degree: int, model_wall, resolution) 
 
     z = coord(Hm, H)[:, None].expand(H, W)  # polynomial_basis's row coordinate
     x = coord(Wm, W)[None, :].expand(H, W)
-    q = torch.stack([x**i * z**j for i in range(degree + 1) for j in range(degree + 1 - i) if i + j > 0])
+    q = torch.stack(monomials(x, z, degree))
     if coefficients.ndim < 1 or coefficients.shape[-1] != q.shape[0]:
         raise PeriscopeError(
             f"coefficients: expected shape (..., {q.shape[0]}) for degree {degree}, got "

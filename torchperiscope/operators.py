@@ -636,6 +636,11 @@ class Weighted(LinearOperator):
         return Weighted(self.w.to(dtype=dtype, device=device))
 
 
+def monomials(x: torch.Tensor, z: torch.Tensor, degree: int) -> list[torch.Tensor]:
+    """``x^i z^j`` for ``1 <= i + j <= degree``, in the order :func:`polynomial_basis` uses."""
+    return [x**i * z**j for i in range(degree + 1) for j in range(degree + 1 - i) if i + j > 0]
+
+
 def polynomial_basis(
     H: int, W: int, degree: int, constant: bool = True, dtype=torch.float64, device=None
 ) -> torch.Tensor:
@@ -643,7 +648,7 @@ def polynomial_basis(
     (H, W) wall grid with ``x, z`` in [-1, 1], (nb, H, W): the smooth-background nuisance basis."""
     z = torch.linspace(-1, 1, H, dtype=dtype, device=device)[:, None].expand(H, W)
     x = torch.linspace(-1, 1, W, dtype=dtype, device=device)[None, :].expand(H, W)
-    cols = [x**i * z**j for i in range(degree + 1) for j in range(degree + 1 - i) if i + j > 0]
+    cols = monomials(x, z, degree)
     if constant:
         cols.insert(0, torch.ones(H, W, dtype=dtype, device=device))
     return torch.stack(cols) if cols else torch.zeros(0, H, W, dtype=dtype, device=device)
