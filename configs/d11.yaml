@@ -43,7 +43,8 @@ solver:
   background: 0                   # ambient model: degree of the smooth wall polynomial left free (0: a constant; 2 in a lit room)
 localize:
   grid: [9, 9, 9]                 # first grid over the published (large) search box
-  widths: [1.5, 1.5, 0.75, 0.5]   # soft widths (model-wall pixels): the LCD's cos^18 falloff makes a 4-px blur prefer poses cm away (experiments/d11_localization.py)
+  widths: [0.25, 0.25, 0.25, 0.25]  # sharp model shadows (model-wall pixels) ...
+  blur: [4, 4, 2, 1]              # ... with the photo and the model blurred alike (sd, model-wall pixels): a soft width blurs the model only, and with the LCD's cos^18 falloff prefers poses cm away (experiments/d11_localization.py)
   scene_resolution: [16, 16]      # the cheap search model
   wall_resolution: [32, 32]
   quadrature: 2

@@ -1,12 +1,14 @@
 """Localization in the D11 setup (an LCD scene, cos^1 x cos^18 emitter, the 7.5 cm card on its bar),
-simulated: which first blur the search can afford with a directional emitter.
+simulated: how the search may blur with a directional emitter.
 
 Each case simulates a D11 photo (``configs/d11.yaml`` plus a ``simulate`` section: a 58 x 72
 builtin truth, 8 x 8 sources per truth pixel, a 1008^2 wall binned to 126^2, 45 dB, the emitter
-of the model) and runs ``localize`` + ``refine`` over the published search box with the search's
-soft widths as shipped (``[1.5, 1.5, 0.75, 0.5]`` model-wall pixels) and as Table 1's Lambertian
-card uses them (``[4, 4, 1.5, 0.75]``): a blurred model is not the binned photo, and with the
-LCD's strong vertical falloff the 4-pixel blur prefers poses centimetres away.
+of the model) and runs ``localize`` + ``refine`` over the published search box with three search
+schedules: as shipped (sharp model shadows, the photo and the model blurred alike with sds
+``[4, 4, 2, 1]`` model-wall pixels, ``localize.blur``), and with soft model shadows of widths
+``[1.5, 1.5, 0.75, 0.5]`` (the previous ``d11.yaml``) or ``[4, 4, 1.5, 0.75]`` (Table 1's card)
+and the photo left sharp: a blurred model is not the binned photo, and with the LCD's strong
+vertical falloff or a smooth scene that prefers poses centimetres away.
 
 Run:  python experiments/d11_localization.py
 Writes results/d11_localization.json and results/d11_localization.png.
@@ -42,8 +44,9 @@ CASES = {  # name: extra overrides
     "rings, measured pose": ["simulate.scene=builtin:rings"],
 }
 SCHEDULES = {
-    "shipped [1.5, 1.5, 0.75, 0.5]": [],
-    "Table 1's [4, 4, 1.5, 0.75]": ["localize.widths=[4, 4, 1.5, 0.75]"],
+    "shipped: blur [4, 4, 2, 1], widths 0.25": [],
+    "soft widths [1.5, 1.5, 0.75, 0.5]": ["localize.blur=null", "localize.widths=[1.5, 1.5, 0.75, 0.5]"],
+    "Table 1's soft widths [4, 4, 1.5, 0.75]": ["localize.blur=null", "localize.widths=[4, 4, 1.5, 0.75]"],
 }
 
 
@@ -101,12 +104,12 @@ def _plot(rows) -> None:
         vals = [
             next(r["refined_mm"] for r in rows if r["case"] == c and r["schedule"] == schedule) for c in cases
         ]
-        ax.bar(np.arange(len(cases)) + 0.4 * j, vals, 0.4, color=f"C{j}", label=schedule)
-    ax.set_xticks(np.arange(len(cases)) + 0.2, cases, rotation=20, ha="right", fontsize=8)
+        ax.bar(np.arange(len(cases)) + 0.28 * j, vals, 0.28, color=f"C{j}", label=schedule)
+    ax.set_xticks(np.arange(len(cases)) + 0.28, cases, rotation=20, ha="right", fontsize=8)
     ax.set_yscale("log")
     ax.axhline(5, color="k", lw=0.6, ls=":")
     ax.set_ylabel("error after refinement (mm)")
-    ax.set_title("D11, simulated: the search's first soft width", fontsize=9)
+    ax.set_title("D11, simulated: blurring the photo and the model alike, or the model only", fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(RESULTS / "d11_localization.png", dpi=120)

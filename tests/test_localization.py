@@ -1,6 +1,7 @@
 """Occluder localization (eq. 10) and joint refinement: accuracy on a finer simulation than the
 model (not an inverse crime), gradients against finite differences, batching, bad input."""
 
+import math
 import warnings
 
 import pytest
@@ -200,11 +201,21 @@ def test_refinement_gradient_matches_finite_differences(photo, gain):
     )
 
 
+def _blur_matrix(n: int, sigma: float) -> torch.Tensor:
+    """(n, n) Gaussian blur, sd ``sigma``, truncated at 3 sd, the interior kernel normalized."""
+    r = math.ceil(3 * sigma)
+    d = torch.arange(n, dtype=torch.float64)[:, None] - torch.arange(n, dtype=torch.float64)
+    k = torch.exp(-0.5 * (d / sigma) ** 2) * (d.abs() <= r)
+    return k / torch.exp(-0.5 * (torch.arange(-r, r + 1, dtype=torch.float64) / sigma) ** 2).sum()
+
+
+@pytest.mark.parametrize("blur", [0.0, 1.3])
 @pytest.mark.parametrize("method", ["evidence", "profile"])
-def test_scores_match_their_closed_forms(method):
+def test_scores_match_their_closed_forms(method, blur):
     """Both scores from a direct solve (no Cholesky): the scene's penalized least squares
-    ``RSS = min_f ||P (y - A f)||^2 + mu f^T R f`` with the background projected out by ``P``;
-    evidence = profile - 1/2 C log det(A^T P A + mu R)."""
+    ``RSS = min_f ||P (K y - K A f)||^2 + mu f^T R f`` with the background (blurred like the rest)
+    projected out by ``P`` and ``K`` the photo-and-model blur (the identity for ``blur=0``);
+    evidence = profile - 1/2 C log det((K A)^T P K A + mu R)."""
     from torchperiscope.operators import polynomial_basis
     from torchperiscope.transport import Transport
 
@@ -215,9 +226,11 @@ def test_scores_match_their_closed_forms(method):
     kw = dict(quadrature=2, visibility="soft", width=0.5, dtype=torch.float64)
     A = Transport(g, card(0.05), **kw).matrix(p)[0]  # (M, N)
     A0 = Transport(g, None, **kw).matrix()[0]
-    B = polynomial_basis(12, 11, 1).flatten(1).T  # constant, x, z: (M, 3)
-    Pm = torch.eye(132, dtype=torch.float64) - B @ torch.linalg.pinv(B)
     eye = lambda n: torch.eye(n, dtype=torch.float64)  # noqa: E731
+    Kb = torch.kron(_blur_matrix(12, blur), _blur_matrix(11, blur)) if blur else eye(132)
+    A, A0 = Kb @ A, Kb @ A0
+    B = Kb @ polynomial_basis(12, 11, 1).flatten(1).T  # constant, x, z: (M, 3)
+    Pm = torch.eye(132, dtype=torch.float64) - B @ torch.linalg.pinv(B)
     Dz = torch.kron(torch.diff(eye(4), dim=0), eye(5))  # forward differences, Neumann boundary
     Dx = torch.kron(eye(4), torch.diff(eye(5), dim=0))
     R = Dz.T @ Dz + Dx.T @ Dx
@@ -227,7 +240,7 @@ def test_scores_match_their_closed_forms(method):
     m = 132 - 3
     expect = 0.0
     for c in range(3):
-        yt = Pm @ y[0, c].flatten()
+        yt = Pm @ Kb @ y[0, c].flatten()
         stacked = torch.cat([K, mu.sqrt() * Dz, mu.sqrt() * Dx])  # ||.||^2 = ||K f - yt||^2 + mu f^T R f
         rhs = torch.cat([yt, torch.zeros(len(Dz) + len(Dx), dtype=torch.float64)])
         f = torch.linalg.lstsq(stacked, rhs[:, None]).solution[:, 0]
@@ -235,7 +248,9 @@ def test_scores_match_their_closed_forms(method):
         expect = expect - 0.5 * m * torch.log(rss / m)
     if method == "evidence":
         expect = expect - 1.5 * torch.linalg.slogdet(K.T @ K + mu * R).logabsdet
-    got = localization_score(y, g, card(0.05), p, method=method, background=1, alpha=alpha, width=0.5)
+    got = localization_score(
+        y, g, card(0.05), p, method=method, background=1, alpha=alpha, width=0.5, blur=blur
+    )
     torch.testing.assert_close(got.score[0, 0], expect, rtol=1e-10, atol=1e-8)
 
 
@@ -361,6 +376,43 @@ def test_nuisance_images_are_projected_out_of_the_score(photo):
             P,
             nuisance=lamps[:, None].expand(2, 3, 3, -1, -1).reshape(6, 3, *y.shape[-2:]),
         )
+
+
+@pytest.mark.parametrize("differencing", [False, True])
+def test_the_blurred_data_transform_and_its_adjoint(differencing):
+    """``T = [D] W K W`` (mask, blur, mask or differences of valid pixels) and ``T^T``, float64."""
+    from torchperiscope.localization import _t, _tT
+
+    gen = torch.Generator().manual_seed(5)
+    w = (torch.rand(13, 11, generator=gen, dtype=torch.float64) > 0.2).to(torch.float64)
+    X = torch.rand(4, 13, 11, generator=gen, dtype=torch.float64)
+    for blur in (0.0, 1.7):
+        TX = _t(X, w, differencing, blur)
+        Z = torch.rand(TX.shape, generator=gen, dtype=torch.float64)
+        lhs, rhs = (TX * Z).sum(), (X.flatten(-2) * _tT(Z, w, differencing, blur)).sum()
+        assert abs(float(lhs - rhs)) <= 1e-12 * float(X.norm() * Z.norm())
+        moved = X.clone()
+        moved[:, w == 0] += 1.0  # invalid pixels take no part
+        torch.testing.assert_close(_t(moved, w, differencing, blur), TX, rtol=0, atol=1e-12)
+
+
+def test_a_blurred_search_finds_the_card_and_its_contrast_ignores_the_blur(photo):
+    """The photo and the model blurred alike (sharp shadows, blur sds 3, 1.5 model pixels): the
+    search lands near the truth, and the contrast is the unblurred model's (the blurred stage
+    scores its pixels as if independent, which would inflate it)."""
+    g, y = photo
+    box = dict(x=[0.485, 0.545], y=[0.555, 0.615], z=[0.28, 0.34])
+    kw = dict(grid=(5, 5, 5), scene_resolution=(16, 16), wall_resolution=(32, 32))
+    res = localize(y, g, card(0.05), box, widths=(0.25, 0.25), blur=(3.0, 1.5), **kw)
+    assert _err_mm(res.position) < 10.0
+    assert [st["blur"] for st in res.stages] == [3.0, 1.5]
+    first = res.stages[0]["best"]
+    sharp = localization_score(
+        y, g.with_resolution(scene=(16, 16), wall=(32, 32)), card(0.05), first, width=0.25
+    )
+    torch.testing.assert_close(res.contrast, sharp.score[:, 0] - sharp.free, rtol=1e-12, atol=1e-9)
+    with pytest.raises(PeriscopeError, match="blur: expected one sd per width"):
+        localize(y, g, card(0.05), box, widths=(0.25, 0.25), blur=(3.0,), **kw)
 
 
 def test_a_photo_without_shadow_information_warns():

@@ -1,5 +1,7 @@
 """Linear operators: one conformance suite run by every operator, plus operator-specific numbers."""
 
+import math
+
 import pytest
 import torch
 from _setups import d11, pose
@@ -17,6 +19,7 @@ from torchperiscope.operators import (
     compose,
     div2d,
     edge_weights,
+    gaussian_blur,
     grad2d,
     polynomial_basis,
 )
@@ -214,6 +217,21 @@ def test_grad2d_values_and_div_adjoint(gen):
     f, p = _rand(gen, B, C, h, w), _rand(gen, B, C, 2, h, w)
     lhs, rhs = (grad2d(f) * p).sum(), -(f * div2d(p)).sum()
     assert abs(float(lhs - rhs)) <= 1e-10 * float(grad2d(f).norm() * p.norm())
+
+
+def test_gaussian_blur_is_self_adjoint_and_keeps_the_interior_mean(gen):
+    f, p = _rand(gen, B, C, h, w), _rand(gen, B, C, h, w)
+    lhs, rhs = (gaussian_blur(f, 1.3) * p).sum(), (f * gaussian_blur(p, 1.3)).sum()
+    assert abs(float(lhs - rhs)) <= 1e-12 * float(f.norm() * p.norm())
+    assert gaussian_blur(f, 0.0) is f
+    delta = torch.zeros(21, 21, dtype=F64)
+    delta[10, 10] = 1
+    out = gaussian_blur(delta, 2.0)  # truncated at 3 sd = 6 pixels: inside the image, mass kept
+    torch.testing.assert_close(out.sum(), torch.tensor(1.0, dtype=F64), rtol=1e-14, atol=0)
+    assert float(out[10, 10]) == pytest.approx(float(out.max())) and float(out[10, 3]) == 0.0
+    assert float(out[10, 9]) / float(out[10, 10]) == pytest.approx(math.exp(-1 / 8), rel=1e-12)
+    with pytest.raises(PeriscopeError, match="sigma"):
+        gaussian_blur(f, -1.0)
 
 
 def test_differencing_cancels_constant_background_and_norm_below_8(gen):

@@ -401,7 +401,9 @@ class LocalizeConfig(_Section):
     over ``occluder.search``, one annealed stage per soft width (model wall pixels) on the cheap
     ``scene_resolution`` x ``wall_resolution`` model (one pair, or a list with one per width),
     sources per patch, the score ``method``, the ambient-light model (``background``: degree of the
-    wall polynomial projected out; 0 = a constant, 2 for rooms with ambient light), ``rank`` for
+    wall polynomial projected out; 0 = a constant, 2 for rooms with ambient light), ``blur``: null
+    or one sd per width (model wall pixels) of a Gaussian blur of the photo and the model alike
+    (instead of a wide soft width, which blurs the model only), ``rank`` for
     ``method: projection``; ``gain``: degree of a free smooth wall gain multiplying the scene's
     light (lens vignetting, uneven wall albedo; null: the photometry is trusted), used by the
     search, the refinement and the scene recovery. A photo that is not flat-fielded
@@ -413,6 +415,7 @@ class LocalizeConfig(_Section):
     widths: tuple[float, ...] = _value(
         (4.0, 1.5, 0.75), _tuple(_positive, None, "a non-empty list of widths")
     )
+    blur: tuple[float, ...] | None = _value(None, _optional(_tuple(_nonneg, None, "a list of blur sds")))
     scene_resolution: tuple = _value((16, 16), _resolution_or_list)
     wall_resolution: tuple = _value((32, 32), _resolution_or_list)
     quadrature: int = _value(2, _integer(1))
@@ -423,6 +426,8 @@ class LocalizeConfig(_Section):
 
     def _validate(self, name: str) -> None:
         n = len(self.widths)
+        if self.blur is not None and len(self.blur) != n:
+            raise PeriscopeError(f"{name}.blur: expected one sd per width ({n}), got {len(self.blur)}")
         for key in ("scene_resolution", "wall_resolution"):
             v = getattr(self, key)
             if isinstance(v[0], tuple) and len(v) != n:

@@ -61,7 +61,10 @@ without an occluder: a log Bayes factor below 10 means the photo holds no usable
 **Search** (:func:`localize`): a grid over the search box, then grids of half the spacing around
 the best point, one stage per soft width (annealed: the first, blurred model widens the true pose's
 basin beyond the grid spacing), on a cheap model (:class:`SearchStage`); the last stage's estimate
-is the maximum of a quadratic fitted to its grid (sub-grid accuracy).
+is the maximum of a quadratic fitted to its grid (sub-grid accuracy). A soft width blurs the
+model's shadows but not the photo; ``blur`` instead blurs the binned photo and the model alike
+(with sharp shadows), which widens the basin without moving it (needed with the LCD's directional
+emitter and smooth scenes: experiments/d11_localization.py).
 
 **Refinement** (:func:`refine`): from the localization estimate, maximize the same score on
 finer models through the soft visibility, annealing the soft width, with ``torch.optim.LBFGS`` on
@@ -107,7 +110,7 @@ import torch
 from ._checks import PeriscopeError, check_batch, check_finite, check_positive, check_range, check_shape
 from .geometry import Geometry, area_resample
 from .occluders import Occluder, check_pose
-from .operators import Complement, div2d, edge_weights, grad2d, monomials, polynomial_basis
+from .operators import Complement, div2d, edge_weights, gaussian_blur, grad2d, monomials, polynomial_basis
 from .transport import Transport
 
 __all__ = [
@@ -153,6 +156,29 @@ def _scene_laplacian(h: int, w: int, dtype, device) -> torch.Tensor:
     return -div2d(grad2d(eye)).reshape(N, N)
 
 
+def _t(X: torch.Tensor, w: torch.Tensor, differencing: bool, blur: float) -> torch.Tensor:
+    """The data transform ``T`` on wall images (..., H, W) for the 0/1 mask ``w`` (H, W) -> (..., m):
+    the valid pixels, blurred (sd ``blur`` pixels, :func:`gaussian_blur`; 0: not), then either the
+    valid pixels again or the differences between valid pixels (``differencing``)."""
+    if blur:
+        X = gaussian_blur(X * w, blur)
+    if not differencing:
+        return (X * w).flatten(-2)
+    return (grad2d(X) * edge_weights(w)).flatten(-3)
+
+
+def _tT(Z: torch.Tensor, w: torch.Tensor, differencing: bool, blur: float) -> torch.Tensor:
+    """``T^T`` of :func:`_t` on data-space vectors (..., m) -> wall images (..., H W)."""
+    H, W = w.shape
+    if not differencing:
+        X = Z.reshape(*Z.shape[:-1], H, W) * w
+    else:
+        X = -div2d(Z.reshape(*Z.shape[:-1], 2, H, W) * edge_weights(w))
+    if blur:
+        X = gaussian_blur(X, blur) * w
+    return X.flatten(-2)
+
+
 @dataclass
 class _Data:
     """Per-photo data of one model resolution: the transformed data and nuisance projector."""
@@ -166,33 +192,33 @@ class _Data:
     differencing: bool
     yt: torch.Tensor  # (B, C, m) P T y
     Q: list  # per mask: (m, nb) orthonormal nuisance basis in the data space
+    blur: float = 0.0  # sd (model wall pixels) of the Gaussian blur of photo and model alike
+
+    def _mask(self, b: int | None) -> torch.Tensor:
+        return (self.w if b is None or self.w.shape[0] == 1 else self.w[b : b + 1])[0, 0]
 
     def t(self, X: torch.Tensor, b: int | None) -> torch.Tensor:
         """``T`` on wall images (..., H, W) of photo ``b``'s mask -> (..., m)."""
-        w = (self.w if b is None or self.w.shape[0] == 1 else self.w[b : b + 1])[0, 0]
-        if not self.differencing:
-            return (X * w).flatten(-2)
-        return (grad2d(X) * edge_weights(w)).flatten(-3)
+        return _t(X, self._mask(b), self.differencing, self.blur)
 
     def tT(self, Z: torch.Tensor, b: int | None) -> torch.Tensor:
         """``T^T`` on data-space vectors (..., m) of photo ``b``'s mask -> wall images (..., H W)."""
-        H, W = self.y.shape[-2:]
-        w = (self.w if b is None or self.w.shape[0] == 1 else self.w[b : b + 1])[0, 0]
-        if not self.differencing:
-            return (Z.reshape(*Z.shape[:-1], H, W) * w).flatten(-2)
-        return -div2d(Z.reshape(*Z.shape[:-1], 2, H, W) * edge_weights(w)).flatten(-2)
+        return _tT(Z, self._mask(b), self.differencing, self.blur)
 
     def tt(self, X: torch.Tensor, b: int | None) -> torch.Tensor:
         """``T^T T`` on wall images (..., H, W) of photo ``b`` (None: the shared mask)."""
-        w = self.w if b is None or self.w.shape[0] == 1 else self.w[b : b + 1]
-        w = w[0, 0]
+        w = self._mask(b)
+        if self.blur:
+            return self.tT(self.t(X, b), b).reshape(X.shape)
         if not self.differencing:
             return X * w
         we = edge_weights(w)
         return -div2d(grad2d(X) * (we * we))
 
 
-def _prepare(photo, valid, wall_res, differencing: bool, background: int | None, nuisance=None) -> _Data:
+def _prepare(
+    photo, valid, wall_res, differencing: bool, background: int | None, nuisance=None, blur: float = 0.0
+) -> _Data:
     y, w = _bin_masked(photo, valid, wall_res)
     B, C, H, W = y.shape
     M = H * W
@@ -209,15 +235,9 @@ def _prepare(photo, valid, wall_res, differencing: bool, background: int | None,
     for b in range(w.shape[0]):
         wb = w[b, 0]
         basis_b = basis if extra is None else torch.cat([basis, extra[b if extra.shape[0] > 1 else 0]])
-        if differencing:
-            we = edge_weights(wb)
-            t = lambda X, we=we: (grad2d(X) * we).flatten(-3)  # noqa: E731
-            tT = lambda Z, we=we: -div2d(Z.reshape(*Z.shape[:-1], 2, H, W) * we).flatten(-2)  # noqa: E731
-            rows = int((we > 0).sum())
-        else:
-            t = lambda X, wb=wb: (X * wb).flatten(-2)  # noqa: E731
-            tT = lambda Z, wb=wb: Z.reshape(*Z.shape[:-1], H, W).mul(wb).flatten(-2)  # noqa: E731
-            rows = int((wb > 0).sum())
+        t = lambda X, wb=wb: _t(X, wb, differencing, blur)  # noqa: E731
+        tT = lambda Z, wb=wb: _tT(Z, wb, differencing, blur)  # noqa: E731
+        rows = int((edge_weights(wb) > 0).sum()) if differencing else int((wb > 0).sum())
         if basis_b.shape[0]:  # the solver's nuisance projector, in the transformed data space
             tb = t(basis_b)  # (nb, m)
             Q = Complement(tb, tb.shape[1:]).Q  # (m, nb), dependent directions zeroed
@@ -248,6 +268,7 @@ def _prepare(photo, valid, wall_res, differencing: bool, background: int | None,
         differencing,
         torch.cat(yts),
         Qs,
+        float(blur),
     )
 
 
@@ -332,7 +353,9 @@ def _scores_from_A(A, data: _Data, photos: Sequence[int], group: int | None, R, 
     gi = 0 if group is None or data.w.shape[0] == 1 else group
     if meth.method == "projection":
         return (*_projection(A, data, photos, group, meth), None)
-    if data.differencing:
+    if data.blur and not data.differencing:  # G = (T A)^T (T A): one blur per column
+        G = _Gram.apply(data.t(A.mT.reshape(P, N, H, W), group).mT)
+    elif data.differencing or data.blur:
         cols = A.mT.reshape(P * N, H, W)
         G = data.tt(cols, None if group is None else group).reshape(P, N, M) @ A  # (T^T T A)^T A
         G = 0.5 * (G + G.mT)
@@ -504,6 +527,7 @@ def localization_score(
     visibility: str = "soft",
     width: float = 0.5,
     emitter=(0.0, 0.0),
+    blur: float = 0.0,
     chunk: int | None = None,
     _cache: dict | None = None,
 ) -> ScoreResult:
@@ -528,12 +552,15 @@ def localization_score(
             the photo's photometry is trusted). See the module docs for what it costs.
         alpha: prior precision relative to the data (evidence), > 0.
         quadrature, visibility, width, emitter: transport model (``width`` in model wall pixels).
+        blur: sd (model wall pixels) of a Gaussian blur applied to the binned photo and to the
+            model alike (0: none), a search surrogate: its pixels are scored as if independent.
         chunk: candidates per batch (default: bounded memory).
 
     Returns:
         :class:`ScoreResult` with ``score`` (B, P).
     """
     meth = _check_method(method, alpha, rank, threshold, gain)
+    blur = check_positive(blur, "blur", strict=False)
     B = check_shape(photo, ["B", "C", "H", "W"], "photo")["B"]
     check_finite(photo, "photo")
     _check_valid(valid, photo, B)
@@ -548,9 +575,10 @@ def localization_score(
         check_shape(nuisance, ["*", "K", *photo.shape[-2:]], "nuisance")
         check_finite(nuisance, "nuisance")
         check_batch(nuisance, B, "nuisance")
-    key = ("data", geometry, differencing, background, nuisance is not None)
+    key = ("data", geometry, differencing, background, nuisance is not None, blur)
     if key not in cache:
-        cache[key] = _prepare(photo, valid, geometry.wall.resolution, differencing, background, nuisance)
+        wall_res = geometry.wall.resolution
+        cache[key] = _prepare(photo, valid, wall_res, differencing, background, nuisance, blur)
     data = cache[key]
     tkey = ("T", geometry, quadrature, visibility, float(width), tuple(emitter), id(occluder))
     if tkey not in cache:
@@ -581,6 +609,7 @@ def localization_score(
             quadrature,
             meth.alpha,
             tuple(emitter),
+            blur,
         )
         if mkey not in cache:
             cache[mkey] = _mu(T, data, R, meth.alpha)
@@ -664,7 +693,8 @@ class SearchStage:
     ``grid``: points per axis (x, y, z). ``scene``/``wall``: model resolutions. ``width``: soft
     visibility width in model wall pixels (None: hard). ``shrink``: this stage's box spans
     ``+- shrink`` times the previous stage's grid spacing around the previous estimate (ignored for
-    the first stage, which spans the search box).
+    the first stage, which spans the search box). ``blur``: sd (model wall pixels) of a Gaussian
+    blur of the photo and the model alike (0: none; see :func:`localize`).
     """
 
     grid: tuple[int, int, int] = (7, 7, 7)
@@ -673,6 +703,7 @@ class SearchStage:
     quadrature: int = 2
     width: float | None = 1.0
     shrink: float = 1.0
+    blur: float = 0.0
 
 
 def default_stages(
@@ -681,6 +712,7 @@ def default_stages(
     scene_resolution=(16, 16),
     wall_resolution=(32, 32),
     quadrature: int = 2,
+    blur=None,
 ) -> tuple[SearchStage, ...]:
     """The default search, annealed: one stage per soft width (model wall pixels), on the cheap
     ``scene_resolution`` x ``wall_resolution`` model (a (rows, cols) pair, or one pair per width:
@@ -688,15 +720,19 @@ def default_stages(
     large blur widens the true pose's basin beyond the grid spacing (measured on the Table 1 photo:
     with width 0.5 the grid point 8 mm from the truth scores below one 37 mm away, with width 4 it
     wins). Each later stage is a 5 x 5 x 5 grid of half the spacing around the previous best,
-    sharper; the last one's maximum is interpolated."""
+    sharper; the last one's maximum is interpolated. ``blur``: None, or one photo-and-model blur
+    sd per width (:class:`SearchStage`)."""
     if not widths:
         raise PeriscopeError("widths: expected at least one soft width")
     n = len(widths)
     scenes = _per_width(scene_resolution, n, "scene_resolution")
     walls = _per_width(wall_resolution, n, "wall_resolution")
+    blurs = [0.0] * n if blur is None else [check_positive(b, "blur", strict=False) for b in blur]
+    if len(blurs) != n:
+        raise PeriscopeError(f"blur: expected one sd per width ({n}), got {len(blurs)}")
     return tuple(
-        SearchStage(tuple(grid) if k == 0 else (5, 5, 5), sc, wl, quadrature, wd, 1.0)
-        for k, (wd, sc, wl) in enumerate(zip(widths, scenes, walls, strict=True))
+        SearchStage(tuple(grid) if k == 0 else (5, 5, 5), sc, wl, quadrature, wd, 1.0, bl)
+        for k, (wd, sc, wl, bl) in enumerate(zip(widths, scenes, walls, blurs, strict=True))
     )
 
 
@@ -813,6 +849,7 @@ def localize(
     scene_resolution=(16, 16),
     wall_resolution=(32, 32),
     quadrature: int = 2,
+    blur=None,
     method: str = "evidence",
     differencing: bool = False,
     background: int | None = 0,
@@ -833,6 +870,14 @@ def localize(
     spans the box and is shared by all photos; later grids follow each photo's estimate (clamped to
     the box). ``rotation`` (3,) fixes an axis-angle orientation of the occluder (translation
     search only). Scoring options as :func:`localization_score`.
+
+    ``blur`` (one sd per width, model wall pixels, or None) blurs the binned photo and every
+    candidate's model with the same Gaussian. A soft ``width`` alone blurs the model's shadows but
+    not the photo, so a wide one can move the score's peak (with a directional emitter or a smooth
+    scene, by centimetres: experiments/d11_localization.py); blurring both compares like with like
+    and widens the true pose's basin without moving it (pair it with a sharp ``width``). Blurred
+    stages score their pixels as if independent, so the contrast is then computed without the
+    blur, on the first grid's best candidate.
 
     Raises:
         PeriscopeError: bad input, or a search box from which no pose casts a shadow into the
@@ -856,7 +901,7 @@ def localize(
     stages = (
         tuple(stages)
         if stages is not None
-        else default_stages(grid, widths, scene_resolution, wall_resolution, quadrature)
+        else default_stages(grid, widths, scene_resolution, wall_resolution, quadrature, blur)
     )
     if not stages:
         raise PeriscopeError("stages: expected at least one SearchStage")
@@ -891,7 +936,9 @@ def localize(
         if k == 0:
             P, axes = _grid(box.tolist(), st.grid)
             boxes = box[None].expand(B, 3, 2)
-            res = localization_score(photo, g, occluder, posed(P), quadrature=st.quadrature, **{**kw, **vis})
+            res = localization_score(
+                photo, g, occluder, posed(P), quadrature=st.quadrature, blur=st.blur, **{**kw, **vis}
+            )
             if bool((res.shadow <= 1e-12).all()):
                 raise PeriscopeError(
                     "search: no pose in the search box x [{:g}, {:g}], y [{:g}, {:g}], z [{:g}, {:g}] "
@@ -904,7 +951,13 @@ def localize(
             s = torch.where(res.shadow[None] > 1e-12, res.score, torch.full_like(res.score, -math.inf))
             i = s.argmax(1)
             est = P[i]
-            contrast = _contrast(res, method)
+            if st.blur:  # scored as if its blurred pixels were independent: the contrast without the blur
+                res0 = localization_score(
+                    photo, g, occluder, posed(est)[:, None], quadrature=st.quadrature, **{**kw, **vis}
+                )
+                contrast = _contrast(res0, method)
+            else:
+                contrast = _contrast(res, method)
             n = st.grid
             vol = s.reshape(B, *n)
             first = dict(volume=vol, axes=axes)
@@ -922,7 +975,9 @@ def localize(
                 [_grid(torch.stack([blo[j], bhi[j]], -1).tolist(), st.grid)[0] for j in range(B)]
             )
             boxes = torch.stack([blo, bhi], -1)
-            res = localization_score(photo, g, occluder, posed(Pb), quadrature=st.quadrature, **{**kw, **vis})
+            res = localization_score(
+                photo, g, occluder, posed(Pb), quadrature=st.quadrature, blur=st.blur, **{**kw, **vis}
+            )
             s = torch.where(res.shadow > 1e-12, res.score, torch.full_like(res.score, -math.inf))
             i = s.argmax(1)
             est = Pb[torch.arange(B), i]
@@ -945,6 +1000,7 @@ def localize(
                 scene=st.scene,
                 wall=st.wall,
                 width=st.width,
+                blur=st.blur,
             )
         )
         if verbose:

@@ -46,6 +46,7 @@ __all__ = [
     "grad2d",
     "div2d",
     "edge_weights",
+    "gaussian_blur",
     "polynomial_basis",
 ]
 
@@ -634,6 +635,31 @@ class Weighted(LinearOperator):
 
     def to(self, dtype=None, device=None) -> Weighted:
         return Weighted(self.w.to(dtype=dtype, device=device))
+
+
+def _gaussian_matrix(n: int, sigma: float, dtype, device) -> torch.Tensor:
+    """(n, n) symmetric 1-D Gaussian blur, sd ``sigma`` (samples), truncated at 3 sd, zero padding."""
+    t = torch.arange(n, dtype=dtype, device=device)
+    d = t[:, None] - t[None]
+    r = math.ceil(3 * sigma)
+    k = torch.exp(-0.5 * (d / sigma) ** 2) * (d.abs() <= r)
+    norm = torch.exp(-0.5 * (torch.arange(-r, r + 1, dtype=dtype, device=device) / sigma) ** 2).sum()
+    return k / norm
+
+
+def gaussian_blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Separable Gaussian blur of images (..., H, W), sd ``sigma`` pixels on both axes (truncated at
+    3 sd, the interior kernel summing to 1, zero padding), as ``K_z x K_x``: a symmetric matrix,
+    so the blur is its own adjoint. ``sigma = 0``: the identity."""
+    sigma = float(sigma)
+    if not math.isfinite(sigma) or sigma < 0:
+        raise PeriscopeError(f"sigma: expected a finite number >= 0, got {sigma!r}")
+    if sigma == 0:
+        return x
+    H, W = x.shape[-2:]
+    kz = _gaussian_matrix(H, sigma, x.dtype, x.device)
+    kx = _gaussian_matrix(W, sigma, x.dtype, x.device)
+    return kz @ x @ kx
 
 
 def monomials(x: torch.Tensor, z: torch.Tensor, degree: int) -> list[torch.Tensor]:

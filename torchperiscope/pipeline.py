@@ -113,6 +113,7 @@ def localize_options(cfg: Config) -> dict:
     return dict(
         grid=L.grid,
         widths=L.widths,
+        blur=L.blur,
         scene_resolution=L.scene_resolution,
         wall_resolution=L.wall_resolution,
         rank=L.rank,
