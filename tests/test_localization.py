@@ -397,15 +397,16 @@ def test_the_blurred_data_transform_and_its_adjoint(differencing):
 
 
 def test_a_blurred_search_finds_the_card_and_its_contrast_ignores_the_blur(photo):
-    """The photo and the model blurred alike (sharp shadows, blur sds 3, 1.5 model pixels): the
-    search lands near the truth, and the contrast is the unblurred model's (the blurred stage
-    scores its pixels as if independent, which would inflate it)."""
+    """The photo and the model blurred alike (sharp shadows, blur sds 3, 1.5, 0.75 model pixels):
+    the search lands near the truth (measured 2.1 mm; the soft widths 4, 1.5, 0.75 of the test
+    above: 8.1 mm), and the contrast is the unblurred model's (the blurred stage scores its pixels
+    as if independent, which would inflate it)."""
     g, y = photo
     box = dict(x=[0.485, 0.545], y=[0.555, 0.615], z=[0.28, 0.34])
     kw = dict(grid=(5, 5, 5), scene_resolution=(16, 16), wall_resolution=(32, 32))
-    res = localize(y, g, card(0.05), box, widths=(0.25, 0.25), blur=(3.0, 1.5), **kw)
-    assert _err_mm(res.position) < 10.0
-    assert [st["blur"] for st in res.stages] == [3.0, 1.5]
+    res = localize(y, g, card(0.05), box, widths=(0.25,) * 3, blur=(3.0, 1.5, 0.75), **kw)
+    assert _err_mm(res.position) < 5.0
+    assert [st["blur"] for st in res.stages] == [3.0, 1.5, 0.75]
     first = res.stages[0]["best"]
     sharp = localization_score(
         y, g.with_resolution(scene=(16, 16), wall=(32, 32)), card(0.05), first, width=0.25
