@@ -562,3 +562,5 @@ def test_fit_chi2_with_a_wall_gain_explains_vignetting(gen):
     plain, vign = gain_test(clean + noise, g, occ, p, sigma), gain_test(vignetted + noise, g, occ, p, sigma)
     assert plain.dof == 5 and plain.p_value > 1e-3 and float(plain.delta.sum()) < 60
     assert vign.p_value < 1e-12 and torch.allclose(vign.chi2, fit_chi2(vignetted + noise, g, occ, p, sigma))
+    # its size: the applied gain varies by 8 % (measured 9.2-9.4 %: the scene took part of it before)
+    assert bool((plain.range < 0.03).all()) and bool(((vign.range > 0.07) & (vign.range < 0.12)).all())

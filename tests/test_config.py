@@ -115,6 +115,11 @@ def test_defaults_and_plain_dict():
         ({"refine": {"max_step": 0}}, "refine.max_step: expected a finite number > 0"),
         ({"localize": {"gain": 0}}, "localize.gain: expected an integer >= 1, got 0"),
         ({"localize": {"blur": [4, 2]}}, "localize.blur: expected one sd per width (3), got 2"),
+        ({"localize": {"gain": 2, "gain_fallback": 2}}, "localize.gain_fallback: needs localize.gain null"),
+        (
+            {"localize": {"gain_fallback": 2, "method": "projection"}},
+            "localize.method: projection has no scene fit to carry localize.gain",
+        ),
         ({"localize": {"blur": [4, -1, 1]}}, "localize.blur[1]: expected a finite number >= 0"),
         (
             {"localize": {"gain": 2, "method": "projection"}},

@@ -321,8 +321,10 @@ def test_run_with_a_drifting_ambient_frame(tmp_path):
 
 def test_run_localizes_and_refines_when_a_search_box_is_given(tmp_path):
     """Search box -> localize -> refine: the estimate, its score contrast, per-stage positions and the
-    score map land in result.json and the figures (a small photo: coarse accuracy only)."""
-    cfg = load_config(CONFIGS / "paper_synthetic.yaml", [*SMALL_SEARCH, f"output.dir={tmp_path / 'r'}"])
+    score map land in result.json and the figures (a small photo: coarse accuracy only); its
+    photometry is right, so ``localize.gain_fallback`` keeps the trusted run."""
+    extra = ["localize.gain_fallback=2", f"output.dir={tmp_path / 'r'}"]
+    cfg = load_config(CONFIGS / "paper_synthetic.yaml", [*SMALL_SEARCH, *extra])
     res = json.loads(json.dumps(pipeline.run(cfg, tmp_path / "r"), default=str))
     loc = res["localization"]
     assert loc["localized"] and loc["reliable"] and loc["score_contrast"] > 10
@@ -344,28 +346,37 @@ def test_run_localizes_and_refines_when_a_search_box_is_given(tmp_path):
     # small 63^2 photo, hence below 1)
     assert all(0.5 < v < 1.5 for v in crb["fit_chi2"]) and "fit_warning" not in crb
     assert crb["gain_test"]["p_value"] > 1e-4 and "photometry_warning" not in crb
+    assert max(crb["gain_test"]["range"]) < 0.05 and "photometry_fallback" not in res
+    assert not (tmp_path / "r" / "gain").exists()
 
 
 def test_vignetting_is_divided_out_by_a_flat_frame_or_fitted_as_a_wall_gain(tmp_path):
     """A camera 0.8 m from the wall (cos^4 vignetting to 0.76 in the corners): trusted, the
     photometry moves the estimate by centimetres (measured: 120 mm); its flat frame
-    (simulate.flat_frame, as photo.flat) brings it back (2.8 mm), a free degree-2 wall gain
-    (localize.gain) bounds the damage (24 mm: without the falloff's information this coarse
-    model's depth is biased) and its fit sees the falloff (the scene takes part of it: 0.65 for
-    0.76 here)."""
+    (simulate.flat_frame, as photo.flat) brings it back (2.8 mm); with ``localize.gain_fallback``
+    the run's gain test rejects the trusted photometry and the run is repeated with a free
+    degree-2 wall gain (``pipeline.with_gain``: ``refine.max_step`` 0.04), which bounds the damage
+    (24 mm: without the falloff's information this coarse model's depth is biased) and whose fit
+    sees the falloff (the scene takes part of it: 0.65 for 0.76 here)."""
     from torchperiscope.simulate import vignetting
 
     base = [*SMALL_SEARCH, "simulate.vignetting=0.8"]
     runs = {}
-    for name, extra in {
-        "trusted": [],
-        "flat": ["simulate.flat_frame=true"],
-        "gain": ["localize.gain=2", "refine.max_step=0.04"],
-    }.items():
+    setups = {"trusted": ["localize.gain_fallback=2"], "flat": ["simulate.flat_frame=true"]}
+    for name, extra in setups.items():
         cfg = load_config(CONFIGS / "paper_synthetic.yaml", [*base, *extra, f"output.dir={tmp_path / name}"])
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
             runs[name] = pipeline.run(cfg, tmp_path / name)
+        fell_back = [w for w in caught if "localizing again with a free degree-2 wall gain" in str(w.message)]
+        assert len(fell_back) == (name == "trusted")
+    fallback = runs["trusted"]["photometry_fallback"]
+    runs["gain"] = runs.pop("trusted")  # the fallback's result; the trusted run's is in its folder
+    runs["trusted"] = json.loads((tmp_path / "trusted" / "result.json").read_text())
+    assert runs["trusted"]["photometry_fallback"] == fallback and fallback["kept"] == "gain"
+    assert fallback["gain"]["report"] == str(tmp_path / "trusted" / "gain") == runs["gain"]["report"]
+    assert fallback["trusted"]["occluder_position"] == runs["trusted"]["occluder_position"]
+    assert "photometry_fallback" not in runs["flat"]
     err = {k: r["metrics"]["occluder_error_m"] for k, r in runs.items()}
     assert err["trusted"] > 0.08 and err["flat"] < 0.005 and err["gain"] < 0.03, err
     assert runs["flat"]["stages"]["photo"]["values"]["meta"]["flat_field"]["gain_min"][0] < 0.85
@@ -377,6 +388,7 @@ def test_vignetting_is_divided_out_by_a_flat_frame_or_fitted_as_a_wall_gain(tmp_
     # trusted, the wrong pose fits well (reduced chi-square ~1), but a wall gain explains more: warned
     trusted = runs["trusted"]["pose_crb"]
     assert trusted["gain_test"]["p_value"] < 1e-4 and "photometry_warning" in trusted
+    assert fallback["range"] == max(trusted["gain_test"]["range"]) > 0.05
     assert "photometry_warning" not in runs["flat"]["pose_crb"]
 
 

@@ -672,7 +672,7 @@ def fit_chi2(
             :func:`torchperiscope.localization.localization_score`'s ``gain``).
     """
     sigma = check_positive(sigma, "sigma")
-    rss, dof, _ = _fits(
+    rss, dof, _, _ = _fits(
         photo, geometry, occluder, pose, valid, background, nuisance, gain, quadrature, width, emitter
     )
     return rss[-1] / (sigma**2 * dof[-1])
@@ -685,12 +685,15 @@ class GainTest:
     ``chi2`` (C,): reduced chi-square of the fit without a gain (:func:`fit_chi2`); ``delta`` (C,):
     the drop of chi-square (in noise variances, not reduced) when the gain's ``dof`` terms per
     channel join; ``p_value``: the chance of a drop at least as large over all channels if the
-    photo had no such gain (chi-square with ``C * dof`` degrees of freedom)."""
+    photo had no such gain (chi-square with ``C * dof`` degrees of freedom); ``range`` (C,): the
+    fitted gain's peak-to-peak variation over the valid wall (0.05: 5 %), the size of the effect
+    where ``p_value`` gives its significance."""
 
     chi2: torch.Tensor
     delta: torch.Tensor
     dof: int
     p_value: float
+    range: torch.Tensor
 
 
 def gain_test(
@@ -717,19 +720,20 @@ def gain_test(
     leaves a smooth residual too, so the test also fires there with the photometry right (a
     simulated D11 photo: p = 0 at an estimate 11.7 mm off, 0.97 at the truth)."""
     sigma = check_positive(sigma, "sigma")
-    rss, dof, nq = _fits(
+    rss, dof, nq, span = _fits(
         photo, geometry, occluder, pose, valid, background, nuisance, degree, quadrature, width, emitter
     )
     delta = (rss[0] - rss[1]) / sigma**2
     k = photo.shape[1] * nq
     p = float(torch.special.gammaincc(torch.tensor(k / 2, dtype=torch.float64), delta.sum().clamp_min(0) / 2))
-    return GainTest(rss[0] / (sigma**2 * dof[0]), delta, nq, p)
+    return GainTest(rss[0] / (sigma**2 * dof[0]), delta, nq, p, span)
 
 
 def _fits(photo, geometry, occluder, pose, valid, background, nuisance, gain, quadrature, width, emitter):
     """Least-squares fits of one photo at ``pose`` (see :func:`fit_chi2`): residual sums of squares
     and degrees of freedom per channel, (k, C) each, k = 1 without ``gain`` and 2 with it (the fit
-    without the gain first), and the number of gain terms per channel."""
+    without the gain first), the number of gain terms per channel and the fitted gain's
+    peak-to-peak range per channel (C,) (None without ``gain``)."""
     from .camera import bin_area
     from .geometry import area_resample
     from .transport import Transport
@@ -750,22 +754,28 @@ def _fits(photo, geometry, occluder, pose, valid, background, nuisance, gain, qu
     U = _unit_range(X)
     fitted = U @ (U.T @ Y)
     rss, rank = [(Y - fitted).square().sum(0)], [torch.full((Y.shape[1],), U.shape[1])]
-    nq = 0
+    nq, span = 0, None
     if gain is not None:  # per channel: the gain's columns come from that channel's fit
         q = polynomial_basis(*res, gain, False, torch.float64, y.device).flatten(-2).T[keep]  # (m, nq)
         nq = q.shape[1]
         rss.append(torch.empty_like(rss[0]))
         rank.append(torch.empty_like(rank[0]))
+        span = torch.empty_like(rss[0])
         for c in range(Y.shape[1]):
-            Uc = _unit_range(torch.cat([X, q * fitted[:, c : c + 1]], 1))
+            cols = q * fitted[:, c : c + 1]
+            Uc = _unit_range(torch.cat([X, cols], 1))
             rss[1][c] = (Y[:, c] - Uc @ (Uc.T @ Y[:, c])).square().sum()
             rank[1][c] = Uc.shape[1]
+            # the gain's own coefficients, against the orthonormal U of the model (same span as X)
+            a = torch.linalg.lstsq(torch.cat([U, cols], 1), Y[:, c : c + 1]).solution[U.shape[1] :, 0]
+            g = q @ a
+            span[c] = g.max() - g.min()
     dof = X.shape[0] - torch.stack(rank)
     if bool((dof < 1).any()):
         raise PeriscopeError(
             f"fit_chi2: {X.shape[0]} valid pixels leave no degrees of freedom for {int(dof.min())} unknowns"
         )
-    return torch.stack(rss), dof.to(torch.float64), nq
+    return torch.stack(rss), dof.to(torch.float64), nq, span
 
 
 def _unit_range(X: torch.Tensor) -> torch.Tensor:

@@ -409,7 +409,9 @@ class LocalizeConfig(_Section):
     search, the refinement and the scene recovery. A photo that is not flat-fielded
     (``photo.flat``) needs it: a few per cent of vignetting otherwise moves the estimate by
     centimetres, at the price of a coarser estimate when the photometry is right
-    (experiments/mismatch.py; needs ``method`` evidence or profile)."""
+    (experiments/mismatch.py; needs ``method`` evidence or profile). ``gain_fallback`` (a degree,
+    with ``gain`` null): trust the photometry, and when the run's gain test rejects it at the
+    estimate, localize and refine again with that gain (:func:`torchperiscope.pipeline.run`)."""
 
     grid: tuple[int, int, int] = _value((7, 7, 7), _tuple(_integer(1), 3, "[nx, ny, nz] (positive integers)"))
     widths: tuple[float, ...] = _value(
@@ -423,9 +425,15 @@ class LocalizeConfig(_Section):
     background: int | None = _value(0, _optional(_integer(0)))
     rank: int = _value(10, _integer(1))
     gain: int | None = _value(None, _optional(_integer(1)))
+    gain_fallback: int | None = _value(None, _optional(_integer(1)))
 
     def _validate(self, name: str) -> None:
         n = len(self.widths)
+        if self.gain is not None and self.gain_fallback is not None:
+            raise PeriscopeError(
+                f"{name}.gain_fallback: needs {name}.gain null (the fallback localizes again with a "
+                "gain when the trusted photometry fails its test)"
+            )
         if self.blur is not None and len(self.blur) != n:
             raise PeriscopeError(f"{name}.blur: expected one sd per width ({n}), got {len(self.blur)}")
         for key in ("scene_resolution", "wall_resolution"):
@@ -512,7 +520,7 @@ class Config(_Section):
 
     def _validate(self, name: str) -> None:
         depth = self.wall.depth
-        if self.localize.gain is not None:
+        if self.localize.gain is not None or self.localize.gain_fallback is not None:
             for key, method in (("localize", self.localize.method), ("refine", self.refine.method)):
                 if method == "projection":
                     raise PeriscopeError(

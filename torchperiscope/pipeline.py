@@ -50,6 +50,7 @@ __all__ = [
     "search_box",
     "localize_options",
     "refine_options",
+    "with_gain",
 ]
 
 
@@ -500,6 +501,7 @@ def _stage_evaluate(ctx) -> dict:
 
 POSE_CRB_WARNING_M = 0.005  # warn when the photo bounds a translation component less tightly
 FIT_CHI2_WARNING = 4.0  # warn when the model's residual RMS exceeds twice the noise
+GAIN_FALLBACK_RANGE = 0.05  # localize.gain_fallback: the fitted gain's peak-to-peak range that counts
 GAIN_TEST_P_WARNING = 1e-4  # warn when a degree-2 wall gain explains this significantly more
 
 
@@ -588,15 +590,21 @@ def _pose_uncertainty(ctx, position) -> dict:
         "seconds": time.perf_counter() - t0,
     }
     if test is not None:
-        out["gain_test"] = {"delta_chi2": test.delta.tolist(), "dof": test.dof, "p_value": test.p_value}
+        out["gain_test"] = {
+            "delta_chi2": test.delta.tolist(),
+            "dof": test.dof,
+            "p_value": test.p_value,
+            "range": test.range.tolist(),
+        }
         if test.p_value < GAIN_TEST_P_WARNING:
-            terms = photo.shape[1] * test.dof
+            terms, span = photo.shape[1] * test.dof, 100 * float(test.range.max())
             message = (
                 f"photometry: a smooth wall gain explains significantly more of the photo at the "
                 f"estimate (chi-square drop {float(test.delta.sum()):.0f} for {terms} terms, p = "
-                f"{test.p_value:.1g}): lens vignetting or an uneven wall that the model reads as "
-                "occluder position (divide the camera's flat field out, photo.flat, or fit the gain, "
-                "localize.gain: 2), or an estimate off the truth, which leaves such a residual too"
+                f"{test.p_value:.1g}, a gain varying by {span:.1f} %): lens vignetting or an uneven "
+                "wall that the model reads as occluder position (divide the camera's flat field out, "
+                "photo.flat, or fit the gain, localize.gain: 2), or an estimate off the truth, which "
+                "leaves such a residual too"
             )
             _warn(out, "photometry_warning", message)
     if float(chi2.max()) > FIT_CHI2_WARNING:
@@ -722,8 +730,25 @@ _STAGES = [
 ]
 
 
-def run(cfg: Config, out_dir: Path) -> dict:
-    """Run every stage of ``cfg`` into ``out_dir`` (resumable); returns ``result.json``'s content."""
+# the gain mode's refinement step (experiments/mismatch.py): without the falloff's information its
+# coarse models are biased in depth, so a start may move farther per width
+GAIN_MODE_MAX_STEP = 0.04
+
+
+def with_gain(cfg: Config, degree: int) -> Config:
+    """``cfg`` localizing with a free degree-``degree`` wall gain (``localize.gain``), its
+    refinement's ``max_step`` raised to at least ``GAIN_MODE_MAX_STEP`` m as the gain mode needs."""
+    from dataclasses import replace
+
+    R = cfg.refine
+    return replace(
+        cfg,
+        localize=replace(cfg.localize, gain=int(degree), gain_fallback=None),
+        refine=replace(R, max_step=max(R.max_step, GAIN_MODE_MAX_STEP)),
+    )
+
+
+def _run_stages(cfg: Config, out_dir: Path) -> dict:
     from .runner import Runner, Stage
 
     def wrap(fn):
@@ -735,6 +760,48 @@ def run(cfg: Config, out_dir: Path) -> dict:
 
     stages = [Stage(name, wrap(fn), deps) for name, fn, deps in _STAGES]
     return Runner(Path(out_dir), stages, cfg.to_dict(), summarize=_summary, code=_source_hash()).run()
+
+
+def run(cfg: Config, out_dir: Path) -> dict:
+    """Run every stage of ``cfg`` into ``out_dir`` (resumable); returns ``result.json``'s content.
+
+    With ``localize.gain_fallback`` (a degree) the photometry is trusted first; when the run's gain
+    test (``pose_crb.gain_test``) rejects it at the estimate (p below ``GAIN_TEST_P_WARNING``) *and*
+    the fitted gain varies by more than ``GAIN_FALLBACK_RANGE`` over the wall, the whole run is
+    repeated with that wall gain (:func:`with_gain`) into ``out_dir/gain``, and that result is
+    returned. Both ``result.json`` files then carry ``photometry_fallback``: the test, the trusted
+    estimate and where each run is. (Significance alone is not enough: at high SNR the model's own
+    discretization leaves a smooth residual that the test calls significant, a gain of ~1 %.)"""
+    result = _run_stages(cfg, out_dir)
+    degree = cfg.localize.gain_fallback
+    test = (result.get("pose_crb") or {}).get("gain_test") or {}
+    p, span = test.get("p_value"), max(test.get("range") or [0.0])
+    if degree is None or p is None or not (p < GAIN_TEST_P_WARNING and span > GAIN_FALLBACK_RANGE):
+        return result
+    gain_dir = Path(out_dir) / "gain"
+    warnings.warn(
+        f"photometry: the gain test rejects the trusted photometry at the estimate (p = {p:.1g}, a "
+        f"gain varying by {100 * span:.0f} %); localizing again with a free degree-{degree} wall gain "
+        f"(localize.gain_fallback) in {gain_dir}",
+        UserWarning,
+        stacklevel=2,
+    )
+    fallback = _run_stages(with_gain(cfg, degree), gain_dir)
+    note = {
+        "p_value": p,
+        "range": span,
+        "degree": int(degree),
+        "kept": "gain",
+        "trusted": {"occluder_position": result["occluder_position"], "report": result["report"]},
+        "gain": {"occluder_position": fallback["occluder_position"], "report": fallback["report"]},
+    }
+    from .runner import RunFolder
+
+    for res, path in ((result, Path(out_dir)), (fallback, gain_dir)):
+        res["photometry_fallback"] = note
+        folder = RunFolder(path)
+        folder.write_json(folder.result_path, res)
+    return fallback
 
 
 def _source_hash() -> str:
