@@ -346,7 +346,7 @@ def test_run_localizes_and_refines_when_a_search_box_is_given(tmp_path):
     # small 63^2 photo, hence below 1)
     assert all(0.5 < v < 1.5 for v in crb["fit_chi2"]) and "fit_warning" not in crb
     assert crb["gain_test"]["p_value"] > 1e-4 and "photometry_warning" not in crb
-    assert max(crb["gain_test"]["range"]) < 0.05 and "photometry_fallback" not in res
+    assert max(crb["gain_test"]["range"]) < 0.03 and "photometry_fallback" not in res
     assert not (tmp_path / "r" / "gain").exists()
 
 
@@ -388,7 +388,7 @@ def test_vignetting_is_divided_out_by_a_flat_frame_or_fitted_as_a_wall_gain(tmp_
     # trusted, the wrong pose fits well (reduced chi-square ~1), but a wall gain explains more: warned
     trusted = runs["trusted"]["pose_crb"]
     assert trusted["gain_test"]["p_value"] < 1e-4 and "photometry_warning" in trusted
-    assert fallback["range"] == max(trusted["gain_test"]["range"]) > 0.05
+    assert fallback["range"] == max(trusted["gain_test"]["range"]) > 0.03
     assert "photometry_warning" not in runs["flat"]["pose_crb"]
 
 

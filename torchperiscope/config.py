@@ -411,7 +411,7 @@ class LocalizeConfig(_Section):
     centimetres, at the price of a coarser estimate when the photometry is right
     (experiments/mismatch.py; needs ``method`` evidence or profile). ``gain_fallback`` (a degree,
     with ``gain`` null): trust the photometry, and when the run's gain test rejects it at the
-    estimate with a gain of more than 5 %, run again with that gain (:func:`torchperiscope.pipeline.run`)."""
+    estimate with a gain of more than 3 %, run again with that gain (:func:`torchperiscope.pipeline.run`)."""
 
     grid: tuple[int, int, int] = _value((7, 7, 7), _tuple(_integer(1), 3, "[nx, ny, nz] (positive integers)"))
     widths: tuple[float, ...] = _value(

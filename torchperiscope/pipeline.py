@@ -501,7 +501,18 @@ def _stage_evaluate(ctx) -> dict:
 
 POSE_CRB_WARNING_M = 0.005  # warn when the photo bounds a translation component less tightly
 FIT_CHI2_WARNING = 4.0  # warn when the model's residual RMS exceeds twice the noise
-GAIN_FALLBACK_RANGE = 0.05  # localize.gain_fallback: the fitted gain's peak-to-peak range that counts
+# localize.gain_fallback: a gain test below this p, with a fitted gain varying by more than this
+# peak to peak (right photometry reads 0.7-1.4 %, and a 2 % error already moves the pose by cm)
+GAIN_FALLBACK_P = 1e-2
+GAIN_FALLBACK_RANGE = 0.03
+
+
+def _gain_matters(p_value: float, span: float) -> bool:
+    """A gain test that is significant (p < ``GAIN_FALLBACK_P``) with a gain large enough to move
+    the pose (peak-to-peak ``span`` > ``GAIN_FALLBACK_RANGE``): warned, and the fallback's rule."""
+    return p_value < GAIN_FALLBACK_P and span > GAIN_FALLBACK_RANGE
+
+
 GAIN_TEST_P_WARNING = 1e-4  # warn when a degree-2 wall gain explains this significantly more
 
 
@@ -522,8 +533,9 @@ def _pose_uncertainty(ctx, position) -> dict:
     from :func:`~torchperiscope.analysis.fit_chi2` on the same model, when the model leaves more
     than ``FIT_CHI2_WARNING`` times the noise variance unexplained; and when the photometry is
     trusted (no ``localize.gain``), from :func:`~torchperiscope.analysis.gain_test`, when a degree-2
-    wall gain would explain significantly more (p below ``GAIN_TEST_P_WARNING``): vignetting or an
-    uneven wall, which such a model reads as occluder position."""
+    wall gain would explain significantly more (p below ``GAIN_TEST_P_WARNING``, or a gain that
+    matters, :func:`_gain_matters`): vignetting or an uneven wall, which such a model reads as
+    occluder position."""
     from .analysis import fit_chi2, gain_test, noise_sigma, pose_crb, rebinned_sigma
     from .geometry import area_resample
     from .operators import polynomial_basis
@@ -596,7 +608,7 @@ def _pose_uncertainty(ctx, position) -> dict:
             "p_value": test.p_value,
             "range": test.range.tolist(),
         }
-        if test.p_value < GAIN_TEST_P_WARNING:
+        if test.p_value < GAIN_TEST_P_WARNING or _gain_matters(test.p_value, float(test.range.max())):
             terms, span = photo.shape[1] * test.dof, 100 * float(test.range.max())
             message = (
                 f"photometry: a smooth wall gain explains significantly more of the photo at the "
@@ -766,8 +778,8 @@ def run(cfg: Config, out_dir: Path) -> dict:
     """Run every stage of ``cfg`` into ``out_dir`` (resumable); returns ``result.json``'s content.
 
     With ``localize.gain_fallback`` (a degree) the photometry is trusted first; when the run's gain
-    test (``pose_crb.gain_test``) rejects it at the estimate (p below ``GAIN_TEST_P_WARNING``) *and*
-    the fitted gain varies by more than ``GAIN_FALLBACK_RANGE`` over the wall, the whole run is
+    test (``pose_crb.gain_test``) rejects it at the estimate (p below ``GAIN_FALLBACK_P``) *and* the
+    fitted gain varies by more than ``GAIN_FALLBACK_RANGE`` over the wall, the whole run is
     repeated with that wall gain (:func:`with_gain`) into ``out_dir/gain``, and that result is
     returned. Both ``result.json`` files then carry ``photometry_fallback``: the test, the trusted
     estimate and where each run is. (Significance alone is not enough: at high SNR the model's own
@@ -776,7 +788,7 @@ def run(cfg: Config, out_dir: Path) -> dict:
     degree = cfg.localize.gain_fallback
     test = (result.get("pose_crb") or {}).get("gain_test") or {}
     p, span = test.get("p_value"), max(test.get("range") or [0.0])
-    if degree is None or p is None or not (p < GAIN_TEST_P_WARNING and span > GAIN_FALLBACK_RANGE):
+    if degree is None or p is None or not _gain_matters(p, span):
         return result
     gain_dir = Path(out_dir) / "gain"
     warnings.warn(
