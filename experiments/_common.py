@@ -84,3 +84,49 @@ def stage_rows(loc, ref, refine_cfg, err) -> list[dict]:
             )
         )
     return rows
+
+
+def simulate_localize_refine(cfg) -> dict:
+    """Simulate ``cfg``'s photo, localize in its search box and refine, with ``cfg``'s options
+    (tensor API, warnings silenced). Returns ``loc`` / ``ref`` (the results), ``sim``, ``truth``
+    (3,), ``err`` (pose -> mm from the truth), ``loc_mm``, ``refined_mm``, ``t_localize``,
+    ``t_refine`` (s)."""
+    import warnings
+
+    import numpy as np
+
+    from torchperiscope.localization import localize, refine
+    from torchperiscope.pipeline import (
+        build_geometry,
+        build_occluder,
+        localize_options,
+        refine_options,
+        search_box,
+        simulate_from_config,
+    )
+
+    g, occ = build_geometry(cfg), build_occluder(cfg)
+    sim, _, truth = simulate_from_config(cfg)
+    truth = np.asarray(truth, dtype=float)
+
+    def err(pose) -> float:
+        return 1e3 * float(np.linalg.norm(np.asarray(pose, dtype=float).ravel()[:3] - truth))
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        t0 = time.perf_counter()
+        loc = localize(sim.photo, g, occ, search_box(cfg), **localize_options(cfg))
+        t1 = time.perf_counter()
+        ref = refine(sim.photo, g, occ, loc.position, **refine_options(cfg))
+        t2 = time.perf_counter()
+    return dict(
+        loc=loc,
+        ref=ref,
+        sim=sim,
+        truth=truth,
+        err=err,
+        loc_mm=err(loc.position[0]),
+        refined_mm=err(ref.position[0]),
+        t_localize=t1 - t0,
+        t_refine=t2 - t1,
+    )

@@ -16,23 +16,12 @@ Writes results/d11_localization.json and results/d11_localization.png.
 
 from __future__ import annotations
 
-import time
-import warnings
 from pathlib import Path
 
 import numpy as np
-from _common import RESULTS, machine, print_table, write_json
+from _common import RESULTS, machine, print_table, simulate_localize_refine, write_json
 
 from torchperiscope.config import load_config
-from torchperiscope.localization import localize, refine
-from torchperiscope.pipeline import (
-    build_geometry,
-    build_occluder,
-    localize_options,
-    refine_options,
-    search_box,
-    simulate_from_config,
-)
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "d11.yaml"
 SIMULATE = ["simulate.scene=builtin:shapes", "simulate.resolution=[58, 72]"]
@@ -54,32 +43,20 @@ def main() -> None:
     rows = []
     for case, extra in CASES.items():
         for schedule, widths in SCHEDULES.items():
-            cfg = load_config(CONFIG, [*SIMULATE, *extra, *widths])
-            g, occ = build_geometry(cfg), build_occluder(cfg)
-            sim, _, truth = simulate_from_config(cfg)
-            err = lambda p, t=truth: 1e3 * float(np.linalg.norm(np.asarray(p, dtype=float).ravel()[:3] - t))  # noqa: E731
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                t0 = time.perf_counter()
-                loc = localize(sim.photo, g, occ, search_box(cfg), **localize_options(cfg))
-                t1 = time.perf_counter()
-                ref = refine(sim.photo, g, occ, loc.position, **refine_options(cfg))
-                t2 = time.perf_counter()
+            run = simulate_localize_refine(load_config(CONFIG, [*SIMULATE, *extra, *widths]))
             rows.append(
                 dict(
                     case=case,
                     schedule=schedule,
-                    stages_mm=[err(st["best"][0]) for st in loc.stages],
-                    loc_mm=err(loc.position[0]),
-                    refined_mm=err(ref.position[0]),
-                    t_localize=t1 - t0,
-                    t_refine=t2 - t1,
-                    truth=list(map(float, truth)),
+                    stages_mm=[run["err"](st["best"][0]) for st in run["loc"].stages],
+                    **{k: run[k] for k in ("loc_mm", "refined_mm", "t_localize", "t_refine")},
+                    truth=run["truth"].tolist(),
                 )
             )
             r = rows[-1]
             print(
-                f"{case}, {schedule}: {r['loc_mm']:.1f} -> {r['refined_mm']:.1f} mm ({t2 - t0:.0f} s)",
+                f"{case}, {schedule}: {r['loc_mm']:.1f} -> {r['refined_mm']:.1f} mm "
+                f"({r['t_localize'] + r['t_refine']:.0f} s)",
                 flush=True,
             )
     print(f"\nD11 localization, simulated ({machine()})")

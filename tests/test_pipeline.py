@@ -453,3 +453,17 @@ def test_localize_and_refine_options_come_from_the_config():
     assert pipeline.localize_options(own)["method"] == "projection"  # the search keeps its own
     box = cfg.occluder.search
     assert pipeline.search_box(cfg) == {"x": box.x, "y": box.y, "z": box.z}
+
+
+def test_the_run_keeps_the_last_positions_operator(tmp_path):
+    cfg, cache = tiny(tmp_path / "r"), {}
+    a = pipeline._operator(cfg, [0.52, 0.57, 0.30], cache=cache)
+    assert pipeline._operator(cfg, [0.52, 0.57, 0.30], cache=cache) is a
+    b = pipeline._operator(cfg, [0.53, 0.57, 0.30], cache=cache)
+    assert b is not a and list(cache.values()) == [b]  # the last one only
+    x = torch.rand(1, 3, *cfg.scene.resolution, generator=torch.Generator().manual_seed(0))
+    fresh = pipeline._operator(cfg, [0.52, 0.57, 0.30])  # no cache: built anew, the same operator
+    assert fresh is not a
+    torch.testing.assert_close(fresh(x.to(fresh.dtype)), a(x.to(a.dtype)), rtol=0, atol=0)
+    own = pipeline._operator(cfg, [0.53, 0.57, 0.30], pipeline.build_geometry(cfg, wall=(15, 15)), cache)
+    assert own is not b and list(cache.values()) == [b]  # another geometry is not cached

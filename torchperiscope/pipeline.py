@@ -295,22 +295,35 @@ def _stage_localize(ctx) -> dict:
     return out
 
 
-def _operator(cfg: Config, position, geom=None):
+def _operator(cfg: Config, position, geom=None, cache: dict | None = None):
     """The transport operator at the working resolutions for an occluder position, shared by the
     channels: the compressed Kronecker factors on the separable path (cards), else the dense
-    matrix (:func:`~torchperiscope.transport.transport_operator`)."""
+    matrix (:func:`~torchperiscope.transport.transport_operator`). ``cache``: a run's dict that
+    keeps the last position's operator (a mesh's dense matrix takes seconds to build, and the
+    refined pose's is used twice); only with the working geometry (``geom`` None)."""
     from .transport import transport_operator
 
+    key = tuple(float(v) for v in position)
+    if cache is not None and geom is None and key in cache:
+        return cache[key]
     device, dtype = _device_dtype(cfg)
-    geom = geom or build_geometry(cfg)
-    return transport_operator(
-        geom,
+    op = transport_operator(
+        geom or build_geometry(cfg),
         build_occluder(cfg),
         pose_tensor(cfg, position, dtype).to(device),
         dtype=dtype,
         device=device,
         **_transport_kw(cfg),
     )
+    if cache is not None and geom is None:
+        cache.clear()
+        cache[key] = op
+    return op
+
+
+def _operators(ctx) -> dict:
+    """The run's operator cache (:func:`_operator`), kept in the runner's context, not on disk."""
+    return ctx.setdefault("operators", {})
 
 
 def _last_model(cfg: Config, refined: bool):
@@ -358,13 +371,14 @@ def _wall_gain(cfg: Config, photo, valid, position, nuisance, refined: bool):
     return gain_image(res.gain[0, 0], degree, wall_res, tuple(photo.shape[-2:]))
 
 
-def _solve(cfg: Config, photo, valid, position, nuisance=None, gain=None):
-    """TV-FISTA at ``position``; a fitted wall ``gain`` (C, H, W) divides the photo first."""
+def _solve(cfg: Config, photo, valid, position, nuisance=None, gain=None, cache=None):
+    """TV-FISTA at ``position``; a fitted wall ``gain`` (C, H, W) divides the photo first;
+    ``cache`` as :func:`_operator`'s."""
     from .solvers import tv_fista
 
     if gain is not None:
         photo = photo / gain.to(photo.dtype).clamp_min(0.05)
-    op = _operator(cfg, position)
+    op = _operator(cfg, position, cache=cache)
     S = cfg.solver
     device, dtype = op.device, op.dtype
     nuisance = None if nuisance is None else nuisance.to(device=device, dtype=dtype)
@@ -396,7 +410,7 @@ def _stage_reconstruct(ctx) -> dict:
     photo = ctx["photo"]
     position = ctx["localize"]["position"]
     gain = _wall_gain(cfg, photo["photo"], photo["valid"], position, _nuisance(ctx), refined=False)
-    f, hist = _solve(cfg, photo["photo"], photo["valid"], position, _nuisance(ctx), gain)
+    f, hist = _solve(cfg, photo["photo"], photo["valid"], position, _nuisance(ctx), gain, _operators(ctx))
     obj = torch.stack(hist.objective).double().mean((1, 2)) if hist.objective else torch.zeros(0)
     return {
         "scene": f,
@@ -426,7 +440,7 @@ def _stage_refine(ctx) -> dict:
     position = [float(v) for v in res.position[0, :3]]
     photo, valid = ctx["photo"]["photo"], ctx["photo"]["valid"]
     gain = _wall_gain(cfg, photo, valid, position, _nuisance(ctx), refined=True)
-    f, _ = _solve(cfg, photo, valid, position, _nuisance(ctx), gain)
+    f, _ = _solve(cfg, photo, valid, position, _nuisance(ctx), gain, _operators(ctx))
     return {
         "position": position,
         "scene": f,
@@ -459,7 +473,7 @@ def _stage_evaluate(ctx) -> dict:
     )
     truth = ctx["photo"].get("truth_scene")
     if truth is not None:
-        op = _operator(cfg, position)
+        op = _operator(cfg, position, cache=_operators(ctx))
         gt = area_resample(torch.as_tensor(truth)[None].double(), geom.scene.resolution)
         y = ctx["photo"]["photo"][None].to(device=op.device, dtype=op.dtype)
         w = ctx["photo"]["valid"][None].to(device=op.device, dtype=op.dtype)
@@ -615,7 +629,8 @@ def _pose_uncertainty(ctx, position) -> dict:
                 f"estimate (chi-square drop {float(test.delta.sum()):.0f} for {terms} terms, p = "
                 f"{test.p_value:.1g}, a gain varying by {span:.1f} %): lens vignetting or an uneven "
                 "wall that the model reads as occluder position (divide the camera's flat field out, "
-                "photo.flat, or fit the gain, localize.gain: 2), or an estimate off the truth, which "
+                "photo.flat, or fit the gain, localize.gain: 2), room light that the model lacks "
+                "(subtract an ambient frame, photo.ambient), or an estimate off the truth, which "
                 "leaves such a residual too"
             )
             _warn(out, "photometry_warning", message)
