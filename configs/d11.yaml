@@ -56,7 +56,7 @@ localize:
 refine:
   enabled: true
   widths: [0.5, 0.25]             # soft widths (model-wall pixels), annealed
-  scene_resolutions: [[24, 24], [32, 32]]
+  scene_resolutions: [[24, 24], [48, 48]]   # 48^2 last: with 32^2 the gain mode's optimum lies 8.6-9.8 mm off the truth (48^2: 3.3), trusted 1.8 -> 0.2 mm; 4-5 x the cost
   wall_resolutions: [[42, 42], [63, 63]]
   iterations: [8, 8]              # L-BFGS iterations per width (converged: 4 at the last width stopped 0.7 mm short)
   spread: []                     # extra starts at +-s (m) along x, y, z, the best-scoring end kept
