@@ -130,3 +130,27 @@ def simulate_localize_refine(cfg) -> dict:
         t_localize=t1 - t0,
         t_refine=t2 - t1,
     )
+
+
+def error_bars(cases: list[str], series: dict[str, list[float]], title: str, path: Path) -> None:
+    """Grouped bars of the error after refinement (mm, log scale, the 5 mm line) per case, one
+    colour per entry of ``series`` (name -> one value per case); saved to ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(9, 3.8))
+    step = 0.8 / len(series)
+    for j, (name, vals) in enumerate(series.items()):
+        ax.bar(np.arange(len(cases)) + step * j, vals, step, color=f"C{j}", label=name)
+    ax.set_xticks(np.arange(len(cases)) + 0.4 - step / 2, cases, rotation=20, ha="right", fontsize=8)
+    ax.set_yscale("log")
+    ax.axhline(5, color="k", lw=0.6, ls=":")
+    ax.set_ylabel("error after refinement (mm)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -18,8 +18,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-from _common import RESULTS, machine, print_table, simulate_localize_refine, write_json
+from _common import RESULTS, error_bars, machine, print_table, simulate_localize_refine, write_json
 
 from torchperiscope.config import load_config
 
@@ -70,26 +69,14 @@ def main() -> None:
 
 
 def _plot(rows) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     cases = list(dict.fromkeys(r["case"] for r in rows))
-    fig, ax = plt.subplots(figsize=(8, 3.6))
-    for j, schedule in enumerate(SCHEDULES):
-        vals = [
-            next(r["refined_mm"] for r in rows if r["case"] == c and r["schedule"] == schedule) for c in cases
-        ]
-        ax.bar(np.arange(len(cases)) + 0.28 * j, vals, 0.28, color=f"C{j}", label=schedule)
-    ax.set_xticks(np.arange(len(cases)) + 0.28, cases, rotation=20, ha="right", fontsize=8)
-    ax.set_yscale("log")
-    ax.axhline(5, color="k", lw=0.6, ls=":")
-    ax.set_ylabel("error after refinement (mm)")
-    ax.set_title("D11, simulated: blurring the photo and the model alike, or the model only", fontsize=9)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(RESULTS / "d11_localization.png", dpi=120)
+    mm = {(r["case"], r["schedule"]): r["refined_mm"] for r in rows}
+    error_bars(
+        cases,
+        {sch: [mm[c, sch] for c in cases] for sch in SCHEDULES},
+        "D11, simulated: blurring the photo and the model alike, or the model only",
+        RESULTS / "d11_localization.png",
+    )
 
 
 if __name__ == "__main__":

@@ -27,8 +27,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-from _common import RESULTS, machine, print_table, simulate_localize_refine, write_json
+from _common import RESULTS, error_bars, machine, print_table, simulate_localize_refine, write_json
 
 from torchperiscope.analysis import gain_test, noise_sigma, rebinned_sigma
 from torchperiscope.config import load_config
@@ -111,29 +110,12 @@ def main() -> None:
 
 
 def _plot(table) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(9, 3.8))
-    step = 0.8 / len(MODES)
-    for j, mode in enumerate(MODES):
-        ax.bar(np.arange(len(table)) + step * j, [t[mode] for t in table], step, color=f"C{j}", label=mode)
-    ax.set_xticks(
-        np.arange(len(table)) + 0.4 - step / 2,
+    error_bars(
         [t["case"] for t in table],
-        rotation=20,
-        ha="right",
-        fontsize=8,
+        {m: [t[m] for t in table] for m in MODES},
+        "D11, simulated: which free smooth wall term for which nuisance",
+        RESULTS / "d11_nuisance.png",
     )
-    ax.set_yscale("log")
-    ax.axhline(5, color="k", lw=0.6, ls=":")
-    ax.set_ylabel("error after refinement (mm)")
-    ax.set_title("D11, simulated: which free smooth wall term for which nuisance", fontsize=9)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(RESULTS / "d11_nuisance.png", dpi=120)
 
 
 if __name__ == "__main__":
