@@ -564,3 +564,18 @@ def test_fit_chi2_with_a_wall_gain_explains_vignetting(gen):
     assert vign.p_value < 1e-12 and torch.allclose(vign.chi2, fit_chi2(vignetted + noise, g, occ, p, sigma))
     # its size: the applied gain varies by 8 % (measured 9.2-9.4 %: the scene took part of it before)
     assert bool((plain.range < 0.03).all()) and bool(((vign.range > 0.07) & (vign.range < 0.12)).all())
+    # the same numbers as numpy's joint least squares on unit-norm columns (the model's condition is
+    # ~3e10: the singular values kept are those above 1e-10 of the largest, as in the fit)
+    X = torch.cat([A.matrix(p)[0], torch.ones(41 * 37, 1, dtype=torch.float64)], 1).numpy()
+    X, Y = X / np.linalg.norm(X, axis=0), (vignetted + noise)[0].flatten(-2).T.numpy()
+    qf = q.flatten(-2).T.numpy()
+    for c in range(3):
+        fit = X @ np.linalg.lstsq(X, Y[:, c], rcond=1e-10)[0]
+        cols = qf * fit[:, None]
+        norm = np.linalg.norm(cols, axis=0)
+        coef = np.linalg.lstsq(np.concatenate([X, cols / norm], 1), Y[:, c], rcond=1e-10)[0]
+        a = coef[X.shape[1] :] / norm
+        rss = ((Y[:, c] - fit) ** 2).sum(), ((Y[:, c] - X @ coef[: X.shape[1]] - cols @ a) ** 2).sum()
+        assert math.isclose(float(vign.delta[c]), (rss[0] - rss[1]) / sigma**2, rel_tol=1e-6)
+        gain = qf @ a  # the truncated directions share out the coefficients a little differently
+        assert math.isclose(float(vign.range[c]), gain.max() - gain.min(), rel_tol=1e-4)

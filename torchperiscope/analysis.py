@@ -751,7 +751,7 @@ def _fits(photo, geometry, occluder, pose, valid, background, nuisance, gain, qu
         cols.append(area_resample(nuisance.double(), res)[0].flatten(-2).T)
     keep = v.flatten()
     X, Y = torch.cat(cols, 1)[keep], y.flatten(-2).T[keep]  # (m, p), (m, C)
-    U = _unit_range(X)
+    U, s0 = _unit_range(X)
     fitted = U @ (U.T @ Y)
     rss, rank = [(Y - fitted).square().sum(0)], [torch.full((Y.shape[1],), U.shape[1])]
     nq, span = 0, None
@@ -762,13 +762,18 @@ def _fits(photo, geometry, occluder, pose, valid, background, nuisance, gain, qu
         rank.append(torch.empty_like(rank[0]))
         span = torch.empty_like(rss[0])
         for c in range(Y.shape[1]):
+            # the gain's columns beside the model's range (Frisch-Waugh: the joint fit's residual and
+            # the gain's coefficients from the parts of the gain and the photo that U leaves)
             cols = q * fitted[:, c : c + 1]
-            Uc = _unit_range(torch.cat([X, cols], 1))
-            rss[1][c] = (Y[:, c] - Uc @ (Uc.T @ Y[:, c])).square().sum()
-            rank[1][c] = Uc.shape[1]
-            # the gain's own coefficients, against the orthonormal U of the model (same span as X)
-            a = torch.linalg.lstsq(torch.cat([U, cols], 1), Y[:, c : c + 1]).solution[U.shape[1] :, 0]
-            g = q @ a
+            norm = cols.norm(dim=0).clamp_min(torch.finfo(cols.dtype).tiny)
+            Ur, Sr, Vh = torch.linalg.svd((cols - U @ (U.T @ cols)) / norm, full_matrices=False)
+            k = Sr > s0 * 1e-10
+            Ur, Sr, Vh = Ur[:, k], Sr[k], Vh[k]
+            left = Y[:, c] - fitted[:, c]
+            proj = Ur.T @ left
+            rss[1][c] = (left - Ur @ proj).square().sum()
+            rank[1][c] = U.shape[1] + Ur.shape[1]
+            g = q @ (Vh.T @ (proj / Sr) / norm)
             span[c] = g.max() - g.min()
     dof = X.shape[0] - torch.stack(rank)
     if bool((dof < 1).any()):
@@ -778,13 +783,13 @@ def _fits(photo, geometry, occluder, pose, valid, background, nuisance, gain, qu
     return torch.stack(rss), dof.to(torch.float64), nq, span
 
 
-def _unit_range(X: torch.Tensor) -> torch.Tensor:
-    """Orthonormal basis of the range of X (m, p), from an SVD of its unit-norm columns (poses whose
-    shadow leaves the wall make X rank-deficient, condition ~1e15: a QR-based lstsq then returns
-    rounding noise)."""
+def _unit_range(X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Orthonormal basis of the range of X (m, p) and its largest singular value, from an SVD of
+    its unit-norm columns (poses whose shadow leaves the wall make X rank-deficient, condition
+    ~1e15: a QR-based lstsq then returns rounding noise)."""
     X = X / X.norm(dim=0).clamp_min(torch.finfo(X.dtype).tiny)
     U, S, _ = torch.linalg.svd(X, full_matrices=False)
-    return U[:, S > S[0] * 1e-10]
+    return U[:, S > S[0] * 1e-10], S[0]
 
 
 def _soft_model(quadrature, width: float, emitter, device) -> dict:
