@@ -212,6 +212,69 @@ def test_nan_and_integer_arrays(tmp_path):
         load_photo(_save_npy(tmp_path / "int.npy", np.ones((5, 7, 3), np.int64)))
 
 
+# ---------------------------------------------------------------- MATLAB
+def _write_mat73(path: Path, variables: dict) -> Path:
+    """A MATLAB v7.3 file: HDF5 behind MATLAB's 512-byte header, arrays stored transposed."""
+    import h5py
+
+    with h5py.File(path, "w", userblock_size=512) as f:
+        for k, v in variables.items():
+            f.create_dataset(k, data=np.asarray(v).T)
+    head = b"MATLAB 7.3 MAT-file, Platform: GLNXA64, Created on: Thu Dec 17 2026 HDF5 schema 1.00 ."
+    with open(path, "r+b") as fh:
+        fh.write(head.ljust(116) + b"\0" * 8 + b"\x00\x02IM")
+    return path
+
+
+def test_mat_bayer_mosaic_as_the_published_files(tmp_path, gen):
+    """The published experiments' layout: ``image`` an RGGB mosaic, ``shutter_speed`` x
+    ``iterations`` the exposure it is divided by; v7 and v7.3 (HDF5) alike; saturation masked."""
+    import scipy.io
+
+    mosaic = (torch.rand(12, 10, generator=gen, dtype=torch.float64) * 60000).to(torch.int64).numpy()
+    mosaic = mosaic.astype(np.uint16)
+    mosaic[3, 4] = 65535  # a saturated G site of binned pixel (1, 2)
+    variables = dict(
+        image=mosaic, ground_truth=np.zeros((29, 36, 3), np.uint8), shutter_speed=0.5, iterations=4.0
+    )
+    scipy.io.savemat(tmp_path / "v7.mat", variables)
+    m = mosaic.astype(np.float64) / 65535 / (0.5 * 4.0)
+    want = np.stack([m[0::2, 0::2], (m[0::2, 1::2] + m[1::2, 0::2]) / 2, m[1::2, 1::2]])
+    for f in (tmp_path / "v7.mat", _write_mat73(tmp_path / "v73.mat", variables)):
+        photo = load_photo(f, dtype=torch.float64)
+        assert np.allclose(photo.image.numpy(), want, rtol=1e-12)
+        assert photo.meta["bayer_pattern"] == "RGGB" and photo.meta["exposure_factor"] == 0.5
+        assert photo.meta["variable"] == "image" and photo.meta["frames"] == 4.0
+        assert int((~photo.valid).sum()) == 1 and not bool(photo.valid[0, 1, 2])
+    # a float RGB array is linear as stored, and the one array need not be called image
+    rgb = torch.rand(3, 7, 5, generator=gen, dtype=torch.float64)
+    scipy.io.savemat(tmp_path / "rgb.mat", dict(wall=rgb.permute(1, 2, 0).numpy()))
+    photo = load_photo(tmp_path / "rgb.mat", dtype=torch.float64)
+    assert torch.equal(photo.image, rgb) and bool(photo.valid.all()) and photo.meta["exposure_factor"] == 1.0
+
+
+def test_mat_refusals(tmp_path):
+    import scipy.io
+
+    scipy.io.savemat(tmp_path / "two.mat", dict(a=np.ones((4, 4)), b=np.ones((4, 4))))
+    with pytest.raises(
+        PeriscopeError,
+        match=r"two.mat: expected a variable 'image' or one numeric image array, found \['a', 'b'\]",
+    ):
+        load_photo(tmp_path / "two.mat")
+    bad = np.ones((4, 6))
+    bad[1, 1] = np.nan
+    scipy.io.savemat(tmp_path / "nan.mat", dict(image=bad))
+    with pytest.raises(PeriscopeError, match="nan.mat: 'image': expected finite values, found 1 NaN"):
+        load_photo(tmp_path / "nan.mat")
+    scipy.io.savemat(tmp_path / "dark.mat", dict(image=np.ones((4, 6)), shutter_speed=0.0))
+    with pytest.raises(PeriscopeError, match="dark.mat: expected a positive shutter_speed"):
+        load_photo(tmp_path / "dark.mat")
+    (tmp_path / "junk.mat").write_bytes(b"MATLAB 5.0 MAT-file" + bytes(range(256)) * 3)
+    with pytest.raises(PeriscopeError, match="junk.mat: cannot read the MATLAB file"):
+        load_photo(tmp_path / "junk.mat")
+
+
 # ---------------------------------------------------------------- renders
 def _write_exr(path: Path, channels: dict, **header) -> Path:
     head = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage, **header}

@@ -23,6 +23,11 @@ Formats (by file suffix):
   16-bit RGB PNG to 8 bits). RGBA drops the alpha channel. Integer data are masked at ``saturation``.
 - ``.npy``/``.npz`` float arrays, linear as stored, (H, W, 3) or (3, H, W) (channels-last wins when
   both fit); an ``.npz`` must hold one array or one named ``image``.
+- ``.mat`` (MATLAB v4-v7, or v7.3 through h5py): the variable ``image`` or the file's one numeric
+  image array. 2-D: an RGGB Bayer mosaic, binned as RAW is (the published experiments' files:
+  ``image``, ``shutter_speed``, ``iterations``); 3-D: RGB. Integer data scaled by their type's full
+  range and masked at ``saturation``, float data linear as stored; divided by ``shutter_speed`` x
+  ``iterations`` (or ``averaged_iterations``) when the file has them.
 - renders: OpenEXR ``.exr`` (half or float; the RGB or RGBA channels of the first part's data
   window, or of its one RGB layer, or of the layer named ``Combined`` when there are several, as
   Blender writes them; alpha dropped) and ``.pfm`` (Portable Float Map, colour ``PF``, rows stored
@@ -89,7 +94,7 @@ def load_photo(
     """Load a photo of the wall as linear RGB (see the module docstring for formats and order).
 
     Args:
-        path: RAW, TIFF, PNG, JPEG, ``.npy``, ``.npz``, ``.exr`` or ``.pfm`` file.
+        path: RAW, TIFF, PNG, JPEG, ``.npy``, ``.npz``, ``.mat``, ``.exr`` or ``.pfm`` file.
         resolution: working (H, W) after area binning; None keeps the (rectified) native size.
         corners: pixel positions (x = column, y = row; integer = pixel centre) of the FOV's corners,
             top-left, top-right, bottom-right, bottom-left, on the decoded grid (for RAW the
@@ -104,7 +109,8 @@ def load_photo(
         :class:`Photo` with ``meta`` keys ``path``, ``format``, ``encoding``, ``native_shape``,
         ``saturation``, ``saturated_fraction``, ``negative_fraction``, ``valid_fraction``,
         ``shape``, ``warnings`` and, when they apply, ``bayer_pattern``, ``black_level``,
-        ``white_level``, ``exposure_time``, ``iso``, ``exposure_factor``, ``white_balance``,
+        ``white_level``, ``exposure_time``, ``iso``, ``frames``, ``exposure_factor``, ``variable``
+        (MATLAB), ``white_balance``,
         ``camera_matrix``, ``corners``, ``rectified_shape``, ``cropped_to_even``, ``channels`` (EXR).
 
     Raises:
@@ -128,10 +134,14 @@ def load_photo(
         image, valid = _read_image(path, _IMAGE_SUFFIXES[suffix], float(saturation), meta)
     elif suffix in (".npy", ".npz"):
         image, valid = _read_array(path, meta)
+    elif suffix == ".mat":
+        image, valid = _read_mat(path, float(saturation), meta)
     elif suffix in _RENDER_READERS:
         image, valid = _float_image(_RENDER_READERS[suffix](path, meta), path, meta)
     else:
-        supported = sorted(RAW_SUFFIXES | set(_IMAGE_SUFFIXES) | set(_RENDER_READERS) | {".npy", ".npz"})
+        supported = sorted(
+            RAW_SUFFIXES | set(_IMAGE_SUFFIXES) | set(_RENDER_READERS) | {".npy", ".npz", ".mat"}
+        )
         raise PeriscopeError(
             f"{path}: unsupported photo format {suffix!r}; expected one of {' '.join(supported)}"
         )
@@ -305,16 +315,8 @@ def _read_raw(path: Path, saturation: float, meta: dict[str, Any]) -> tuple[torc
             f"{path}: unsupported colour filter pattern {''.join(letters)} (expected R, G, G, B)"
         )
 
-    planes: dict[str, list[torch.Tensor]] = {"R": [], "G": [], "B": []}
-    saturated = torch.zeros(h // 2, w // 2, dtype=torch.bool)
-    for k, letter in enumerate(letters):
-        i, j = divmod(k, 2)
-        site = torch.from_numpy(data[i::2, j::2].astype(np.float64))
-        b = black[site_colors[i, j]]  # = black_level_per_channel[raw_colors_visible] on this site
-        norm = (site - b) / (white - b)
-        saturated |= (site >= white) | (norm >= saturation)
-        planes[letter].append(norm)
-    image = torch.stack([planes["R"][0], (planes["G"][0] + planes["G"][1]) / 2, planes["B"][0]])
+    site_black = [black[c] for c in site_colors.ravel()]  # = black_level_per_channel[raw_colors_visible]
+    image, saturated = _bin_bayer(data, letters, site_black, white, saturation)
 
     shutter = float(getattr(other, "shutter_speed", 0.0) or 0.0)
     iso = float(getattr(other, "iso_speed", 0.0) or 0.0)
@@ -330,6 +332,26 @@ def _read_raw(path: Path, saturation: float, meta: dict[str, Any]) -> tuple[torc
         exposure_factor=factor,
     )
     return image * factor, ~saturated[None]
+
+
+def _bin_bayer(
+    data: np.ndarray, letters: list[str], black: Sequence[float], white: float | None, saturation: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """R, the mean of the two G, B (3, h/2, w/2) float64 from an even-sized 2 x 2 mosaic whose
+    sites are ``letters`` (row-major), each site normalised as ``(v - black[k]) / (white -
+    black[k])``, and the binned pixels (h/2, w/2) with a site at ``white`` or at ``saturation`` of
+    full scale (``white`` None: float data as stored, none saturated)."""
+    planes: dict[str, list[torch.Tensor]] = {"R": [], "G": [], "B": []}
+    saturated = torch.zeros(data.shape[0] // 2, data.shape[1] // 2, dtype=torch.bool)
+    for k, letter in enumerate(letters):
+        i, j = divmod(k, 2)
+        site = torch.from_numpy(data[i::2, j::2].astype(np.float64))
+        if white is not None:
+            norm = (site - black[k]) / (white - black[k])
+            saturated |= (site >= white) | (norm >= saturation)
+            site = norm
+        planes[letter].append(site)
+    return torch.stack([planes["R"][0], (planes["G"][0] + planes["G"][1]) / 2, planes["B"][0]]), saturated
 
 
 # ---------------------------------------------------------------- TIFF / PNG / JPEG
@@ -413,6 +435,74 @@ def _float_image(arr: np.ndarray, path: Path, meta: dict[str, Any]) -> tuple[tor
     image = _channels_first(arr, path)
     check_finite(image, str(path))
     return image, torch.ones(1, *image.shape[-2:], dtype=torch.bool)
+
+
+# ---------------------------------------------------------------- MATLAB
+def _read_mat(path: Path, saturation: float, meta: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+    """A MATLAB file's ``image`` (or its one numeric image array): a 2-D array is an RGGB Bayer
+    mosaic (the published experiments' files), binned 2 x 2 as a RAW file is; a 3-D one RGB. Integer
+    data are scaled by their type's full range and masked at ``saturation``; float data are linear
+    as stored. With a scalar ``shutter_speed`` (and ``iterations`` or ``averaged_iterations``) the
+    image is divided by their product, as the published loader normalises exposures."""
+    variables = _mat_variables(path)
+    images = [
+        k for k, v in variables.items() if v.dtype.kind in "uif" and v.ndim in (2, 3) and min(v.shape[:2]) > 1
+    ]
+    if "image" not in images and len(images) != 1:
+        raise PeriscopeError(
+            f"{path}: expected a variable 'image' or one numeric image array, found {sorted(variables)}"
+        )
+    name = "image" if "image" in images else images[0]
+    arr = variables[name]
+    full = float(np.iinfo(arr.dtype).max) if arr.dtype.kind in "ui" else None
+    if full is None:
+        check_finite(torch.from_numpy(arr), f"{path}: '{name}'")
+    meta.update(format="mat", variable=name)
+    if arr.ndim == 2:
+        h, w = arr.shape[0] // 2 * 2, arr.shape[1] // 2 * 2
+        if (h, w) != arr.shape:
+            meta["cropped_to_even"] = True
+        image, saturated = _bin_bayer(arr[:h, :w], list("RGGB"), [0.0] * 4, full, saturation)
+        meta.update(encoding="bayer", bayer_pattern="RGGB")
+    else:
+        image = _channels_first(arr, path) / (full or 1.0)
+        saturated = (image >= saturation).any(dim=0) & (full is not None)
+        meta["encoding"] = "float" if full is None else f"linear{8 * arr.dtype.itemsize}"
+    meta["white_level"] = full
+
+    def scalar(key: str) -> float | None:
+        v = variables.get(key)
+        return float(v.ravel()[0]) if v is not None and v.dtype.kind in "uif" and v.size == 1 else None
+
+    shutter = scalar("shutter_speed")
+    frames = scalar("averaged_iterations") or scalar("iterations") or 1.0
+    if shutter is not None and not (shutter > 0 and frames > 0):
+        raise PeriscopeError(
+            f"{path}: expected a positive shutter_speed and iterations, got {shutter}, {frames}"
+        )
+    factor = 1.0 / (shutter * frames) if shutter is not None else 1.0
+    meta.update(exposure_time=shutter, frames=frames if shutter is not None else None, exposure_factor=factor)
+    return image * factor, ~saturated[None]
+
+
+def _mat_variables(path: Path) -> dict[str, np.ndarray]:
+    """The arrays of a MATLAB file, v4 to v7 (scipy) or v7.3 (HDF5, h5py), in MATLAB's (row,
+    column) order."""
+    import scipy.io
+
+    try:
+        return {k: np.asarray(v) for k, v in scipy.io.loadmat(path).items() if not k.startswith("__")}
+    except NotImplementedError:  # scipy: "use HDF reader for matlab v7.3 files"
+        pass
+    except Exception as e:  # scipy raises ValueError, MatReadError, TypeError ... on corrupt files
+        raise PeriscopeError(f"{path}: cannot read the MATLAB file ({type(e).__name__}: {e})") from None
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:  # HDF5 keeps MATLAB's column-major arrays transposed
+            return {k: np.asarray(d).T for k, d in f.items() if isinstance(d, h5py.Dataset)}
+    except Exception as e:
+        raise PeriscopeError(f"{path}: cannot read the MATLAB v7.3 file ({type(e).__name__}: {e})") from None
 
 
 # ---------------------------------------------------------------- renders
