@@ -270,6 +270,15 @@ def test_mat_refusals(tmp_path):
     scipy.io.savemat(tmp_path / "dark.mat", dict(image=np.ones((4, 6)), shutter_speed=0.0))
     with pytest.raises(PeriscopeError, match="dark.mat: expected a positive shutter_speed"):
         load_photo(tmp_path / "dark.mat")
+    with pytest.raises(
+        PeriscopeError, match=r"two.mat: expected a numeric image array named 'c', found \['a', 'b'\]"
+    ):
+        load_photo(tmp_path / "two.mat", variable="c")
+    assert load_photo(tmp_path / "two.mat", variable=("c", "b")).meta["variable"] == "b"
+    with pytest.raises(
+        PeriscopeError, match="variable: names a MATLAB variable, but .*p.npy is not a .mat file"
+    ):
+        load_photo(_save_npy(tmp_path / "p.npy", np.ones((4, 4, 3))), variable="image")
     (tmp_path / "junk.mat").write_bytes(b"MATLAB 5.0 MAT-file" + bytes(range(256)) * 3)
     with pytest.raises(PeriscopeError, match="junk.mat: cannot read the MATLAB file"):
         load_photo(tmp_path / "junk.mat")

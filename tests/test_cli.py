@@ -104,6 +104,15 @@ def test_reconstruct_simulate_crb(tmp_path, capsys, stub):
     assert main(["reconstruct", str(photo), "--config", D11, "--out", str(tmp_path / "rec")]) == 0
     name, (photo_path, cfg, out_dir) = stub.calls[-1]
     assert (name, photo_path, cfg.photo.path, out_dir) == ("reconstruct", photo, str(photo), tmp_path / "rec")
+    assert cfg.photo.truth is None
+    assert (
+        main(["reconstruct", str(photo), "--config", D11, "--out", str(tmp_path), "--truth", str(photo)]) == 0
+    )
+    assert stub.calls[-1][1][1].photo.truth == str(photo)
+    assert (
+        main(["reconstruct", str(photo), "--config", D11, "--out", str(tmp_path), "--truth", "gone.png"]) == 2
+    )
+    assert "photo.truth: ground-truth image" in _one_error_line(capsys)
     assert main(["reconstruct", str(tmp_path / "nope.npy"), "--config", D11, "--out", str(tmp_path)]) == 2
     assert "photo.path: photo" in _one_error_line(capsys)
 

@@ -117,6 +117,42 @@ def test_reconstruct_a_simulated_photo_file(tmp_path):
     assert "psnr" not in res["metrics"]  # no ground truth for a photo file
 
 
+def test_a_measured_photos_truth_is_scaled_to_the_reconstruction(tmp_path):
+    """``photo.truth`` in units of its own (x 1000, or the 8-bit sRGB ``ground_truth`` of a
+    published-style .mat file): scaled per channel into the photo's units through the model, so the
+    metrics do not depend on its scale and come near the simulated run's (the truth in the photo's
+    units; measured 16.8 against 17.1 dB, gains 0.91-0.93: the tiny model's own error)."""
+    import colour
+    import scipy.io
+
+    cfg = tiny(tmp_path / "sim")
+    sim = pipeline.run(cfg, tmp_path / "sim")["metrics"]
+    pipeline.simulate(cfg, Path("builtin:shapes"), tmp_path / "photo.npy")
+    scene = (
+        pipeline.load_scene_image("builtin:shapes", (18, 22)).permute(1, 2, 0).numpy()
+    )  # the simulated one
+    np.save(tmp_path / "one.npy", scene)
+    np.save(tmp_path / "kilo.npy", 1000 * scene)
+    shown = np.round(255 * colour.cctf_encoding(scene / scene.max(), function="sRGB")).astype(np.uint8)
+    mosaic = np.zeros((42, 42), np.uint16)  # the file's photo, not read as the truth
+    scipy.io.savemat(tmp_path / "shown.mat", dict(image=mosaic, ground_truth=shown, shutter_speed=0.1))
+    got = {}
+    for name in ("one.npy", "kilo.npy", "shown.mat"):
+        c = replace(cfg, photo=replace(cfg.photo, truth=str(tmp_path / name)))
+        got[name] = pipeline.reconstruct(tmp_path / "photo.npy", c, tmp_path / f"run-{name}")["metrics"]
+    one, kilo, mat = got["one.npy"], got["kilo.npy"], got["shown.mat"]
+    assert np.allclose(np.array(one["truth_gains"]) / np.array(kilo["truth_gains"]), 1000, rtol=1e-5)
+    for key in ("psnr", "si_psnr", "ssim"):
+        assert (
+            abs(one[key] - kilo[key]) < 1e-4
+            and abs(one[key] - sim[key]) < 1.0
+            and abs(mat[key] - one[key]) < 0.5
+        )
+    assert one["tikhonov"]["lam"] == kilo["tikhonov"]["lam"] and "truth_gains" not in sim
+    with pytest.raises(PeriscopeError, match="photo.truth: a ground-truth image goes with a loaded photo"):
+        pipeline.run(replace(cfg, photo=replace(cfg.photo, truth=str(tmp_path / "one.npy"))), tmp_path / "x")
+
+
 def test_photo_stage_subtracts_an_ambient_frame(tmp_path):
     """A loaded photo minus its loaded ambient frame, and the simulated equivalent."""
     gen = np.random.default_rng(0)

@@ -12,6 +12,7 @@ from torchperiscope.operators import Dense, Differencing, MatrixFree, Weighted, 
 from torchperiscope.solvers import (
     NormalEquations,
     UnrolledTVFISTA,
+    fit_scale,
     least_squares,
     prox_tv,
     select_lambda,
@@ -596,3 +597,30 @@ def test_background_model_recovers_the_scene_under_lamp_light():
 
     ref, plain, model = score(dark, 0), score(lit, 0), score(lit, 2)
     assert model >= ref - 2.0 and model >= plain + 1.5
+
+
+def test_fit_scale_is_the_least_squares_gain_with_the_nuisances_free(gen):
+    """``y = A (k f) + a tilted background + 0.7 x a nuisance image``: the gains per photo and
+    channel come back exactly (weights, differencing, background and nuisance as the solver sees
+    them); with noise they match the closed-form weighted least squares on the explicit K."""
+    op, _, f0 = _setup(gen)
+    k = torch.tensor([[2.0, 3.0, 0.5], [1.5, 4.0, 1.0]], dtype=F64)
+    nu = torch.rand(2, 1, H, W, generator=gen, dtype=F64)
+    ramp = torch.linspace(0, 1, W, dtype=F64)
+    y = op.apply(f0 * k[..., None, None]) + 0.3 + 0.2 * ramp + 0.7 * nu
+    wts = 0.5 + torch.rand(1, 1, H, W, generator=gen, dtype=F64)
+    got = fit_scale(op, f0, y, wts, True, 1, nu)
+    assert torch.allclose(got, k, rtol=1e-10)
+    noisy = y + 0.05 * torch.randn(y.shape, generator=gen, dtype=F64)
+    got = fit_scale(op, f0, noisy, wts, True, 1, nu)
+    T = Weighted(edge_weights(wts)) @ Differencing(H, W)  # the data transform W D
+    zramp = torch.linspace(0, 1, H, dtype=F64)[:, None].expand(H, W)
+    for b in range(2):
+        for c in range(3):
+            cols = [op.apply(f0[b, c][None, None])[0, 0], ramp.expand(H, W), zramp, nu[b, 0]]
+            X = torch.stack([T.apply(q[None, None]).flatten() for q in cols], 1)
+            z = T.apply(noisy[b : b + 1, c : c + 1]).flatten()
+            want = torch.linalg.lstsq(X, z[:, None]).solution[0, 0]
+            assert math.isclose(float(got[b, c]), float(want), rel_tol=1e-9)
+    with pytest.raises(PeriscopeError, match=r"scene: expected shape \(\*, 3, 7, 5\), got \(1, 3, 5, 7\)"):
+        fit_scale(op, f0[:1].mT, y)

@@ -24,10 +24,11 @@ Formats (by file suffix):
 - ``.npy``/``.npz`` float arrays, linear as stored, (H, W, 3) or (3, H, W) (channels-last wins when
   both fit); an ``.npz`` must hold one array or one named ``image``.
 - ``.mat`` (MATLAB v4-v7, or v7.3 through h5py): the variable ``image`` or the file's one numeric
-  image array. 2-D: an RGGB Bayer mosaic, binned as RAW is (the published experiments' files:
-  ``image``, ``shutter_speed``, ``iterations``); 3-D: RGB. Integer data scaled by their type's full
-  range and masked at ``saturation``, float data linear as stored; divided by ``shutter_speed`` x
-  ``iterations`` (or ``averaged_iterations``) when the file has them.
+  image array (or the one ``variable`` names). 2-D: an RGGB Bayer mosaic, binned as RAW is (the
+  published experiments' files: ``image``, ``shutter_speed``, ``iterations``); 3-D: RGB. Integer
+  data scaled by their type's full range and masked at ``saturation`` (3-D uint8 sRGB-decoded),
+  float data linear as stored; divided by ``shutter_speed`` x ``iterations`` (or
+  ``averaged_iterations``) when the file has them.
 - renders: OpenEXR ``.exr`` (half or float; the RGB or RGBA channels of the first part's data
   window, or of its one RGB layer, or of the layer named ``Combined`` when there are several, as
   Blender writes them; alpha dropped) and ``.pfm`` (Portable Float Map, colour ``PF``, rows stored
@@ -90,6 +91,7 @@ def load_photo(
     camera_matrix: Sequence[Sequence[float]] | None = None,
     saturation: float = 0.98,
     dtype: torch.dtype = torch.float32,
+    variable: str | Sequence[str] | None = None,
 ) -> Photo:
     """Load a photo of the wall as linear RGB (see the module docstring for formats and order).
 
@@ -104,6 +106,8 @@ def load_photo(
         camera_matrix: 3 x 3 matrix applied to each pixel's RGB after white balance.
         saturation: normalised level in (0, 1] at and above which integer data are saturated.
         dtype: floating dtype of ``image``.
+        variable: a ``.mat`` file's variable to read; a sequence: the first of these names that the
+            file holds, else the default (``image`` or the file's one numeric image array).
 
     Returns:
         :class:`Photo` with ``meta`` keys ``path``, ``format``, ``encoding``, ``native_shape``,
@@ -128,6 +132,8 @@ def load_photo(
         raise PeriscopeError(f"{path}: no such photo file")
     suffix = path.suffix.lower()
     meta: dict[str, Any] = {"path": str(path), "saturation": float(saturation), "warnings": []}
+    if variable is not None and suffix != ".mat":
+        raise PeriscopeError(f"variable: names a MATLAB variable, but {path} is not a .mat file")
     if suffix in RAW_SUFFIXES:
         image, valid = _read_raw(path, float(saturation), meta)
     elif suffix in _IMAGE_SUFFIXES:
@@ -135,7 +141,7 @@ def load_photo(
     elif suffix in (".npy", ".npz"):
         image, valid = _read_array(path, meta)
     elif suffix == ".mat":
-        image, valid = _read_mat(path, float(saturation), meta)
+        image, valid = _read_mat(path, float(saturation), meta, variable)
     elif suffix in _RENDER_READERS:
         image, valid = _float_image(_RENDER_READERS[suffix](path, meta), path, meta)
     else:
@@ -438,21 +444,33 @@ def _float_image(arr: np.ndarray, path: Path, meta: dict[str, Any]) -> tuple[tor
 
 
 # ---------------------------------------------------------------- MATLAB
-def _read_mat(path: Path, saturation: float, meta: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
-    """A MATLAB file's ``image`` (or its one numeric image array): a 2-D array is an RGGB Bayer
-    mosaic (the published experiments' files), binned 2 x 2 as a RAW file is; a 3-D one RGB. Integer
-    data are scaled by their type's full range and masked at ``saturation``; float data are linear
-    as stored. With a scalar ``shutter_speed`` (and ``iterations`` or ``averaged_iterations``) the
-    image is divided by their product, as the published loader normalises exposures."""
+def _read_mat(
+    path: Path, saturation: float, meta: dict[str, Any], variable: str | Sequence[str] | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A MATLAB file's ``variable`` (see :func:`load_photo`; by default ``image`` or the file's one
+    numeric image array). A 2-D array is an RGGB Bayer mosaic (the published experiments' files),
+    binned 2 x 2 as a RAW file is; a 3-D one RGB. Integer data are scaled by their type's full range
+    and masked at ``saturation`` (3-D uint8 is sRGB-encoded, as in an 8-bit image file); float data
+    are linear as stored. With a scalar ``shutter_speed`` (and ``iterations`` or
+    ``averaged_iterations``) the image is divided by their product, as the published loader
+    normalises exposures."""
     variables = _mat_variables(path)
     images = [
         k for k, v in variables.items() if v.dtype.kind in "uif" and v.ndim in (2, 3) and min(v.shape[:2]) > 1
     ]
-    if "image" not in images and len(images) != 1:
-        raise PeriscopeError(
-            f"{path}: expected a variable 'image' or one numeric image array, found {sorted(variables)}"
-        )
-    name = "image" if "image" in images else images[0]
+    if isinstance(variable, str):
+        if variable not in images:
+            raise PeriscopeError(
+                f"{path}: expected a numeric image array named {variable!r}, found {sorted(variables)}"
+            )
+        name = variable
+    else:
+        name = next((k for k in variable or () if k in images), None)
+        if name is None and "image" not in images and len(images) != 1:
+            raise PeriscopeError(
+                f"{path}: expected a variable 'image' or one numeric image array, found {sorted(variables)}"
+            )
+        name = name or ("image" if "image" in images else images[0])
     arr = variables[name]
     full = float(np.iinfo(arr.dtype).max) if arr.dtype.kind in "ui" else None
     if full is None:
@@ -468,6 +486,10 @@ def _read_mat(path: Path, saturation: float, meta: dict[str, Any]) -> tuple[torc
         image = _channels_first(arr, path) / (full or 1.0)
         saturated = (image >= saturation).any(dim=0) & (full is not None)
         meta["encoding"] = "float" if full is None else f"linear{8 * arr.dtype.itemsize}"
+        if arr.dtype == np.uint8:  # as 8-bit images: sRGB-encoded (a displayed picture)
+            meta["encoding"] = "srgb8"
+            meta["warnings"].append(_EIGHT_BIT_WARNING)
+            image = torch.from_numpy(_srgb_decode(image.numpy()))
     meta["white_level"] = full
 
     def scalar(key: str) -> float | None:

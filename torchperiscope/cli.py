@@ -3,15 +3,17 @@
 ::
 
     torchperiscope run CONFIG [--set KEY=VALUE ...] [--out DIR] [--print-config]
-    torchperiscope reconstruct PHOTO --config CONFIG --out DIR [--ambient FRAME] [--flat FLAT] [--set ...]
+    torchperiscope reconstruct PHOTO --config CONFIG --out DIR [--ambient FRAME] [--flat FLAT]
+        [--truth IMAGE] [--set ...]
     torchperiscope simulate CONFIG --scene IMAGE --out PHOTO.npy [--set ...]
     torchperiscope crb CONFIG [--out DIR] [--set ...]
 
 Every command takes ``--set`` (dotted overrides, values read as YAML), ``--print-config`` (print
 the resolved config as YAML and exit) and ``--debug`` (traceback on errors). Command-line values
 are folded into the config before validation: ``--out DIR`` sets ``output.dir``, ``reconstruct``'s
-PHOTO sets ``photo.path`` (FRAME ``photo.ambient``, FLAT ``photo.flat``), ``simulate``'s IMAGE (a path or
-``builtin:NAME``) sets ``simulate.scene`` (creating the section with defaults when absent). The
+PHOTO sets ``photo.path`` (FRAME ``photo.ambient``, FLAT ``photo.flat``, IMAGE ``photo.truth``),
+``simulate``'s IMAGE (a path or ``builtin:NAME``) sets ``simulate.scene`` (creating the section with
+defaults when absent). The
 physics lives in ``torchperiscope.pipeline`` (imported only when a command runs), whose functions
 return a dict; its ``"report"`` entry, when present, is the path printed on success.
 
@@ -85,6 +87,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         metavar="FLAT",
         help="flat-field frame: the same lens, aperture and focus on a uniform target; divides the photo",
+    )
+    p.add_argument(
+        "--truth",
+        type=Path,
+        metavar="IMAGE",
+        help="what the hidden scene showed (scaled per channel to the result), for PSNR / SSIM",
     )
     p.set_defaults(func=_reconstruct)
 
@@ -164,6 +172,7 @@ def _run(args: argparse.Namespace) -> int:
 def _reconstruct(args: argparse.Namespace) -> int:
     frame = [f"photo.ambient={_quoted(args.ambient)}"] if args.ambient else []
     frame += [f"photo.flat={_quoted(args.flat)}"] if args.flat else []
+    frame += [f"photo.truth={_quoted(args.truth)}"] if args.truth else []
     cfg = _config(args, f"photo.path={_quoted(args.photo)}", f"output.dir={_quoted(args.out)}", *frame)
     if args.print_config:
         return _print_config(cfg)

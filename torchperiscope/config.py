@@ -189,6 +189,10 @@ def _photo_path(v: Any, name: str) -> str:
     return _existing_file(v, name, "photo")
 
 
+def _truth_path(v: Any, name: str) -> str:
+    return _existing_file(v, name, "ground-truth image")
+
+
 # ---------------------------------------------------------------- field declarations
 def _value(default: Any, parse: Parser) -> Any:
     return field(default=default, metadata={"parse": parse})
@@ -308,11 +312,16 @@ class PhotoConfig(_Section):
     of the camera (the same lens, aperture and focus, of a uniform target), loaded like the photo;
     the photo (after the ambient frame) is divided by it (:func:`torchperiscope.camera.flat_field`).
     Lens vignetting of a few per cent otherwise moves the dark-room estimate by centimetres
-    (experiments/mismatch.py)."""
+    (experiments/mismatch.py). ``truth``: an optional image of what the hidden scene showed (8-bit
+    files sRGB-decoded; a ``.mat`` file's ``ground_truth`` variable when it has one, as the published
+    data files do), for the metrics of a measured photo; its units are unknown, so it is first
+    scaled per channel to the photo's through the model at the refined pose
+    (:func:`torchperiscope.solvers.fit_scale`)."""
 
     path: str | None = _value(None, _optional(_photo_path))
     ambient: str | None = _value(None, _optional(_photo_path))
     flat: str | None = _value(None, _optional(_photo_path))
+    truth: str | None = _value(None, _optional(_truth_path))
     ambient_drift: bool = _value(False, _bool)
     resolution: tuple[int, int] = _value((126, 126), _resolution)
     corners: tuple[tuple[float, float], ...] | None = _value(

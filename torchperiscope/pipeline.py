@@ -145,15 +145,17 @@ def refine_options(cfg: Config) -> dict:
 
 def load_scene_image(source: str, resolution) -> torch.Tensor:
     """A ground-truth scene (3, h, w), linear, in the scene convention (as seen from the wall):
-    ``builtin:NAME`` or an image file (8-bit images are sRGB-decoded), area-resampled."""
+    ``builtin:NAME`` or an image file (8-bit images are sRGB-decoded; of a ``.mat`` file its
+    ``ground_truth`` variable when it has one), area-resampled."""
     from .geometry import area_resample
     from .simulate import builtin_scene
 
     if source.startswith("builtin:"):
         return builtin_scene(source.split(":", 1)[1], resolution)
+    mat = Path(source).suffix.lower() == ".mat"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the 8-bit warning is about photos of the wall, not scenes
-        img = load_photo(source, dtype=torch.float64).image
+        img = load_photo(source, dtype=torch.float64, variable=("ground_truth",) if mat else None).image
     return area_resample(img[None], resolution)[0]
 
 
@@ -195,6 +197,9 @@ def _stage_photo(ctx) -> dict:
             flat, flat_name = f.image.float(), f"photo.flat {cfg.photo.flat}"
             out["valid"] = out["valid"] & f.valid
             out["meta"]["flat_frame"] = _jsonable(f.meta)
+        if cfg.photo.truth is not None:  # in unknown units: scaled to the photo's in evaluate
+            out["truth_scene"] = load_scene_image(cfg.photo.truth, cfg.scene.resolution).float()
+            out["truth_scaled"] = True
     else:
         for key in ("ambient", "flat"):
             if getattr(cfg.photo, key) is not None:
@@ -203,6 +208,11 @@ def _stage_photo(ctx) -> dict:
                     f"`torchperiscope reconstruct PHOTO --{key} FRAME`); a simulated run takes one with "
                     f"simulate.{key}_frame: true"
                 )
+        if cfg.photo.truth is not None:
+            raise PeriscopeError(
+                "photo.truth: a ground-truth image goes with a loaded photo; a simulated run's truth "
+                "is its simulate.scene"
+            )
         sim, gt, truth = simulate_from_config(cfg)
         H, W = cfg.photo.resolution
         out = {
@@ -463,7 +473,7 @@ def _stage_evaluate(ctx) -> dict:
     from .analysis import cfov_polygon
     from .geometry import area_resample
     from .metrics import compare
-    from .solvers import NormalEquations, select_lambda
+    from .solvers import NormalEquations, fit_scale, select_lambda
 
     geom = build_geometry(cfg)
     position = ctx["refine"]["position"]
@@ -479,11 +489,17 @@ def _stage_evaluate(ctx) -> dict:
         w = ctx["photo"]["valid"][None].to(device=op.device, dtype=op.dtype)
         f = ctx["refine"]["scene"][None]
         m = out["metrics"]
+        nu = _nuisance(ctx)
+        nu = None if nu is None else nu.to(device=op.device, dtype=op.dtype)
+        if ctx["photo"].get("truth_scaled"):  # photo.truth: into the photo's units through the model
+            S = cfg.solver
+            g64 = gt.to(device=op.device, dtype=op.dtype)
+            gains = fit_scale(op, g64, y, w, S.differencing, S.background, nu)
+            gt = gt * gains.cpu()[..., None, None]
+            m["truth_gains"] = gains[0].tolist()
         m.update(compare(f, gt))
         m["localization_only"] = compare(ctx["reconstruct"]["scene"][None], gt)
         # one Gram for LS and the grid
-        nu = _nuisance(ctx)
-        nu = None if nu is None else nu.to(device=op.device, dtype=op.dtype)
         normal = NormalEquations(op, y, w, cfg.solver.differencing, cfg.solver.background, nu)
         ls = normal(0.0).cpu()
         m["least_squares"] = compare(ls, gt)

@@ -83,6 +83,7 @@ __all__ = [
     "least_squares",
     "tikhonov",
     "NormalEquations",
+    "fit_scale",
     "select_lambda",
     "UnrolledTVFISTA",
 ]
@@ -698,6 +699,45 @@ def tikhonov(
     """
     check_positive(lam, "lam", strict=False)
     return NormalEquations(A_op, y, weights, differencing, background)(lam)
+
+
+def fit_scale(
+    A_op: LinearOperator,
+    scene: torch.Tensor,
+    y: torch.Tensor,
+    weights: torch.Tensor | None = None,
+    differencing: bool = True,
+    background: int | None = None,
+    nuisance: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Gain ``k`` (B, C) per photo and channel of a scene in unknown units (a ground truth shown on
+    a display, an image file): the least-squares ``argmin_k ||W D (A (k f) - y)||^2`` of
+    :func:`tv_fista`'s data term, with its smooth ``background`` and ``nuisance`` images free.
+    ``k f`` is then in the units a reconstruction of ``y`` has, whatever bias a regularizer gives it.
+
+    Args:
+        A_op, y, weights, differencing, background, nuisance: as in :func:`tv_fista`.
+        scene: (B | 1, C, h, w).
+
+    Example:
+        >>> from torchperiscope.operators import Dense
+        >>> gen = torch.Generator().manual_seed(0)
+        >>> op = Dense(torch.rand(13 * 11, 7 * 5, generator=gen, dtype=torch.float64), (13, 11), (7, 5))
+        >>> f = torch.rand(1, 3, 7, 5, generator=gen, dtype=torch.float64)
+        >>> fit_scale(op, f, op.apply(f * torch.tensor([2.0, 3.0, 4.0])[:, None, None]) + 5.0, background=0)
+        tensor([[2.0000, 3.0000, 4.0000]], dtype=torch.float64)
+    """
+    prob = _build(A_op, y, 0.0, weights, differencing, False, 1, background, nuisance)
+    check_shape(scene, ["*", y.shape[1], *A_op.in_shape], "scene")
+    check_batch(scene, y.shape[0], "scene")
+    check_finite(scene, "scene")
+    u = prob.K.apply(scene.to(device=prob.z.device, dtype=prob.z.dtype)).expand_as(prob.z)
+    den = u.double().square().flatten(2).sum(-1)
+    if bool((den == 0).any()):
+        raise PeriscopeError(
+            "scene: gives zero (weighted, differenced) data in some channel, so it has no scale"
+        )
+    return (u.double() * prob.z.double()).flatten(2).sum(-1) / den
 
 
 def select_lambda(
