@@ -493,8 +493,9 @@ def _stage_evaluate(ctx) -> dict:
         nu = None if nu is None else nu.to(device=op.device, dtype=op.dtype)
         if ctx["photo"].get("truth_scaled"):  # photo.truth: into the photo's units through the model
             S = cfg.solver
-            g64 = gt.to(device=op.device, dtype=op.dtype)
-            gains = fit_scale(op, g64, y, w, S.differencing, S.background, nu)
+            gains = fit_scale(
+                op, gt.to(device=op.device, dtype=op.dtype), y, w, S.differencing, S.background, nu
+            )
             gt = gt * gains.cpu()[..., None, None]
             m["truth_gains"] = gains[0].tolist()
         m.update(compare(f, gt))
