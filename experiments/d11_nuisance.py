@@ -19,7 +19,7 @@ For the trusted estimate the table also gives the run's gain test (``analysis.ga
 refinement's last model, the noise estimated from the photo, as ``pipeline.run`` does) and
 whether the fallback's rule (``pipeline._gain_matters``) would take the gain mode.
 
-Run:  python experiments/d11_nuisance.py   (about 30 min on 2 cores)
+Run:  python experiments/d11_nuisance.py   (about an hour on 2 cores)
 Writes results/d11_nuisance.json and results/d11_nuisance.png.
 """
 
