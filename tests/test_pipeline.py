@@ -117,6 +117,30 @@ def test_reconstruct_a_simulated_photo_file(tmp_path):
     assert "psnr" not in res["metrics"]  # no ground truth for a photo file
 
 
+def test_a_published_style_mat_mosaic_reconstructs_as_its_rgb_photo(tmp_path):
+    """The simulated photo written as the published data files hold a photo (an RGGB mosaic with
+    both G sites equal, ``shutter_speed`` x ``iterations`` = 2): the run gives the scene of the RGB
+    file, up to the exposure's factor (orientation and binning of the mosaic as of the model)."""
+    import scipy.io
+
+    cfg = tiny(tmp_path / "sim")
+    pipeline.simulate(cfg, Path("builtin:shapes"), tmp_path / "photo.npy")
+    rgb = np.load(tmp_path / "photo.npy").astype(np.float64)  # (21, 21, 3), row 0 = top of the FOV
+    mosaic = np.zeros((42, 42))
+    mosaic[0::2, 0::2], mosaic[0::2, 1::2], mosaic[1::2, 0::2], mosaic[1::2, 1::2] = (
+        rgb[..., 0],
+        rgb[..., 1],
+        rgb[..., 1],
+        rgb[..., 2],
+    )
+    scipy.io.savemat(tmp_path / "photo.mat", dict(image=2.0 * mosaic, shutter_speed=1.0, iterations=2.0))
+    scenes = []
+    for name in ("photo.npy", "photo.mat"):
+        res = pipeline.reconstruct(tmp_path / name, cfg, tmp_path / f"run-{name}")
+        scenes.append(np.load(res["scene_path"]))
+    assert np.allclose(scenes[1], scenes[0], rtol=1e-4, atol=1e-6 * np.abs(scenes[0]).max())
+
+
 def test_a_measured_photos_truth_is_scaled_to_the_reconstruction(tmp_path):
     """``photo.truth`` in units of its own (x 1000, or the 8-bit sRGB ``ground_truth`` of a
     published-style .mat file): scaled per channel into the photo's units through the model, so the
