@@ -13,9 +13,9 @@ the resolved config as YAML and exit) and ``--debug`` (traceback on errors). Com
 are folded into the config before validation: ``--out DIR`` sets ``output.dir``, ``reconstruct``'s
 PHOTO sets ``photo.path`` (FRAME ``photo.ambient``, FLAT ``photo.flat``, IMAGE ``photo.truth``),
 ``simulate``'s IMAGE (a path or ``builtin:NAME``) sets ``simulate.scene`` (creating the section with
-defaults when absent). The
-physics lives in ``torchperiscope.pipeline`` (imported only when a command runs), whose functions
-return a dict; its ``"report"`` entry, when present, is the path printed on success.
+defaults when absent). The physics lives in ``torchperiscope.pipeline`` (imported only when a
+command runs), whose functions return a dict; its ``"report"`` entry, when present, is the path
+printed on success.
 
 Exit status: 0 success, 2 bad input (config, overrides, files: ``PeriscopeError`` or YAML errors),
 1 other I/O errors (``OSError``), 130 interrupted; errors are one line on stderr,
@@ -92,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--truth",
         type=Path,
         metavar="IMAGE",
-        help="what the hidden scene showed (scaled per channel to the result), for PSNR / SSIM",
+        help="what the hidden scene showed (scaled per channel into the photo's units), for PSNR / SSIM",
     )
     p.set_defaults(func=_reconstruct)
 
