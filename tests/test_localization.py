@@ -179,13 +179,30 @@ def test_refinement_warns_when_distant_ends_tie(photo):
     assert float(res.ambiguity[0]) > 2e-3
 
 
-@pytest.mark.parametrize("gain", [None, 2])
-def test_refinement_gradient_matches_finite_differences(photo, gain):
-    """Through the soft visibility, the scene fit and (with ``gain``) the gain's Gauss-Newton step."""
+@pytest.mark.parametrize(
+    "extra",
+    [
+        {},
+        dict(gain=2),
+        dict(method="profile", background=2, valid="holes"),
+        dict(differencing=True),
+        dict(blur=1.3, background=0),
+        dict(method="profile", differencing=True, background=1, valid="holes"),
+    ],
+    ids=["evidence", "gain", "profile-bg2-mask", "differencing", "blur", "profile-diff-mask"],
+)
+def test_refinement_gradient_matches_finite_differences(photo, extra):
+    """Through the soft visibility, the scene fit (the score's closed-form gradient, every data
+    transform) and, with ``gain``, the gain's Gauss-Newton step (autograd)."""
     g, y = photo
     gm = g.with_resolution(scene=(10, 10), wall=(21, 21))
     p = pose(0.5213, 0.5688, 0.3021).requires_grad_(True)
-    kw = dict(width=1.0, quadrature=2, gain=gain)
+    kw = dict(width=1.0, quadrature=2, **extra)
+    if kw.get("valid") == "holes":
+        valid = torch.ones(1, 1, *y.shape[-2:], dtype=torch.bool)
+        valid[..., 30:45, 60:90] = False
+        valid[..., ::7, ::5] = False
+        kw["valid"] = valid
     refinement_objective(p, y, gm, card(0.05), **kw).sum().backward()
     h = 1e-6
     fd = []

@@ -221,6 +221,32 @@ def test_gradcheck_soft_transport(occ, p):
     assert torch.autograd.gradcheck(fn, (theta,), eps=1e-7, atol=1e-8, rtol=1e-4, fast_mode=True)
 
 
+def test_kronecker_matrix_backward_and_forward_mode(gen):
+    """The separable build's own backward and jvp: gradcheck in both modes on positive factors
+    (blocks of 2 wall rows), and forward-mode through the pose equal
+    to reverse mode at the D11 card's penumbra."""
+    from torchperiscope.transport import _KroneckerMatrix
+
+    Fz = torch.rand(2, 3, 17, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+    Ex = torch.rand(2, 3, 4, 2, generator=gen, dtype=torch.float64, requires_grad=True)
+    A = _KroneckerMatrix.apply(Fz, Ex)
+    ref = torch.einsum("blzr,blxc->bzxrc", Fz, Ex).reshape(2, 17 * 4, 3 * 2)
+    torch.testing.assert_close(A, ref, rtol=1e-14, atol=0)
+    assert torch.autograd.gradcheck(_KroneckerMatrix.apply, (Fz, Ex), check_forward_ad=True, fast_mode=True)
+
+    g = d11((4, 5), (12, 10))
+    occ = card_with_bar(0.075)
+    theta = pose(0.475, 0.57, 0.214)
+    fn = lambda t: transport_matrix(g, occ, t, quadrature=2, visibility="soft", width=1.0)  # noqa: E731
+    v = torch.tensor([[0.3, -0.5, 0.8]], dtype=torch.float64)
+    _, forward = torch.func.jvp(fn, (theta,), (v,))
+    w = torch.randn(1, 120, 20, generator=gen, dtype=torch.float64)
+    t = theta.clone().requires_grad_(True)
+    (reverse,) = torch.autograd.grad((fn(t) * w).sum(), t)
+    torch.testing.assert_close((forward * w).sum(), (reverse * v).sum(), rtol=1e-10, atol=0)
+    assert float(forward.abs().max()) > 0
+
+
 def test_gradient_matches_finite_differences_at_realistic_size(gen):
     g = d11((29, 36), (126, 126))
     occ = card_with_bar(0.075)

@@ -353,6 +353,9 @@ def _scores_from_A(A, data: _Data, photos: Sequence[int], group: int | None, R, 
     gi = 0 if group is None or data.w.shape[0] == 1 else group
     if meth.method == "projection":
         return (*_projection(A, data, photos, group, meth), None)
+    closed = A.requires_grad and torch.is_grad_enabled() and meth.gain is None
+    if closed:  # score from the detached A, its gradient attached in closed form (_ScoreGradient)
+        A_in, A = A, A.detach()
     if data.blur and not data.differencing:  # G = (T A)^T (T A): one blur per column
         G = _Gram.apply(data.t(A.mT.reshape(P, N, H, W), group).mT)
     elif data.differencing or data.blur:
@@ -393,12 +396,55 @@ def _scores_from_A(A, data: _Data, photos: Sequence[int], group: int | None, R, 
     if meth.gain is not None:
         drop, a = _gain_capture(A, x, L, data, photos, group, meth.gain)
         rss, m = rss - drop, m - a.shape[-1]
-    rss = rss.clamp_min(1e-300 + 1e-14 * yy[None])
+    floor = 1e-300 + 1e-14 * yy[None]
+    live = rss > floor  # where the floor holds, no gradient
+    rss = rss.clamp_min(floor)
     logdet = 2 * torch.log(L.diagonal(dim1=-2, dim2=-1)).sum(-1)  # (P,)
     occam = logdet[:, None] if meth.method == "evidence" else 0.0
     score = -0.5 * (m * torch.log(rss / m) + occam)
     frac = cap.reshape(P, bp, C).sum(-1) / yy.reshape(bp, C).sum(-1).clamp_min(1e-300)
+    if closed:
+        args = (x, torch.where(live, m / rss, 0.0), L, meth.method == "evidence", ybar.reshape(bp * C, M))
+        score = _ScoreGradient.apply(A_in, score, *args, data, group)
     return score.reshape(P, bp, C), frac, None if a is None else a.reshape(P, bp, C, -1)
+
+
+def _normal(X: torch.Tensor, data: _Data, group: int | None) -> torch.Tensor:
+    """``S X`` for wall-space columns X (P, M, K), ``S = T^T T - U U^T`` the data's normal operator
+    with the nuisance projected out, so that ``G = A^T S A`` (as :func:`_scores_from_A` forms it)."""
+    P, M, K = X.shape
+    H, W = data.y.shape[-2:]
+    if data.differencing or data.blur:
+        SX = data.tt(X.mT.reshape(P * K, H, W), group).reshape(P, K, M).mT
+    else:
+        SX = X * data._mask(group).reshape(M, 1)
+    U = data.U[0 if group is None or data.w.shape[0] == 1 else group]
+    return SX - U @ (U.T @ X) if U.shape[1] else SX
+
+
+class _ScoreGradient(torch.autograd.Function):
+    """The evidence / profile score (P, b' C) of :func:`_scores_from_A`, computed without autograd,
+    with its gradient in A in closed form. By the envelope theorem (the scene fit ``x`` is optimal)
+    ``d RSS_c / dA = -2 (ybar_c - S A x_c) x_c^T`` and ``d log det(G + mu R) / dA = 2 S A (G + mu
+    R)^{-1}``, so the backward costs one product with ``(G + mu R)^{-1}`` (evidence) or none
+    (profile), not autograd's passes through the Gram, the Cholesky factor and its solves (about 2x
+    the forward at 48^2 x 63^2)."""
+
+    @staticmethod
+    def forward(ctx, A, score, x, m_over_rss, L, evidence, ybar, data, group):
+        ctx.save_for_backward(A, x, m_over_rss, L, ybar)
+        ctx.evidence, ctx.data, ctx.group = evidence, data, group
+        return score.clone()
+
+    @staticmethod
+    def backward(ctx, g):
+        A, x, m_over_rss, L, ybar = ctx.saved_tensors
+        a = g * m_over_rss  # (P, b' C): the weight of each channel's misfit gradient
+        residual = ybar.T - _normal(A @ x, ctx.data, ctx.group)  # (P, M, b' C)
+        dA = residual @ (x * a[:, None, :]).mT
+        if ctx.evidence:
+            dA = dA - _normal(A @ torch.cholesky_inverse(L), ctx.data, ctx.group) * g.sum(-1)[:, None, None]
+        return dA, None, None, None, None, None, None, None, None
 
 
 def _gain_capture(A, x, L, data: _Data, photos, group, degree: int):

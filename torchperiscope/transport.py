@@ -407,20 +407,66 @@ def _edge_axes(occluder: Occluder, pose: torch.Tensor):
     return occluder.edge_axes() if pose.shape[1] == 3 else None
 
 
+def _kronecker_blocks(Fz: torch.Tensor, Ex: torch.Tensor) -> torch.Tensor:
+    """``sum_L Fz[b, L] (x) Ex[b, L]`` (B, H W, h w) of factors (B, L, H, h), (B, L, W, w), built in
+    blocks of wall rows (the transposed temporary stays ~1/8 of A)."""
+    B, L, H, h = Fz.shape
+    W, w = Ex.shape[-2:]
+    A = torch.empty(B, H, W, h, w, dtype=Fz.dtype, device=Fz.device)
+    Fp, E = Fz.permute(0, 2, 3, 1), Ex.reshape(B, L, W * w)
+    step = max(1, H // 8)
+    for i0 in range(0, H, step):
+        blk = torch.bmm(Fp[:, i0 : i0 + step].reshape(B, -1, L), E).reshape(B, -1, h, W, w)
+        A[:, i0 : i0 + step] = blk.permute(0, 1, 3, 2, 4)
+    return A.reshape(B, H * W, h * w)
+
+
+class _KroneckerMatrix(torch.autograd.Function):
+    """A = max(0, sum_L Fz[b, L] (x) Ex[b, L]) (B, H W, h w) with a blocked backward and a
+    forward-mode rule. Autograd of the blocked build would copy the whole gradient of A once per
+    block (its in-place slice writes): 40 % of a 48^2 x 63^2 refinement step's backward. Entries
+    clamped to 0 (the signed sum's rounding where a pixel is fully shadowed) pass no gradient."""
+
+    @staticmethod
+    def forward(Fz, Ex):
+        return _kronecker_blocks(Fz, Ex).clamp_min_(0)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        ctx.zero = output == 0
+        ctx.save_for_backward(*inputs)
+        ctx.save_for_forward(*inputs)
+
+    @staticmethod
+    def backward(ctx, dA):
+        Fz, Ex = ctx.saved_tensors
+        B, L, H, h = Fz.shape
+        W, w = Ex.shape[-2:]
+        dA = dA.masked_fill(ctx.zero, 0).reshape(B, H, W, h, w)
+        Fp, E = Fz.permute(0, 2, 3, 1), Ex.reshape(B, L, W * w)
+        dFp = torch.empty(B, H, h, L, dtype=Fz.dtype, device=Fz.device)
+        dE = torch.zeros(B, L, W * w, dtype=Fz.dtype, device=Fz.device)
+        step = max(1, H // 8)
+        for i0 in range(0, H, step):
+            blk = dA[:, i0 : i0 + step].permute(0, 1, 3, 2, 4).reshape(B, -1, W * w)  # (B, rows h, W w)
+            dFp[:, i0 : i0 + step] = (blk @ E.mT).reshape(B, -1, h, L)
+            dE += Fp[:, i0 : i0 + step].reshape(B, -1, L).mT @ blk
+        return dFp.permute(0, 3, 1, 2), dE.reshape(B, L, W, w)
+
+    @staticmethod
+    def jvp(ctx, dFz, dEx):
+        Fz, Ex = ctx.saved_tensors
+        dFz = torch.zeros_like(Fz) if dFz is None else dFz
+        dEx = torch.zeros_like(Ex) if dEx is None else dEx
+        return _kronecker_blocks(torch.cat([dFz, Fz], 1), torch.cat([Ex, dEx], 1)).masked_fill_(ctx.zero, 0)
+
+
 def _matrix(setup, occluder, pose, V, mode, width) -> torch.Tensor:
     g = setup.geometry
     H, W = g.wall.resolution
     h, w = g.scene.resolution
     if _separable(setup, occluder, pose):
-        Fz, Ex = _separable_factors(setup, occluder, V, mode, width)
-        B, L = Fz.shape[:2]
-        A = torch.empty(B, H, W, h, w, dtype=Fz.dtype, device=Fz.device)
-        Fp, Ex = Fz.permute(0, 2, 3, 1), Ex.reshape(B, L, W * w)
-        step = max(1, H // 8)  # blocks of wall rows: the transposed temporary stays ~1/8 of A
-        for i0 in range(0, H, step):
-            blk = torch.bmm(Fp[:, i0 : i0 + step].reshape(B, -1, L), Ex).reshape(B, -1, h, W, w)
-            A[:, i0 : i0 + step] = blk.permute(0, 1, 3, 2, 4)
-        return A.reshape(B, H * W, h * w).clamp_min_(0)
+        return _KroneckerMatrix.apply(*_separable_factors(setup, occluder, V, mode, width))
     free = _free(setup)
     if V is None:
         return free[None]
