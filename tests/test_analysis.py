@@ -133,8 +133,9 @@ def test_crb_image_reshape(gen):
         (torch.tensor([[1.0, float("inf")], [0.0, 1.0]]), "A: expected finite"),
         (torch.ones(5), r"A: expected shape \(B, M, N\)"),
         (torch.ones(2, 3, 4, 5), r"A: expected shape \(B, M, N\)"),
-        (torch.ones(1, 0, 3), "non-empty"),
+        (torch.ones(1, 0, 3), "no empty dimension"),
         (np.ones((3, 2)), "A: expected"),
+        (torch.ones(1, 3, 2, dtype=torch.bfloat16), "float32 or float64"),
     ],
 )
 def test_crb_bad_input(bad, match):
@@ -446,6 +447,8 @@ def test_pose_crb_within_is_the_rayleigh_probability():
     res = PoseCRB(cov, torch.linalg.inv(cov), cov.diagonal(dim1=-2, dim2=-1).sqrt(), 0, 1.0)
     for r in (s, 2 * s):
         assert abs(float(res.within(r)[0]) - (1 - math.exp(-(r**2) / (2 * s**2)))) < 0.005
+    with pytest.raises(PeriscopeError, match="samples"):
+        res.within(s, samples=0)
 
 
 @pytest.mark.parametrize(
@@ -455,6 +458,8 @@ def test_pose_crb_within_is_the_rayleigh_probability():
         (dict(sigma=0.0), "sigma"),
         (dict(background=-1), "background"),
         (dict(pose=torch.tensor([[5.0, 0.57, 0.30]], dtype=torch.float64)), "no information"),
+        (dict(background=40), "nuisance terms and 3 pose parameters leave no information"),
+        (dict(sigma=1e-300), "out of floating-point range"),
     ],
 )
 def test_pose_crb_bad_input(kw, match):
@@ -537,6 +542,12 @@ def test_fit_chi2_is_one_for_the_model_and_large_for_what_it_misses(gen):
     assert np.allclose(got, rss / (sigma**2 * (X.shape[0] - rank)), rtol=1e-6)
     with pytest.raises(PeriscopeError, match=r"photo: expected shape \(1, C, H, W\), got \(2, 3, 41, 37\)"):
         fit_chi2(torch.cat([y, y]), g, occ, p, sigma)
+    with pytest.raises(PeriscopeError, match="valid: no valid pixel"):
+        fit_chi2(y, g, occ, p, sigma, valid=torch.zeros(1, 1, 41, 37, dtype=torch.bool))
+    with pytest.raises(PeriscopeError, match="nuisance: expected finite"):
+        fit_chi2(y, g, occ, p, sigma, nuisance=torch.full((1, 1, 41, 37), float("nan")))
+    with pytest.raises(PeriscopeError, match="degree: expected an integer >= 1"):
+        gain_test(y, g, occ, p, sigma, degree=0)
 
 
 def test_fit_chi2_with_a_wall_gain_explains_vignetting(gen):

@@ -19,6 +19,7 @@ from torchperiscope.localization import (
 )
 from torchperiscope.occluders import card, chair
 from torchperiscope.simulate import builtin_scene, simulate_photo
+from torchperiscope.transport import render
 
 TRUTH = (0.52, 0.57, 0.30)  # the paper's Table 1 card
 
@@ -162,7 +163,9 @@ def test_refinement_spread_keeps_the_best_scoring_start(photo):
     tied = many.end_scores[0] >= many.end_scores[0, k] - 3.0
     far = (many.ends[0][tied] - many.ends[0, k]).norm(dim=1).max()
     torch.testing.assert_close(many.ambiguity[0], far)
-    assert bool(one.ambiguity.isnan().all()) and bool(one.end_scores.isnan().all())  # one start: not scored
+    assert bool(one.ambiguity.isnan().all()) and bool(
+        one.end_scores.isfinite().all()
+    )  # one start: scored, no tie
     with pytest.raises(PeriscopeError, match="spread"):
         refine(y, g, card(0.05), start, spread=-0.003, **kw)
 
@@ -449,6 +452,39 @@ def test_a_photo_without_shadow_information_warns():
     assert not bool(res.reliable[0]) and float(res.contrast[0]) < 10
 
 
+def test_refine_warns_without_shadow_information(photo):
+    """A constant photo, and a start whose shadow misses the wall: the refined pose scores no better
+    than no occluder, and refine says so (the contrast recorded), not a silent pose."""
+    g, y = photo
+    kw = dict(model_scene=(8, 8), model_wall=(16, 16), widths=(1.0,), iterations=2)
+    for y_, start in ((torch.ones_like(y), pose(*TRUTH)), (y, pose(0.52, 0.57, 3.0))):
+        with pytest.warns(UserWarning, match="no usable shadow"):
+            res = refine(y_, g, card(0.05), start, **kw)
+        assert float(res.contrast[0]) < 10
+    good = refine(y, g, card(0.05), pose(*TRUTH), **kw)
+    assert float(good.contrast[0]) > 100
+
+
+def test_a_box_with_shadowless_candidates_in_the_last_grid_still_interpolates():
+    """A box far larger than the geometry: the last grid holds candidates whose shadow misses the
+    field of view (score -inf), which the sub-grid fit leaves out."""
+    g = d11((10, 10), (32, 32))
+    y = render(builtin_scene("shapes", (10, 10))[None], g, card(0.05), pose(0.45, 0.57, 0.30), quadrature=2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = localize(
+            y,
+            g,
+            card(0.05),
+            dict(x=(-10, 10), y=(0.1, 1.0), z=(-10, 10)),
+            grid=(5, 5, 5),
+            widths=(2.0, 1.0),
+            scene_resolution=(8, 8),
+            wall_resolution=(16, 16),
+        )
+    assert bool(torch.isfinite(res.position).all())
+
+
 def test_a_search_box_without_any_shadow_in_the_fov_is_an_error():
     g = d11((10, 10), (32, 32))
     y = torch.rand(1, 3, 32, 32, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
@@ -476,6 +512,12 @@ def test_a_search_box_without_any_shadow_in_the_fov_is_an_error():
         (dict(search=dict(x=[0.57, 0.47], y=[0.52, 0.62], z=[0.25, 0.35])), "search.x"),
         (dict(occluder="card"), "occluder"),
         (dict(method="svd"), "method"),
+        (dict(photo=-torch.ones(1, 3, 32, 32, dtype=torch.float64)), "positive mean"),
+        (dict(photo=torch.ones(0, 3, 32, 32, dtype=torch.float64)), "no empty dimension"),
+        (dict(valid=torch.zeros(1, 1, 32, 32, dtype=torch.bool)), "no valid pixel"),
+        (dict(valid=torch.full((1, 1, 32, 32), 0.5)), "0/1 mask"),
+        (dict(background=2.5), "background: expected None or an integer"),
+        (dict(photo=torch.ones(1, 3, 8, 8, dtype=torch.float64)), "binned down, never up"),
     ],
 )
 def test_bad_input_is_a_clear_error(kwargs, match):
@@ -504,6 +546,23 @@ def test_refine_rejects_bad_schedules(photo):
         refine(y, g, card(0.05), pose(*TRUTH), widths=(0.5, 0.25), model_scene=((8, 8), (9, 9), (10, 10)))
     with pytest.raises(PeriscopeError, match="pose"):
         refine(y, g, card(0.05), torch.ones(2, 3, dtype=torch.float64) * 0.5)
+    with pytest.raises(PeriscopeError, match="tol"):
+        refine(y, g, card(0.05), pose(*TRUTH), tol=float("nan"))
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(grid=(-1, 3, 3)), "grid: expected 3 integers >= 1"),
+        (dict(grid=(3, 3)), "grid"),
+        (dict(quadrature=0), "quadrature"),
+        (dict(width=-1.0), "width"),
+        (dict(shrink=0.0), "shrink"),
+    ],
+)
+def test_search_stages_check_their_fields(kw, match):
+    with pytest.raises(PeriscopeError, match=match):
+        SearchStage(**kw)
 
 
 def test_gram_function_gradient_and_symmetry():

@@ -66,6 +66,10 @@ def test_rotation_is_orthonormal_and_differentiable():
     torch.testing.assert_close(
         Rz @ torch.tensor([1.0, 0, 0], dtype=torch.float64), torch.tensor([0.0, 1, 0], dtype=torch.float64)
     )
+    # one unbatched axis-angle (3,) gives one matrix (3, 3); other shapes are refused
+    torch.testing.assert_close(axis_angle_to_matrix(r[0].detach()), R[0].detach())
+    with pytest.raises(PeriscopeError, match=r"axis-angle: expected shape \(B, 3\).*got \(2, 2\)"):
+        axis_angle_to_matrix(torch.zeros(2, 2))
 
 
 def test_pose_rotation_about_reference_point():
@@ -114,3 +118,33 @@ def test_load_mesh_errors(tmp_path):
     (tmp_path / "empty.obj").write_text("# nothing\n")
     with pytest.raises(PeriscopeError, match="empty.obj"):
         load_mesh(tmp_path / "empty.obj")
+
+
+def test_from_polygons_rejects_bad_polygons():
+    """The visibility code needs planar convex polygons: a non-convex one (which sorting around the
+    centroid would turn into a self-intersecting one), a non-planar one, non-finite vertices and
+    floor flags that do not match the vertices are refused, naming the polygon."""
+    tri = [[0, 0, 0], [0.1, 0, 0], [0, 0, 0.1]]
+    arrow = [[0, 0, 0], [0.1, 0, 0], [0.02, 0, 0.02], [0, 0, 0.1]]  # reflex vertex at (0.02, 0.02)
+    with pytest.raises(PeriscopeError, match="occluder: polygon 1 is not convex"):
+        from_polygons([tri, arrow])
+    from_polygons([arrow[:3], [arrow[0], arrow[2], arrow[3]]])  # its two convex triangles are fine
+    with pytest.raises(PeriscopeError, match="occluder: polygon 0 is not planar"):
+        from_polygons([[[0, 0, 0], [0.1, 0, 0], [0.1, 0.05, 0.1], [0, 0, 0.1]]])
+    with pytest.raises(PeriscopeError, match="occluder: polygon 0 has non-finite vertex coordinates"):
+        from_polygons([[[0, 0, 0], [0.1, 0, 0], [0, 0, float("nan")]]])
+    with pytest.raises(PeriscopeError, match=r"expected one flag per vertex \(3\) for polygon 0"):
+        from_polygons([tri], floor=[[True]])
+    with pytest.raises(PeriscopeError, match="occluder.floor: expected flags for 2 polygons, got 1"):
+        from_polygons([tri, tri], floor=[[False] * 3])
+    # collinear vertices (a midpoint on an edge) and float32 rounding still count as convex and planar
+    mid = [[0.4, 0.5, 0.2], [0.45, 0.5, 0.2], [0.5, 0.5, 0.2], [0.5, 0.5, 0.3], [0.4, 0.5, 0.3]]
+    assert from_polygons([np.float32(mid)]).n_faces == 1
+
+
+def test_load_mesh_keeps_the_triangles_of_a_slightly_bent_quad(tmp_path):
+    """trimesh groups two triangles 0.1 mm out of plane into one facet; they are not planar, so they
+    stay two triangles instead of a non-planar polygon."""
+    verts = [[0.4, 0.5, 0.2], [0.5, 0.5, 0.2], [0.5, 0.5001, 0.3], [0.4, 0.5, 0.3]]
+    _write_obj(tmp_path / "bent.obj", verts, [[0, 1, 3], [1, 2, 3]])
+    assert load_mesh(tmp_path / "bent.obj").n_faces == 2

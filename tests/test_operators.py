@@ -307,6 +307,32 @@ def test_bad_inputs_name_the_argument(gen):
         MatrixFree(_blur, None, (h, w), (h, w), batch_shape=(2,))
     with pytest.raises(PeriscopeError, match="ops: expected at least one"):
         compose()
+    A = Dense(_rand(gen, H * W, h * w), (H, W), (h, w))
+    K = KroneckerSum(_rand(gen, 2, H, h, dtype=torch.float32), _rand(gen, 2, W, w, dtype=torch.float32))
+    mismatch = "dtype torch.float32 differs from the operator's torch.float64; convert one of them"
+    with pytest.raises(PeriscopeError, match="x: " + mismatch):
+        A.apply(torch.zeros(1, 1, h, w))
+    with pytest.raises(PeriscopeError, match="y: " + mismatch):
+        A.adjoint(torch.zeros(1, 1, H, W))
+    with pytest.raises(PeriscopeError, match="x: dtype torch.float64 differs .* torch.float32"):
+        K.apply(torch.zeros(1, 1, h, w, dtype=F64))
+    for chunk in (0, -1, 2.5):
+        with pytest.raises(PeriscopeError, match=f"chunk: expected None or an integer >= 1, got {chunk}"):
+            A.gram_matrix(chunk=chunk)
+    with pytest.raises(PeriscopeError, match="max_iter: expected an integer >= 1, got 0"):
+        A.sqnorm(max_iter=0)
+    with pytest.raises(PeriscopeError, match="rtol: expected a finite number >= 0"):
+        A.sqnorm(rtol=float("nan"))
+    with pytest.raises(PeriscopeError, match="sqnorm: the operator returned non-finite values"):
+        MatrixFree(lambda x: A.apply(x) * float("nan"), None, (h, w), (H, W)).sqnorm()
+    with pytest.raises(PeriscopeError, match=r"x: expected shape \(\.\.\., H, W\), got \(5,\)"):
+        grad2d(torch.zeros(5))
+    with pytest.raises(PeriscopeError, match=r"w: expected shape \(\.\.\., H, W\), got \(5,\)"):
+        edge_weights(torch.ones(5))
+    with pytest.raises(PeriscopeError, match="sigma: expected a kernel radius 3 sigma <= 10 x .* side 13"):
+        gaussian_blur(torch.zeros(1, 1, H, W), 1e300)
+    with pytest.raises(PeriscopeError, match="sigma: expected a finite number >= 0, got nan"):
+        gaussian_blur(torch.zeros(1, 1, H, W), float("nan"))
 
 
 def test_kronecker_sum_matches_kron_and_compresses_to_its_rank(gen):
@@ -346,6 +372,8 @@ def test_kronecker_sum_bad_input():
         KroneckerSum(torch.zeros(3, H, h), torch.zeros(2, W, w))
     with pytest.raises(PeriscopeError, match="Fz: expected shape"):
         KroneckerSum(torch.zeros(H, h), torch.zeros(W, w))
+    with pytest.raises(PeriscopeError, match=r"Fz: expected .* with no empty dimension, got \(0, 3, 4\)"):
+        KroneckerSum(torch.zeros(0, 3, 4), torch.zeros(0, 5, 6))
     with pytest.raises(PeriscopeError, match="rtol"):
         KroneckerSum(torch.zeros(3, H, h), torch.zeros(3, W, w)).compress(-1.0)
 
@@ -364,6 +392,8 @@ def test_complement_projects_out_its_span(gen):
         Complement(torch.zeros(3, H, W + 1), (H, W))
     with pytest.raises(PeriscopeError, match="basis: expected finite"):
         Complement(torch.full((3, H, W), float("nan")), (H, W))
+    with pytest.raises(PeriscopeError, match=r"basis: expected shape \(\*batch, k, 4, 4\) with no empty"):
+        Complement(torch.zeros(0, 4, 4), (4, 4))
 
 
 def test_complement_gram_keeps_the_kronecker_formula(gen, monkeypatch):

@@ -5,7 +5,7 @@ import torch
 from _setups import d11, pose
 
 from torchperiscope._checks import PeriscopeError
-from torchperiscope.geometry import area_resample
+from torchperiscope.geometry import Quadrature, Wall, area_matrix, area_resample, grid_quadrature
 from torchperiscope.occluders import card
 from torchperiscope.simulate import (
     add_noise,
@@ -175,3 +175,49 @@ def test_vignetting_is_cos4_and_the_flat_frame_measures_it():
     with pytest.raises(PeriscopeError, match="vignetting: expected a finite number > 0"):
         vignetting(g, 0.0)
 
+
+
+def test_bad_input_is_refused():
+    """Bad settings raise a PeriscopeError naming the argument instead of a NaN photo, a misleading
+    message or a crash deep inside torch."""
+    g = d11((9, 11), (21, 21))
+    gt = builtin_scene("shapes", (9, 11))[None]
+    kw = dict(photo_resolution=(21, 21), quadrature=1)
+    p = pose(0.5, 0.57, 0.3)
+    for snr in (float("nan"), float("-inf")):
+        with pytest.raises(PeriscopeError, match="snr_db: expected a finite number"):
+            simulate_photo(gt, g, card(0.05), p, snr_db=snr, **kw)
+    with pytest.raises(PeriscopeError, match="dtype: expected a floating-point torch.dtype, got torch.int64"):
+        simulate_photo(gt, g, card(0.05), p, dtype=torch.int64, **kw)
+    for res in ((-2, 3), (2.5, 3)):
+        with pytest.raises(PeriscopeError, match="scene.resolution: expected"):
+            builtin_scene("rings", res)
+    with pytest.raises(PeriscopeError, match=r"resolution: expected \[rows, columns\] of positive integers"):
+        bin_photo(torch.ones(1, 1, 8, 8), (0, 4))
+    with pytest.raises(PeriscopeError, match="wall.depth: expected a number, got 'abc'"):
+        Wall("abc", (0, 1), (0, 1))
+    with pytest.raises(PeriscopeError, match="quadrature: expected a positive integer"):
+        grid_quadrature(g.scene, "ab")
+    with pytest.raises(PeriscopeError, match="quadrature.points: .*no empty dimension"):
+        Quadrature.from_points(torch.zeros(g.N, 0, 3, dtype=torch.float64))
+    with pytest.raises(PeriscopeError, match="n_out: expected an integer >= 1"):
+        area_matrix(-2, 4)
+
+
+def test_ambient_lamps_without_an_occluder_or_with_a_list_pose():
+    """With no occluder nothing shadows the lamps (the field of lamp_shadows=False); a list pose is
+    the same pose as a tensor."""
+    g = d11((9, 11), (21, 21))
+    gt = builtin_scene("shapes", (9, 11))[None]
+    kw = dict(photo_resolution=(21, 21), quadrature=1, snr_db=None, sbr=1.0)
+    def seed():
+        return torch.Generator().manual_seed(20)  # layout 20 has a lamp behind the card
+
+    free = simulate_photo(gt, g, None, None, generator=seed(), **kw)
+    torch.testing.assert_close(free.ambient, free.clean.mean() * ambient_field((1, 3, 21, 21), seed()))
+    p = [[0.7, 0.57, 0.25]]
+    listed = simulate_photo(gt, g, card(0.05), p, generator=seed(), **kw)
+    tensor = simulate_photo(gt, g, card(0.05), torch.tensor(p), generator=seed(), **kw)
+    torch.testing.assert_close(listed.photo, tensor.photo)
+    unshadowed = listed.clean.mean() * ambient_field((1, 3, 21, 21), seed())
+    assert float((listed.ambient - unshadowed).abs().max() / listed.clean.mean()) > 0.05

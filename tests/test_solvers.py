@@ -374,6 +374,37 @@ def test_select_lambda_picks_the_grid_minimum(gen):
     assert abs(float((f_best - f0).square().mean()) - min(mse)) < 1e-15
 
 
+def test_select_lambda_skips_non_finite_solutions_with_a_warning(gen):
+    op, y, f0 = _setup(gen)
+
+    def solve(lam):
+        f = tikhonov(op, y, lam)
+        return f * float("nan") if lam < 1e-3 else f
+
+    with pytest.warns(UserWarning, match=r"skipped lam = \[1e-06, 0.0001\]"):
+        best, _, mse = select_lambda(solve, f0, [1e-6, 1e-4, 1e-2, 1.0])
+    assert best == [1e-2, 1.0][int(np.argmin(mse[2:]))] and math.isnan(mse[0])
+    with pytest.raises(PeriscopeError, match="solve: gave non-finite solutions for every lam"):
+        select_lambda(solve, f0, [1e-6, 1e-4])
+
+
+def test_integer_photos_are_solved_in_the_operator_dtype(gen):
+    op, y, _ = _setup(gen)
+    y_int = (100 * y).round().to(torch.int32)  # e.g. raw counts
+    ref = NormalEquations(op, y_int.double())
+    for got, lam in ((NormalEquations(op, y_int)(1e-3), 1e-3), (least_squares(op, y_int), 0.0)):
+        assert got.dtype == F64
+        torch.testing.assert_close(got, ref(lam), rtol=0, atol=0)
+    torch.testing.assert_close(tikhonov(op, y_int, 1e-3), ref(1e-3), rtol=0, atol=0)
+    f, _ = tv_fista(op, y_int, 0.01, max_iter=5, tol=0.0)
+    assert f.dtype == F64
+    torch.testing.assert_close(f, tv_fista(op, y_int.double(), 0.01, max_iter=5, tol=0.0)[0], rtol=0, atol=0)
+    # the closed forms run in float64 whatever the dtypes: a float32 photo is fine there
+    f32 = tikhonov(op, y.float(), 1e-3)
+    assert f32.dtype == torch.float32
+    torch.testing.assert_close(f32, tikhonov(op, y, 1e-3).float(), rtol=1e-4, atol=1e-5)
+
+
 # ----------------------------------------------------------------------------------------- unrolled
 
 
@@ -482,6 +513,35 @@ def test_bad_inputs_raise_naming_the_argument(gen):
         prox_tv(y, -1.0)
     with pytest.raises(PeriscopeError, match="lam: expected a finite number >= 0"):
         tikhonov(op, y, -1.0)
+    mismatch = "y: dtype torch.float32 differs from the operator's torch.float64; convert one of them"
+    with pytest.raises(PeriscopeError, match=mismatch):
+        tv_fista(op, y.float(), 0.01)
+    with pytest.raises(PeriscopeError, match=mismatch):
+        UnrolledTVFISTA(3)(op, y.float())
+    with pytest.raises(PeriscopeError, match=mismatch):
+        fit_scale(op, torch.ones(1, 3, h, w), y.float())
+    with pytest.raises(PeriscopeError, match="y: expected real photos, got dtype torch.complex128"):
+        least_squares(op, y.to(torch.complex128))
+    nan_op = MatrixFree(lambda x: op.apply(x) * float("nan"), None, (h, w), (H, W))
+    for kw in ({}, {"gram": False}, {"step": "backtracking"}):
+        with pytest.raises(PeriscopeError, match="A_op: the operator returned non-finite values"):
+            tv_fista(nan_op, y, 0.01, **kw)
+    with pytest.raises(PeriscopeError, match=r"y: expected shape \(B, C, 13, 11\) with no empty"):
+        tv_fista(op, y[:0], 0.01)
+    with pytest.raises(PeriscopeError, match=r"y: expected shape \(B, C, 13, 11\) with no empty"):
+        tv_fista(op, y[:, :0], 0.01)
+    with pytest.raises(PeriscopeError, match="n_iter: expected an integer >= 1, got -1"):
+        prox_tv(y, 0.1, n_iter=-1)
+    with pytest.raises(PeriscopeError, match=r"tol: expected finite tolerances >= 0, got \[nan\]"):
+        prox_tv(y, 0.1, tol=float("nan"))
+    with pytest.raises(PeriscopeError, match="inner_iter: expected an integer >= 1"):
+        UnrolledTVFISTA(3, inner_iter=0)
+    with pytest.raises(PeriscopeError, match=r"f: expected a floating tensor of shape \(\.\.\., h, w\)"):
+        tv_norm(torch.ones(5))
+    with pytest.raises(PeriscopeError, match="f: expected a floating tensor .* torch.int64"):
+        tv_norm(torch.ones(3, 3, dtype=torch.int64))
+    with pytest.raises(PeriscopeError, match="truth: expected finite values"):
+        select_lambda(lambda lam: y, y * float("nan"), [1.0])
 
 
 def test_tv_beats_least_squares_and_best_tikhonov_without_inverse_crime():

@@ -408,6 +408,19 @@ def test_no_nan_for_random_valid_setups(depth, sx, sw, wx, ww, fy, size, fx, fz,
         assert bool((A >= 0).all())
 
 
+def test_render_is_linear_on_both_paths(gen):
+    """A signed scene (an adjoint test's, a solver's difference) renders to A @ f exactly: no clamp
+    on the general path's image."""
+    g = d11((5, 6), (9, 8))
+    f = torch.randn(1, 2, 5, 6, generator=gen, dtype=torch.float64)
+    for occ, p in ((card_with_bar(), pose(0.475, 0.57, 0.214)), (chair(), pose(0.52, 0.6, 0.23))):
+        A = transport_matrix(g, occ, p, quadrature=2)
+        y = render(f, g, occ, p, quadrature=2)
+        atol = 1e-12 * float(A.max())
+        torch.testing.assert_close(y.flatten(-2), f.flatten(-2) @ A.mT, rtol=1e-9, atol=atol)
+        torch.testing.assert_close(render(-f, g, occ, p, quadrature=2), -y, rtol=1e-12, atol=0)
+
+
 def test_transport_module_matches_functional(gen):
     g = d11()
     T = Transport(g, card_with_bar(), quadrature=2, dtype=torch.float64)
@@ -437,6 +450,41 @@ def test_transport_module_matches_functional(gen):
         ),
         (lambda: render(torch.full((1, 1, 7, 9), float("inf")), d11(), None, None), "scene: expected finite"),
         (lambda: card(0.0), "occluder.size"),
+        (lambda: transport_matrix(d11(), card(0.05), torch.zeros(0, 3)), "pose: expected shape"),
+        (lambda: transport_matrix(d11(), card(0.05), pose(0.5, 0.5, 0.2), dtype=torch.int64), "dtype"),
+        (lambda: Transport(d11(), card(0.05), dtype=torch.int32), "dtype: expected a floating"),
+        (
+            lambda: Transport(d11(), card(0.05))(torch.full((1, 1, 7, 9), float("nan")), pose(0.5, 0.5, 0.2)),
+            "scene: expected finite",
+        ),
+        (
+            lambda: Transport(d11(), card(0.05)).adjoint(
+                torch.full((1, 1, 13, 11), float("inf")), pose(0.5, 0.5, 0.2)
+            ),
+            "photo: expected finite",
+        ),
+        (
+            lambda: Transport(d11(), card(0.05)).matrix(pose(0.5, 0.5, 0.2), visibility="soft", width=0),
+            "width",
+        ),
+        (  # one wall row: no pixel size to integrate the shadow edges over
+            lambda: transport_matrix(
+                d11((7, 9), (1, 8)),
+                card(0.05),
+                pose(0.5, 0.5, 0.2),
+                wall=(torch.linspace(0.55, 0.9, 8), [0.3]),
+            ),
+            "wall z samples: expected at least 2",
+        ),
+        (
+            lambda: transport_matrix(
+                d11((7, 9), (9, 8)),
+                card(0.05),
+                pose(0.5, 0.5, 0.2),
+                wall=(torch.full((8,), 0.7), torch.linspace(0.45, 0.05, 9)),
+            ),
+            "wall x samples: expected at least 2, strictly increasing",
+        ),
     ],
 )
 def test_bad_input_raises_clear_errors(make, match):

@@ -2,10 +2,13 @@
 
 import pytest
 import torch
+from _setups import d11, pose
 
 from torchperiscope._checks import PeriscopeError
-from torchperiscope.occluders import from_polygons, load_mesh
-from torchperiscope.visibility import edge_coverage, visibility
+from torchperiscope.analysis import cfov_mask
+from torchperiscope.occluders import card, from_polygons, load_mesh
+from torchperiscope.transport import transport_matrix
+from torchperiscope.visibility import check_between, edge_coverage, visibility
 
 D = 1.0
 XS = torch.linspace(0.05, 0.95, 10, dtype=torch.float64)  # pixel pitch 0.1
@@ -99,6 +102,14 @@ def test_merged_mesh_has_no_soft_seam(tmp_path):
 def test_visibility_rejects_vertices_outside_the_slab():
     with pytest.raises(PeriscopeError, match="behind the wall"):
         _vis(_square(0.1, 0.1, 0.2, y=1.5), torch.zeros(1, 3, dtype=torch.float64))
+    # a finite but huge rotation overflows Rodrigues to NaN vertices: refused, not compared as in range
+    with pytest.raises(PeriscopeError, match=r"occluder: posed vertices are not finite \(pose rotation"):
+        check_between(_square(0.1, 0.1, 0.2) * float("nan"), D)
+    huge = pose(0.52, 0.57, 0.3, 1e155, 0, 0)
+    with pytest.raises(PeriscopeError, match="posed vertices are not finite"):
+        transport_matrix(d11(), card(0.05), huge, quadrature=1)
+    with pytest.raises(PeriscopeError, match="posed vertices are not finite"):
+        cfov_mask(d11(), card(0.05), huge)
 
 
 def test_edge_coverage_is_the_pixel_integral_of_a_logistic_edge():
@@ -115,3 +126,6 @@ def test_edge_coverage_is_the_pixel_integral_of_a_logistic_edge():
     assert torch.autograd.gradcheck(lambda v: edge_coverage(v, 0.25), (x,))
     edge_coverage(x, 0.01).sum().backward()
     assert bool(torch.isfinite(x.grad).all())
+    for width in (0.0, -0.3, float("nan")):
+        with pytest.raises(PeriscopeError, match="width: expected a finite number > 0"):
+            edge_coverage(s, width)

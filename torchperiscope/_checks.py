@@ -33,6 +33,9 @@ def check_shape(x: torch.Tensor, dims: Sequence[str | int], name: str) -> dict[s
     ``dims`` items are ints (that exact size), names (bound on first use, equal on later uses) or
     ``"*"`` (any size). Example: ``check_shape(photo, ["B", "C", "H", "W"], "photo")``.
 
+    Every dimension must be non-empty (a batch of 0 photos, poses or channels is refused here,
+    not deep inside a solver).
+
     Raises:
         PeriscopeError: ``photo: expected shape (B, C, H, W), got (3, 126, 126)``.
     """
@@ -55,6 +58,8 @@ def check_shape(x: torch.Tensor, dims: Sequence[str | int], name: str) -> dict[s
         if not ok:
             sizes = f" with {bound}" if bound else ""
             raise PeriscopeError(f"{name}: expected shape {spec}{sizes}, got {tuple(x.shape)}")
+    if x.numel() == 0:
+        raise PeriscopeError(f"{name}: expected shape {spec} with no empty dimension, got {tuple(x.shape)}")
     return bound
 
 

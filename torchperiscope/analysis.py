@@ -410,6 +410,8 @@ def crb(
     check_finite(A, "A")
     sigma = check_positive(sigma, "sigma")
     B, M, N = b["B"], b["M"], b["N"]
+    if A.is_floating_point() and A.dtype.itemsize < 4:
+        raise PeriscopeError(f"A: expected float32 or float64 (the bound is an SVD), got {A.dtype}")
     eps = torch.finfo(A.dtype).eps if A.is_floating_point() else torch.finfo(torch.float64).eps
     rtol = max(M, N) * eps if rtol is None else check_positive(rtol, "rtol")
     if rtol >= 1:
@@ -580,6 +582,8 @@ class PoseCRB:
         ``||(dx, dy, dz)||`` of at most ``radius`` metres (Monte Carlo, ``samples`` draws from a
         seeded generator: about +- 0.002)."""
         radius = check_positive(radius, "radius")
+        if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
+            raise PeriscopeError(f"samples: expected an integer >= 1, got {samples!r}")
         gen = torch.Generator().manual_seed(seed)
         C = self.covariance[:, :3, :3]
         L = torch.linalg.cholesky(C)
@@ -720,6 +724,10 @@ def gain_test(
     leaves a smooth residual too, so the test also fires there with the photometry right (a
     simulated D11 photo: p = 0 at an estimate 11.7 mm off, 0.97 at the truth)."""
     sigma = check_positive(sigma, "sigma")
+    if isinstance(degree, bool) or not isinstance(degree, int) or degree < 1:
+        raise PeriscopeError(
+            f"degree: expected an integer >= 1 (the gain's polynomial degree), got {degree!r}"
+        )
     rss, dof, nq, span = _fits(
         photo, geometry, occluder, pose, valid, background, nuisance, degree, quadrature, width, emitter
     )
@@ -748,8 +756,11 @@ def _fits(photo, geometry, occluder, pose, valid, background, nuisance, gain, qu
         cols.append(polynomial_basis(*res, background, True, torch.float64, y.device).flatten(-2).T)
     if nuisance is not None:
         check_shape(nuisance, [1, "K", dims["H"], dims["W"]], "nuisance")
+        check_finite(nuisance, "nuisance")
         cols.append(area_resample(nuisance.double(), res)[0].flatten(-2).T)
     keep = v.flatten()
+    if not bool(keep.any()):
+        raise PeriscopeError(f"valid: no valid pixel left at the model wall {tuple(res)}")
     X, Y = torch.cat(cols, 1)[keep], y.flatten(-2).T[keep]  # (m, p), (m, C)
     U, s0 = _unit_range(X)
     fitted = U @ (U.T @ Y)
@@ -954,9 +965,17 @@ def pose_crb(
         J, S1 = _project_out(U0, J), _project_out(U0, S1)
         U1 = _orth(S1.reshape(C * M, -1))
         J = _project_out(U1, J.reshape(C * M, P))
-        fisher[b] = J.T @ J / sigma**2
+        J = J / sigma
+        fisher[b] = J.T @ J
         nuis = C * S0.shape[1] + S1.shape[-1]
+        if nuis + P >= C * M:
+            raise PeriscopeError(
+                f"pose_crb: {nuis} nuisance terms and {P} pose parameters leave no information in "
+                f"{C} x {M} pixel values; lower the background degree or the scene resolution"
+            )
     fisher = 0.5 * (fisher + fisher.mT)
+    if not bool(torch.isfinite(fisher).all()):
+        raise PeriscopeError(f"sigma: {sigma:g} puts the Fisher information out of floating-point range")
     evals = torch.linalg.eigvalsh(fisher)
     if bool((evals[:, 0] <= evals[:, -1] * 1e-14).any()):
         raise PeriscopeError(

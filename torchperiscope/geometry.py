@@ -11,6 +11,7 @@ World coordinates in metres: x right, y depth (hidden scene plane at y = 0, wall
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, replace
 
 import torch
@@ -28,6 +29,13 @@ def _resolution(res, name: str) -> tuple[int, int]:
     if len(r) != 2 or min(r) < 1 or any(float(a) != float(b) for a, b in zip(r, res, strict=False)):
         raise PeriscopeError(f"{name}: expected [rows, columns] of positive integers, got {res!r}")
     return r
+
+
+def _number(value, name: str) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise PeriscopeError(f"{name}: expected a number, got {value!r}") from None
 
 
 @dataclass(frozen=True)
@@ -69,7 +77,7 @@ class Wall:
     resolution: tuple[int, int] = (126, 126)
 
     def __post_init__(self):
-        object.__setattr__(self, "depth", check_positive(self.depth, "wall.depth"))
+        object.__setattr__(self, "depth", check_positive(_number(self.depth, "wall.depth"), "wall.depth"))
         object.__setattr__(self, "x", check_range(self.x, "wall.x"))
         object.__setattr__(self, "z", check_range(self.z, "wall.z"))
         object.__setattr__(self, "resolution", _resolution(self.resolution, "wall.resolution"))
@@ -112,8 +120,8 @@ class Geometry:
 
     def with_resolution(self, scene=None, wall=None) -> Geometry:
         """A copy with another scene (h, w) and/or wall (H, W) resolution."""
-        s = self.scene if scene is None else replace(self.scene, resolution=tuple(scene))
-        w = self.wall if wall is None else replace(self.wall, resolution=tuple(wall))
+        s = self.scene if scene is None else replace(self.scene, resolution=scene)
+        w = self.wall if wall is None else replace(self.wall, resolution=wall)
         return Geometry(s, w)
 
     @classmethod
@@ -177,9 +185,14 @@ def grid_quadrature(
     Weights are ``patch area / (qz qx)`` (m^2), so a transport column approximates the integral of
     eq. 6 over the patch and a recovered scene is in radiance units whatever the resolution.
     """
-    qz, qx = (q, q) if isinstance(q, int) else tuple(q)
-    if int(qz) != qz or int(qx) != qx or qz < 1 or qx < 1:
+    try:
+        qz, qx = (q, q) if isinstance(q, int) else tuple(q)
+        ok = int(qz) == qz and int(qx) == qx and qz >= 1 and qx >= 1
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
         raise PeriscopeError(f"quadrature: expected a positive integer (or pair), got {q!r}")
+    qz, qx = int(qz), int(qx)
     h, w = scene.resolution
     dz, dx = scene.patch_size
     xs, zs = scene.centres(dtype, device)
@@ -198,6 +211,9 @@ def grid_quadrature(
 def area_matrix(n_out: int, n_in: int, dtype=torch.float64, device=None) -> torch.Tensor:
     """(n_out, n_in) exact area-averaging weights between two uniform grids of the same extent:
     the fraction of output cell i covered by input cell j (rows sum to 1)."""
+    for n, name in ((n_out, "n_out"), (n_in, "n_in")):
+        if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 1:
+            raise PeriscopeError(f"{name}: expected an integer >= 1 (grid cells), got {n!r}")
     a = torch.arange(n_out + 1, dtype=torch.float64) / n_out
     b = torch.arange(n_in + 1, dtype=torch.float64) / n_in
     lo = torch.maximum(a[:-1, None], b[None, :-1])

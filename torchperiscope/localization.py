@@ -257,6 +257,12 @@ def _prepare(
         Qs.append(Q)
         yys.append(ty.square().sum(-1))
         Us.append(tT(Q.T).T if Q.shape[1] else torch.zeros(M, 0, dtype=y.dtype, device=y.device))
+        if rows - Q.shape[1] < 1:
+            raise PeriscopeError(
+                f"valid: {rows} valid data rows at the model wall ({H}, {W}) leave nothing once the "
+                f"{Q.shape[1]} background / nuisance terms are fitted; fewer masked pixels, or a lower "
+                "background degree"
+            )
         ms.append(rows - Q.shape[1])
     return _Data(
         y,
@@ -549,9 +555,27 @@ def _check_valid(valid, photo: torch.Tensor, B: int) -> None:
     if valid is not None:
         check_shape(valid, ["*", 1, *photo.shape[-2:]], "valid")
         check_batch(valid, B, "valid")
+        if valid.dtype != torch.bool and not bool(((valid == 0) | (valid == 1)).all()):
+            raise PeriscopeError("valid: expected a bool or 0/1 mask, got other values")
+        if not bool(valid.flatten(1).any(1).all()):
+            raise PeriscopeError("valid: a photo has no valid pixel")
 
 
-_PHOTO_ENTRIES = ("data", "mu")  # cache entries of localization_score that depend on the photo
+def _check_photo(photo: torch.Tensor) -> dict:
+    """Photos (B, C, H, W) to localize from: finite, with a positive mean in every channel (linear
+    radiance; a photo minus its ambient frame is negative in places, never on average)."""
+    b = check_shape(photo, ["B", "C", "H", "W"], "photo")
+    check_finite(photo, "photo")
+    mean = photo.double().mean((-2, -1))
+    if bool((mean <= 0).any()):
+        raise PeriscopeError(
+            f"photo: expected linear radiance with a positive mean in every channel, got channel "
+            f"means {[[float(f'{v:.3g}') for v in row] for row in mean.tolist()]}"
+        )
+    return b
+
+
+_PHOTO_ENTRIES = ("data", "mu", "free_score")  # cache entries of localization_score that depend on the photo
 
 
 def localization_score(
@@ -607,9 +631,27 @@ def localization_score(
     """
     meth = _check_method(method, alpha, rank, threshold, gain)
     blur = check_positive(blur, "blur", strict=False)
+    if not isinstance(geometry, Geometry):
+        raise PeriscopeError(f"geometry: expected a Geometry, got {type(geometry).__name__}")
+    _check_occluder(occluder)
     B = check_shape(photo, ["B", "C", "H", "W"], "photo")["B"]
     check_finite(photo, "photo")
+    H, W = geometry.wall.resolution
+    if photo.shape[-2] < H or photo.shape[-1] < W:
+        raise PeriscopeError(
+            f"photo: expected at least the model wall's {H} x {W} pixels (it is binned down, never "
+            f"up), got {photo.shape[-2]} x {photo.shape[-1]}"
+        )
     _check_valid(valid, photo, B)
+    if background is not None and (
+        isinstance(background, bool) or not isinstance(background, int) or background < 0
+    ):
+        raise PeriscopeError(f"background: expected None or an integer degree >= 0, got {background!r}")
+    if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
+        raise PeriscopeError(f"chunk: expected None or an integer >= 1, got {chunk!r}")
+    poses = torch.as_tensor(poses, dtype=torch.float64) if not isinstance(poses, torch.Tensor) else poses
+    if poses.ndim not in (2, 3):
+        raise PeriscopeError(f"poses: expected (P, 3|6) or ({B}, P, 3|6), got {tuple(poses.shape)}")
     shared = poses.ndim == 2
     P = poses.shape[-2]
     flat = check_pose(poses.reshape(-1, poses.shape[-1]).to(torch.float64), "poses")
@@ -700,11 +742,15 @@ def localization_score(
             if a is not None:
                 coef[photos, p0 : p0 + len(rows)] = a.transpose(0, 1)
     shadow = shadow if shared else shadow.reshape(B, P)
-    free = torch.empty(B, dtype=torch.float64, device=photo.device)
-    free_frac = torch.empty(B, dtype=torch.float64, device=photo.device)
-    for photos, _, grp in groups:
-        s0, f0, _ = _scores_from_A(A0[None], data, photos, grp, R, mu, meth)
-        free[photos], free_frac[photos] = s0[0].sum(-1), f0[0]
+    zkey = ("free_score", key, fkey, meth)  # the model without an occluder: once per photo batch
+    if zkey not in cache:
+        free = torch.empty(B, dtype=torch.float64, device=photo.device)
+        free_frac = torch.empty(B, dtype=torch.float64, device=photo.device)
+        for photos, _, grp in groups:
+            s0, f0, _ = _scores_from_A(A0[None], data, photos, grp, R, mu, meth)
+            free[photos], free_frac[photos] = s0[0].sum(-1), f0[0]
+        cache[zkey] = free, free_frac
+    free, free_frac = cache[zkey]
     return ScoreResult(score.sum(-1), score, frac, shadow, free, free_frac, coef)
 
 
@@ -750,6 +796,17 @@ class SearchStage:
     width: float | None = 1.0
     shrink: float = 1.0
     blur: float = 0.0
+
+    def __post_init__(self):
+        grid = tuple(self.grid)
+        if len(grid) != 3 or any(isinstance(k, bool) or not isinstance(k, int) or k < 1 for k in grid):
+            raise PeriscopeError(f"grid: expected 3 integers >= 1 (points along x, y, z), got {self.grid!r}")
+        if isinstance(self.quadrature, bool) or not isinstance(self.quadrature, int) or self.quadrature < 1:
+            raise PeriscopeError(f"quadrature: expected an integer >= 1, got {self.quadrature!r}")
+        if self.width is not None:
+            check_positive(self.width, "width", strict=False)
+        check_positive(self.shrink, "shrink")
+        check_positive(self.blur, "blur", strict=False)
 
 
 def default_stages(
@@ -808,8 +865,11 @@ def _grid(box, n) -> tuple[torch.Tensor, list[torch.Tensor]]:
 
 def _quadratic_peak(P: torch.Tensor, s: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor):
     """Maximum of a quadratic fitted (least squares) to scores ``s`` (n,) at points ``P`` (n, 3),
-    clamped to the box [lo, hi]; falls back to the best point when the fit is not concave."""
+    clamped to the box [lo, hi]; falls back to the best point when the fit is not concave.
+    Candidates without a score (-inf: no shadow in the field of view) are left out of the fit."""
     best = P[int(s.argmax())]
+    keep = torch.isfinite(s)
+    P, s = P[keep], s[keep]
     c0, sc = P.mean(0), (P.amax(0) - P.amin(0)).clamp_min(1e-12) / 2
     X = (P - c0) / sc
     x, y, z = X.unbind(-1)
@@ -933,9 +993,7 @@ def localize(
         UserWarning: when a photo's score contrast is below 1.02 (no shadow information).
     """
     _check_occluder(occluder)
-    b = check_shape(photo, ["B", "C", "H", "W"], "photo")
-    check_finite(photo, "photo")
-    B = b["B"]
+    B = _check_photo(photo)["B"]
     photo = photo.to(torch.float64)
     box = torch.tensor(_search_box(search), dtype=torch.float64, device=photo.device)  # (3, 2)
     D = geometry.depth
@@ -1109,12 +1167,15 @@ class RefinementResult:
             as its longest run, and a photo's shorter run is padded with NaN.
         timings: seconds per phase (each width summed over photos and starts, ``select``, ``pose``).
         starts: (B, S, 3) the starts (the estimate first), ``ends`` (B, S, 3) where they ended,
-            ``end_scores`` (B, S) their scores on the last width's model (higher is better; NaN
-            with a single start, which is not scored again) and ``chosen`` (B,) the index kept.
+            ``end_scores`` (B, S) their scores on the last width's model (higher is better) and
+            ``chosen`` (B,) the index kept.
         ambiguity: (B,) metres from the kept end to the farthest end scoring within
             ``_TIE`` = 3 log units of it (0: none; NaN with a single start or ``"projection"``,
             whose scores are not log-likelihoods). Above 2 mm, :func:`refine` warns: typically
             neighbouring points of the scene grid's pose lattice that the photo cannot tell apart.
+        contrast: (B,) the kept end's score contrast on the last width's model over the same model
+            without an occluder (as :class:`LocalizationResult`'s); below 10 (1.02 for
+            ``"projection"``) :func:`refine` warns that the photo shows no usable shadow there.
     """
 
     position: torch.Tensor
@@ -1125,6 +1186,7 @@ class RefinementResult:
     end_scores: torch.Tensor | None = None
     chosen: torch.Tensor | None = None
     ambiguity: torch.Tensor | None = None
+    contrast: torch.Tensor | None = None
 
 
 _TIE = 3.0  # log-likelihood units within which two refinement ends count as tied
@@ -1264,9 +1326,7 @@ def refine(
     pipeline does).
     """
     _check_occluder(occluder)
-    b = check_shape(photo, ["B", "C", "H", "W"], "photo")
-    check_finite(photo, "photo")
-    B = b["B"]
+    B = _check_photo(photo)["B"]
     photo = photo.to(torch.float64)
     pose = check_pose(torch.as_tensor(pose, dtype=torch.float64)).to(photo.device)
     if pose.shape[0] != B:
@@ -1284,6 +1344,7 @@ def refine(
             f"iterations: expected an integer >= 1 or one per width ({n}), got {iterations!r}"
         )
     radius = check_positive(max_step, "max_step") / 1e-3
+    tol = check_positive(tol, "tol", strict=False)
     offsets = _start_offsets(spread, torch.float64, photo.device)
     schedule = [
         (float(wd), geometry.with_resolution(scene=ms, wall=mw), its)
@@ -1303,7 +1364,7 @@ def refine(
     timings: dict = {}
     t_all = time.perf_counter()
     starts = pose[:, None, :3] + offsets
-    ends, end_scores, chosen, runs, ambiguity = [], [], [], [], []
+    ends, end_scores, chosen, runs, ambiguity, contrast = [], [], [], [], [], []
     for i in range(B):
         y_i = photo[i : i + 1]
         v_i = None if valid is None else valid[i : i + 1] if valid.shape[0] == B else valid
@@ -1317,24 +1378,24 @@ def refine(
             for s in starts[i]
         ]
         e = torch.cat([g[0] for g in got])
-        sc = torch.full((len(e),), float("nan"), dtype=torch.float64, device=photo.device)
-        if len(e) > 1:  # one start: nothing to choose, no extra evaluation
-            t0 = time.perf_counter()
-            wd, g_last, _ = schedule[-1]
-            with torch.no_grad():
-                sc = localization_score(
-                    y_i,
-                    g_last,
-                    occluder,
-                    torch.cat([e, rest.expand(len(e), -1)], -1)[None],
-                    valid=v_i,
-                    visibility="soft",
-                    width=wd,
-                    **kw,
-                ).score[0]
-            timings["select"] = timings.get("select", 0.0) + time.perf_counter() - t0
+        t0 = time.perf_counter()  # the ends scored on the last model: which to keep, and its contrast
+        wd, g_last, _ = schedule[-1]
+        with torch.no_grad():
+            res = localization_score(
+                y_i,
+                g_last,
+                occluder,
+                torch.cat([e, rest.expand(len(e), -1)], -1)[None],
+                valid=v_i,
+                visibility="soft",
+                width=wd,
+                **kw,
+            )
+        timings["select"] = timings.get("select", 0.0) + time.perf_counter() - t0
+        sc = res.score[0]
+        contrast.append(_contrast(res, method)[0])
         shared.update(kw["_cache"])
-        k = int(sc.argmax()) if len(e) > 1 else 0
+        k = int(sc.argmax())
         dist = (e - e[k]).norm(dim=1)
         tied = sc >= sc[k] - _TIE  # all False with NaN scores
         scored = len(e) > 1 and method != "projection"  # log-likelihood units to compare
@@ -1348,6 +1409,14 @@ def refine(
                 f"{_TIE:g} log units of each other ({float(sc[k] - sc[far]):.2f}): the photo does not "
                 "tell these poses apart (typically neighbouring points of the scene grid's pose "
                 "lattice); see RefinementResult.ambiguity",
+                stacklevel=2,
+            )
+        low = _LOW_CONTRAST[method]
+        if float(contrast[-1]) < low:
+            warnings.warn(
+                f"refine: photo {i}: the refined pose explains the photo hardly better than no occluder "
+                f"(score contrast {float(contrast[-1]):.4g} < {low:g}): the photo shows no usable shadow "
+                "there, and the pose is unreliable; see RefinementResult.contrast",
                 stacklevel=2,
             )
         ends.append(e)
@@ -1372,6 +1441,7 @@ def refine(
         end_scores=torch.stack(end_scores),
         chosen=chosen_t,
         ambiguity=torch.stack(ambiguity),
+        contrast=torch.stack(contrast),
     )
 
 

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ._checks import PeriscopeError, check_finite, check_positive, check_shape
+from ._checks import PeriscopeError, as_batch, check_finite, check_positive, check_shape
 
 __all__ = ["Occluder", "card", "card_with_bar", "chair", "load_mesh", "from_polygons", "axis_angle_to_matrix"]
 
@@ -125,8 +125,8 @@ def check_pose(pose: torch.Tensor, name: str = "pose") -> torch.Tensor:
         pose = torch.as_tensor(pose, dtype=torch.float64)
     if pose.ndim == 1:
         pose = pose.unsqueeze(0)
-    if pose.ndim != 2 or pose.shape[1] not in (3, 6):
-        raise PeriscopeError(f"{name}: expected shape (B, 3) or (B, 6), got {tuple(pose.shape)}")
+    if pose.ndim != 2 or pose.shape[1] not in (3, 6) or pose.shape[0] == 0:
+        raise PeriscopeError(f"{name}: expected shape (B, 3) or (B, 6), B >= 1, got {tuple(pose.shape)}")
     if not pose.is_floating_point():
         pose = pose.to(torch.float64)
     check_finite(pose, name)
@@ -134,7 +134,10 @@ def check_pose(pose: torch.Tensor, name: str = "pose") -> torch.Tensor:
 
 
 def axis_angle_to_matrix(r: torch.Tensor) -> torch.Tensor:
-    """Rodrigues: axis-angle (B, 3) in radians -> rotation matrices (B, 3, 3), smooth at 0."""
+    """Rodrigues: axis-angle (B, 3) or (3,) in radians -> rotation matrices (B, 3, 3) or (3, 3),
+    smooth at 0."""
+    r, single = as_batch(r, 2, "axis-angle")
+    check_shape(r, ["B", 3], "axis-angle")
     theta2 = (r * r).sum(-1, keepdim=True)[..., None]  # (B, 1, 1)
     small = theta2 < 1e-8
     t2 = torch.where(small, torch.ones_like(theta2), theta2)
@@ -145,7 +148,8 @@ def axis_angle_to_matrix(r: torch.Tensor) -> torch.Tensor:
     Kx = torch.stack([zero, -r[:, 2], r[:, 1], r[:, 2], zero, -r[:, 0], -r[:, 1], r[:, 0], zero], -1)
     Kx = Kx.reshape(-1, 3, 3)
     eye = torch.eye(3, dtype=r.dtype, device=r.device).expand_as(Kx)
-    return eye + a * Kx + b * (Kx @ Kx)
+    R = eye + a * Kx + b * (Kx @ Kx)
+    return R[0] if single else R
 
 
 def _rect_y(x0, x1, z0, z1, y, floor_low=False):
@@ -160,20 +164,37 @@ def _rect_z(x0, x1, y0, y1, z):
 
 def from_polygons(polygons, floor=None, name: str = "mesh") -> Occluder:
     """Build an occluder from a list of planar convex polygons (each a (k, 3) array, any vertex
-    order: they are sorted around their centroid), ``floor`` an optional list of per-vertex flags."""
+    order: they are sorted around their centroid), ``floor`` an optional list of per-vertex flags.
+    Zero-area polygons are dropped; non-finite, non-planar or non-convex ones raise."""
     polys = [np.asarray(p, dtype=np.float64) for p in polygons]
     if not polys:
         raise PeriscopeError("occluder: the mesh has no faces")
     floor = floor if floor is not None else [[False] * len(p) for p in polys]
+    if len(floor) != len(polys):
+        raise PeriscopeError(f"occluder.floor: expected flags for {len(polys)} polygons, got {len(floor)}")
     out, flags = [], []
-    for p, fl in zip(polys, floor, strict=True):
+    for i, (p, fl) in enumerate(zip(polys, floor, strict=True)):
         if p.ndim != 2 or p.shape[1] != 3 or len(p) < 3:
             raise PeriscopeError(f"occluder: each polygon must be (k >= 3, 3), got {p.shape}")
+        if not np.isfinite(p).all():
+            raise PeriscopeError(f"occluder: polygon {i} has non-finite vertex coordinates")
+        fl = np.asarray(fl, dtype=bool)
+        if fl.shape != (len(p),):
+            raise PeriscopeError(
+                f"occluder.floor: expected one flag per vertex ({len(p)}) for polygon {i}, "
+                f"got shape {fl.shape}"
+            )
         order = _convex_order(p)
         if order is None:  # degenerate: zero area
             continue
+        defect = _defect(p[order])
+        if defect is not None:
+            raise PeriscopeError(
+                f"occluder: polygon {i} is {defect}; the visibility code needs planar convex polygons "
+                "(split it into convex parts)"
+            )
         out.append(p[order])
-        flags.append(np.asarray(fl, dtype=bool)[order])
+        flags.append(fl[order])
     if not out:
         raise PeriscopeError("occluder: every face is degenerate (zero area)")
     K = max(len(p) for p in out)
@@ -191,6 +212,26 @@ def _convex_order(p: np.ndarray, tol: float = 1e-12):
         return None
     u, v = (p - c) @ vt[0], (p - c) @ vt[1]
     return np.argsort(np.arctan2(v, u))
+
+
+def _defect(p: np.ndarray, rtol: float = 1e-6) -> str | None:
+    """Why vertices (k, 3) ordered around their centroid are not a planar convex polygon ("not
+    planar", "not convex"), to ``rtol`` of its size or coordinates (whichever is larger); None if
+    they are one."""
+    c = p.mean(0)
+    _, s, vt = np.linalg.svd(p - c)
+    tol = rtol * max(s[0], float(np.abs(p).max()))
+    if s.size > 2 and s[2] > tol:
+        return "not planar"
+    uv = (p - c) @ vt[:2].T
+    e = np.roll(uv, -1, 0) - uv  # edge k: vertex k -> k + 1
+    f = np.roll(e, -1, 0)
+    turn = (e[:, 0] * f[:, 1] - e[:, 1] * f[:, 0]) / np.maximum(
+        np.hypot(e[:, 0], e[:, 1]) + np.hypot(f[:, 0], f[:, 1]), 1e-300
+    )
+    if turn.min() < -tol and turn.max() > tol:  # turns both ways (convex: all one way, either)
+        return "not convex"
+    return None
 
 
 def card(size: float = 0.075) -> Occluder:
@@ -266,7 +307,8 @@ def load_mesh(path: str | Path) -> Occluder:
         if order is None:
             continue
         hull = _hull_2d(pts)
-        if hull is not None and abs(hull[1] - areas[facet].sum()) <= 1e-9 * max(hull[1], 1e-300):
+        ok = hull is not None and _defect(pts[hull[0]]) is None  # a non-planar facet keeps its triangles
+        if ok and abs(hull[1] - areas[facet].sum()) <= 1e-9 * max(hull[1], 1e-300):
             polygons.append(pts[hull[0]])
             used[facet] = True
     polygons.extend(mesh.vertices[f] for f in mesh.faces[~used])

@@ -31,7 +31,7 @@ from collections.abc import Callable, Sequence
 
 import torch
 
-from torchperiscope._checks import PeriscopeError, check_finite
+from torchperiscope._checks import PeriscopeError, check_finite, check_positive
 
 __all__ = [
     "LinearOperator",
@@ -53,6 +53,13 @@ __all__ = [
 _CHUNK_ELEMENTS = 2**23  # per-chunk budget (elements) of the intermediates in gram_matrix
 
 
+def _check_image(x, name: str) -> None:
+    """Raise unless ``x`` is a tensor of images (..., H, W)."""
+    if not isinstance(x, torch.Tensor) or x.ndim < 2:
+        got = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
+        raise PeriscopeError(f"{name}: expected shape (..., H, W), got {got}")
+
+
 def grad2d(x: torch.Tensor) -> torch.Tensor:
     """Forward differences of ``x`` (..., H, W) -> (..., 2, H, W), Neumann boundary.
 
@@ -60,6 +67,7 @@ def grad2d(x: torch.Tensor) -> torch.Tensor:
     ``x[..., r + 1, c] - x[..., r, c]`` (towards the next row, i.e. downwards, -z). The last column
     of component 0 and the last row of component 1 have no neighbour and are zero.
     """
+    _check_image(x, "x")
     g = x.new_zeros(*x.shape[:-2], 2, *x.shape[-2:])
     g[..., 0, :, :-1] = x[..., :, 1:] - x[..., :, :-1]
     g[..., 1, :-1, :] = x[..., 1:, :] - x[..., :-1, :]
@@ -86,6 +94,7 @@ def edge_weights(w: torch.Tensor) -> torch.Tensor:
     difference counts iff both pixels are valid, so an excluded (e.g. saturated) pixel removes every
     difference it takes part in instead of being fitted as zero. The zeroed last column/row get 0.
     """
+    _check_image(w, "w")
     wx = torch.nn.functional.pad(w[..., :, 1:] * w[..., :, :-1], (0, 1))
     wz = torch.nn.functional.pad(w[..., 1:, :] * w[..., :-1, :], (0, 0, 0, 1))
     return torch.stack((wx, wz), dim=-3)
@@ -111,12 +120,17 @@ def _batch_shape(shape: Sequence[int], name: str) -> tuple[int, ...]:
     return shape
 
 
-def _check_trailing(x, shape: tuple[int, ...], name: str) -> None:
-    """Raise unless ``x`` is a tensor whose trailing dims equal ``shape`` (any leading batch dims)."""
+def _check_trailing(x, shape: tuple[int, ...], name: str, dtype: torch.dtype | None = None) -> None:
+    """Raise unless ``x`` is a tensor whose trailing dims equal ``shape`` (any leading batch dims)
+    and, if given, whose dtype is ``dtype``."""
     k = len(shape)
     if not isinstance(x, torch.Tensor) or x.ndim < k or tuple(x.shape[x.ndim - k :]) != tuple(shape):
         got = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
         raise PeriscopeError(f"{name}: expected shape (..., {', '.join(map(str, shape))}), got {got}")
+    if dtype is not None and x.dtype != dtype:
+        raise PeriscopeError(
+            f"{name}: dtype {x.dtype} differs from the operator's {dtype}; convert one of them"
+        )
 
 
 class LinearOperator:
@@ -124,8 +138,11 @@ class LinearOperator:
 
     Subclasses implement :meth:`apply` and :meth:`adjoint` (and :meth:`to` when they hold tensors);
     everything else derives from those. ``dtype``/``device`` are those of the held tensors (``None``
-    for operators that hold none and follow their input).
+    for operators that hold none and follow their input); with ``exact_dtype`` (operators that
+    multiply by their tensors) the input's dtype must be ``dtype``.
     """
+
+    exact_dtype = False
 
     def __init__(
         self,
@@ -182,10 +199,10 @@ class LinearOperator:
         return self
 
     def _check_in(self, x: torch.Tensor, name: str = "x") -> None:
-        _check_trailing(x, self.in_shape, name)
+        _check_trailing(x, self.in_shape, name, self.dtype if self.exact_dtype else None)
 
     def _check_out(self, y: torch.Tensor, name: str = "y") -> None:
-        _check_trailing(y, self.out_shape, name)
+        _check_trailing(y, self.out_shape, name, self.dtype if self.exact_dtype else None)
 
     def sqnorm(
         self, *, rtol: float = 1e-6, max_iter: int = 1000, generator: torch.Generator | None = None
@@ -203,6 +220,9 @@ class LinearOperator:
         with autograd on, so the result is differentiable with respect to the operator's tensors
         (derivative of a simple top eigenvalue).
         """
+        check_positive(rtol, "rtol", strict=False)
+        if not isinstance(max_iter, int) or max_iter < 1:
+            raise PeriscopeError(f"max_iter: expected an integer >= 1, got {max_iter!r}")
         op = self.to(torch.float64)
         device = self.device if self.device is not None else torch.device("cpu")
         gen = generator if generator is not None else torch.Generator().manual_seed(0)
@@ -228,6 +248,8 @@ class LinearOperator:
         with torch.no_grad():
             for _ in range(max_iter):
                 GX = op.gram(X)
+                if not bool(torch.isfinite(GX).all()):
+                    raise PeriscopeError(f"sqnorm: the operator returned non-finite values ({self!r})")
                 val = torch.linalg.eigvalsh(flat(X) @ flat(GX).mT)[..., -1]
                 done_new = done | ((val - lam).abs() <= rtol * val.abs())
                 lam = torch.where(done, lam, val)
@@ -260,6 +282,8 @@ class LinearOperator:
         row-major).
         """
         n, nb, bs = self.in_size, len(self.batch_shape), self.batch_shape
+        if chunk is not None and (not isinstance(chunk, int) or chunk < 1):
+            raise PeriscopeError(f"chunk: expected None or an integer >= 1, got {chunk!r}")
         if chunk is None:
             per = max(self.in_size, self.out_size) * 2 * max(1, math.prod(bs))
             chunk = max(1, min(n, _CHUNK_ELEMENTS // per))
@@ -291,6 +315,8 @@ class Dense(LinearOperator):
     ``photo.flatten(-2) = A @ scene.flatten(-2)``. The input's dtype must match ``A``'s (use
     :meth:`to`).
     """
+
+    exact_dtype = True
 
     def __init__(self, A: torch.Tensor, wall_shape: Sequence[int], scene_shape: Sequence[int]):
         if not isinstance(A, torch.Tensor) or A.ndim not in (2, 3, 4):
@@ -401,12 +427,15 @@ class KroneckerSum(LinearOperator):
         True
     """
 
+    exact_dtype = True
+
     def __init__(self, Fz: torch.Tensor, Ex: torch.Tensor):
         for name, F in (("Fz", Fz), ("Ex", Ex)):
-            if not isinstance(F, torch.Tensor) or F.ndim not in (3, 4):
+            if not isinstance(F, torch.Tensor) or F.ndim not in (3, 4) or F.numel() == 0:
                 got = tuple(F.shape) if isinstance(F, torch.Tensor) else type(F).__name__
                 raise PeriscopeError(
-                    f"{name}: expected shape (L, rows, cols) or (B, L, rows, cols), got {got}"
+                    f"{name}: expected shape (L, rows, cols) or (B, L, rows, cols) with no empty "
+                    f"dimension, got {got}"
                 )
         if Fz.ndim != Ex.ndim or Fz.shape[: Fz.ndim - 2] != Ex.shape[: Ex.ndim - 2]:
             raise PeriscopeError(
@@ -650,13 +679,18 @@ def _gaussian_matrix(n: int, sigma: float, dtype, device) -> torch.Tensor:
 def gaussian_blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
     """Separable Gaussian blur of images (..., H, W), sd ``sigma`` pixels on both axes (truncated at
     3 sd, the interior kernel summing to 1, zero padding), as ``K_z x K_x``: a symmetric matrix,
-    so the blur is its own adjoint. ``sigma = 0``: the identity."""
-    sigma = float(sigma)
-    if not math.isfinite(sigma) or sigma < 0:
-        raise PeriscopeError(f"sigma: expected a finite number >= 0, got {sigma!r}")
+    so the blur is its own adjoint. ``sigma = 0``: the identity; the kernel radius ``3 sigma`` may
+    be at most 10 times the image's larger side."""
+    _check_image(x, "x")
+    sigma = check_positive(sigma, "sigma", strict=False)
+    H, W = x.shape[-2:]
+    if 3 * sigma > 10 * max(H, W):
+        raise PeriscopeError(
+            f"sigma: expected a kernel radius 3 sigma <= 10 x the image's larger side {max(H, W)}, "
+            f"got {sigma!r}"
+        )
     if sigma == 0:
         return x
-    H, W = x.shape[-2:]
     kz = _gaussian_matrix(H, sigma, x.dtype, x.device)
     kx = _gaussian_matrix(W, sigma, x.dtype, x.device)
     return kz @ x @ kx
@@ -690,14 +724,18 @@ class Complement(LinearOperator):
     free nuisance that a fit cannot use: ``min_c ||r - B c||^2 = ||P r||^2``.
     """
 
+    exact_dtype = True
+
     def __init__(self, basis: torch.Tensor, shape: Sequence[int]):
         shape = tuple(int(s) for s in shape)
         if not isinstance(basis, torch.Tensor) or basis.ndim not in (len(shape) + 1, len(shape) + 3) or tuple(
             basis.shape[basis.ndim - len(shape) :]
-        ) != shape:
+        ) != shape or basis.numel() == 0:
             got = tuple(basis.shape) if isinstance(basis, torch.Tensor) else type(basis).__name__
             want = ", ".join(map(str, shape))
-            raise PeriscopeError(f"basis: expected shape (*batch, k, {want}), got {got}")
+            raise PeriscopeError(
+                f"basis: expected shape (*batch, k, {want}) with no empty dimension, got {got}"
+            )
         check_finite(basis.detach(), "basis")
         batch = basis.shape[: basis.ndim - len(shape) - 1]
         V = basis.reshape(*batch, basis.shape[len(batch)], -1).mT.double()  # (*batch, n, k)

@@ -71,7 +71,7 @@ def figure_photo(photo, wall, valid=None):
     show_photo(axes[0, 0], photo, wall)
     if valid is not None:
         axes[0, 1].imshow(
-            np.asarray(valid, dtype=float).squeeze(),
+            np.asarray(valid, dtype=float).reshape(np.shape(valid)[-2:]),
             cmap="gray",
             vmin=0,
             vmax=1,

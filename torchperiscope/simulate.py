@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 import torch
 
 from ._checks import PeriscopeError, check_finite, check_positive, check_shape
-from .geometry import Geometry, area_resample
+from .geometry import Geometry, _resolution, area_resample
+from .occluders import Occluder, check_pose
 from .transport import render
 
 __all__ = [
@@ -32,11 +33,12 @@ __all__ = [
 
 def bin_photo(photo: torch.Tensor, resolution: tuple[int, int]) -> torch.Tensor:
     """Area-bin photos (B, C, H0, W0) to (B, C, H, W): mean pooling for integer factors."""
+    check_shape(photo, ["B", "C", "H0", "W0"], "photo")
     H0, W0 = photo.shape[-2:]
-    H, W = resolution
+    H, W = _resolution(resolution, "resolution")
     if H0 % H == 0 and W0 % W == 0:
         return torch.nn.functional.avg_pool2d(photo, (H0 // H, W0 // W))
-    return area_resample(photo, resolution)
+    return area_resample(photo, (H, W))
 
 
 def ambient_field(
@@ -80,15 +82,19 @@ def _lamp_visibility(shadows, lx, lz, ld, shape) -> torch.Tensor:
     from .visibility import visibility
 
     geometry, occluder, pose = shadows
-    if not isinstance(geometry, Geometry) or tuple(geometry.wall.resolution) != tuple(shape):
+    if (
+        not isinstance(geometry, Geometry)
+        or tuple(geometry.wall.resolution) != tuple(shape)
+        or not isinstance(occluder, Occluder)
+    ):
         raise PeriscopeError(
-            f"shadows: expected (Geometry with a {shape[0]} x {shape[1]} wall, occluder, pose)"
+            f"shadows: expected (Geometry with a {shape[0]} x {shape[1]} wall, Occluder, pose)"
         )
     wall = geometry.wall
     xs, zs = wall.grid(lx.dtype, lx.device)  # pixel centres: x ascending, z descending
     span = (xs[-1] - xs[0], zs[0] - zs[-1])
     lamp = torch.stack([xs[0] + lx * span[0], wall.depth - ld * span[0], zs[-1] + lz * span[1]], -1)
-    V = occluder.vertices(pose.to(lx.dtype))  # (B | 1, F, K, 3)
+    V = occluder.vertices(check_pose(pose).to(lx.dtype))  # (B | 1, F, K, 3)
     B, L = lx.shape
     out = torch.ones(B, L, *shape, dtype=lx.dtype, device=lx.device)
     for b in range(B):
@@ -133,8 +139,11 @@ def add_noise(
         out = torch.poisson((photo * scale).clamp_min(0), generator=generator) / scale
     sigma = 0.0
     if snr_db is not None:
+        snr = float(snr_db)
+        if not math.isfinite(snr):
+            raise PeriscopeError(f"snr_db: expected a finite number (dB) or None, got {snr_db!r}")
         power = (ref * ref).mean()
-        sigma = float(torch.sqrt(power / 10 ** (float(snr_db) / 10)))
+        sigma = float(torch.sqrt(power / 10 ** (snr / 10)))
         out = out + sigma * torch.randn(
             photo.shape, generator=generator, dtype=photo.dtype, device=photo.device
         )
@@ -205,7 +214,8 @@ def simulate_photo(
     photo is the same either way) -- in ``SimulatedPhoto.ambient_frame``.
 
     ``lamp_shadows``: the occluder also shadows the ambient lamps that are farther from the wall
-    than it (:func:`ambient_field`'s ``shadows``; False: every lamp lights the whole wall).
+    than it (:func:`ambient_field`'s ``shadows``; False, or no occluder: every lamp lights the
+    whole wall).
 
     ``vignetting_distance``: the camera's natural vignetting (:func:`vignetting`) multiplies all the
     light it records (scene and ambient; ``clean`` and ``ambient`` include it). ``flat_frame``: also
@@ -215,6 +225,8 @@ def simulate_photo(
     """
     check_shape(scene, ["B", "C", "h", "w"], "scene")
     check_finite(scene, "scene")
+    if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+        raise PeriscopeError(f"dtype: expected a floating-point torch.dtype, got {dtype!r}")
     if bool((scene < 0).any()):
         raise PeriscopeError("scene: radiance must be non-negative")
     fine = geometry.with_resolution(scene=scene.shape[-2:], wall=photo_resolution or geometry.wall.resolution)
@@ -230,7 +242,7 @@ def simulate_photo(
     if sbr is not None:
         check_positive(sbr, "sbr")
         level = clean.mean((-2, -1), keepdim=True).mean(1, keepdim=True) / float(sbr)
-        shadows = (geometry, occluder, pose) if lamp_shadows else None
+        shadows = (geometry, occluder, pose) if lamp_shadows and occluder is not None else None
         amb = level * ambient_field(clean.shape, generator, dtype, shadows=shadows)
     vig = torch.ones((), dtype=dtype)
     if vignetting_distance is not None:
@@ -305,5 +317,4 @@ def builtin_scene(name: str, resolution: tuple[int, int] = (100, 100)) -> torch.
     """A test scene (3, h, w) in [0, 1], float64, scene convention. Names: ``BUILTIN_SCENES``."""
     if name not in BUILTIN_SCENES:
         raise PeriscopeError(f"scene: unknown builtin {name!r}; expected one of {sorted(BUILTIN_SCENES)}")
-    h, w = (int(r) for r in resolution)
-    return BUILTIN_SCENES[name](h, w)
+    return BUILTIN_SCENES[name](*_resolution(resolution, "scene.resolution"))

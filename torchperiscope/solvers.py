@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import partial
@@ -101,6 +102,9 @@ def tv_norm(f: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
     ``dtype``: accumulate the sum in this dtype (e.g. float64 for objective values). Its gradient
     is 0 (a subgradient) where ``f`` is locally flat, not NaN.
     """
+    if not isinstance(f, torch.Tensor) or f.ndim < 2 or not f.is_floating_point():
+        got = f"{tuple(f.shape)} {f.dtype}" if isinstance(f, torch.Tensor) else type(f).__name__
+        raise PeriscopeError(f"f: expected a floating tensor of shape (..., h, w), got {got}")
     sq = grad2d(f).square().sum(-3)  # (vector_norm over dim -3 is ~100x slower on CPU)
     mag = torch.where(sq > 0, sq.clamp_min(torch.finfo(sq.dtype).tiny).sqrt(), 0.0)
     return mag.sum((-2, -1), dtype=dtype)
@@ -150,6 +154,8 @@ def prox_tv(
     if not isinstance(v, torch.Tensor) or v.ndim < 2:
         raise PeriscopeError(f"v: expected shape (..., h, w), got {getattr(v, 'shape', type(v).__name__)}")
     _check_box(lower, upper)
+    if not isinstance(n_iter, int) or n_iter < 1:
+        raise PeriscopeError(f"n_iter: expected an integer >= 1, got {n_iter!r}")
     t = torch.as_tensor(t, dtype=v.dtype, device=v.device)
     if not bool(torch.isfinite(t).all()) or bool((t < 0).any()):
         raise PeriscopeError(f"t: expected finite thresholds >= 0, got {t.detach().flatten()[:4].tolist()}")
@@ -162,6 +168,10 @@ def prox_tv(
     inv = (t_u > 0) / (8 * t_u + (t_u == 0))  # 1 / (8 t), 0 where t == 0 (gradient-safe)
     inv = inv[..., None, :, :]
     tol = torch.as_tensor(tol, dtype=v.dtype, device=v.device)
+    if not bool(torch.isfinite(tol).all()) or bool((tol < 0).any()):
+        raise PeriscopeError(
+            f"tol: expected finite tolerances >= 0, got {tol.detach().flatten()[:4].tolist()}"
+        )
     if bool((tol > 0).any()):
         lead, (h, w) = v.shape[:-2], v.shape[-2:]
         n = math.prod(lead)
@@ -299,6 +309,23 @@ def _squeeze_gram(G: torch.Tensor) -> torch.Tensor:
     return G[0] if G.ndim == 3 and G.shape[0] == 1 else G
 
 
+def _real_data(A_op: LinearOperator, y: torch.Tensor, *, match: bool = True) -> torch.Tensor:
+    """``y`` as real floating photos: integer and bool data are cast to the operator's dtype (the
+    default dtype for one that follows its input); with ``match`` a floating ``y`` must have the
+    operator's dtype. Shapes and values are :func:`_build`'s to check."""
+    if not isinstance(y, torch.Tensor) or not isinstance(A_op, LinearOperator):
+        return y
+    if y.is_complex():
+        raise PeriscopeError(f"y: expected real photos, got dtype {y.dtype}")
+    if not y.is_floating_point():
+        return y.to(A_op.dtype if A_op.dtype is not None else torch.get_default_dtype())
+    if match and A_op.dtype not in (None, y.dtype):
+        raise PeriscopeError(
+            f"y: dtype {y.dtype} differs from the operator's {A_op.dtype}; convert one of them"
+        )
+    return y
+
+
 def _build(
     A_op: LinearOperator,
     y: torch.Tensor,
@@ -374,6 +401,8 @@ def _build(
         K, z, u1 = op @ K, op.apply(z), op.apply(u1)
     z = z.expand(B, C, *K.out_shape)
     k1sq = torch.linalg.vector_norm(u1.double().flatten(-len(K.out_shape)), dim=-1).square().expand(B, C)
+    if not bool(torch.isfinite(k1sq).all()):
+        raise PeriscopeError("A_op: the operator returned non-finite values (for a uniform scene)")
     if bool((k1sq == 0).any()):
         raise PeriscopeError(
             "A_op: a uniform scene gives zero (weighted, differenced) data, so lam cannot be normalized"
@@ -454,7 +483,8 @@ def tv_fista(
     Args:
         A_op: transport operator, scenes (B, C, h, w) -> photos (B, C, H, W), batch shape ``()`` or
             compatible with (B, C).
-        y: photos (B, C, H, W), linear RGB, finite.
+        y: photos (B, C, H, W), linear RGB, finite, in ``A_op``'s dtype (integer data, e.g. raw
+            counts, are converted to it).
         lam: normalized TV weight >= 0.
         weights: pixel weights (1 | B, 1 | C, H, W) >= 0; 0 excludes a pixel (with differencing,
             every difference it is part of).
@@ -524,6 +554,7 @@ def tv_fista(
         check_positive(step, "step")
     if callback is not None and not callable(callback):
         raise PeriscopeError(f"callback: expected a callable or None, got {type(callback).__name__}")
+    y = _real_data(A_op, y)
     with torch.no_grad():
         t_setup = time.perf_counter()
         prob = _build(A_op, y, lam, weights, differencing, gram, max_iter, background, nuisance)
@@ -646,6 +677,7 @@ class NormalEquations:
     ):
         if not isinstance(A_op, LinearOperator):
             raise PeriscopeError(f"A_op: expected a LinearOperator, got {type(A_op).__name__}")
+        y = _real_data(A_op, y, match=False)  # solved in float64 whatever the dtypes
         A64 = A_op.to(torch.float64)
         prob = _build(A64, y.double(), 0.0, weights, differencing, False, 1, background, nuisance)
         G = prob.K.gram_matrix()  # (*batch, N, N), batch () or (B | 1, C | 1): broadcasts over (B, C)
@@ -658,7 +690,8 @@ class NormalEquations:
         self.out_shape, self.dtype = (*y.shape[:2], *A_op.in_shape), y.dtype
 
     def __call__(self, lam: float) -> torch.Tensor:
-        """The solution for ``lam >= 0`` (0: least squares), (B, C, h, w) in ``y``'s dtype."""
+        """The solution for ``lam >= 0`` (0: least squares), (B, C, h, w) in ``y``'s dtype (the
+        operator's for integer ``y``)."""
         check_positive(lam, "lam", strict=False)
         d = self.eig + lam * self.mean_eig[..., None]
         inv = torch.where(d > self.cutoff, 1 / torch.where(d > self.cutoff, d, 1.0), 0.0)
@@ -727,6 +760,7 @@ def fit_scale(
         >>> fit_scale(op, f, op.apply(f * torch.tensor([2.0, 3.0, 4.0])[:, None, None]) + 5.0, background=0)
         tensor([[2.0000, 3.0000, 4.0000]], dtype=torch.float64)
     """
+    y = _real_data(A_op, y)
     prob = _build(A_op, y, 0.0, weights, differencing, False, 1, background, nuisance)
     check_shape(scene, ["*", y.shape[1], *A_op.in_shape], "scene")
     check_batch(scene, y.shape[0], "scene")
@@ -753,12 +787,16 @@ def select_lambda(
         lams: grid, default ``10 ** (-6, -5.5, ..., 1)``.
 
     Returns:
-        ``(best_lam, best_f, mse)``: mean squared errors over the grid (min MSE = max PSNR).
+        ``(best_lam, best_f, mse)``: mean squared errors over the grid (min MSE = max PSNR). A
+        ``lam`` whose solution is not finite (MSE NaN or Inf) is skipped with a warning; if all are,
+        PeriscopeError.
     """
     grid = [10.0**e for e in torch.arange(-6, 1.01, 0.5).tolist()] if lams is None else list(lams)
     if not grid:
         raise PeriscopeError("lams: expected a non-empty grid, got []")
-    best, mse = None, []
+    check_shape(truth, ["B", "C", "h", "w"], "truth")
+    check_finite(truth, "truth")
+    best, mse, bad = None, [], []
     for lam in grid:
         f = solve(lam)
         if f.shape != truth.shape:
@@ -766,8 +804,14 @@ def select_lambda(
                 f"truth: expected the shape {tuple(f.shape)} of the solutions, got {tuple(truth.shape)}"
             )
         mse.append(float((f.double() - truth.double()).square().mean()))
-        if best is None or mse[-1] < best[2]:
+        if not math.isfinite(mse[-1]):
+            bad.append(lam)
+        elif best is None or mse[-1] < best[2]:
             best = (lam, f, mse[-1])
+    if best is None:
+        raise PeriscopeError(f"solve: gave non-finite solutions for every lam of {grid}")
+    if bad:
+        warnings.warn(f"select_lambda: skipped lam = {bad}, whose solutions are not finite", stacklevel=2)
     return best[0], best[1], mse
 
 
@@ -813,6 +857,8 @@ class UnrolledTVFISTA(nn.Module):
         super().__init__()
         if not isinstance(n_iter, int) or n_iter < 1:
             raise PeriscopeError(f"n_iter: expected an integer >= 1, got {n_iter!r}")
+        if not isinstance(inner_iter, int) or inner_iter < 1:
+            raise PeriscopeError(f"inner_iter: expected an integer >= 1, got {inner_iter!r}")
         check_positive(lam, "lam")
         _check_box(lower, upper)
         log_lam = torch.tensor(math.log(lam), dtype=torch.float64)
@@ -849,6 +895,7 @@ class UnrolledTVFISTA(nn.Module):
         weights: torch.Tensor | None = None,
         x0: torch.Tensor | None = None,
     ) -> torch.Tensor:
+        y = _real_data(A_op, y)
         lam = self.log_lam.exp().to(y.dtype)
         prob = _build(A_op, y, lam, weights, self.differencing, self.gram, self.n_iter, self.background)
         s0 = (1 / (_MARGIN * prob.lipschitz(self.sqnorm_rtol))).to(y.dtype)

@@ -127,8 +127,16 @@ def _setup(geometry, quadrature, wall, emitter, dtype, device) -> _Setup:
         pixel = geometry.wall.pixel_size
     else:
         xs, zs = (torch.as_tensor(t, dtype=dtype, device=device) for t in wall)
-        check_shape(xs, [geometry.wall.resolution[1]], "wall x samples")
-        check_shape(zs, [geometry.wall.resolution[0]], "wall z samples")
+        for v, n, name, sign in ((xs, 1, "x", 1), (zs, 0, "z", -1)):
+            check_shape(v, [geometry.wall.resolution[n]], f"wall {name} samples")
+            check_finite(v, f"wall {name} samples")
+            if len(v) < 2 or not bool((sign * v.diff() > 0).all()):
+                order = (
+                    "increasing (column 0 at the smallest x)" if sign > 0 else "decreasing (row 0 at the top)"
+                )
+                raise PeriscopeError(
+                    f"wall {name} samples: expected at least 2, strictly {order}, got {v.tolist()[:6]}"
+                )
         pixel = (
             float((zs[0] - zs[-1]).abs()) / max(len(zs) - 1, 1),
             float((xs[-1] - xs[0]).abs()) / max(len(xs) - 1, 1),
@@ -155,7 +163,7 @@ def _posed(occluder: Occluder | None, pose, setup: _Setup, dtype, device):
         raise PeriscopeError(f"occluder: expected an Occluder, got {type(occluder).__name__}")
     if pose is None:
         raise PeriscopeError("pose: required with an occluder, expected shape (B, 3) or (B, 6)")
-    pose = check_pose(torch.as_tensor(pose) if not isinstance(pose, torch.Tensor) else pose)
+    pose = check_pose(pose)  # a list: float64 first, then the working dtype
     pose = pose.to(dtype=dtype, device=device)
     V = occluder.vertices(pose)
     check_between(V, setup.geometry.depth)
@@ -342,6 +350,8 @@ def _check_mode(visibility: str, width: float):
 
 def _dtype_of(pose, dtype):
     if dtype is not None:
+        if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+            raise PeriscopeError(f"dtype: expected a floating-point torch.dtype, got {dtype!r}")
         return dtype
     if isinstance(pose, torch.Tensor) and pose.is_floating_point():
         return pose.dtype
@@ -576,7 +586,7 @@ def _apply(setup, occluder, pose, V, mode, width, x, adjoint: bool):
         return free
     f = x.flatten(-2)
     Vb = V.expand(x.shape[0], -1, -1, -1) if V.shape[0] != x.shape[0] else V
-    return (free - _shadow_general(setup, Vb, mode, width, f, _edge_axes(occluder, pose))).clamp_min(0)
+    return free - _shadow_general(setup, Vb, mode, width, f, _edge_axes(occluder, pose))
 
 
 def render(
@@ -647,7 +657,7 @@ class Transport(nn.Module):
         super().__init__()
         self.geometry, self.occluder = geometry, occluder
         self.visibility, self.width = visibility, _check_mode(visibility, width)
-        self.dtype = dtype
+        self.dtype = _dtype_of(None, dtype)
         self._setup = _setup(geometry, quadrature, wall, emitter, dtype, torch.device(device or "cpu"))
 
     def extra_repr(self) -> str:
@@ -662,23 +672,25 @@ class Transport(nn.Module):
     def _pose(self, pose):
         return _posed(self.occluder, pose, self._setup, self.dtype, self._setup.xs.device)
 
+    def _width(self, mode, width):
+        return _check_mode(mode, self.width if width is None else width)
+
     def matrix(self, pose=None, *, visibility=None, width=None) -> torch.Tensor:
         pose, V = self._pose(pose)
         mode = visibility or self.visibility
-        return _matrix(self._setup, self.occluder, pose, V, mode, _check_mode(mode, width or self.width))
+        return _matrix(self._setup, self.occluder, pose, V, mode, self._width(mode, width))
 
     def operator(self, pose=None, *, visibility=None, width=None, rtol=None) -> LinearOperator:
         """A(theta) at fixed poses as a linear operator (see :func:`transport_operator`)."""
         pose, V = self._pose(pose)
         mode = visibility or self.visibility
-        return _operator(
-            self._setup, self.occluder, pose, V, mode, _check_mode(mode, width or self.width), rtol
-        )
+        return _operator(self._setup, self.occluder, pose, V, mode, self._width(mode, width), rtol)
 
     def forward(self, scene: torch.Tensor, pose=None) -> torch.Tensor:
         pose, V = self._pose(pose)
         _scene_pose(scene, pose)
         check_shape(scene, ["B", "C", *self.geometry.scene.resolution], "scene")
+        check_finite(scene, "scene")
         return _apply(
             self._setup, self.occluder, pose, V, self.visibility, self.width, scene.to(self.dtype), False
         )
@@ -687,6 +699,7 @@ class Transport(nn.Module):
         pose, V = self._pose(pose)
         _scene_pose(photo, pose, "photo")
         check_shape(photo, ["B", "C", *self.geometry.wall.resolution], "photo")
+        check_finite(photo, "photo")
         return _apply(
             self._setup, self.occluder, pose, V, self.visibility, self.width, photo.to(self.dtype), True
         )

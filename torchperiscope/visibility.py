@@ -27,7 +27,9 @@ __all__ = ["project", "edge_lines", "edge_coverage", "shadow", "visibility", "ch
 
 
 def check_between(vertices: torch.Tensor, depth: float, name: str = "occluder") -> None:
-    """Raise unless every vertex has 0 < y < depth (between the scene plane and the wall)."""
+    """Raise unless every vertex is finite with 0 < y < depth (between the scene plane and the wall)."""
+    if not bool(torch.isfinite(vertices).all()):
+        raise PeriscopeError(f"{name}: posed vertices are not finite (pose rotation too large?)")
     y = vertices[..., 1]
     if bool((y <= 0).any()) or bool((y >= depth).any()):
         lo, hi = float(y.detach().min()), float(y.detach().max())
@@ -76,11 +78,11 @@ def edge_lines(proj: torch.Tensor, eps: float = 1e-9):
 
 
 def edge_coverage(s: torch.Tensor, width: float) -> torch.Tensor:
-    """Fraction of a one-pixel box covered by a logistic edge of scale ``width`` (pixels) whose
+    """Fraction of a one-pixel box covered by a logistic edge of scale ``width`` (pixels, > 0) whose
     inside starts ``s`` pixels before the box centre (``s > 0``: the centre is inside):
     ``int_{-1/2}^{1/2} sigmoid((s + t) / width) dt``, smooth, in [0, 1], ``c(s) + c(-s) = 1``;
     ``width -> 0`` gives ``clamp(s + 1/2, 0, 1)``. Evaluated on the outer side only (no cancellation)."""
-    tau = float(width)
+    tau = check_positive(width, "width")
 
     def outer(t):  # t <= 0
         sp = torch.nn.functional.softplus
