@@ -2,6 +2,8 @@
 colour, rectification and area binning."""
 
 import struct
+import warnings
+import zipfile
 import zlib
 from pathlib import Path
 
@@ -11,7 +13,15 @@ import pytest
 import torch
 
 from torchperiscope._checks import PeriscopeError
-from torchperiscope.camera import _srgb_decode, bin_area, flat_field, load_photo, rectify, subtract_ambient
+from torchperiscope.camera import (
+    _srgb_decode,
+    bin_area,
+    check_frame,
+    flat_field,
+    load_photo,
+    rectify,
+    subtract_ambient,
+)
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 DNG = DATA / "Blackmagic.dng"
@@ -163,6 +173,53 @@ def test_16bit_png_is_refused_not_truncated(tmp_path):
         load_photo(tmp_path / "p16.png")
 
 
+def test_tiff_must_hold_one_rgb_image(tmp_path):
+    """Multi-page TIFFs (a thumbnail first, a stack), a RAW file renamed .tif and colour models other
+    than RGB are refused; a 16-bit TIFF named .png is read as the TIFF it is, not cut to 8 bits."""
+    import tifffile
+
+    full = np.full((8, 10, 3), 30000, np.uint16)
+    with tifffile.TiffWriter(tmp_path / "thumb.tif") as tif:
+        tif.write(np.zeros((4, 5, 3), np.uint8), photometric="rgb")
+        tif.write(full, photometric="rgb")
+    with pytest.raises(
+        PeriscopeError,
+        match=r"thumb.tif: expected a TIFF holding one image, found 2 .*pages: 4x5x3 uint8, 8x10x3 uint16\)$",
+    ):
+        load_photo(tmp_path / "thumb.tif")
+    tifffile.imwrite(tmp_path / "stack.tif", np.stack([full, full]), photometric="rgb")
+    with pytest.raises(PeriscopeError, match="stack.tif: expected a TIFF holding one image, found 2"):
+        load_photo(tmp_path / "stack.tif")
+    nef = tmp_path / "nef.tif"
+    nef.write_bytes(_need(NEF).read_bytes())  # a NEF is a TIFF whose first page is an 8-bit preview
+    with pytest.raises(
+        PeriscopeError, match="nef.tif: expected a TIFF holding one image.*give it its RAW suffix"
+    ):
+        load_photo(nef)
+    tifffile.imwrite(tmp_path / "cmyk.tif", np.zeros((8, 10, 4), np.uint8), photometric="separated")
+    with pytest.raises(
+        PeriscopeError, match="cmyk.tif: expected an RGB or RGBA TIFF, found colour model SEPARATED"
+    ):
+        load_photo(tmp_path / "cmyk.tif")
+    tifffile.imwrite(tmp_path / "grey.tif", full[..., 0], photometric="minisblack")
+    with pytest.raises(
+        PeriscopeError, match="grey.tif: expected an RGB or RGBA TIFF, found colour model MINISBLACK"
+    ):
+        load_photo(tmp_path / "grey.tif")
+    tifffile.imwrite(
+        tmp_path / "planar.tif", np.moveaxis(full, -1, 0), photometric="rgb", planarconfig="separate"
+    )
+    assert torch.equal(
+        load_photo(tmp_path / "planar.tif", dtype=torch.float64).image[:, 0, 0],
+        torch.full((3,), 30000 / 65535, dtype=torch.float64),
+    )
+    named = tmp_path / "tiff.png"
+    named.write_bytes((tmp_path / "planar.tif").read_bytes())
+    photo = load_photo(named, dtype=torch.float64)
+    assert photo.meta["format"] == "tiff" and photo.meta["encoding"] == "linear16"
+    assert float(photo.image.max()) == 30000 / 65535
+
+
 def test_unreadable_and_unsupported_files(tmp_path):
     (tmp_path / "bad.jpg").write_bytes(b"garbage")
     with pytest.raises(PeriscopeError, match="bad.jpg: cannot read the image"):
@@ -173,8 +230,48 @@ def test_unreadable_and_unsupported_files(tmp_path):
     with pytest.raises(PeriscopeError, match="absent.npy: no such photo file"):
         load_photo(tmp_path / "absent.npy")
     (tmp_path / "bad.npy").write_bytes(b"garbage")
-    with pytest.raises(PeriscopeError, match="bad.npy: cannot read the array"):
+    with pytest.raises(PeriscopeError, match="bad.npy: not a NumPy file"):
         load_photo(tmp_path / "bad.npy")
+    with pytest.raises(PeriscopeError, match=r"empty.npy: empty image \(0 x 5 pixels\)"):
+        load_photo(_save_npy(tmp_path / "empty.npy", np.zeros((0, 5, 3))))
+    (tmp_path / "nan.pfm").write_bytes(b"PF\n2 2\nnan\n" + bytes(48))
+    with pytest.raises(PeriscopeError, match=r"nan.pfm: bad Portable Float Map header \(2 x 2, scale nan\)"):
+        load_photo(tmp_path / "nan.pfm")
+
+
+def test_corrupt_and_oversized_array_files(tmp_path):
+    """A corrupt or truncated .npz, and .npy headers declaring more data than the file holds or an
+    absurd size, are refused naming the file, before any allocation."""
+    np.savez(tmp_path / "p.npz", image=np.ones((8, 9, 3)))
+    data = bytearray((tmp_path / "p.npz").read_bytes())
+    data[200] ^= 0xFF  # inside the stored (uncompressed) array: its CRC no longer matches
+    (tmp_path / "crc.npz").write_bytes(bytes(data))
+    with pytest.raises(PeriscopeError, match=r"crc.npz: cannot read the array \(BadZipFile: Bad CRC-32"):
+        load_photo(tmp_path / "crc.npz")
+    (tmp_path / "cut.npz").write_bytes(bytes(data[: len(data) // 2]))
+    with pytest.raises(PeriscopeError, match=r"cut.npz: cannot read the array \(BadZipFile"):
+        load_photo(tmp_path / "cut.npz")
+    cut = _save_npy(tmp_path / "cut.npy", np.ones((8, 9, 3)))
+    cut.write_bytes(cut.read_bytes()[:-8])
+    with pytest.raises(
+        PeriscopeError,
+        match=r"cut.npy: truncated array: the header declares \(8, 9, 3\) float64 \(1728 bytes\), the file "
+        r"holds 1720",
+    ):
+        load_photo(cut)
+    with open(tmp_path / "huge.npy", "wb") as f:
+        header = {"descr": "<f4", "fortran_order": False, "shape": (100000, 100000, 3)}
+        np.lib.format.write_array_header_1_0(f, header)
+        f.write(bytes(100))
+    with pytest.raises(
+        PeriscopeError,
+        match=r"huge.npy: the header declares a \(100000, 100000, 3\) float32 array of 112 GiB",
+    ):
+        load_photo(tmp_path / "huge.npy")
+    with zipfile.ZipFile(tmp_path / "huge.npz", "w") as z:
+        z.writestr("image.npy", (tmp_path / "huge.npy").read_bytes())
+    with pytest.raises(PeriscopeError, match=r"huge.npz: 'image': the header declares .* 112 GiB"):
+        load_photo(tmp_path / "huge.npz")
 
 
 # ---------------------------------------------------------------- arrays
@@ -268,7 +365,7 @@ def test_mat_refusals(tmp_path):
     with pytest.raises(PeriscopeError, match="nan.mat: 'image': expected finite values, found 1 NaN"):
         load_photo(tmp_path / "nan.mat")
     scipy.io.savemat(tmp_path / "dark.mat", dict(image=np.ones((4, 6)), shutter_speed=0.0))
-    with pytest.raises(PeriscopeError, match="dark.mat: expected a positive shutter_speed"):
+    with pytest.raises(PeriscopeError, match="dark.mat: expected 'shutter_speed' to be one positive number"):
         load_photo(tmp_path / "dark.mat")
     with pytest.raises(
         PeriscopeError, match=r"two.mat: expected a numeric image array named 'c', found \['a', 'b'\]"
@@ -282,6 +379,62 @@ def test_mat_refusals(tmp_path):
     (tmp_path / "junk.mat").write_bytes(b"MATLAB 5.0 MAT-file" + bytes(range(256)) * 3)
     with pytest.raises(PeriscopeError, match="junk.mat: cannot read the MATLAB file"):
         load_photo(tmp_path / "junk.mat")
+
+
+def test_mat_exposure_fields_must_be_positive_numbers(tmp_path):
+    import scipy.io
+
+    mosaic = np.ones((4, 6))
+    for value, found in [
+        (0.0, "0.0"),
+        (np.array([0.5, 0.25]), r"a float64 array of shape \(1, 2\)"),
+        ("0.5", "text '0.5'"),
+    ]:
+        scipy.io.savemat(tmp_path / "s.mat", dict(image=mosaic, shutter_speed=value, iterations=2.0))
+        with pytest.raises(
+            PeriscopeError, match=f"s.mat: expected 'shutter_speed' to be one positive number, found {found}"
+        ):
+            load_photo(tmp_path / "s.mat")
+    scipy.io.savemat(tmp_path / "i.mat", dict(image=mosaic, shutter_speed=0.5, iterations=0.0))
+    with pytest.raises(
+        PeriscopeError, match="i.mat: expected 'iterations' to be one positive number, found 0.0"
+    ):
+        load_photo(tmp_path / "i.mat")
+
+
+def test_mat_grayscale_image_is_not_a_mosaic_when_asked(tmp_path):
+    """``mosaic=False`` reads a 2-D array as a grayscale image (a ground-truth scene), R = G = B."""
+    import scipy.io
+
+    truth = np.arange(20.0).reshape(4, 5) / 20
+    scipy.io.savemat(tmp_path / "t.mat", dict(image=np.ones((6, 6)), ground_truth=truth))
+    photo = load_photo(tmp_path / "t.mat", variable=("ground_truth",), mosaic=False, dtype=torch.float64)
+    assert photo.meta["encoding"] == "float" and photo.meta["variable"] == "ground_truth"
+    assert torch.equal(photo.image, torch.from_numpy(truth).expand(3, -1, -1))
+    assert tuple(load_photo(tmp_path / "t.mat").image.shape) == (3, 3, 3)  # the photo: a mosaic
+
+
+def test_mat_unusable_image_and_plain_hdf5_messages(tmp_path):
+    import h5py
+    import scipy.io
+
+    rgb = np.ones((6, 5, 3))
+    for value, found in [
+        (rgb[None], r"a float64 array of shape \(1, 6, 5, 3\)"),
+        (rgb[:1, :, 0], r"a float64 array of shape \(1, 5\)"),
+        (rgb.astype(np.complex64), r"a complex array of shape \(6, 5, 3\)"),
+        ({"a": rgb}, r"a struct array of shape \(1, 1\)"),
+    ]:
+        scipy.io.savemat(tmp_path / "m.mat", dict(image=value))
+        with pytest.raises(
+            PeriscopeError,
+            match=f"m.mat: expected 'image' to be a real 2-D .* array of at least 2 x 2, found {found}$",
+        ):
+            load_photo(tmp_path / "m.mat")
+    with h5py.File(tmp_path / "plain.mat", "w") as f:
+        f["image"] = rgb
+    with pytest.raises(PeriscopeError, match="plain.mat: not a MATLAB file but plain HDF5"):
+        load_photo(tmp_path / "plain.mat")
 
 
 # ---------------------------------------------------------------- renders
@@ -475,6 +628,53 @@ def test_corners_outside_the_photo_leave_no_valid_pixel(tmp_path):
     f = _save_npy(tmp_path / "p.npy", np.ones((9, 11, 3)))
     with pytest.raises(PeriscopeError, match="p.npy: no valid pixel left after rectification and binning"):
         load_photo(f, corners=[[100, 100], [110, 100], [110, 110], [100, 110]])
+
+
+def test_fov_mostly_outside_the_photo_warns_and_far_corners_are_refused(tmp_path):
+    f = _save_npy(tmp_path / "p.npy", np.ones((20, 20, 3)))
+    with pytest.warns(
+        UserWarning, match=r"p.npy: only 40.1% of the rectified FOV lies inside the 20 x 20 photo"
+    ):
+        photo = load_photo(f, corners=[[0, 0], [30, 0], [30, 30], [0, 30]])
+    assert photo.meta["inside_fraction"] == pytest.approx((19 / 30) ** 2) == photo.meta["valid_fraction"]
+    with pytest.warns(UserWarning, match=r"only 40.1% of the rectified FOV .* \(warned below 50%\)"):
+        rectify(torch.ones(3, 20, 20), None, [[0, 0], [30, 0], [30, 30], [0, 30]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert load_photo(f, corners=[[0, 0], [19, 0], [19, 19], [0, 19]]).meta["inside_fraction"] == 1.0
+    with pytest.raises(
+        PeriscopeError,
+        match=r"corners: an edge of the FOV is 1e\+07 pixels long, more than twice the photo's longer "
+        r"side \(20\)",
+    ):
+        load_photo(f, corners=[[0, 0], [1e7, 0], [1e7, 1e7], [0, 1e7]])
+
+
+def test_binning_to_another_aspect_ratio_warns(tmp_path):
+    f = _save_npy(tmp_path / "p.npy", np.ones((40, 60, 3)))
+    with pytest.warns(
+        UserWarning,
+        match=r"p.npy: binning the 40 x 60 photo to 10 x 10 changes its aspect ratio by a factor 1.5 "
+        r"\(warned above 1.05\).*give corners",
+    ):
+        load_photo(f, resolution=(10, 10))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_photo(f, resolution=(10, 15))
+        load_photo(f, resolution=(21, 30))  # within 5 %
+        load_photo(f, resolution=(10, 10), corners=[[0, 0], [39, 0], [39, 39], [0, 39]])  # the FOV chosen
+
+
+def test_frames_must_have_the_photos_native_size(tmp_path):
+    """An ambient or flat frame of another native size is refused even when binning would match."""
+    photo = load_photo(_save_npy(tmp_path / "p.npy", np.ones((12, 12, 3))), resolution=(5, 5))
+    small = load_photo(_save_npy(tmp_path / "a.npy", np.ones((10, 10, 3))), resolution=(5, 5))
+    with pytest.raises(
+        PeriscopeError,
+        match=r"photo.ambient a.npy: native size 10 x 10 differs from the photo's 12 x 12 \(.*p.npy\)",
+    ):
+        check_frame(photo, small, "photo.ambient a.npy")
+    check_frame(photo, load_photo(tmp_path / "p.npy", resolution=(5, 5)), "photo.flat")
 
 
 def test_subtract_ambient_frame():

@@ -7,7 +7,9 @@ Row 0 is the top of the camera's field of view, column 0 its smallest x.
 Processing order: decode (per format, below) -> white balance -> camera matrix -> negative values
 clipped to 0 (count in ``meta["negative_fraction"]``: black-level noise and colour matrices produce
 them; clipping is the conventional, slightly biased choice) -> rectification from the FOV corners
--> area binning to ``resolution``.
+-> area binning to ``resolution``. A warning is given when less than half (``INSIDE_MIN``) of the
+rectified FOV lies inside the photo, and, without corners, when binning to ``resolution`` changes
+the aspect ratio by more than 5 % (``ASPECT_TOLERANCE``).
 
 Formats (by file suffix):
 
@@ -21,14 +23,20 @@ Formats (by file suffix):
   65535); uint8 is sRGB-encoded (decoded with colour-science, with a warning: 8 bits lose the
   penumbra's faint contrast); float TIFF is linear as stored. 16-bit PNG is refused (Pillow reduces
   16-bit RGB PNG to 8 bits). RGBA drops the alpha channel. Integer data are masked at ``saturation``.
+  The file's content, not its suffix, picks the reader. A TIFF must hold one RGB image: several
+  pages or sub-images (a stack, a thumbnail, a camera RAW renamed .tif) and other colour models
+  (grayscale, CMYK, palette, CFA mosaic) are refused.
 - ``.npy``/``.npz`` float arrays, linear as stored, (H, W, 3) or (3, H, W) (channels-last wins when
-  both fit); an ``.npz`` must hold one array or one named ``image``.
+  both fit); an ``.npz`` must hold one array or one named ``image``. A header declaring more than
+  ``MAX_ARRAY_BYTES`` (4 GiB) or more data than the file holds is refused before reading.
 - ``.mat`` (MATLAB v4-v7, or v7.3 through h5py): the variable ``image`` or the file's one numeric
   image array (or the one ``variable`` names). 2-D: an RGGB Bayer mosaic, binned as RAW is (the
-  published experiments' files: ``image``, ``shutter_speed``, ``iterations``); 3-D: RGB. Integer
-  data scaled by their type's full range and masked at ``saturation`` (3-D uint8 sRGB-decoded),
-  float data linear as stored; divided by ``shutter_speed`` x ``iterations`` (or
-  ``averaged_iterations``) when the file has them.
+  published experiments' files: ``image``, ``shutter_speed``, ``iterations``), or with
+  ``mosaic=False`` a grayscale image (R = G = B); 3-D: RGB. Integer data scaled by their type's
+  full range and masked at ``saturation`` (3-D uint8 sRGB-decoded), float data linear as stored;
+  divided by ``shutter_speed`` x ``iterations`` (or ``averaged_iterations``) when the file has
+  them (each must be one positive number). A plain HDF5 file without MATLAB's v7.3 header is
+  refused (its array order is unknown).
 - renders: OpenEXR ``.exr`` (half or float; the RGB or RGBA channels of the first part's data
   window, or of its one RGB layer, or of the layer named ``Combined`` when there are several, as
   Blender writes them; alpha dropped) and ``.pfm`` (Portable Float Map, colour ``PF``, rows stored
@@ -40,7 +48,7 @@ saturated; NaN or Inf is refused with the count.
 Example:
     >>> import numpy as np, tempfile, pathlib
     >>> f = pathlib.Path(tempfile.mkdtemp()) / "p.npy"
-    >>> np.save(f, np.ones((37, 31, 3)))
+    >>> np.save(f, np.ones((35, 49, 3)))
     >>> photo = load_photo(f, resolution=(5, 7))
     >>> tuple(photo.image.shape), bool(photo.valid.all()), photo.meta["format"]
     ((3, 5, 7), True, 'npy')
@@ -48,7 +56,10 @@ Example:
 
 from __future__ import annotations
 
+import math
 import warnings
+import zipfile
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,7 +71,16 @@ import torch
 from torchperiscope._checks import PeriscopeError, check_finite, check_shape
 from torchperiscope.geometry import area_matrix
 
-__all__ = ["Photo", "load_photo", "subtract_ambient", "flat_field", "rectify", "bin_area", "RAW_SUFFIXES"]
+__all__ = [
+    "Photo",
+    "load_photo",
+    "check_frame",
+    "subtract_ambient",
+    "flat_field",
+    "rectify",
+    "bin_area",
+    "RAW_SUFFIXES",
+]
 
 RAW_SUFFIXES = frozenset(
     ".dng .nef .nrw .cr2 .cr3 .crw .arw .srf .sr2 .raf .orf .rw2 .pef .srw .3fr .iiq .erf .kdc .dcr "
@@ -68,6 +88,9 @@ RAW_SUFFIXES = frozenset(
 )
 _IMAGE_SUFFIXES = {".tif": "tiff", ".tiff": "tiff", ".png": "png", ".jpg": "jpeg", ".jpeg": "jpeg"}
 _VALID_FRACTION = 0.999  # a resampled pixel is valid when at least this fraction of it is valid
+INSIDE_MIN = 0.5  # warn when less than this fraction of the rectified FOV lies inside the photo
+ASPECT_TOLERANCE = 1.05  # warn when binning without corners stretches the aspect ratio more than this
+MAX_ARRAY_BYTES = 4 * 2**30  # .npy/.npz arrays declaring more are refused (a corrupt header, no photo)
 _EIGHT_BIT_WARNING = (
     "8-bit sRGB input: quantization loses the penumbra's faint contrast; prefer RAW or 16-bit"
 )
@@ -92,6 +115,7 @@ def load_photo(
     saturation: float = 0.98,
     dtype: torch.dtype = torch.float32,
     variable: str | Sequence[str] | None = None,
+    mosaic: bool = True,
 ) -> Photo:
     """Load a photo of the wall as linear RGB (see the module docstring for formats and order).
 
@@ -108,6 +132,8 @@ def load_photo(
         dtype: floating dtype of ``image``.
         variable: a ``.mat`` file's variable to read; a sequence: the first of these names that the
             file holds, else the default (``image`` or the file's one numeric image array).
+        mosaic: a ``.mat`` file's 2-D array is an RGGB Bayer mosaic (True) or a grayscale image
+            (False, e.g. a ground-truth scene).
 
     Returns:
         :class:`Photo` with ``meta`` keys ``path``, ``format``, ``encoding``, ``native_shape``,
@@ -115,11 +141,12 @@ def load_photo(
         ``shape``, ``warnings`` and, when they apply, ``bayer_pattern``, ``black_level``,
         ``white_level``, ``exposure_time``, ``iso``, ``frames``, ``exposure_factor``, ``variable``
         (MATLAB), ``white_balance``,
-        ``camera_matrix``, ``corners``, ``rectified_shape``, ``cropped_to_even``, ``channels`` (EXR).
+        ``camera_matrix``, ``corners``, ``rectified_shape``, ``inside_fraction`` (the fraction of the
+        rectified FOV inside the photo), ``cropped_to_even``, ``channels`` (EXR).
 
     Raises:
         PeriscopeError: unreadable, unsupported or corrupt file (named), NaN/Inf, wrong array
-            shape, every pixel saturated, bad arguments.
+            shape, empty image, every pixel saturated, corners far outside the photo, bad arguments.
     """
     path = Path(path)
     if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
@@ -141,7 +168,7 @@ def load_photo(
     elif suffix in (".npy", ".npz"):
         image, valid = _read_array(path, meta)
     elif suffix == ".mat":
-        image, valid = _read_mat(path, float(saturation), meta, variable)
+        image, valid = _read_mat(path, float(saturation), meta, variable, mosaic)
     elif suffix in _RENDER_READERS:
         image, valid = _float_image(_RENDER_READERS[suffix](path, meta), path, meta)
     else:
@@ -152,6 +179,8 @@ def load_photo(
             f"{path}: unsupported photo format {suffix!r}; expected one of {' '.join(supported)}"
         )
     meta["native_shape"] = list(image.shape[-2:])
+    if image.numel() == 0:
+        raise PeriscopeError(f"{path}: empty image ({image.shape[-2]} x {image.shape[-1]} pixels)")
     meta["saturated_fraction"] = float((~valid).double().mean())
     if not bool(valid.any()):
         raise PeriscopeError(f"{path}: every pixel is saturated (>= {saturation} of full scale)")
@@ -170,14 +199,25 @@ def load_photo(
     image = image.clamp_min(0.0)
 
     if corners is not None:
-        image, valid = rectify(image, valid, corners)
+        image, valid, inside = _rectify(image, valid, corners)
         meta["corners"] = [[float(v) for v in c] for c in corners]
         meta["rectified_shape"] = list(image.shape[-2:])
+        meta["inside_fraction"] = inside
+        if inside < INSIDE_MIN:
+            meta["warnings"].append(_outside_message(inside, meta["native_shape"]))
     if resolution is not None:
-        if resolution[0] > image.shape[-2] or resolution[1] > image.shape[-1]:
+        (h, w), (hh, ww) = resolution, image.shape[-2:]
+        if h > hh or w > ww:
             raise PeriscopeError(
-                f"{path}: resolution {tuple(resolution)} exceeds the photo's {tuple(image.shape[-2:])} "
+                f"{path}: resolution {tuple(resolution)} exceeds the photo's {(hh, ww)} "
                 "(binning cannot upsample)"
+            )
+        stretch = (w / h) / (ww / hh)
+        if corners is None and max(stretch, 1 / stretch) > ASPECT_TOLERANCE:
+            meta["warnings"].append(
+                f"binning the {hh} x {ww} photo to {h} x {w} changes its aspect ratio by a factor "
+                f"{max(stretch, 1 / stretch):.3g} (warned above {ASPECT_TOLERANCE}): the whole photo is "
+                "taken as the FOV; give corners to select the wall's FOV"
             )
         image, valid = bin_area(image, valid, resolution)
     if not bool(valid.any()):
@@ -199,11 +239,30 @@ def rectify(
     ``round(max(top, bottom edge length))`` columns and ``round(max(left, right))`` rows; its pixel
     cells tile the quadrilateral exactly (output corner (-0.5, -0.5) <- top-left corner). Bilinear
     sampling; ``valid`` (1, H, W) bool (None = all valid) is warped bilinearly and thresholded at
-    0.999, so pixels touching invalid ones or lying outside the photo are invalid.
+    0.999, so pixels touching invalid ones or lying outside the photo are invalid. Warns when less
+    than ``INSIDE_MIN`` of the output lies inside the photo; refuses corners making an edge longer
+    than twice the photo's longer side.
 
     Returns:
         (image (C, h, w), valid (1, h, w) bool).
     """
+    out, v, inside = _rectify(image, valid, corners)
+    if inside < INSIDE_MIN:
+        warnings.warn(_outside_message(inside, list(image.shape[-2:])), UserWarning, stacklevel=2)
+    return out, v
+
+
+def _outside_message(inside: float, shape: list[int]) -> str:
+    return (
+        f"only {inside:.1%} of the rectified FOV lies inside the {shape[0]} x {shape[1]} photo (warned "
+        f"below {INSIDE_MIN:.0%}); the rest is invalid: check the corners"
+    )
+
+
+def _rectify(
+    image: torch.Tensor, valid: torch.Tensor | None, corners: Sequence[Sequence[float]]
+) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """:func:`rectify`, and the fraction of the output inside the photo."""
     from kornia.geometry.transform import get_perspective_transform, warp_perspective
 
     dims = check_shape(image, ["C", "H", "W"], "image")
@@ -217,14 +276,22 @@ def rectify(
             f"bottom-left (x = column, y = row), got {c.tolist()}"
         )
     lengths = edges.norm(dim=1)  # top, right, bottom, left
+    longest = max(dims["H"], dims["W"])
+    if float(lengths.max()) > 2 * longest:
+        raise PeriscopeError(
+            f"corners: an edge of the FOV is {float(lengths.max()):.4g} pixels long, more than twice the "
+            f"photo's longer side ({longest}): expected corners on or near the {dims['H']} x {dims['W']} "
+            f"photo, got {c.tolist()}"
+        )
     w = max(1, round(float(torch.maximum(lengths[0], lengths[2]))))
     h = max(1, round(float(torch.maximum(lengths[1], lengths[3]))))
     dst = c.new_tensor([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
     m = get_perspective_transform(c[None], dst[None]).to(image.dtype)
     kwargs = {"mode": "bilinear", "padding_mode": "zeros", "align_corners": True}
     out = warp_perspective(image[None], m, (h, w), **kwargs)[0]
-    v = warp_perspective(valid[None].to(image.dtype), m, (h, w), **kwargs)[0]
-    return out, v >= _VALID_FRACTION
+    masks = torch.cat([valid, torch.ones_like(valid)])[None].to(image.dtype)  # valid, inside the photo
+    masks = warp_perspective(masks, m, (h, w), **kwargs)[0] >= _VALID_FRACTION
+    return out, masks[:1], float(masks[1].double().mean())
 
 
 def bin_area(
@@ -361,22 +428,29 @@ def _bin_bayer(
 
 
 # ---------------------------------------------------------------- TIFF / PNG / JPEG
+_IMAGE_MAGIC = {b"II*\0": "tiff", b"MM\0*": "tiff", b"II+\0": "tiff", b"MM\0+": "tiff"}
+_IMAGE_MAGIC |= {b"\x89PNG\r\n\x1a\n": "png", b"\xff\xd8\xff": "jpeg"}
+
+
 def _read_image(
     path: Path, kind: str, saturation: float, meta: dict[str, Any]
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    if kind == "png" and _png_bit_depth(path) == 16:
+    with open(path, "rb") as f:
+        head = f.read(25)
+    kind = next((k for magic, k in _IMAGE_MAGIC.items() if head.startswith(magic)), kind)  # not the suffix
+    if kind == "png" and head[12:16] == b"IHDR" and head[24] == 16:
         raise PeriscopeError(
             f"{path}: 16-bit PNG is not supported (Pillow reduces 16-bit RGB to 8 bits); save a 16-bit TIFF"
         )
     try:
         if kind == "tiff":
-            import tifffile
-
-            arr = tifffile.imread(path)
+            arr = _read_tiff(path)
         else:
             import imageio.v3 as iio
 
             arr = iio.imread(path, plugin="pillow")
+    except PeriscopeError:
+        raise
     except Exception as e:  # readers raise many types (OSError, ValueError, TiffFileError, ...)
         raise PeriscopeError(f"{path}: cannot read the image ({type(e).__name__}: {e})") from None
     arr = np.asarray(arr)
@@ -398,13 +472,28 @@ def _read_image(
     return image, ~(image >= saturation).any(dim=0, keepdim=True)
 
 
-def _png_bit_depth(path: Path) -> int | None:
-    """Bit depth from the PNG header, None when the file does not start like a PNG."""
-    with open(path, "rb") as f:
-        head = f.read(25)
-    if len(head) < 25 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
-        return None
-    return head[24]
+def _read_tiff(path: Path) -> np.ndarray:
+    """(H, W, 3 or 4) from a TIFF holding one RGB image (no other page or sub-image)."""
+    import tifffile
+
+    with tifffile.TiffFile(path) as tif:
+        page, n = tif.pages[0], len(tif.pages) + len(tif.pages[0].subifds or ())
+        raw = page.is_reduced or page.subifds or page.photometric == tifffile.PHOTOMETRIC.CFA
+        hint = "; a camera RAW file? give it its RAW suffix (.nef, .dng, ...)" if raw else ""
+        if n > 1:
+            sizes = ", ".join(f"{'x'.join(map(str, p.shape))} {p.dtype}" for p in tif.pages[:4])
+            raise PeriscopeError(
+                f"{path}: expected a TIFF holding one image, found {n} (pages and sub-images; pages: "
+                f"{sizes}{', ...' if len(tif.pages) > 4 else ''}){hint}"
+            )
+        model = getattr(page.photometric, "name", page.photometric)
+        if page.photometric != tifffile.PHOTOMETRIC.RGB or page.samplesperpixel not in (3, 4):
+            raise PeriscopeError(
+                f"{path}: expected an RGB or RGBA TIFF, found colour model {model} with "
+                f"{page.samplesperpixel} samples per pixel{hint}"
+            )
+        arr = page.asarray()
+        return np.moveaxis(arr, 0, -1) if page.planarconfig == tifffile.PLANARCONFIG.SEPARATE else arr
 
 
 def _srgb_decode(v: np.ndarray) -> np.ndarray:
@@ -416,23 +505,53 @@ def _srgb_decode(v: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------- arrays
 def _read_array(path: Path, meta: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+    with open(path, "rb") as f:
+        head = f.read(6)
     try:
-        loaded = np.load(path, allow_pickle=False)
-    except (OSError, ValueError, EOFError) as e:
+        if head == b"\x93NUMPY":
+            with open(path, "rb") as f:
+                arr = _read_npy(f, path.stat().st_size, str(path))
+            meta["format"] = "npy"
+        elif head.startswith(b"PK"):
+            with zipfile.ZipFile(path) as z:
+                members = {m.removesuffix(".npy"): m for m in z.namelist()}
+                names = list(members)
+                if "image" not in names and len(names) != 1:
+                    raise PeriscopeError(f"{path}: expected one array or one named 'image', found {names}")
+                name = "image" if "image" in names else names[0]
+                with z.open(members[name]) as f:
+                    arr = _read_npy(f, z.getinfo(members[name]).file_size, f"{path}: '{name}'")
+            meta["format"] = "npz"
+        else:
+            raise PeriscopeError(f"{path}: not a NumPy file (no .npy magic string, not an .npz archive)")
+    except PeriscopeError:
+        raise
+    except (OSError, ValueError, EOFError, RuntimeError, zipfile.BadZipFile, zlib.error) as e:
         raise PeriscopeError(f"{path}: cannot read the array ({type(e).__name__}: {e})") from None
-    if isinstance(loaded, np.lib.npyio.NpzFile):
-        with loaded:
-            names = list(loaded.files)
-            if "image" not in names and len(names) != 1:
-                raise PeriscopeError(f"{path}: expected one array or one named 'image', found {names}")
-            arr = loaded["image" if "image" in names else names[0]]
-        meta["format"] = "npz"
-    else:
-        arr = loaded
-        meta["format"] = "npy"
     if not np.issubdtype(arr.dtype, np.floating):
         raise PeriscopeError(f"{path}: expected a float array, got dtype {arr.dtype}")
     return _float_image(arr, path, meta)
+
+
+def _read_npy(f, size: int, name: str) -> np.ndarray:
+    """The array of an open ``.npy`` stream of ``size`` bytes, its header checked before reading:
+    at most ``MAX_ARRAY_BYTES``, and no more data than the stream holds."""
+    fmt = np.lib.format
+    version = fmt.read_magic(f)
+    shape, _, dtype = (fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0)(f)
+    nbytes, left = math.prod(shape) * dtype.itemsize, size - f.tell()
+    if nbytes > MAX_ARRAY_BYTES:
+        raise PeriscopeError(
+            f"{name}: the header declares a {shape} {dtype} array of {nbytes / 2**30:.3g} GiB, more than "
+            f"the {MAX_ARRAY_BYTES / 2**30:g} GiB read"
+        )
+    if nbytes > left:
+        raise PeriscopeError(
+            f"{name}: truncated array: the header declares {shape} {dtype} ({nbytes} bytes), the file "
+            f"holds {left} bytes of data"
+        )
+    f.seek(0)
+    return fmt.read_array(f, allow_pickle=False)
 
 
 def _float_image(arr: np.ndarray, path: Path, meta: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -445,33 +564,46 @@ def _float_image(arr: np.ndarray, path: Path, meta: dict[str, Any]) -> tuple[tor
 
 # ---------------------------------------------------------------- MATLAB
 def _read_mat(
-    path: Path, saturation: float, meta: dict[str, Any], variable: str | Sequence[str] | None = None
+    path: Path,
+    saturation: float,
+    meta: dict[str, Any],
+    variable: str | Sequence[str] | None = None,
+    mosaic: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """A MATLAB file's ``variable`` (see :func:`load_photo`; by default ``image`` or the file's one
     numeric image array). A 2-D array is an RGGB Bayer mosaic (the published experiments' files),
-    binned 2 x 2 as a RAW file is; a 3-D one RGB. Integer data are scaled by their type's full range
-    and masked at ``saturation`` (3-D uint8 is sRGB-encoded, as in an 8-bit image file); float data
-    are linear as stored. With a scalar ``shutter_speed`` (and ``iterations`` or
-    ``averaged_iterations``) the image is divided by their product, as the published loader
-    normalises exposures."""
+    binned 2 x 2 as a RAW file is, or with ``mosaic`` False a grayscale image; a 3-D one RGB.
+    Integer data are scaled by their type's full range and masked at ``saturation`` (3-D uint8 is
+    sRGB-encoded, as in an 8-bit image file); float data are linear as stored. With
+    ``shutter_speed`` (and ``iterations`` or ``averaged_iterations``), each one positive number,
+    the image is divided by their product, as the published loader normalises exposures."""
     variables = _mat_variables(path)
-    images = [
-        k for k, v in variables.items() if v.dtype.kind in "uif" and v.ndim in (2, 3) and min(v.shape[:2]) > 1
-    ]
+
+    def is_image(v: np.ndarray) -> bool:
+        return v.dtype.kind in "uif" and v.ndim in (2, 3) and min(v.shape[:2]) > 1
+
+    images = [k for k, v in variables.items() if is_image(v)]
     if isinstance(variable, str):
-        if variable not in images:
+        if variable not in variables:
             raise PeriscopeError(
                 f"{path}: expected a numeric image array named {variable!r}, found {sorted(variables)}"
             )
         name = variable
     else:
-        name = next((k for k in variable or () if k in images), None)
-        if name is None and "image" not in images and len(images) != 1:
+        name = next((k for k in variable or () if k in variables), None)
+        if name is None and "image" not in variables and len(images) != 1:
             raise PeriscopeError(
                 f"{path}: expected a variable 'image' or one numeric image array, found {sorted(variables)}"
             )
-        name = name or ("image" if "image" in images else images[0])
+        name = name or ("image" if "image" in variables else images[0])
     arr = variables[name]
+    if not is_image(arr):
+        raise PeriscopeError(
+            f"{path}: expected {name!r} to be a real 2-D (Bayer mosaic) or 3-D (RGB) numeric array of at "
+            f"least 2 x 2, found {_describe(arr)}"
+        )
+    if arr.ndim == 2 and not mosaic:
+        arr = np.repeat(arr[..., None], 3, axis=2)
     full = float(np.iinfo(arr.dtype).max) if arr.dtype.kind in "ui" else None
     if full is None:
         check_finite(torch.from_numpy(arr), f"{path}: '{name}'")
@@ -492,19 +624,31 @@ def _read_mat(
             image = torch.from_numpy(_srgb_decode(image.numpy()))
     meta["white_level"] = full
 
-    def scalar(key: str) -> float | None:
+    def positive(key: str) -> float | None:
         v = variables.get(key)
-        return float(v.ravel()[0]) if v is not None and v.dtype.kind in "uif" and v.size == 1 else None
+        if v is None:
+            return None
+        x = float(v.ravel()[0]) if v.dtype.kind in "uif" and v.size == 1 else math.nan
+        if not 0 < x < math.inf:
+            raise PeriscopeError(f"{path}: expected {key!r} to be one positive number, found {_describe(v)}")
+        return x
 
-    shutter = scalar("shutter_speed")
-    frames = scalar("averaged_iterations") or scalar("iterations") or 1.0
-    if shutter is not None and not (shutter > 0 and frames > 0):
-        raise PeriscopeError(
-            f"{path}: expected a positive shutter_speed and iterations, got {shutter}, {frames}"
-        )
+    shutter = positive("shutter_speed")
+    averaged, iterations = positive("averaged_iterations"), positive("iterations")
+    frames = averaged or iterations or 1.0
     factor = 1.0 / (shutter * frames) if shutter is not None else 1.0
     meta.update(exposure_time=shutter, frames=frames if shutter is not None else None, exposure_factor=factor)
     return image * factor, ~saturated[None]
+
+
+def _describe(v: np.ndarray) -> str:
+    """A MATLAB variable for a message: its value when one number, else its kind and shape."""
+    if v.dtype.kind in "uif" and v.size == 1:
+        return repr(float(v.ravel()[0]))
+    if v.dtype.kind in "US":
+        return f"text {' '.join(str(t) for t in v.ravel()[:4])!r}"
+    kind = {"c": "complex", "b": "logical", "O": "cell", "V": "struct"}.get(v.dtype.kind, str(v.dtype))
+    return f"a {kind} array of shape {v.shape}"
 
 
 def _mat_variables(path: Path) -> dict[str, np.ndarray]:
@@ -512,6 +656,12 @@ def _mat_variables(path: Path) -> dict[str, np.ndarray]:
     column) order."""
     import scipy.io
 
+    with open(path, "rb") as f:
+        if f.read(8) == b"\x89HDF\r\n\x1a\n":  # v7.3 files start with MATLAB's 512-byte header
+            raise PeriscopeError(
+                f"{path}: not a MATLAB file but plain HDF5 (no MATLAB v7.3 header, so its array order is "
+                "unknown); save it from MATLAB (save -v7.3) or as .npy"
+            )
     try:
         return {k: np.asarray(v) for k, v in scipy.io.loadmat(path).items() if not k.startswith("__")}
     except NotImplementedError:  # scipy: "use HDF reader for matlab v7.3 files"
@@ -580,7 +730,7 @@ def _read_pfm(path: Path, meta: dict[str, Any]) -> np.ndarray:
     if magic != b"PF":
         detail = "grayscale ('Pf'); expected colour 'PF'" if magic == b"Pf" else f"magic {magic[:8]!r}"
         raise PeriscopeError(f"{path}: unsupported Portable Float Map, {detail}")
-    if w < 1 or h < 1 or scale == 0:
+    if w < 1 or h < 1 or not (math.isfinite(scale) and scale != 0):
         raise PeriscopeError(f"{path}: bad Portable Float Map header ({w} x {h}, scale {scale})")
     size = w * h * 3
     if len(data) - pos < 4 * size:
@@ -606,6 +756,18 @@ def _channels_first(arr: np.ndarray, path: Path) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(arr, dtype=np.float64))
 
 
+def check_frame(photo: Photo, frame: Photo, name: str) -> None:
+    """Raise :class:`PeriscopeError` naming ``name`` unless ``frame`` (an ambient or flat-field frame,
+    loaded as the photo) has the photo's native size (before rectification and binning): the same
+    camera and framing, so that the same ``corners`` and ``resolution`` apply to both."""
+    (fh, fw), (ph, pw) = frame.meta["native_shape"], photo.meta["native_shape"]
+    if (fh, fw) != (ph, pw):
+        raise PeriscopeError(
+            f"{name}: native size {fh} x {fw} differs from the photo's {ph} x {pw} ({photo.meta['path']}); "
+            "expected a frame of the same camera and framing"
+        )
+
+
 def subtract_ambient(photo: torch.Tensor, frame: torch.Tensor, name: str = "ambient frame"):
     """``photo - frame`` for a linear photo (..., C, H, W) and its *ambient frame* (the same camera,
     exposure and framing with the hidden scene dark), and the measured signal-to-background ratio
@@ -614,7 +776,7 @@ def subtract_ambient(photo: torch.Tensor, frame: torch.Tensor, name: str = "ambi
     The difference keeps the noise of both (its variance is the sum) but no ambient light, so the
     dark-room model applies (no free background beyond a constant). Raises :class:`PeriscopeError`
     naming ``name`` when the shapes differ or the frame holds as much light as the photo (the scene
-    was not dark, or the two are swapped).
+    was not dark, or the two are swapped). Check loaded frames with :func:`check_frame` first.
     """
     check_shape(frame, list(photo.shape), name)
     check_finite(frame, name)
@@ -645,6 +807,7 @@ def flat_field(
     Returns ``(corrected (C, H, W), valid (1, H, W), info)`` with ``info`` = the flat's gain range
     per channel (``min``, ``max``) and the fraction of pixels it invalidated. Raises
     :class:`PeriscopeError` naming ``name`` when the shapes differ or the frame holds no light.
+    Check a loaded flat with :func:`check_frame` first.
     """
     check_shape(flat, list(photo.shape), name)
     check_finite(flat, name)
