@@ -96,6 +96,9 @@ def test_run_calls_the_pipeline(tmp_path, capsys, stub):
     assert capsys.readouterr().out == f"torchperiscope: report: {out / 'report.html'}\n"
     assert main(["run", D11]) == 2  # no photo and no simulate section
     assert "photo.path: expected a photo to reconstruct or a simulate section" in _one_error_line(capsys)
+    with pytest.raises(SystemExit):  # a blank --out would be the working folder
+        main(["run", SYNTHETIC, "--out", " "])
+    assert "argument --out: expected a path" in capsys.readouterr().err
 
 
 def test_reconstruct_simulate_crb(tmp_path, capsys, stub):

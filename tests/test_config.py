@@ -101,6 +101,11 @@ def test_defaults_and_plain_dict():
         ({"scene": {"resolution": [0, 3]}}, "scene.resolution[0]: expected an integer >= 1, got 0"),
         ({"scene": {"resolution": [2.5, 3]}}, "scene.resolution[0]: expected an integer >= 1, got 2.5"),
         ({"scene": {"resolution": [3]}}, "scene.resolution: expected [rows, columns]"),
+        ({"photo": {"resolution": [1, 32]}}, "photo.resolution[0]: expected an integer >= 3, got 1"),
+        ({"photo": {"resolution": [6, 6]}}, "photo.resolution: expected (rows - 2) x (columns - 2) >= 25"),
+        ({"localize": {"wall_resolution": [2, 16]}}, "localize.wall_resolution[0]: expected an integer >= 3"),
+        ({"localize": {"wall_resolution": [[8, 8], [8, 8], [8, 2]]}}, "localize.wall_resolution[2][1]:"),
+        ({"refine": {"wall_resolutions": [[42, 42], [1, 1]]}}, "refine.wall_resolutions[1][0]: expected"),
         ({"wall": {"depth": -1}}, "wall.depth: expected a finite number > 0, got -1"),
         ({"solver": {"iterations": True}}, "solver.iterations: expected an integer >= 1, got True"),
         ({"solver": {"lam": "abc"}}, "solver.lam: expected a number, got 'abc'"),
@@ -189,6 +194,12 @@ def test_overrides(tmp_path):
         Config.from_dict(apply_overrides({"simulate": {"scene": "builtin:x"}}, ["simulate=null"])).simulate
         is None
     )
+    # a mapping for a section is merged into it, as in a YAML file
+    occluder = {"mesh": "card", "size": 0.05, "search": {"x": [0, 1], "y": [0.1, 0.2], "z": [0, 1]}}
+    out = apply_overrides({"occluder": occluder}, ["occluder={size: 0.06, search: {y: [0.2, 0.3]}}"])
+    assert out["occluder"] == {**occluder, "size": 0.06, "search": {**occluder["search"], "y": [0.2, 0.3]}}
+    assert apply_overrides({}, ["simulate={scene: 'builtin:x'}"]) == {"simulate": {"scene": "builtin:x"}}
+    assert apply_overrides({"occluder": occluder}, ["occluder.search=null"])["occluder"]["search"] is None
 
 
 @pytest.mark.parametrize(
@@ -200,6 +211,9 @@ def test_overrides(tmp_path):
         ("solver.lam", "--set: expected KEY=VALUE, got 'solver.lam'"),
         ("=3", "--set: expected KEY=VALUE"),
         ("solver.lam=[1", "--set solver.lam: cannot read value '[1' as YAML"),
+        ("occluder=null", "occluder: a section, cannot be null (set its keys instead)"),
+        ("occluder.search={x: [0, 1], w: 1}", "occluder.search.w: unknown key"),
+        ("solver={lam: 1, lam: 2}", "--set solver: line 1: duplicate key 'lam' (first on line 1)"),
     ],
 )
 def test_bad_overrides(item, message):
@@ -212,19 +226,24 @@ def test_paths_relative_to_the_config_file(tmp_path, monkeypatch):
     (tmp_path / "data").mkdir()
     (tmp_path / "data" / "photo.npy").write_bytes(b"")
     (tmp_path / "data" / "dark.npy").write_bytes(b"")
+    (tmp_path / "data" / "truth.png").write_bytes(b"")
     (tmp_path / "data" / "part.obj").write_text("v 0 0 0\n")
     (tmp_path / "scene.png").write_bytes(b"")
     cfg_file = tmp_path / "data" / "cfg.yaml"
     cfg_file.write_text(
-        "photo: {path: photo.npy, ambient: dark.npy}\noccluder: {mesh: part.obj}\nsimulate: null\n"
+        "photo: {path: photo.npy, ambient: dark.npy, truth: truth.png}\noccluder: {mesh: part.obj}\n"
+        "simulate: null\noutput: {dir: ~/runs/x}\n"
     )
     sim_file = tmp_path / "data" / "sim.yaml"
     sim_file.write_text("occluder: {mesh: part.obj}\nsimulate: {scene: ../scene.png}\n")
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     monkeypatch.chdir(elsewhere)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
     cfg = load_config(cfg_file)
     assert Path(cfg.photo.path) == tmp_path / "data" / "photo.npy"
+    assert Path(cfg.photo.truth) == tmp_path / "data" / "truth.png"
+    assert cfg.output.dir == str(tmp_path / "home" / "runs" / "x")  # ~ expanded, as input paths are
     assert Path(cfg.photo.ambient) == tmp_path / "data" / "dark.npy"
     assert Path(cfg.occluder.mesh) == tmp_path / "data" / "part.obj"
     assert Path(load_config(sim_file).simulate.scene).resolve() == tmp_path / "scene.png"
@@ -264,6 +283,22 @@ def test_bad_files(tmp_path):
     empty = tmp_path / "empty.yaml"
     empty.write_text("")
     assert load_config(empty) == Config.from_dict({})
+    bad.write_bytes("solver: {lam: 0.1}\n".encode("utf-16"))
+    with pytest.raises(PeriscopeError, match=r"bad.yaml: not UTF-8 text \(invalid start byte at byte 0\)"):
+        load_config(bad)
+
+
+def test_duplicate_keys_are_refused(tmp_path):
+    cfg_file = tmp_path / "dup.yaml"
+    cfg_file.write_text("solver:\n  lam: 0.1\nsolver:\n  iterations: 5\n")
+    with pytest.raises(PeriscopeError, match=r"dup.yaml: line 3: duplicate key 'solver' \(first on line 1\)"):
+        load_config(cfg_file)
+    cfg_file.write_text("solver:\n  lam: 0.1\n  tol: 0\n  lam: 0.2\n")
+    with pytest.raises(PeriscopeError, match=r"dup.yaml: line 4: duplicate key 'lam' \(first on line 2\)"):
+        load_config(cfg_file)
+    # a YAML merge key is not a duplicate: keys after it override the merged ones
+    cfg_file.write_text("solver:\n  <<: {lam: 0.1, iterations: 5}\n  lam: 0.2\n")
+    assert load_config(cfg_file).solver.lam == 0.2 and load_config(cfg_file).solver.iterations == 5
 
 
 def test_localize_resolutions_per_width():

@@ -15,6 +15,7 @@ from torchperiscope import pipeline
 from torchperiscope._checks import PeriscopeError
 from torchperiscope.cli import main
 from torchperiscope.config import load_config
+from torchperiscope.runner import RunFolder
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 TINY = [
@@ -177,6 +178,12 @@ def test_a_measured_photos_truth_is_scaled_to_the_reconstruction(tmp_path):
         pipeline.run(replace(cfg, photo=replace(cfg.photo, truth=str(tmp_path / "one.npy"))), tmp_path / "x")
 
 
+def test_simulate_writes_npy_only(tmp_path):
+    with pytest.raises(PeriscopeError, match="written as .npy"):
+        pipeline.simulate(tiny(tmp_path), Path("builtin:shapes"), tmp_path / "photo.png")
+    assert not (tmp_path / "photo.png").exists()
+
+
 def test_photo_stage_subtracts_an_ambient_frame(tmp_path):
     """A loaded photo minus its loaded ambient frame, and the simulated equivalent."""
     gen = np.random.default_rng(0)
@@ -320,6 +327,23 @@ def _bad_inputs(tmp_path):
         ["run", str(CONFIGS / "paper_synthetic.yaml"), "--set", "occluder.mesh=nope/chair.obj"],
         "chair.obj",
     )
+    np.save(tmp_path / "dark.npy", -np.ones((21, 21, 3), np.float32))
+    cases["all-negative photo, occluder known"] = (
+        ["reconstruct", str(tmp_path / "dark.npy"), "--set", "occluder.search=null"],
+        "positive on average",
+    )
+    cases["photo.path beside a simulate section"] = (
+        ["run", str(CONFIGS / "paper_synthetic.yaml"), "--set", f"photo.path={tmp_path / 'nan.npy'}"],
+        "photo.path",
+    )
+    import scipy.io
+
+    scipy.io.savemat(tmp_path / "published.mat", dict(image=np.ones((42, 42), np.uint16), shutter_speed=0.1))
+    np.save(tmp_path / "ones.npy", np.ones((21, 21, 3), np.float32))
+    cases["a .mat photo without ground_truth as the truth"] = (
+        ["reconstruct", str(tmp_path / "ones.npy"), "--truth", str(tmp_path / "published.mat")],
+        "has no 'ground_truth'",
+    )
     return cases
 
 
@@ -340,6 +364,12 @@ def test_bad_input_gives_one_line_and_no_result(tmp_path, capsys):
 
 def test_crb_command_writes_maps(tmp_path):
     cfg = load_config(CONFIGS / "crb.yaml", ["analysis.crb_resolution=[5, 6]", "photo.resolution=[21, 21]"])
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "result.json").write_text("{}")  # a folder of the user's: not written into
+    with pytest.raises(PeriscopeError, match="not a torchperiscope run folder"):
+        pipeline.crb(cfg, tmp_path / "mine")
+    assert (tmp_path / "mine" / "result.json").read_text() == "{}"
+    shutil.rmtree(tmp_path / "mine")
     res = pipeline.crb(cfg, tmp_path)
     assert (tmp_path / "crb.png").exists() and (tmp_path / "crb.npz").exists()
     maps = np.load(tmp_path / "crb.npz")
@@ -385,7 +415,11 @@ def test_run_localizes_and_refines_when_a_search_box_is_given(tmp_path):
     photometry is right, so ``localize.gain_fallback`` keeps the trusted run."""
     extra = ["localize.gain_fallback=2", f"output.dir={tmp_path / 'r'}"]
     cfg = load_config(CONFIGS / "paper_synthetic.yaml", [*SMALL_SEARCH, *extra])
+    RunFolder(tmp_path / "r").prepare()
+    stale = RunFolder(tmp_path / "r" / "gain")  # an earlier config's fallback run: removed
+    stale.prepare()
     res = json.loads(json.dumps(pipeline.run(cfg, tmp_path / "r"), default=str))
+    assert not stale.root.exists()
     loc = res["localization"]
     assert loc["localized"] and loc["reliable"] and loc["score_contrast"] > 10
     assert len(loc["stage_positions"]) == 3 and res["refinement"]["refined"]

@@ -3,6 +3,8 @@
 import csv
 import io
 import json
+import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +12,15 @@ import pytest
 import torch
 
 from torchperiscope._checks import PeriscopeError
-from torchperiscope.runner import Callback, PrintProgress, Runner, Stage, atomic_open, progress
+from torchperiscope.runner import (
+    Callback,
+    PrintProgress,
+    RunFolder,
+    Runner,
+    Stage,
+    atomic_open,
+    progress,
+)
 
 CONFIG = {"a": {"k": 1}, "b": {"k": 2}, "c": {"k": 3}}
 
@@ -36,6 +46,8 @@ class Pipeline:
 
     def c(self, ctx):
         self.calls["c"] += 1
+        with atomic_open(ctx["run"].root / "c.txt", "w") as f:  # a file the stage writes itself
+            f.write(str(ctx["config"]["c"]["k"]))
         return {"z": float(ctx["b"]["y"].sum()) + ctx["b"]["n"], "fig_path": str(ctx["a"]["fig"])}
 
     def stages(self):
@@ -227,3 +239,76 @@ def test_progress_switch(monkeypatch):
     assert not bar.disable and list(bar) == [0, 1, 2]
     monkeypatch.delenv("TORCHPERISCOPE_PROGRESS")
     assert progress(range(2)).disable  # stderr is not a TTY under pytest
+
+
+def test_changed_input_file_recomputes_the_stages_reading_it(tmp_path, gen):
+    photo = tmp_path / "photo.npy"
+    np.save(photo, np.zeros(3))
+    p = Pipeline(gen)
+    config = {**CONFIG, "b": {"k": 2, "photo": str(photo)}}
+    Runner(tmp_path / "run", p.stages(), config, callbacks=[]).run()
+    Runner(tmp_path / "run", p.stages(), config, callbacks=[]).run()
+    assert p.calls == {"a": 1, "b": 1, "c": 1}
+    stat = photo.stat()
+    np.save(photo, np.ones(3))  # same size; even with the old modification time, the content differs
+    os.utime(photo, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    result = Runner(tmp_path / "run", p.stages(), config, callbacks=[]).run()
+    assert p.calls == {"a": 1, "b": 2, "c": 2}  # b reads the file, c follows b
+    assert [result["stages"][s]["skipped"] for s in "abc"] == [True, False, False]
+    photo.touch()  # a new modification time alone: same content, reused
+    Runner(tmp_path / "run", p.stages(), config, callbacks=[]).run()
+    assert p.calls == {"a": 1, "b": 2, "c": 2}
+
+
+def test_refuses_a_folder_that_is_not_a_run_folder(tmp_path, gen):
+    user = tmp_path / "project"
+    user.mkdir()
+    (user / "config.yaml").write_text("mine")
+    (user / "metrics.csv").write_text("my,data\n")
+    p = Pipeline(gen)
+    with pytest.raises(PeriscopeError, match="project: not empty and not a torchperiscope run folder"):
+        Runner(user, p.stages(), CONFIG, callbacks=[]).run()
+    assert sorted(f.name for f in user.iterdir()) == ["config.yaml", "metrics.csv"]
+    assert (user / "config.yaml").read_text() == "mine" and p.calls == {"a": 0, "b": 0, "c": 0}
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    Runner(empty, p.stages(), CONFIG, callbacks=[]).run()
+    assert (empty / "torchperiscope-run.txt").is_file()
+    Runner(empty, p.stages(), CONFIG, callbacks=[]).run()  # a run folder: resumed
+    assert p.calls == {"a": 1, "b": 1, "c": 1}
+    (empty / "torchperiscope-run.txt").unlink()  # a run folder from before the file: still one
+    Runner(empty, p.stages(), CONFIG, callbacks=[]).run()
+    assert p.calls == {"a": 1, "b": 1, "c": 1} and (empty / "torchperiscope-run.txt").is_file()
+    with pytest.raises(PeriscopeError, match="run folder: expected a path, got ''"):
+        RunFolder("")
+
+
+def test_changed_config_removes_stale_outputs_before_running(tmp_path, gen):
+    p = Pipeline(gen)
+    Runner(tmp_path, p.stages(), CONFIG, callbacks=[]).run()
+    marker = json.loads((tmp_path / "stages" / "c.done.json").read_text())
+    assert marker["written"] == ["c.txt"] and (tmp_path / "c.txt").read_text() == "3"
+    p.fail = True
+    with pytest.raises(RuntimeError, match="interrupted in b"):
+        Runner(tmp_path, p.stages(), {**CONFIG, "a": {"k": 10}}, callbacks=[]).run()
+    # nothing of the old a, b, c is left beside the new config: only what the new run wrote
+    assert sorted(f.name for f in (tmp_path / "stages").iterdir()) == ["a.done.json", "a.npz", "a.pt"]
+    assert not (tmp_path / "c.txt").exists() and "k: 10" in (tmp_path / "config.yaml").read_text()
+    (tmp_path / "figures" / "a-fig.png").unlink()  # a marker pointing at a missing file is cleared too
+    p.fail = False
+    Runner(tmp_path, p.stages(), {**CONFIG, "a": {"k": 10}}, callbacks=[]).run()
+    assert p.calls == {"a": 3, "b": 3, "c": 2} and (tmp_path / "figures" / "a-fig.png").is_file()
+
+
+def test_warnings_are_stored_and_emitted_again_when_reused(tmp_path):
+    def shadow(ctx):
+        warnings.warn("no clear occluder shadow", UserWarning, stacklevel=2)
+        return {"reliable": False}
+
+    stages = [Stage("localize", shadow), Stage("report", lambda ctx: {"ok": True})]
+    with pytest.warns(UserWarning, match="^no clear occluder shadow$"):
+        first = Runner(tmp_path, stages, {}, callbacks=[]).run()
+    assert first["stages"]["localize"]["warnings"] == ["no clear occluder shadow"]
+    with pytest.warns(UserWarning, match=r"^no clear occluder shadow \(from reused stage localize\)$"):
+        again = Runner(tmp_path, stages, {}, callbacks=[]).run()
+    assert again["stages"]["localize"] == {**first["stages"]["localize"], "skipped": True}

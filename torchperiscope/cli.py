@@ -69,13 +69,13 @@ def build_parser() -> argparse.ArgumentParser:
         "run", parents=[common], help="simulate (if configured) or load the photo, then reconstruct"
     )
     p.add_argument("config", type=Path, metavar="CONFIG")
-    p.add_argument("--out", type=Path, metavar="DIR", help="run folder (default: output.dir)")
+    p.add_argument("--out", type=_path, metavar="DIR", help="run folder (default: output.dir)")
     p.set_defaults(func=_run)
 
     p = sub.add_parser("reconstruct", parents=[common], help="recover the hidden scene from a photo")
     p.add_argument("photo", type=Path, metavar="PHOTO")
     p.add_argument("--config", type=Path, required=True, metavar="CONFIG")
-    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="run folder")
+    p.add_argument("--out", type=_path, required=True, metavar="DIR", help="run folder")
     p.add_argument(
         "--ambient",
         type=Path,
@@ -99,12 +99,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("simulate", parents=[common], help="render a synthetic photo of the wall")
     p.add_argument("config", type=Path, metavar="CONFIG")
     p.add_argument("--scene", required=True, metavar="IMAGE", help="scene image path or builtin:NAME")
-    p.add_argument("--out", type=Path, required=True, metavar="PHOTO.npy", help="photo file to write")
+    p.add_argument("--out", type=_path, required=True, metavar="PHOTO.npy", help="photo file to write")
     p.set_defaults(func=_simulate)
 
     p = sub.add_parser("crb", parents=[common], help="Cramér–Rao bound on the occluder position")
     p.add_argument("config", type=Path, metavar="CONFIG")
-    p.add_argument("--out", type=Path, metavar="DIR", help="run folder (default: output.dir)")
+    p.add_argument("--out", type=_path, metavar="DIR", help="run folder (default: output.dir)")
     p.set_defaults(func=_crb)
     return parser
 
@@ -131,6 +131,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 1
+
+
+def _path(text: str) -> Path:
+    """An ``--out`` path: not blank (which would mean the working folder)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("expected a path, got ''")
+    return Path(text)
 
 
 def _quoted(value: Any) -> str:

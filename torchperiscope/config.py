@@ -5,11 +5,11 @@ required; ``simulate`` and ``occluder.search`` are optional sections (``None`` w
 Unknown keys are rejected with the dotted key named and close matches suggested. Lengths are metres
 in the world frame (x right, y depth: scene plane y = 0, wall y = ``wall.depth``, z up).
 
-Input paths (``photo.path``, ``photo.ambient``, ``occluder.mesh`` when not a preset,
-``simulate.scene`` when not ``builtin:NAME``) are resolved to absolute paths and must exist:
-relative to the YAML file's folder when they come from a file, to the working directory when they
-come from an override or a dict.
-``output.dir`` is kept as written (relative to the working directory).
+Input paths (``photo.path``, ``photo.ambient``, ``photo.flat``, ``photo.truth``, ``occluder.mesh``
+when not a preset, ``simulate.scene`` when not ``builtin:NAME``) are resolved to absolute paths and
+must exist: relative to the YAML file's folder when they come from a file, to the working directory
+when they come from an override or a dict; ``~`` is expanded. ``output.dir`` is kept as written
+(relative to the working directory), ``~`` expanded. A key may appear only once in a mapping.
 
 Example:
     >>> cfg = Config.from_dict({"solver": {"lam": 0.02}})
@@ -21,6 +21,7 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import difflib
@@ -148,14 +149,33 @@ def _spreads(v: Any, name: str) -> tuple[float, ...]:
 
 
 _resolution = _tuple(_integer(1), 2, "[rows, columns] (positive integers)")
+_wall_resolution = _tuple(
+    _integer(3), 2, "[rows, columns] (integers >= 3: the wall needs 3 x 3 neighbourhoods)"
+)
 _resolutions = _tuple(_resolution, None, "a list of [rows, columns], one per width")
+_wall_resolutions = _tuple(_wall_resolution, None, "a list of [rows, columns], one per width")
 
 
-def _resolution_or_list(v: Any, name: str):
+def _photo_resolution(v: Any, name: str) -> tuple[int, int]:
+    """A wall resolution with the 25 3 x 3 neighbourhoods the photo's noise estimate needs."""
+    rows, cols = _wall_resolution(v, name)
+    if (rows - 2) * (cols - 2) < 25:
+        raise PeriscopeError(
+            f"{name}: expected (rows - 2) x (columns - 2) >= 25 (the noise estimate needs 25 3 x 3 "
+            f"neighbourhoods, e.g. [7, 7]), got {list(v)}"
+        )
+    return rows, cols
+
+
+def _resolution_or_list(one: Parser, many: Parser) -> Parser:
     """One [rows, columns] pair (shared by every width) or a list of pairs, one per width."""
-    if isinstance(v, list | tuple) and v and all(isinstance(x, list | tuple) for x in v):
-        return _resolutions(v, name)
-    return _resolution(v, name)
+
+    def parse(v: Any, name: str):
+        if isinstance(v, list | tuple) and v and all(isinstance(x, list | tuple) for x in v):
+            return many(v, name)
+        return one(v, name)
+
+    return parse
 
 
 _vec3 = _tuple(_number, 3, "[x, y, z]")
@@ -193,6 +213,10 @@ def _truth_path(v: Any, name: str) -> str:
     return _existing_file(v, name, "ground-truth image")
 
 
+def _folder(v: Any, name: str) -> str:
+    return str(Path(_string(v, name)).expanduser())
+
+
 # ---------------------------------------------------------------- field declarations
 def _value(default: Any, parse: Parser) -> Any:
     return field(default=default, metadata={"parse": parse})
@@ -206,7 +230,7 @@ def _section(cls: type, *, optional: bool = False) -> Any:
     def parse(v: Any, name: str) -> Any:
         return None if optional and v is None else _parse_section(cls, v, name)
 
-    meta = {"parse": parse, "section": cls}
+    meta = {"parse": parse, "section": cls, "optional": optional}
     return field(default=None, metadata=meta) if optional else field(default_factory=cls, metadata=meta)
 
 
@@ -323,7 +347,7 @@ class PhotoConfig(_Section):
     flat: str | None = _value(None, _optional(_photo_path))
     truth: str | None = _value(None, _optional(_truth_path))
     ambient_drift: bool = _value(False, _bool)
-    resolution: tuple[int, int] = _value((126, 126), _resolution)
+    resolution: tuple[int, int] = _value((126, 126), _photo_resolution)
     corners: tuple[tuple[float, float], ...] | None = _value(
         None, _optional(_tuple(_tuple(_number, 2, "[x, y]"), 4, "4 pixel positions [x, y] (TL, TR, BR, BL)"))
     )
@@ -370,7 +394,7 @@ class SimulateConfig(_Section):
 
     scene: str = _required(_scene_source)
     resolution: tuple[int, int] = _value((100, 100), _resolution)
-    photo_resolution: tuple[int, int] = _value((1008, 1008), _resolution)
+    photo_resolution: tuple[int, int] = _value((1008, 1008), _wall_resolution)
     quadrature: int = _value(8, _integer(1))
     snr_db: float | None = _value(45.0, _optional(_number))
     sbr: float | None = _value(None, _optional(_positive))
@@ -427,8 +451,8 @@ class LocalizeConfig(_Section):
         (4.0, 1.5, 0.75), _tuple(_positive, None, "a non-empty list of widths")
     )
     blur: tuple[float, ...] | None = _value(None, _optional(_tuple(_nonneg, None, "a list of blur sds")))
-    scene_resolution: tuple = _value((16, 16), _resolution_or_list)
-    wall_resolution: tuple = _value((32, 32), _resolution_or_list)
+    scene_resolution: tuple = _value((16, 16), _resolution_or_list(_resolution, _resolutions))
+    wall_resolution: tuple = _value((32, 32), _resolution_or_list(_wall_resolution, _wall_resolutions))
     quadrature: int = _value(2, _integer(1))
     method: str = _value("evidence", _choice(*_SCORE_METHODS))
     background: int | None = _value(0, _optional(_integer(0)))
@@ -465,7 +489,7 @@ class RefineConfig(_Section):
     enabled: bool = _value(True, _bool)
     widths: tuple[float, ...] = _value((0.5, 0.25), _tuple(_positive, None, "a non-empty list of widths"))
     scene_resolutions: tuple[tuple[int, int], ...] = _value(((24, 24), (32, 32)), _resolutions)
-    wall_resolutions: tuple[tuple[int, int], ...] = _value(((42, 42), (63, 63)), _resolutions)
+    wall_resolutions: tuple[tuple[int, int], ...] = _value(((42, 42), (63, 63)), _wall_resolutions)
     iterations: tuple[int, ...] = _value(
         (8, 8), _tuple(_integer(1), None, "a list of iteration caps, one per width")
     )
@@ -497,9 +521,9 @@ class AnalysisConfig(_Section):
 
 @dataclass(frozen=True)
 class OutputConfig(_Section):
-    """Run folder (relative to the working directory unless absolute)."""
+    """Run folder (relative to the working directory unless absolute; ``~`` expanded)."""
 
-    dir: str = _value("runs/default", _string)
+    dir: str = _value("runs/default", _folder)
 
 
 @dataclass(frozen=True)
@@ -575,6 +599,7 @@ _INPUT_PATHS = (
     ("photo", "path"),
     ("photo", "ambient"),
     ("photo", "flat"),
+    ("photo", "truth"),
     ("occluder", "mesh"),
     ("simulate", "scene"),
 )
@@ -592,11 +617,44 @@ def _resolve_input_paths(data: dict[str, Any], base: Path) -> None:
             sec[key] = str(base / p)
 
 
+class _Loader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses duplicate keys (PyYAML silently keeps the last one)."""
+
+    where = "YAML"
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        lines: dict[Any, int] = {}
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":  # `<<: *base` may be overridden
+                continue
+            key, line = self.construct_object(key_node, deep=True), key_node.start_mark.line + 1
+            with contextlib.suppress(TypeError):  # an unhashable key: PyYAML reports it
+                if key in lines:
+                    raise PeriscopeError(
+                        f"{self.where}: line {line}: duplicate key {key!r} (first on line "
+                        f"{lines[key]}); each key may appear once in a mapping"
+                    )
+                lines[key] = line
+        return super().construct_mapping(node, deep)
+
+
+def _load_yaml(text: str, where: str) -> Any:
+    """``yaml.safe_load`` refusing duplicate keys; ``where`` names the text in the error."""
+    loader = _Loader(text)
+    loader.where = where
+    try:
+        return loader.get_single_data()
+    finally:
+        loader.dispose()
+
+
 def apply_overrides(data: Mapping[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
-    """Return a copy of ``data`` with ``KEY=VALUE`` items set (VALUE read by ``yaml.safe_load``).
+    """Return a copy of ``data`` with ``KEY=VALUE`` items set (VALUE read as YAML).
 
     Keys are dotted paths checked against the schema (``solver.lam=0.02``); a missing section is
-    created (``simulate.scene=builtin:x``); ``simulate=null`` removes an optional section.
+    created (``simulate.scene=builtin:x``); a mapping for a section is merged into it
+    (``occluder={size: 0.06}`` keeps the mesh); ``simulate=null`` removes an optional section
+    (null for any other section is refused).
     """
     out = copy.deepcopy(dict(data))
     for item in overrides:
@@ -605,7 +663,7 @@ def apply_overrides(data: Mapping[str, Any], overrides: Sequence[str]) -> dict[s
         if not sep or not key:
             raise PeriscopeError(f"--set: expected KEY=VALUE, got {item!r}")
         try:
-            value = yaml.safe_load(text)
+            value = _load_yaml(text, f"--set {key}")
         except yaml.YAMLError:
             raise PeriscopeError(f"--set {key}: cannot read value {text!r} as YAML") from None
         _set_dotted(out, key, value)
@@ -621,10 +679,18 @@ def _set_dotted(data: dict[str, Any], key: str, value: Any) -> None:
         prefix = ".".join(parts[:i])
         if part not in fields:
             raise _unknown_key(part, fields, prefix)
-        if i == len(parts) - 1:
-            node[part] = value
-            return
         sub = fields[part].metadata.get("section")
+        if i == len(parts) - 1:
+            if sub is not None and value is None and not fields[part].metadata["optional"]:
+                raise PeriscopeError(f"{key}: a section, cannot be null (set its keys instead)")
+            if sub is None or not isinstance(value, Mapping):
+                node[part] = value
+                return
+            if not isinstance(node.get(part), dict):
+                node[part] = {}
+            for k, v in value.items():
+                _set_dotted(data, f"{key}.{k}", v)
+            return
         if sub is None:
             raise PeriscopeError(f"{key}: {'.'.join(parts[: i + 1])} is a value, not a section")
         if not isinstance(node.get(part), dict):
@@ -638,7 +704,11 @@ def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
     if not path.is_file():
         raise PeriscopeError(f"{path}: no such config file")
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        data = _load_yaml(path.read_text(encoding="utf-8"), str(path))
+    except UnicodeDecodeError as e:
+        raise PeriscopeError(
+            f"{path}: not UTF-8 text ({e.reason} at byte {e.start}); save it as UTF-8"
+        ) from None
     except yaml.YAMLError as e:
         raise PeriscopeError(f"{path}: not valid YAML ({' '.join(str(e).split())})") from None
     if data is None:

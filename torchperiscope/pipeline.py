@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import shutil
 import time
 import warnings
 from pathlib import Path
@@ -33,7 +34,7 @@ import numpy as np
 import torch
 
 from ._checks import PeriscopeError
-from .camera import flat_field, load_photo, subtract_ambient
+from .camera import check_frame, flat_field, load_photo, subtract_ambient
 from .config import Config
 from .geometry import Geometry, ScenePlane, Wall
 
@@ -146,17 +147,30 @@ def refine_options(cfg: Config) -> dict:
 def load_scene_image(source: str, resolution) -> torch.Tensor:
     """A ground-truth scene (3, h, w), linear, in the scene convention (as seen from the wall):
     ``builtin:NAME`` or an image file (8-bit images are sRGB-decoded; of a ``.mat`` file its
-    ``ground_truth`` variable when it has one), area-resampled."""
+    ``ground_truth``, else its one numeric array unless that is a photo's ``image``),
+    area-resampled."""
     from .geometry import area_resample
     from .simulate import builtin_scene
 
     if source.startswith("builtin:"):
         return builtin_scene(source.split(":", 1)[1], resolution)
+    from .camera import _mat_variables
+
+    # of a .mat: its ground_truth, else its one array (a file holding just the truth, any name)
     mat = Path(source).suffix.lower() == ".mat"
+    named = (
+        "ground_truth"
+        if mat and Path(source).is_file() and "ground_truth" in _mat_variables(Path(source))
+        else None
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the 8-bit warning is about photos of the wall, not scenes
-        img = load_photo(source, dtype=torch.float64, variable=("ground_truth",) if mat else None).image
-    return area_resample(img[None], resolution)[0]
+        p = load_photo(source, dtype=torch.float64, variable=named, mosaic=False)  # 2-D: grayscale
+    if p.meta.get("format") == "mat" and p.meta.get("variable") == "image":
+        raise PeriscopeError(
+            f"{source}: has no 'ground_truth', and its 'image' is a photo of the wall, not the hidden scene"
+        )
+    return area_resample(p.image[None], resolution)[0]
 
 
 def _transport_kw(cfg: Config) -> dict:
@@ -189,11 +203,13 @@ def _stage_photo(ctx) -> dict:
         frame = flat = None
         if cfg.photo.ambient is not None:
             a = _load(cfg, cfg.photo.ambient)
+            check_frame(p, a, f"photo.ambient {cfg.photo.ambient}")
             frame, frame_name = a.image.float(), f"photo.ambient {cfg.photo.ambient}"
             out["valid"] = out["valid"] & a.valid
             out["meta"]["ambient_frame"] = _jsonable(a.meta)
         if cfg.photo.flat is not None:
             f = _load(cfg, cfg.photo.flat)
+            check_frame(p, f, f"photo.flat {cfg.photo.flat}")
             flat, flat_name = f.image.float(), f"photo.flat {cfg.photo.flat}"
             out["valid"] = out["valid"] & f.valid
             out["meta"]["flat_frame"] = _jsonable(f.meta)
@@ -201,6 +217,12 @@ def _stage_photo(ctx) -> dict:
             out["truth_scene"] = load_scene_image(cfg.photo.truth, cfg.scene.resolution).float()
             out["truth_scaled"] = True
     else:
+        if cfg.photo.path is not None:
+            raise PeriscopeError(
+                f"photo.path: {cfg.photo.path} would not be read: the config also has a simulate "
+                "section, which makes the photo; drop one of them (`torchperiscope reconstruct PHOTO` "
+                "ignores the simulate section)"
+            )
         for key in ("ambient", "flat"):
             if getattr(cfg.photo, key) is not None:
                 raise PeriscopeError(
@@ -234,6 +256,21 @@ def _stage_photo(ctx) -> dict:
         meta["flat_field"] = info
         if frame is not None:
             frame = flat_field(frame.to(photo.dtype), flat.to(photo.dtype), out["valid"], flat_name)[0]
+    mean = photo.double().mean((-2, -1))
+    if bool((mean <= 0).any()):
+        what = " minus its ambient frame" if frame is not None else ""
+        raise PeriscopeError(
+            f"photo: the photo{what} has channel means {[float(f'{v:.3g}') for v in mean.tolist()]}: "
+            "expected linear radiance, positive on average (a black-level or exposure problem?)"
+        )
+    clipped = meta.get("negative_fraction", 0.0)
+    if clipped > 0.25:
+        warnings.warn(
+            f"photo: {100 * clipped:.0f} % of the pixels were negative and clipped to 0 (black level "
+            "too high, or a wrong colour matrix): the photo's light is biased up",
+            UserWarning,
+            stacklevel=2,
+        )
     out["photo"] = photo.float()
     if frame is not None and cfg.photo.ambient_drift:
         out["ambient"] = frame.float()
@@ -465,6 +502,7 @@ def _stage_refine(ctx) -> dict:
         ],
         "chosen_start": int(res.chosen[0]),
         "ambiguity_m": float(res.ambiguity[0]) if bool(res.ambiguity[0].isfinite()) else None,
+        "contrast": float(res.contrast[0]),
     }
 
 
@@ -820,9 +858,13 @@ def run(cfg: Config, out_dir: Path) -> dict:
     degree = cfg.localize.gain_fallback
     test = (result.get("pose_crb") or {}).get("gain_test") or {}
     p, span = test.get("p_value"), max(test.get("range") or [0.0])
-    if degree is None or p is None or not _gain_matters(p, span):
-        return result
     gain_dir = Path(out_dir) / "gain"
+    if degree is None or p is None or not _gain_matters(p, span):
+        from .runner import RunFolder
+
+        if gain_dir.is_dir() and RunFolder(gain_dir).is_run_folder():  # an earlier run's fallback
+            shutil.rmtree(gain_dir)
+        return result
     warnings.warn(
         f"photometry: the gain test rejects the trusted photometry at the estimate (p = {p:.1g}, a "
         f"gain varying by {100 * span:.0f} %); localizing again with a free degree-{degree} wall gain "
@@ -870,6 +912,8 @@ def simulate(cfg: Config, scene_path: Path, out_path: Path) -> dict:
     (H, W, 3) float32, linear, row 0 = top of the FOV, column 0 = smallest x."""
     from .runner import atomic_open
 
+    if Path(out_path).suffix.lower() != ".npy":
+        raise PeriscopeError(f"--out: the simulated photo is written as .npy, got {out_path}")
     d = cfg.to_dict()
     d["simulate"] = {**(d.get("simulate") or {}), "scene": str(scene_path)}
     c = Config.from_dict(d)
@@ -885,10 +929,10 @@ def crb(cfg: Config, out_dir: Path) -> dict:
     """Cramér–Rao maps (with and without the occluder) and CFOV at ``analysis.crb_resolution``."""
     from . import plotting
     from .analysis import crb_map
-    from .runner import atomic_open
+    from .runner import RunFolder, atomic_open
 
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    RunFolder(out_dir).prepare()
     g = build_geometry(cfg, scene=cfg.analysis.crb_resolution)
     cm = crb_map(
         g,

@@ -6,20 +6,30 @@ dict`` of outputs; ``context`` holds ``"config"`` (the plain config dict), ``"ru
 tensors, numpy arrays, JSON values (numbers, strings, bools, None, lists/dicts of them) and
 matplotlib figures. Run folder layout::
 
+    torchperiscope-run.txt      identifies a run folder (written when the runner creates it)
     config.yaml                 resolved config, rewritten at every start
     stages/<name>.pt            the stage's tensors (torch.save; reloaded on the CPU)
     stages/<name>.npz           the stage's numpy arrays
-    stages/<name>.done.json     marker: fingerprint, upstream marker ids, seconds, JSON values, files
+    stages/<name>.done.json     marker: fingerprint, upstream marker ids, seconds, JSON values, files,
+                                warnings
     figures/<name>-<key>.png    figures (the context holds their Path; the figure is closed)
     metrics.csv                 appended: run, stage, name, value for every numeric output and timing
     result.json                 only after a successful run (removed when a run starts)
 
-Every file is written atomically (temporary file in the same folder, then ``os.replace``) and the
-marker last, so a stage without a marker is not finished. Resuming: a stage is skipped, and its
-outputs reloaded, when its marker exists, its fingerprint (stage name, the runner's ``code``
-identifier, and the config values named by ``Stage.depends``; the whole config when None) matches,
-and every upstream stage was itself reused; from the first stage whose inputs changed on,
-everything is recomputed.
+An existing folder that is not empty must be a run folder (``torchperiscope-run.txt``, or stage
+markers from before it existed): the runner refuses to write into anything else. Every file is
+written atomically (temporary file in the same folder, then ``os.replace``) and the marker last, so
+a stage without a marker is not finished. Files a stage writes itself at the top of the run folder
+(e.g. ``scene.npy``) are listed in its marker and removed with it.
+
+Resuming: a stage is skipped, and its outputs reloaded, when its marker exists, its fingerprint
+matches, and every upstream stage was itself reused. The fingerprint covers the stage name, the
+runner's ``code`` identifier, the config values named by ``Stage.depends`` (the whole config when
+None) and every input file among them: each string value that is the absolute path of an existing
+file adds the file's SHA-256 (files up to 64 MiB) or its size and modification time (larger ones).
+From the first stage whose inputs changed on, everything is recomputed: at the start of a run the
+markers and files of those stages are removed, so a failed run leaves no stale outputs. Warnings a
+stage raised are stored in its marker and emitted again (marked as such) when it is reused.
 
 Example:
     >>> import tempfile
@@ -40,6 +50,7 @@ import sys
 import tempfile
 import time
 import uuid
+import warnings
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -59,6 +70,7 @@ __all__ = ["Stage", "Callback", "PrintProgress", "RunFolder", "Runner", "atomic_
 
 _NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
 _RESERVED = ("config", "run")
+_HASH_LIMIT = 64 << 20  # input files up to this size are fingerprinted by content
 
 
 @dataclass(frozen=True)
@@ -77,7 +89,7 @@ class Callback:
         """Before stage ``index`` (0-based) is computed or reloaded."""
 
     def on_stage_end(self, runner: Runner, stage: Stage, record: dict[str, Any]) -> None:
-        """After a stage; ``record`` has ``seconds``, ``skipped``, ``values``, ``files``."""
+        """After a stage; ``record`` has ``seconds``, ``skipped``, ``values``, ``files``, ``warnings``."""
 
     def on_stage_error(self, runner: Runner, stage: Stage, error: BaseException) -> None:
         """When a stage raised; the exception propagates afterwards."""
@@ -145,7 +157,13 @@ class RunFolder:
     """Paths and atomic file operations of one run folder (see the module docstring)."""
 
     def __init__(self, root: str | Path) -> None:
+        if isinstance(root, str) and not root:
+            raise PeriscopeError("run folder: expected a path, got ''")
         self.root = Path(root)
+
+    @property
+    def id_path(self) -> Path:
+        return self.root / "torchperiscope-run.txt"
 
     @property
     def config_path(self) -> Path:
@@ -170,29 +188,65 @@ class RunFolder:
     def marker_path(self, stage: str) -> Path:
         return self.stages_dir / f"{stage}.done.json"
 
+    def is_run_folder(self) -> bool:
+        """Whether the folder has ``torchperiscope-run.txt``, or stage markers (older run folders)."""
+        return self.id_path.is_file() or any(self.stages_dir.glob("*.done.json"))
+
+    def prepare(self) -> None:
+        """Create the folder and its subfolders; an existing folder must be empty or a run folder."""
+        if self.root.is_dir() and any(self.root.iterdir()) and not self.is_run_folder():
+            raise PeriscopeError(
+                f"{self.root.absolute()}: not empty and not a torchperiscope run folder (no "
+                f"{self.id_path.name}); refusing to write into it (its config.yaml, metrics.csv and "
+                "other files would be overwritten): choose a new or empty folder"
+            )
+        for d in (self.root, self.stages_dir, self.figures_dir):
+            d.mkdir(parents=True, exist_ok=True)
+        if not self.id_path.is_file():
+            with atomic_open(self.id_path, "w") as f:
+                f.write("A torchperiscope run folder: the runner rewrites and removes the files in it.\n")
+
+    def top_files(self) -> dict[str, tuple[int, int, int]]:
+        """(inode, size, mtime_ns) of each file at the top of the folder, by name."""
+        out = {}
+        with os.scandir(self.root) as entries:
+            for e in entries:
+                if e.is_file(follow_symlinks=False):
+                    st = e.stat(follow_symlinks=False)
+                    out[e.name] = (st.st_ino, st.st_size, st.st_mtime_ns)
+        return out
+
     def write_json(self, path: Path, data: Any) -> None:
         """Write ``data`` as indented JSON, atomically."""
         with atomic_open(path, "w") as f:
             json.dump(data, f, indent=2)
             f.write("\n")
 
-    def read_marker(self, stage: str) -> dict[str, Any] | None:
-        """The stage's marker, or None when absent, unreadable or pointing at missing files."""
+    def _marker(self, stage: str) -> dict[str, Any] | None:
         try:
             marker = json.loads(self.marker_path(stage).read_text(encoding="utf-8"))
         except (OSError, ValueError):
             return None
-        files = list(marker.get("files", [])) + list(marker.get("figures", {}).values())
-        return marker if all((self.root / f).is_file() for f in files) else None
+        return marker if isinstance(marker, dict) else None
+
+    def read_marker(self, stage: str) -> dict[str, Any] | None:
+        """The stage's marker, or None when absent, unreadable or pointing at missing files."""
+        marker = self._marker(stage)
+        return marker if marker is not None and all(f.is_file() for f in self._files(marker)) else None
 
     def clear_stage(self, stage: str) -> None:
         """Remove a stage's marker (first) and files."""
-        marker = self.read_marker(stage)
+        marker = self._marker(stage)
         with contextlib.suppress(FileNotFoundError):
             self.marker_path(stage).unlink()
-        for f in [] if marker is None else list(marker["files"]) + list(marker["figures"].values()):
+        for f in [] if marker is None else self._files(marker):
             with contextlib.suppress(FileNotFoundError):
-                (self.root / f).unlink()
+                f.unlink()
+
+    def _files(self, marker: dict[str, Any]) -> list[Path]:
+        """The files a marker lists: stage files, figures and files the stage wrote itself."""
+        names = [*marker.get("files", []), *marker.get("figures", {}).values(), *marker.get("written", [])]
+        return [self.root / f for f in names]
 
 
 class Runner:
@@ -232,32 +286,56 @@ class Runner:
                 )
         if len(set(names)) != len(names):
             raise PeriscopeError(f"stages: names must be unique, got {names}")
-        self._fingerprints = {s.name: self._fingerprint(s) for s in self.stages}
+        files = {path: _file_identity(path) for path in _input_files(self.config)}
+        self._fingerprints = {s.name: self._fingerprint(s, files) for s in self.stages}
 
-    def _fingerprint(self, stage: Stage) -> str:
+    def _fingerprint(self, stage: Stage, files: Mapping[str, str]) -> str:
         selected: Any = self.config
         if stage.depends is not None:
             selected = {key: _get_dotted(self.config, key, stage.name) for key in stage.depends}
+        inputs = {path: files[path] for path in _input_files(selected)}
         text = json.dumps(
-            {"stage": stage.name, "code": self.code, "config": selected}, sort_keys=True, default=str
+            {"stage": stage.name, "code": self.code, "config": selected, "inputs": inputs},
+            sort_keys=True,
+            default=str,
         )
         return hashlib.sha256(text.encode()).hexdigest()
+
+    def _reusable(self) -> list[dict[str, Any]]:
+        """Markers of the leading stages that can be reused (see the module docstring)."""
+        markers: list[dict[str, Any]] = []
+        for stage in self.stages:
+            marker = self.folder.read_marker(stage.name)
+            if (
+                marker is None
+                or marker.get("fingerprint") != self._fingerprints[stage.name]
+                or marker.get("upstream") != [m["id"] for m in markers]
+            ):
+                break
+            markers.append(marker)
+        return markers
 
     def run(self) -> dict[str, Any]:
         """Run or reuse every stage; write and return ``result.json``'s content.
 
         The result holds ``status``, ``config_hash``, ``seconds`` (this run's wall time), ``folder``
         and ``stages``: per stage ``seconds`` (time of the computation, also when reused),
-        ``skipped``, ``values`` (JSON outputs), ``files`` and ``figures`` (relative paths).
+        ``skipped``, ``values`` (JSON outputs), ``files`` and ``figures`` (relative paths),
+        ``warnings`` (messages).
         """
         start = time.perf_counter()
         folder = self.folder
-        for d in (folder.root, folder.stages_dir, folder.figures_dir):
-            d.mkdir(parents=True, exist_ok=True)
+        folder.prepare()
+        reused = self._reusable()
+        for stage in self.stages[len(reused) :]:
+            folder.clear_stage(stage.name)
         with contextlib.suppress(FileNotFoundError):
             folder.result_path.unlink()
         with atomic_open(folder.config_path, "w") as f:
             yaml.safe_dump(self.config, f, sort_keys=False)
+        owned = {
+            p.name for p in (folder.id_path, folder.config_path, folder.metrics_path, folder.result_path)
+        }
         run_id = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")
         context: dict[str, Any] = {"config": self.config, "run": folder}
         upstream: list[str] = []
@@ -265,20 +343,31 @@ class Runner:
         for index, stage in enumerate(self.stages):
             for cb in self.callbacks:
                 cb.on_stage_start(self, stage, index)
-            marker = folder.read_marker(stage.name)
-            fp = self._fingerprints[stage.name]
-            skipped = (
-                marker is not None and marker.get("fingerprint") == fp and marker.get("upstream") == upstream
-            )
+            skipped = index < len(reused)
             if skipped:
+                marker = reused[index]
                 outputs = self._load(marker)
+                for message in marker.get("warnings", []):
+                    warnings.warn(f"{message} (from reused stage {stage.name})", UserWarning, stacklevel=2)
             else:
-                folder.clear_stage(stage.name)
+                before = folder.top_files()
                 t0 = time.perf_counter()
                 try:
-                    produced = stage.fn(context)
+                    with _shown_warnings() as caught:
+                        produced = stage.fn(context)
                     seconds = time.perf_counter() - t0
-                    outputs, marker = self._save(stage.name, produced, fp, upstream, seconds, run_id)
+                    written = [
+                        n for n, v in folder.top_files().items() if before.get(n) != v and n not in owned
+                    ]
+                    info = {
+                        "fingerprint": self._fingerprints[stage.name],
+                        "upstream": upstream,
+                        "run": run_id,
+                        "seconds": seconds,
+                        "warnings": [str(w.message) for w in caught],
+                        "written": sorted(written),
+                    }
+                    outputs, marker = self._save(stage.name, produced, info)
                 except BaseException as e:
                     for cb in self.callbacks:
                         cb.on_stage_error(self, stage, e)
@@ -292,6 +381,7 @@ class Runner:
                 "values": marker["values"],
                 "files": marker["files"],
                 "figures": marker["figures"],
+                "warnings": marker.get("warnings", []),
             }
             for cb in self.callbacks:
                 cb.on_stage_end(self, stage, records[stage.name])
@@ -312,9 +402,8 @@ class Runner:
             cb.on_run_end(self, result)
         return result
 
-    def _save(
-        self, name: str, produced: Any, fingerprint: str, upstream: list[str], seconds: float, run_id: str
-    ) -> tuple[dict[str, Any], dict[str, Any]]:
+    def _save(self, name: str, produced: Any, info: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Write a stage's files and marker (``info``: its fingerprint, upstream, run, seconds, ...)."""
         if not isinstance(produced, Mapping):
             raise TypeError(f"stage {name!r}: expected a dict of outputs, got {type(produced).__name__}")
         tensors, arrays, values, figures = {}, {}, {}, {}
@@ -349,10 +438,7 @@ class Runner:
             marker = {
                 "id": uuid.uuid4().hex,
                 "stage": name,
-                "fingerprint": fingerprint,
-                "upstream": upstream,
-                "run": run_id,
-                "seconds": seconds,
+                **info,
                 "finished_at": datetime.now(timezone.utc).isoformat(),
                 "values": values,
                 "files": [p.relative_to(folder.root).as_posix() for p in written if p.suffix != ".png"],
@@ -396,6 +482,42 @@ class Runner:
             if new:
                 writer.writerow(["run", "stage", "name", "value"])
             writer.writerows((run_id, stage, k, v) for k, v in rows)
+
+
+@contextlib.contextmanager
+def _shown_warnings() -> Iterator[list[warnings.WarningMessage]]:
+    """Record the warnings raised inside (filters apply as usual) and show them on leaving."""
+    caught: list[warnings.WarningMessage] = []
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            yield caught
+    finally:
+        for w in caught:
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno, w.file, w.line)
+
+
+def _input_files(value: Any) -> Iterator[str]:
+    """The strings in a config value that are absolute paths of existing files."""
+    if isinstance(value, Mapping):
+        for v in value.values():
+            yield from _input_files(v)
+    elif isinstance(value, list | tuple):
+        for v in value:
+            yield from _input_files(v)
+    elif isinstance(value, str) and os.path.isabs(value) and os.path.isfile(value):
+        yield value
+
+
+def _file_identity(path: str) -> str:
+    """SHA-256 of the file's content, or its size and mtime when larger than ``_HASH_LIMIT``."""
+    st = os.stat(path)
+    if st.st_size > _HASH_LIMIT:
+        return f"size {st.st_size}, mtime_ns {st.st_mtime_ns}"
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def _is_number(v: Any) -> bool:
