@@ -546,7 +546,7 @@ def test_fit_chi2_is_one_for_the_model_and_large_for_what_it_misses(gen):
         fit_chi2(y, g, occ, p, sigma, valid=torch.zeros(1, 1, 41, 37, dtype=torch.bool))
     with pytest.raises(PeriscopeError, match="nuisance: expected finite"):
         fit_chi2(y, g, occ, p, sigma, nuisance=torch.full((1, 1, 41, 37), float("nan")))
-    with pytest.raises(PeriscopeError, match="degree: expected an integer >= 1"):
+    with pytest.raises(PeriscopeError, match="degree: expected a polynomial degree >= 1"):
         gain_test(y, g, occ, p, sigma, degree=0)
 
 

@@ -516,7 +516,7 @@ def test_a_search_box_without_any_shadow_in_the_fov_is_an_error():
         (dict(photo=torch.ones(0, 3, 32, 32, dtype=torch.float64)), "no empty dimension"),
         (dict(valid=torch.zeros(1, 1, 32, 32, dtype=torch.bool)), "no valid pixel"),
         (dict(valid=torch.full((1, 1, 32, 32), 0.5)), "0/1 mask"),
-        (dict(background=2.5), "background: expected None or an integer"),
+        (dict(background=2.5), "background: expected None or a polynomial degree >= 0"),
         (dict(photo=torch.ones(1, 3, 8, 8, dtype=torch.float64)), "binned down, never up"),
     ],
 )

@@ -8,6 +8,7 @@ what was expected and what was found.
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 
 import torch
@@ -19,6 +20,7 @@ __all__ = [
     "check_finite",
     "check_positive",
     "check_range",
+    "check_int",
     "as_batch",
 ]
 
@@ -87,6 +89,20 @@ def check_positive(value: float, name: str, *, strict: bool = True) -> float:
     if not math.isfinite(v) or (v <= 0 if strict else v < 0):
         raise PeriscopeError(f"{name}: expected a finite number {'>' if strict else '>='} 0, got {value!r}")
     return v
+
+
+def check_int(
+    value, name: str, minimum: int = 1, *, optional: bool = False, what: str = "an integer"
+) -> int | None:
+    """Raise unless ``value`` is an integer (not a bool) >= ``minimum`` (or None with
+    ``optional``); return it as an int. ``what`` names it in the message (e.g. "a polynomial
+    degree")."""
+    if optional and value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        none = "None or " if optional else ""
+        raise PeriscopeError(f"{name}: expected {none}{what} >= {minimum}, got {value!r}")
+    return int(value)
 
 
 def check_range(lo_hi: Sequence[float], name: str) -> tuple[float, float]:

@@ -32,7 +32,15 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from ._checks import PeriscopeError, as_batch, check_batch, check_finite, check_positive, check_shape
+from ._checks import (
+    PeriscopeError,
+    as_batch,
+    check_batch,
+    check_finite,
+    check_int,
+    check_positive,
+    check_shape,
+)
 from .geometry import Geometry, ScenePlane, grid_quadrature
 from .occluders import Occluder, check_pose
 from .operators import polynomial_basis
@@ -582,8 +590,7 @@ class PoseCRB:
         ``||(dx, dy, dz)||`` of at most ``radius`` metres (Monte Carlo, ``samples`` draws from a
         seeded generator: about +- 0.002)."""
         radius = check_positive(radius, "radius")
-        if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
-            raise PeriscopeError(f"samples: expected an integer >= 1, got {samples!r}")
+        samples = check_int(samples, "samples")
         gen = torch.Generator().manual_seed(seed)
         C = self.covariance[:, :3, :3]
         L = torch.linalg.cholesky(C)
@@ -724,10 +731,7 @@ def gain_test(
     leaves a smooth residual too, so the test also fires there with the photometry right (a
     simulated D11 photo: p = 0 at an estimate 11.7 mm off, 0.97 at the truth)."""
     sigma = check_positive(sigma, "sigma")
-    if isinstance(degree, bool) or not isinstance(degree, int) or degree < 1:
-        raise PeriscopeError(
-            f"degree: expected an integer >= 1 (the gain's polynomial degree), got {degree!r}"
-        )
+    degree = check_int(degree, "degree", what="a polynomial degree")
     rss, dof, nq, span = _fits(
         photo, geometry, occluder, pose, valid, background, nuisance, degree, quadrature, width, emitter
     )
@@ -909,8 +913,7 @@ def pose_crb(
     check_finite(scene, "scene")
     sigma = check_positive(sigma, "sigma")
     step = check_positive(step, "step")
-    if background is not None and (not isinstance(background, int) or background < 0):
-        raise PeriscopeError(f"background: expected None or an integer degree >= 0, got {background!r}")
+    background = check_int(background, "background", 0, optional=True, what="a polynomial degree")
     H, W = geometry.wall.resolution
     C = dims["C"]
     extra = torch.zeros(C, 0, H * W, dtype=torch.float64, device=pose.device)

@@ -11,12 +11,11 @@ World coordinates in metres: x right, y depth (hidden scene plane at y = 0, wall
 from __future__ import annotations
 
 import math
-import numbers
 from dataclasses import dataclass, replace
 
 import torch
 
-from ._checks import PeriscopeError, check_positive, check_range, check_shape
+from ._checks import PeriscopeError, check_int, check_positive, check_range, check_shape
 
 __all__ = ["ScenePlane", "Wall", "Geometry", "Quadrature", "grid_quadrature", "area_matrix", "area_resample"]
 
@@ -211,9 +210,7 @@ def grid_quadrature(
 def area_matrix(n_out: int, n_in: int, dtype=torch.float64, device=None) -> torch.Tensor:
     """(n_out, n_in) exact area-averaging weights between two uniform grids of the same extent:
     the fraction of output cell i covered by input cell j (rows sum to 1)."""
-    for n, name in ((n_out, "n_out"), (n_in, "n_in")):
-        if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 1:
-            raise PeriscopeError(f"{name}: expected an integer >= 1 (grid cells), got {n!r}")
+    n_out, n_in = check_int(n_out, "n_out"), check_int(n_in, "n_in")
     a = torch.arange(n_out + 1, dtype=torch.float64) / n_out
     b = torch.arange(n_in + 1, dtype=torch.float64) / n_in
     lo = torch.maximum(a[:-1, None], b[None, :-1])

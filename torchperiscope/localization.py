@@ -107,7 +107,15 @@ from dataclasses import dataclass, field
 
 import torch
 
-from ._checks import PeriscopeError, check_batch, check_finite, check_positive, check_range, check_shape
+from ._checks import (
+    PeriscopeError,
+    check_batch,
+    check_finite,
+    check_int,
+    check_positive,
+    check_range,
+    check_shape,
+)
 from .geometry import Geometry, area_resample
 from .occluders import Occluder, check_pose
 from .operators import Complement, div2d, edge_weights, gaussian_blur, grad2d, monomials, polynomial_basis
@@ -294,13 +302,10 @@ def _check_method(method, alpha, rank, threshold, gain=None) -> _Method:
     if method not in _LOW_CONTRAST:
         raise PeriscopeError(f"method: expected one of {', '.join(map(repr, _LOW_CONTRAST))}, got {method!r}")
     check_positive(alpha, "alpha")
-    if not isinstance(rank, int) or rank < 1:
-        raise PeriscopeError(f"rank: expected an integer >= 1, got {rank!r}")
+    check_int(rank, "rank")
     if threshold is not None and not 0 < float(threshold) < 1:
         raise PeriscopeError(f"threshold: expected a number in (0, 1) or None, got {threshold!r}")
-    if gain is not None:
-        if isinstance(gain, bool) or not isinstance(gain, int) or gain < 1:
-            raise PeriscopeError(f"gain: expected None or a polynomial degree >= 1, got {gain!r}")
+    if check_int(gain, "gain", optional=True, what="a polynomial degree") is not None:
         if method == "projection":
             raise PeriscopeError(
                 "gain: needs method 'evidence' or 'profile' (the projection score has no scene fit)"
@@ -643,12 +648,8 @@ def localization_score(
             f"up), got {photo.shape[-2]} x {photo.shape[-1]}"
         )
     _check_valid(valid, photo, B)
-    if background is not None and (
-        isinstance(background, bool) or not isinstance(background, int) or background < 0
-    ):
-        raise PeriscopeError(f"background: expected None or an integer degree >= 0, got {background!r}")
-    if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
-        raise PeriscopeError(f"chunk: expected None or an integer >= 1, got {chunk!r}")
+    check_int(background, "background", 0, optional=True, what="a polynomial degree")
+    check_int(chunk, "chunk", optional=True)
     poses = torch.as_tensor(poses, dtype=torch.float64) if not isinstance(poses, torch.Tensor) else poses
     if poses.ndim not in (2, 3):
         raise PeriscopeError(f"poses: expected (P, 3|6) or ({B}, P, 3|6), got {tuple(poses.shape)}")
@@ -801,8 +802,7 @@ class SearchStage:
         grid = tuple(self.grid)
         if len(grid) != 3 or any(isinstance(k, bool) or not isinstance(k, int) or k < 1 for k in grid):
             raise PeriscopeError(f"grid: expected 3 integers >= 1 (points along x, y, z), got {self.grid!r}")
-        if isinstance(self.quadrature, bool) or not isinstance(self.quadrature, int) or self.quadrature < 1:
-            raise PeriscopeError(f"quadrature: expected an integer >= 1, got {self.quadrature!r}")
+        check_int(self.quadrature, "quadrature")
         if self.width is not None:
             check_positive(self.width, "width", strict=False)
         check_positive(self.shrink, "shrink")

@@ -31,7 +31,7 @@ from collections.abc import Callable, Sequence
 
 import torch
 
-from torchperiscope._checks import PeriscopeError, check_finite, check_positive
+from torchperiscope._checks import PeriscopeError, check_finite, check_int, check_positive
 
 __all__ = [
     "LinearOperator",
@@ -221,8 +221,7 @@ class LinearOperator:
         (derivative of a simple top eigenvalue).
         """
         check_positive(rtol, "rtol", strict=False)
-        if not isinstance(max_iter, int) or max_iter < 1:
-            raise PeriscopeError(f"max_iter: expected an integer >= 1, got {max_iter!r}")
+        check_int(max_iter, "max_iter")
         op = self.to(torch.float64)
         device = self.device if self.device is not None else torch.device("cpu")
         gen = generator if generator is not None else torch.Generator().manual_seed(0)
@@ -282,8 +281,7 @@ class LinearOperator:
         row-major).
         """
         n, nb, bs = self.in_size, len(self.batch_shape), self.batch_shape
-        if chunk is not None and (not isinstance(chunk, int) or chunk < 1):
-            raise PeriscopeError(f"chunk: expected None or an integer >= 1, got {chunk!r}")
+        check_int(chunk, "chunk", optional=True)
         if chunk is None:
             per = max(self.in_size, self.out_size) * 2 * max(1, math.prod(bs))
             chunk = max(1, min(n, _CHUNK_ELEMENTS // per))

@@ -62,7 +62,14 @@ from functools import partial
 import torch
 from torch import nn
 
-from torchperiscope._checks import PeriscopeError, check_batch, check_finite, check_positive, check_shape
+from torchperiscope._checks import (
+    PeriscopeError,
+    check_batch,
+    check_finite,
+    check_int,
+    check_positive,
+    check_shape,
+)
 from torchperiscope.operators import (
     Complement,
     Composition,
@@ -154,8 +161,7 @@ def prox_tv(
     if not isinstance(v, torch.Tensor) or v.ndim < 2:
         raise PeriscopeError(f"v: expected shape (..., h, w), got {getattr(v, 'shape', type(v).__name__)}")
     _check_box(lower, upper)
-    if not isinstance(n_iter, int) or n_iter < 1:
-        raise PeriscopeError(f"n_iter: expected an integer >= 1, got {n_iter!r}")
+    check_int(n_iter, "n_iter")
     t = torch.as_tensor(t, dtype=v.dtype, device=v.device)
     if not bool(torch.isfinite(t).all()) or bool((t < 0).any()):
         raise PeriscopeError(f"t: expected finite thresholds >= 0, got {t.detach().flatten()[:4].tolist()}")
@@ -378,9 +384,7 @@ def _build(
             raise PeriscopeError(f"weights: exclude {what} (all weights zero) for photo {b}, channel {c}")
         T.append(Weighted(wk))
     basis = torch.zeros(0, 1, 1, H, W, dtype=y.dtype, device=y.device)  # (k, b, c, H, W)
-    if background is not None:
-        if not isinstance(background, int) or isinstance(background, bool) or background < 0:
-            raise PeriscopeError(f"background: expected None or a polynomial degree >= 0, got {background!r}")
+    if check_int(background, "background", 0, optional=True, what="a polynomial degree") is not None:
         basis = polynomial_basis(H, W, background, not differencing, y.dtype, y.device)[:, None, None]
     if nuisance is not None:
         check_shape(nuisance, ["*", "K", H, W], "nuisance")
@@ -540,10 +544,8 @@ def tv_fista(
         >>> f.shape, hist.gram, hist.converged
         (torch.Size([2, 3, 7, 5]), True, True)
     """
-    if not isinstance(max_iter, int) or max_iter < 1:
-        raise PeriscopeError(f"max_iter: expected an integer >= 1, got {max_iter!r}")
-    if not isinstance(inner_iter, int) or inner_iter < 1:
-        raise PeriscopeError(f"inner_iter: expected an integer >= 1, got {inner_iter!r}")
+    check_int(max_iter, "max_iter")
+    check_int(inner_iter, "inner_iter")
     check_positive(inner_tol, "inner_tol", strict=False)
     check_positive(tol, "tol", strict=False)
     _check_box(lower, upper)
@@ -855,10 +857,8 @@ class UnrolledTVFISTA(nn.Module):
         background: int | None = None,
     ):
         super().__init__()
-        if not isinstance(n_iter, int) or n_iter < 1:
-            raise PeriscopeError(f"n_iter: expected an integer >= 1, got {n_iter!r}")
-        if not isinstance(inner_iter, int) or inner_iter < 1:
-            raise PeriscopeError(f"inner_iter: expected an integer >= 1, got {inner_iter!r}")
+        check_int(n_iter, "n_iter")
+        check_int(inner_iter, "inner_iter")
         check_positive(lam, "lam")
         _check_box(lower, upper)
         log_lam = torch.tensor(math.log(lam), dtype=torch.float64)
