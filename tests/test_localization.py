@@ -465,6 +465,24 @@ def test_refine_warns_without_shadow_information(photo):
     assert float(good.contrast[0]) > 100
 
 
+def test_verbose_progress_goes_to_stderr(photo, capsys):
+    g, y = photo
+    refine(
+        y,
+        g,
+        card(0.05),
+        pose(*TRUTH),
+        model_scene=(8, 8),
+        model_wall=(16, 16),
+        widths=(1.0,),
+        iterations=1,
+        verbose=True,
+    )
+    out = capsys.readouterr()
+    assert out.out == "" and "refine width 1, scene (8, 8), wall (16, 16):" in out.err
+    assert "refine photo 0: 1 start(s), kept 0 at (" in out.err
+
+
 def test_a_box_with_shadowless_candidates_in_the_last_grid_still_interpolates():
     """A box far larger than the geometry: the last grid holds candidates whose shadow misses the
     field of view (score -inf), which the sub-grid fit leaves out."""

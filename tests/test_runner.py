@@ -20,6 +20,7 @@ from torchperiscope.runner import (
     Stage,
     atomic_open,
     progress,
+    progress_enabled,
 )
 
 CONFIG = {"a": {"k": 1}, "b": {"k": 2}, "c": {"k": 3}}
@@ -233,8 +234,9 @@ def test_callbacks_and_default_printer(tmp_path, capsys):
 def test_progress_switch(monkeypatch):
     monkeypatch.setenv("TORCHPERISCOPE_PROGRESS", "0")
     with progress(total=3) as bar:
-        assert bar.disable
+        assert bar.disable and not progress_enabled()
     monkeypatch.setenv("TORCHPERISCOPE_PROGRESS", "1")
+    assert progress_enabled()  # the pipeline's localize / refine print their progress lines then
     bar = progress(range(3), desc="loop", file=io.StringIO())
     assert not bar.disable and list(bar) == [0, 1, 2]
     monkeypatch.delenv("TORCHPERISCOPE_PROGRESS")

@@ -100,6 +100,7 @@ Example:
 from __future__ import annotations
 
 import math
+import sys
 import time
 import warnings
 from collections.abc import Mapping, Sequence
@@ -975,7 +976,8 @@ def localize(
     ``widths``, ``scene_resolution``, ``wall_resolution``, ``quadrature``): the first grid
     spans the box and is shared by all photos; later grids follow each photo's estimate (clamped to
     the box). ``rotation`` (3,) fixes an axis-angle orientation of the occluder (translation
-    search only). Scoring options as :func:`localization_score`.
+    search only). Scoring options as :func:`localization_score`. ``verbose``: a progress line per
+    stage on stderr.
 
     ``blur`` (one sd per width, model wall pixels, or None) blurs the binned photo and every
     candidate's model with the same Gaussian. A soft ``width`` alone blurs the model's shadows but
@@ -1110,7 +1112,9 @@ def localize(
         if verbose:
             print(
                 f"localize {name}: {Pb.shape[1]} candidates, scene {st.scene}, wall {st.wall}: "
-                f"{est.tolist()} ({dt:.2f} s)"
+                f"{' '.join(_fmt(e) for e in est.tolist())} m ({dt:.2f} s)",
+                file=sys.stderr,
+                flush=True,
             )
     low = _LOW_CONTRAST[method]
     reliable = contrast >= low
@@ -1218,10 +1222,15 @@ def _start_offsets(spread, dtype, device) -> torch.Tensor:
     return torch.stack(rows)
 
 
-def _lbfgs_schedule(photo, valid, occluder, start, rest, schedule, tol, radius, kw, timings):
+def _fmt(p) -> str:
+    """A position (x, y, z) in metres for a progress line."""
+    return "(" + ", ".join(f"{v:.4f}" for v in p) + ")"
+
+
+def _lbfgs_schedule(photo, valid, occluder, start, rest, schedule, tol, radius, kw, timings, verbose=False):
     """One photo (1, C, H, W), one start (1, 3): L-BFGS per width of ``schedule`` ((width, model
-    geometry, iterations), ...), each within ``radius`` mm of its own start. Returns the end (1, 3)
-    and the run's history (lists)."""
+    geometry, iterations), ...), each within ``radius`` mm of its own start (``verbose``: a line per
+    width on stderr). Returns the end (1, 3) and the run's history (lists)."""
     scale = 1e-3  # optimize in millimetres: gradients and steps of order one
     hist = dict(loss=[], position=[], width=[], grad_norm=[])
     for wd, g, its in schedule:
@@ -1255,9 +1264,18 @@ def _lbfgs_schedule(photo, valid, occluder, start, rest, schedule, tol, radius, 
             hist["grad_norm"].append(float(u.grad.norm()))
             return loss
 
+        n0 = len(hist["loss"])
         opt.step(closure)
         start = theta().detach()
-        timings[f"width {wd:g}"] = timings.get(f"width {wd:g}", 0.0) + time.perf_counter() - t0
+        dt = time.perf_counter() - t0
+        timings[f"width {wd:g}"] = timings.get(f"width {wd:g}", 0.0) + dt
+        if verbose:
+            print(
+                f"refine width {wd:g}, scene {g.scene.resolution}, wall {g.wall.resolution}: "
+                f"{len(hist['loss']) - n0} evaluations, {_fmt(start[0].tolist())} m ({dt:.2f} s)",
+                file=sys.stderr,
+                flush=True,
+            )
     return start, hist
 
 
@@ -1323,7 +1341,7 @@ def refine(
     that scores best on the last width's model is kept (a wider net where the search's estimate
     lies outside the refinement model's basin). The scene is marginalized in the objective;
     recover it at the refined pose with TV-FISTA (:func:`torchperiscope.solvers.tv_fista`, as the
-    pipeline does).
+    pipeline does). ``verbose``: progress lines on stderr, per width and start and per photo.
     """
     _check_occluder(occluder)
     B = _check_photo(photo)["B"]
@@ -1374,7 +1392,7 @@ def refine(
         rest = pose[i : i + 1, 3:]
         kw["_cache"] = {k: v for k, v in shared.items() if k[0] not in _PHOTO_ENTRIES}
         got = [
-            _lbfgs_schedule(y_i, v_i, occluder, s[None], rest, schedule, tol, radius, kw, timings)
+            _lbfgs_schedule(y_i, v_i, occluder, s[None], rest, schedule, tol, radius, kw, timings, verbose)
             for s in starts[i]
         ]
         e = torch.cat([g[0] for g in got])
@@ -1425,8 +1443,10 @@ def refine(
         runs.append(got[k][1])
         if verbose:
             print(
-                f"refine photo {i}: {len(e)} start(s), kept {k} at {e[k].tolist()} "
-                f"(score {float(sc[k]):.1f}; {sum(len(g[1]['loss']) for g in got)} evaluations)"
+                f"refine photo {i}: {len(e)} start(s), kept {k} at {_fmt(e[k].tolist())} m "
+                f"(score {float(sc[k]):.1f}; {sum(len(g[1]['loss']) for g in got)} evaluations)",
+                file=sys.stderr,
+                flush=True,
             )
     ends_t = torch.stack(ends)
     chosen_t = torch.tensor(chosen, dtype=torch.long, device=photo.device)

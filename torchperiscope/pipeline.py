@@ -37,6 +37,7 @@ from ._checks import PeriscopeError
 from .camera import check_frame, flat_field, load_photo, subtract_ambient
 from .config import Config
 from .geometry import Geometry, ScenePlane, Wall
+from .runner import progress, progress_enabled
 
 __all__ = [
     "run",
@@ -327,6 +328,7 @@ def _stage_localize(ctx) -> dict:
         search_box(cfg),
         valid=ctx["photo"]["valid"][None],
         nuisance=_nuisance(ctx),
+        verbose=progress_enabled(),
         **localize_options(cfg),
     )
     out = {
@@ -429,19 +431,25 @@ def _solve(cfg: Config, photo, valid, position, nuisance=None, gain=None, cache=
     S = cfg.solver
     device, dtype = op.device, op.dtype
     nuisance = None if nuisance is None else nuisance.to(device=device, dtype=dtype)
-    f, hist = tv_fista(
-        op,
-        photo[None].to(device=device, dtype=dtype),
-        S.lam,
-        weights=valid[None].to(device, dtype),
-        differencing=S.differencing,
-        upper=S.upper_bound,
-        max_iter=S.iterations,
-        tol=S.tol,
-        monotone=S.monotone,
-        background=S.background,
-        nuisance=nuisance,
-    )
+    with progress(total=S.iterations, desc="TV-FISTA") as bar:
+
+        def tick(it, f, hist) -> None:  # a truthy return would stop the solver
+            bar.update(1)
+
+        f, hist = tv_fista(
+            op,
+            photo[None].to(device=device, dtype=dtype),
+            S.lam,
+            weights=valid[None].to(device, dtype),
+            differencing=S.differencing,
+            upper=S.upper_bound,
+            max_iter=S.iterations,
+            tol=S.tol,
+            monotone=S.monotone,
+            background=S.background,
+            nuisance=nuisance,
+            callback=tick,
+        )
     return f[0].float().cpu(), hist
 
 
@@ -482,6 +490,7 @@ def _stage_refine(ctx) -> dict:
         pose_tensor(cfg, start),
         valid=ctx["photo"]["valid"][None],
         nuisance=_nuisance(ctx),
+        verbose=progress_enabled(),
         **refine_options(cfg),
     )
     position = [float(v) for v in res.position[0, :3]]

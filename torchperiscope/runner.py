@@ -66,7 +66,16 @@ from torchperiscope._checks import PeriscopeError
 if TYPE_CHECKING:
     from tqdm import tqdm
 
-__all__ = ["Stage", "Callback", "PrintProgress", "RunFolder", "Runner", "atomic_open", "progress"]
+__all__ = [
+    "Stage",
+    "Callback",
+    "PrintProgress",
+    "RunFolder",
+    "Runner",
+    "atomic_open",
+    "progress",
+    "progress_enabled",
+]
 
 _NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
 _RESERVED = ("config", "run")
@@ -147,10 +156,16 @@ def progress(
     """
     from tqdm import tqdm  # noqa: F811 (lazy import of the annotated class)
 
-    env = os.environ.get("TORCHPERISCOPE_PROGRESS")
-    disable = env == "0" if env in ("0", "1") else not sys.stderr.isatty()
     kwargs.setdefault("leave", False)
-    return tqdm(iterable, total=total, desc=desc, disable=disable, dynamic_ncols=True, **kwargs)
+    return tqdm(
+        iterable, total=total, desc=desc, disable=not progress_enabled(), dynamic_ncols=True, **kwargs
+    )
+
+
+def progress_enabled() -> bool:
+    """Whether progress is shown: stderr is a TTY, or ``TORCHPERISCOPE_PROGRESS`` says 1 (0: never)."""
+    env = os.environ.get("TORCHPERISCOPE_PROGRESS")
+    return env == "1" if env in ("0", "1") else sys.stderr.isatty()
 
 
 class RunFolder:
