@@ -155,15 +155,8 @@ def load_scene_image(source: str, resolution) -> torch.Tensor:
 
     if source.startswith("builtin:"):
         return builtin_scene(source.split(":", 1)[1], resolution)
-    from .camera import _mat_variables
-
     # of a .mat: its ground_truth, else its one array (a file holding just the truth, any name)
-    mat = Path(source).suffix.lower() == ".mat"
-    named = (
-        "ground_truth"
-        if mat and Path(source).is_file() and "ground_truth" in _mat_variables(Path(source))
-        else None
-    )
+    named = ("ground_truth",) if Path(source).suffix.lower() == ".mat" else None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the 8-bit warning is about photos of the wall, not scenes
         p = load_photo(source, dtype=torch.float64, variable=named, mosaic=False)  # 2-D: grayscale
