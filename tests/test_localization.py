@@ -172,14 +172,17 @@ def test_refinement_spread_keeps_the_best_scoring_start(photo):
 
 def test_refinement_warns_when_distant_ends_tie(photo):
     """A photo without a shadow (white noise on a constant): ends millimetres apart score within
-    3 log units, so the kept pose is reported as ambiguous, not returned silently."""
+    3 log units, so the kept pose is reported as ambiguous, not returned silently, and its score
+    contrast as too low."""
     g, _ = photo
     gen = torch.Generator().manual_seed(0)
     y = 1 + 0.01 * torch.randn(1, 3, 126, 126, generator=gen, dtype=torch.float64)
     kw = dict(model_scene=(8, 8), model_wall=(21, 21), widths=(0.5,), iterations=3)
-    with pytest.warns(UserWarning, match="does not tell these poses apart"):
+    with pytest.warns(UserWarning) as record:
         res = refine(y, g, card(0.05), pose(*TRUTH), spread=0.005, **kw)
-    assert float(res.ambiguity[0]) > 2e-3
+    said = " ".join(str(w.message) for w in record)
+    assert "does not tell these poses apart" in said and "no usable shadow" in said
+    assert float(res.ambiguity[0]) > 2e-3 and float(res.contrast[0]) < 10
 
 
 @pytest.mark.parametrize(
@@ -481,6 +484,34 @@ def test_verbose_progress_goes_to_stderr(photo, capsys):
     out = capsys.readouterr()
     assert out.out == "" and "refine width 1, scene (8, 8), wall (16, 16):" in out.err
     assert "refine photo 0: 1 start(s), kept 0 at (" in out.err
+
+
+def test_score_progress_counts_every_candidate_once_per_batch(photo):
+    """The ``progress`` callback sees cumulative counts up to the total, one call per batch; per-photo
+    poses count each photo's candidates; a non-callable is refused."""
+    g, y = photo
+    gm = g.with_resolution(scene=(8, 8), wall=(16, 16))
+    P = torch.tensor([[0.5 + 0.01 * i, 0.57, 0.30] for i in range(5)], dtype=torch.float64)
+    calls = []
+    localization_score(y, gm, card(0.05), P, chunk=2, progress=lambda d, t: calls.append((d, t)))
+    assert calls == [(2, 5), (4, 5), (5, 5)]
+    calls.clear()
+    y2 = torch.cat([y, y])
+    localization_score(
+        y2, gm, card(0.05), P[None].expand(2, -1, -1), chunk=3, progress=lambda d, t: calls.append((d, t))
+    )
+    assert calls == [(3, 10), (5, 10), (8, 10), (10, 10)]
+    with pytest.raises(PeriscopeError, match="progress: expected a callable"):
+        localization_score(y, gm, card(0.05), P, progress=5)
+
+
+def test_localize_verbose_shows_a_bar_per_stage(photo, capsys):
+    g, y = photo
+    stages = [SearchStage((3, 3, 3), (8, 8), (16, 16), width=2.0)]
+    box = dict(x=(0.50, 0.54), y=(0.55, 0.59), z=(0.28, 0.32))
+    localize(y, g, card(0.05), box, stages=stages, verbose=True)
+    err = capsys.readouterr().err
+    assert "localize stage0" in err and "27/27" in err
 
 
 def test_a_box_with_shadowless_candidates_in_the_last_grid_still_interpolates():

@@ -1,6 +1,7 @@
 """Linear operators: one conformance suite run by every operator, plus operator-specific numbers."""
 
 import math
+import warnings
 
 import pytest
 import torch
@@ -280,6 +281,18 @@ def test_sqnorm_is_differentiable_wrt_the_matrix(gen):
         minus = Dense(A - eps * V, (H, W), (h, w)).sqnorm(rtol=1e-14, max_iter=5000)
     fd = float((plus - minus) / (2 * eps))
     assert abs(float((grad * V).sum()) - fd) <= 1e-6 * abs(fd)
+
+
+def test_sqnorm_warns_when_not_converged():
+    """Two nearly equal top eigenvalues and a 2-iteration cap: the value is a lower bound, said so."""
+    A = torch.diag(torch.tensor([1.0, 0.999, 0.998, 0.997, 0.996, 0.5], dtype=torch.float64))
+    op = Dense(A, (6,), (6,))
+    with pytest.warns(UserWarning, match=r"sqnorm: 1 of 1 item\(s\) not converged .* in 2 iterations"):
+        low = op.sqnorm(rtol=1e-12, max_iter=2)
+    assert float(low) <= 1.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert abs(float(op.sqnorm(rtol=1e-12, max_iter=5000)) - 1.0) < 1e-10
 
 
 def test_composition_order_and_repr(gen):

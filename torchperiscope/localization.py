@@ -107,6 +107,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import torch
+from tqdm import tqdm
 
 from ._checks import (
     PeriscopeError,
@@ -605,6 +606,7 @@ def localization_score(
     emitter=(0.0, 0.0),
     blur: float = 0.0,
     chunk: int | None = None,
+    progress=None,
     _cache: dict | None = None,
 ) -> ScoreResult:
     """Subspace-projection scores (eq. 10; see the module docs) of candidate occluder poses.
@@ -631,6 +633,9 @@ def localization_score(
         blur: sd (model wall pixels) of a Gaussian blur applied to the binned photo and to the
             model alike (0: none), a search surrogate: its pixels are scored as if independent.
         chunk: candidates per batch (default: bounded memory).
+        progress: optional callable ``progress(done, total)``, called after each batch with the
+            candidate scorings done so far and in all (``P``, or ``B * P`` for per-photo poses or
+            masks).
 
     Returns:
         :class:`ScoreResult` with ``score`` (B, P).
@@ -651,6 +656,8 @@ def localization_score(
     _check_valid(valid, photo, B)
     check_int(background, "background", 0, optional=True, what="a polynomial degree")
     check_int(chunk, "chunk", optional=True)
+    if progress is not None and not callable(progress):
+        raise PeriscopeError(f"progress: expected a callable (done, total) or None, got {progress!r}")
     poses = torch.as_tensor(poses, dtype=torch.float64) if not isinstance(poses, torch.Tensor) else poses
     if poses.ndim not in (2, 3):
         raise PeriscopeError(f"poses: expected (P, 3|6) or ({B}, P, 3|6), got {tuple(poses.shape)}")
@@ -724,6 +731,7 @@ def localization_score(
     else:
         groups = [([b], slice(b * P, (b + 1) * P), b if per_mask else None) for b in range(B)]
     done = {}
+    scored, total = 0, sum(sl.stop - sl.start for _, sl, _ in groups)
     for photos, sl, grp in groups:
         idx = range(sl.start, sl.stop)
         for c0 in range(0, len(idx), chunk):
@@ -743,6 +751,9 @@ def localization_score(
             frac[photos, p0 : p0 + len(rows)] = fr.T
             if a is not None:
                 coef[photos, p0 : p0 + len(rows)] = a.transpose(0, 1)
+            if progress is not None:
+                scored += len(rows)
+                progress(scored, total)
     shadow = shadow if shared else shadow.reshape(B, P)
     zkey = ("free_score", key, fkey, meth)  # the model without an occluder: once per photo batch
     if zkey not in cache:
@@ -1037,6 +1048,13 @@ def localize(
     lo, hi = box[:, 0], box[:, 1]
     for k, st in enumerate(stages):
         t0 = time.perf_counter()
+        bar = tqdm(desc=f"localize stage{k}", disable=not verbose, leave=False, file=sys.stderr, unit="pose")
+
+        def tick(done, total, bar=bar) -> None:
+            bar.total = total
+            bar.update(done - bar.n)
+
+        kw["progress"] = tick
         g = geometry.with_resolution(scene=st.scene, wall=st.wall)
         vis = dict(visibility="soft", width=st.width) if st.width else dict(visibility="hard", width=1.0)
         if k == 0:
@@ -1059,7 +1077,12 @@ def localize(
             est = P[i]
             if st.blur:  # scored as if its blurred pixels were independent: the contrast without the blur
                 res0 = localization_score(
-                    photo, g, occluder, posed(est)[:, None], quadrature=st.quadrature, **{**kw, **vis}
+                    photo,
+                    g,
+                    occluder,
+                    posed(est)[:, None],
+                    quadrature=st.quadrature,
+                    **{**kw, **vis, "progress": None},
                 )
                 contrast = _contrast(res0, method)
             else:
@@ -1094,6 +1117,7 @@ def localize(
             est = torch.stack(
                 [_quadratic_peak(Pb[j], s[j], boxes[j, :, 0], boxes[j, :, 1]) for j in range(B)]
             )
+        bar.close()
         dt = time.perf_counter() - t0
         name = f"stage{k}"
         timings[name] = dt

@@ -27,6 +27,7 @@ Example:
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable, Sequence
 
 import torch
@@ -218,7 +219,8 @@ class LinearOperator:
         little extra cost for a matrix). Power iteration approaches the eigenvalue from below:
         divide step sizes by a margin (e.g. ``1.05 * L``). The final Rayleigh quotient is evaluated
         with autograd on, so the result is differentiable with respect to the operator's tensors
-        (derivative of a simple top eigenvalue).
+        (derivative of a simple top eigenvalue). Warns when an item has not converged after
+        ``max_iter`` iterations.
         """
         check_positive(rtol, "rtol", strict=False)
         check_int(max_iter, "max_iter")
@@ -256,6 +258,12 @@ class LinearOperator:
                 done = done_new
                 if bool(done.all()):
                     break
+            else:
+                warnings.warn(
+                    f"sqnorm: {int((~done).sum())} of {done.numel()} item(s) not converged to rtol "
+                    f"{rtol:g} in {max_iter} iterations; the value is a lower bound of ||A||^2",
+                    stacklevel=2,
+                )
             v = ritz(X)[1]
         return op.apply(v).square().sum(tuple(range(-len(self.out_shape), 0))).expand(bs)
 
