@@ -1,5 +1,7 @@
 """Synthetic photographs: resampling, noise level, ambient level, reproducibility, finer model."""
 
+from pathlib import Path
+
 import pytest
 import torch
 from _setups import d11, pose
@@ -58,6 +60,38 @@ def test_ambient_field_is_smooth_with_unit_mean(gen):
     Q = torch.stack([torch.ones_like(x), x, z, x * x, z * z, x * z]).flatten(1).T
     r = b.flatten(2) - (b.flatten(2) @ torch.linalg.pinv(Q).T) @ Q.T
     assert float(r.abs().amax(-1).median()) > 1e-3
+
+
+def test_farther_lamps_light_the_wall_more_smoothly():
+    """The same draws with the lamps 2-4 instead of 0.3-1.5 wall widths away: the variation left
+    after a quadratic fit is several times smaller (it scales like (wall / distance)^3); a distance
+    range that is not in front of the wall is refused, and the config carries it to the photo."""
+    axis = [torch.linspace(-1, 1, n, dtype=torch.float64) for n in (20, 30)]
+    z, x = torch.meshgrid(*axis, indexing="ij")
+    Q = torch.stack([torch.ones_like(x), x, z, x * x, z * z, x * z]).flatten(1).T
+
+    def left(b):  # per image: what a quadratic leaves, relative to the field's own range
+        r = b.flatten(2) - (b.flatten(2) @ torch.linalg.pinv(Q).T) @ Q.T
+        return r.abs().amax(-1) / (b.flatten(2).amax(-1) - b.flatten(2).amin(-1))
+
+    near = left(ambient_field((8, 3, 20, 30), torch.Generator().manual_seed(4)))
+    far = left(ambient_field((8, 3, 20, 30), torch.Generator().manual_seed(4), distance=(2.0, 4.0)))
+    assert float((far / near).median()) < 0.25  # measured 0.17: 0.021 against 0.13 of the range
+    for bad in ((0.0, 1.0), (2.0, 1.0), (1.0,)):
+        with pytest.raises(PeriscopeError, match="distance"):
+            ambient_field((1, 3, 20, 30), distance=bad)
+    from torchperiscope.config import load_config
+    from torchperiscope.pipeline import simulate_from_config
+
+    tiny = ["scene.resolution=[6, 6]", "photo.resolution=[21, 21]", "simulate.resolution=[12, 12]"]
+    tiny += ["simulate.photo_resolution=[21, 21]", "simulate.quadrature=1", "model.quadrature=1"]
+    configs = Path(__file__).resolve().parents[1] / "configs"
+    sims = [
+        simulate_from_config(load_config(configs / "ambient.yaml", [*tiny, *extra]))[0]
+        for extra in ([], ["simulate.lamp_distance=[2, 4]"])
+    ]
+    assert sims[0].meta["lamp_distance"] == (0.3, 1.5) and sims[1].meta["lamp_distance"] == (2.0, 4.0)
+    assert not torch.equal(sims[0].ambient, sims[1].ambient)
 
 
 def test_simulation_hits_sbr_and_snr_and_converges_to_the_model():

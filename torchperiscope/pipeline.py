@@ -302,6 +302,7 @@ def simulate_from_config(cfg: Config):
         generator=torch.Generator().manual_seed(s.seed),
         ambient_frame=s.ambient_frame,
         lamp_shadows=s.lamp_shadows,
+        lamp_distance=s.lamp_distance,
         vignetting_distance=s.vignetting,
         flat_frame=s.flat_frame,
     )

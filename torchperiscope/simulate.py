@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from ._checks import PeriscopeError, check_finite, check_positive, check_shape
+from ._checks import PeriscopeError, check_finite, check_positive, check_range, check_shape
 from .geometry import Geometry, _resolution, area_resample
 from .occluders import Occluder, check_pose
 from .transport import render
@@ -48,10 +48,12 @@ def ambient_field(
     variation: float = 0.3,
     lamps: int = 3,
     shadows: tuple | None = None,
+    distance: tuple[float, float] = (0.3, 1.5),
 ):
     """A smooth positive ambient field of mean 1, shape (B, C, H, W): the irradiance that ``lamps``
-    isotropic point lamps outside the hidden scene (random positions 0.3-1.5 wall widths in front
-    of the wall, up to one wall width beyond its edges; random colours) cast on the Lambertian wall,
+    isotropic point lamps outside the hidden scene (random positions ``distance`` (default 0.3-1.5)
+    wall widths in front of the wall, up to one wall width beyond its edges; random colours) cast
+    on the Lambertian wall,
     ``d / r^3`` per lamp, rescaled to relative peak-to-peak ``variation``. Physically shaped, so it is
     *not* in the low-order polynomial background that the localization projects out.
 
@@ -61,10 +63,15 @@ def ambient_field(
     over each wall pixel; of a 3D mesh, only the faces wholly nearer the wall than the lamp); the
     same random draws, so the lamps are where they are without it."""
     B, C, H, W = shape
+    near, far = check_range(distance, "distance")
+    if not near > 0:
+        raise PeriscopeError(
+            f"distance: expected lamps in front of the wall (> 0 wall widths), got {distance!r}"
+        )
     z = torch.linspace(1, 0, H, dtype=dtype)[:, None]  # wall coordinates in wall widths, row 0 on top
     x = torch.linspace(0, 1, W, dtype=dtype)[None, :]
     u = torch.rand(B, lamps, 3, generator=generator, dtype=dtype)
-    lx, lz, ld = 3 * u[..., 0] - 1, 3 * u[..., 1] - 1, 0.3 + 1.2 * u[..., 2]  # (B, lamps)
+    lx, lz, ld = 3 * u[..., 0] - 1, 3 * u[..., 1] - 1, near + (far - near) * u[..., 2]  # (B, lamps)
     r2 = (x - lx[..., None, None]) ** 2 + (z - lz[..., None, None]) ** 2 + ld[..., None, None] ** 2
     E = ld[..., None, None] / r2**1.5  # (B, lamps, H, W)
     if shadows is not None:
@@ -194,6 +201,7 @@ def simulate_photo(
     generator: torch.Generator | None = None,
     ambient_frame: bool = False,
     lamp_shadows: bool = True,
+    lamp_distance: tuple[float, float] = (0.3, 1.5),
     vignetting_distance: float | None = None,
     flat_frame: bool = False,
     dtype=torch.float64,
@@ -215,7 +223,7 @@ def simulate_photo(
 
     ``lamp_shadows``: the occluder also shadows the ambient lamps that are farther from the wall
     than it (:func:`ambient_field`'s ``shadows``; False, or no occluder: every lamp lights the
-    whole wall).
+    whole wall). ``lamp_distance``: the lamps' range of distances from the wall, in wall widths.
 
     ``vignetting_distance``: the camera's natural vignetting (:func:`vignetting`) multiplies all the
     light it records (scene and ambient; ``clean`` and ``ambient`` include it). ``flat_frame``: also
@@ -243,7 +251,7 @@ def simulate_photo(
         check_positive(sbr, "sbr")
         level = clean.mean((-2, -1), keepdim=True).mean(1, keepdim=True) / float(sbr)
         shadows = (geometry, occluder, pose) if lamp_shadows and occluder is not None else None
-        amb = level * ambient_field(clean.shape, generator, dtype, shadows=shadows)
+        amb = level * ambient_field(clean.shape, generator, dtype, shadows=shadows, distance=lamp_distance)
     vig = torch.ones((), dtype=dtype)
     if vignetting_distance is not None:
         vig = vignetting(geometry, vignetting_distance, dtype, clean.device)
@@ -265,6 +273,7 @@ def simulate_photo(
         scene_resolution=tuple(scene.shape[-2:]),
         ambient_frame=ambient_frame,
         lamp_shadows=lamp_shadows,
+        lamp_distance=tuple(lamp_distance),
         vignetting_distance=vignetting_distance,
         flat_frame=flat_frame,
     )
