@@ -49,6 +49,7 @@ simulate:
   seed: 0
   lamp_shadows: true              # the occluder also shadows ambient lamps farther from the wall than it
   lamp_distance: [0.3, 1.5]       # the lamps' distances from the wall (wall widths; farther: smoother light)
+  lamp_height: [-1, 2]            # their heights above the field of view's lower edge (wall widths)
 solver:
   lam: 0.001                     # normalized TV weight: within 0.3 dB of the best at 25^2-50^2 (experiments/fig5_fig7_reconstruction.py)
   iterations: 200                 # within 0.01 dB of 500 at 50^2 (2.4 s vs 11 s)

@@ -63,9 +63,9 @@ def test_ambient_field_is_smooth_with_unit_mean(gen):
 
 
 def test_farther_lamps_light_the_wall_more_smoothly():
-    """The same draws with the lamps 2-4 instead of 0.3-1.5 wall widths away: the variation left
-    after a quadratic fit is several times smaller (it scales like (wall / distance)^3); a distance
-    range that is not in front of the wall is refused, and the config carries it to the photo."""
+    """The same draws with the lamps 2-4 instead of 0.3-1.5 wall widths away, or 5-6 wall widths
+    up: the variation left after a quadratic fit is several times smaller; a distance range that
+    is not in front of the wall, or an empty range, is refused, and the config carries both."""
     axis = [torch.linspace(-1, 1, n, dtype=torch.float64) for n in (20, 30)]
     z, x = torch.meshgrid(*axis, indexing="ij")
     Q = torch.stack([torch.ones_like(x), x, z, x * x, z * z, x * z]).flatten(1).T
@@ -77,9 +77,13 @@ def test_farther_lamps_light_the_wall_more_smoothly():
     near = left(ambient_field((8, 3, 20, 30), torch.Generator().manual_seed(4)))
     far = left(ambient_field((8, 3, 20, 30), torch.Generator().manual_seed(4), distance=(2.0, 4.0)))
     assert float((far / near).median()) < 0.25  # measured 0.17: 0.021 against 0.13 of the range
+    ceiling = left(ambient_field((8, 3, 20, 30), torch.Generator().manual_seed(4), height=(5.0, 6.0)))
+    assert float((ceiling / near).median()) < 0.25  # lamps 2-3 m up, as in a room
     for bad in ((0.0, 1.0), (2.0, 1.0), (1.0,)):
         with pytest.raises(PeriscopeError, match="distance"):
             ambient_field((1, 3, 20, 30), distance=bad)
+    with pytest.raises(PeriscopeError, match="height: expected finite"):
+        ambient_field((1, 3, 20, 30), height=(3.0, 1.0))
     from torchperiscope.config import load_config
     from torchperiscope.pipeline import simulate_from_config
 
@@ -88,9 +92,10 @@ def test_farther_lamps_light_the_wall_more_smoothly():
     configs = Path(__file__).resolve().parents[1] / "configs"
     sims = [
         simulate_from_config(load_config(configs / "ambient.yaml", [*tiny, *extra]))[0]
-        for extra in ([], ["simulate.lamp_distance=[2, 4]"])
+        for extra in ([], ["simulate.lamp_distance=[2, 4]", "simulate.lamp_height=[5, 6]"])
     ]
     assert sims[0].meta["lamp_distance"] == (0.3, 1.5) and sims[1].meta["lamp_distance"] == (2.0, 4.0)
+    assert sims[0].meta["lamp_height"] == (-1.0, 2.0) and sims[1].meta["lamp_height"] == (5.0, 6.0)
     assert not torch.equal(sims[0].ambient, sims[1].ambient)
 
 

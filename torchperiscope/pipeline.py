@@ -303,6 +303,7 @@ def simulate_from_config(cfg: Config):
         ambient_frame=s.ambient_frame,
         lamp_shadows=s.lamp_shadows,
         lamp_distance=s.lamp_distance,
+        lamp_height=s.lamp_height,
         vignetting_distance=s.vignetting,
         flat_frame=s.flat_frame,
     )

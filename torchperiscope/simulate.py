@@ -49,13 +49,15 @@ def ambient_field(
     lamps: int = 3,
     shadows: tuple | None = None,
     distance: tuple[float, float] = (0.3, 1.5),
+    height: tuple[float, float] = (-1.0, 2.0),
 ):
     """A smooth positive ambient field of mean 1, shape (B, C, H, W): the irradiance that ``lamps``
     isotropic point lamps outside the hidden scene (random positions ``distance`` (default 0.3-1.5)
-    wall widths in front of the wall, up to one wall width beyond its edges; random colours) cast
-    on the Lambertian wall,
-    ``d / r^3`` per lamp, rescaled to relative peak-to-peak ``variation``. Physically shaped, so it is
-    *not* in the low-order polynomial background that the localization projects out.
+    wall widths in front of the wall, ``height`` (default -1 to 2) wall widths above the field of
+    view's lower edge, up to one wall width beyond its sides; random colours) cast on the
+    Lambertian wall, ``d / r^3`` per lamp, rescaled to relative peak-to-peak ``variation``.
+    Physically shaped, so it is *not* in the low-order polynomial background that the localization
+    projects out.
 
     ``shadows``: optional ``(geometry, occluder, pose)`` (pose (B | 1, 3 | 6)). The lamps are then
     placed in that world (the field's wall units mapped onto ``geometry.wall``'s pixel centres) and
@@ -68,10 +70,11 @@ def ambient_field(
         raise PeriscopeError(
             f"distance: expected lamps in front of the wall (> 0 wall widths), got {distance!r}"
         )
+    low, high = check_range(height, "height")
     z = torch.linspace(1, 0, H, dtype=dtype)[:, None]  # wall coordinates in wall widths, row 0 on top
     x = torch.linspace(0, 1, W, dtype=dtype)[None, :]
     u = torch.rand(B, lamps, 3, generator=generator, dtype=dtype)
-    lx, lz, ld = 3 * u[..., 0] - 1, 3 * u[..., 1] - 1, near + (far - near) * u[..., 2]  # (B, lamps)
+    lx, lz, ld = 3 * u[..., 0] - 1, low + (high - low) * u[..., 1], near + (far - near) * u[..., 2]
     r2 = (x - lx[..., None, None]) ** 2 + (z - lz[..., None, None]) ** 2 + ld[..., None, None] ** 2
     E = ld[..., None, None] / r2**1.5  # (B, lamps, H, W)
     if shadows is not None:
@@ -202,6 +205,7 @@ def simulate_photo(
     ambient_frame: bool = False,
     lamp_shadows: bool = True,
     lamp_distance: tuple[float, float] = (0.3, 1.5),
+    lamp_height: tuple[float, float] = (-1.0, 2.0),
     vignetting_distance: float | None = None,
     flat_frame: bool = False,
     dtype=torch.float64,
@@ -223,7 +227,8 @@ def simulate_photo(
 
     ``lamp_shadows``: the occluder also shadows the ambient lamps that are farther from the wall
     than it (:func:`ambient_field`'s ``shadows``; False, or no occluder: every lamp lights the
-    whole wall). ``lamp_distance``: the lamps' range of distances from the wall, in wall widths.
+    whole wall). ``lamp_distance`` / ``lamp_height``: the lamps' ranges of distance from the wall and
+    of height above the field of view's lower edge, in wall widths.
 
     ``vignetting_distance``: the camera's natural vignetting (:func:`vignetting`) multiplies all the
     light it records (scene and ambient; ``clean`` and ``ambient`` include it). ``flat_frame``: also
@@ -251,7 +256,9 @@ def simulate_photo(
         check_positive(sbr, "sbr")
         level = clean.mean((-2, -1), keepdim=True).mean(1, keepdim=True) / float(sbr)
         shadows = (geometry, occluder, pose) if lamp_shadows and occluder is not None else None
-        amb = level * ambient_field(clean.shape, generator, dtype, shadows=shadows, distance=lamp_distance)
+        amb = level * ambient_field(
+            clean.shape, generator, dtype, shadows=shadows, distance=lamp_distance, height=lamp_height
+        )
     vig = torch.ones((), dtype=dtype)
     if vignetting_distance is not None:
         vig = vignetting(geometry, vignetting_distance, dtype, clean.device)
@@ -274,6 +281,7 @@ def simulate_photo(
         ambient_frame=ambient_frame,
         lamp_shadows=lamp_shadows,
         lamp_distance=tuple(lamp_distance),
+        lamp_height=tuple(lamp_height),
         vignetting_distance=vignetting_distance,
         flat_frame=flat_frame,
     )
