@@ -487,20 +487,21 @@ def test_verbose_progress_goes_to_stderr(photo, capsys):
 
 
 def test_score_progress_counts_every_candidate_once_per_batch(photo):
-    """The ``progress`` callback sees cumulative counts up to the total, one call per batch; per-photo
-    poses count each photo's candidates; a non-callable is refused."""
+    """The ``progress`` callback sees the total before the first batch, then cumulative counts up to
+    it, one call per batch; per-photo poses count each photo's candidates; a non-callable is
+    refused."""
     g, y = photo
     gm = g.with_resolution(scene=(8, 8), wall=(16, 16))
     P = torch.tensor([[0.5 + 0.01 * i, 0.57, 0.30] for i in range(5)], dtype=torch.float64)
     calls = []
     localization_score(y, gm, card(0.05), P, chunk=2, progress=lambda d, t: calls.append((d, t)))
-    assert calls == [(2, 5), (4, 5), (5, 5)]
+    assert calls == [(0, 5), (2, 5), (4, 5), (5, 5)]
     calls.clear()
     y2 = torch.cat([y, y])
     localization_score(
         y2, gm, card(0.05), P[None].expand(2, -1, -1), chunk=3, progress=lambda d, t: calls.append((d, t))
     )
-    assert calls == [(3, 10), (5, 10), (8, 10), (10, 10)]
+    assert calls == [(0, 10), (3, 10), (5, 10), (8, 10), (10, 10)]
     with pytest.raises(PeriscopeError, match="progress: expected a callable"):
         localization_score(y, gm, card(0.05), P, progress=5)
 

@@ -633,9 +633,9 @@ def localization_score(
         blur: sd (model wall pixels) of a Gaussian blur applied to the binned photo and to the
             model alike (0: none), a search surrogate: its pixels are scored as if independent.
         chunk: candidates per batch (default: bounded memory).
-        progress: optional callable ``progress(done, total)``, called after each batch with the
-            candidate scorings done so far and in all (``P``, or ``B * P`` for per-photo poses or
-            masks).
+        progress: optional callable ``progress(done, total)``, called before the first batch and
+            after each one with the candidate scorings done so far and in all (``P``, or ``B * P``
+            for per-photo poses or masks).
 
     Returns:
         :class:`ScoreResult` with ``score`` (B, P).
@@ -732,6 +732,8 @@ def localization_score(
         groups = [([b], slice(b * P, (b + 1) * P), b if per_mask else None) for b in range(B)]
     done = {}
     scored, total = 0, sum(sl.stop - sl.start for _, sl, _ in groups)
+    if progress is not None:
+        progress(0, total)
     for photos, sl, grp in groups:
         idx = range(sl.start, sl.stop)
         for c0 in range(0, len(idx), chunk):
@@ -1048,7 +1050,14 @@ def localize(
     lo, hi = box[:, 0], box[:, 1]
     for k, st in enumerate(stages):
         t0 = time.perf_counter()
-        bar = tqdm(desc=f"localize stage{k}", disable=not verbose, leave=False, file=sys.stderr, unit="pose")
+        bar = tqdm(
+            desc=f"localize stage{k}",
+            disable=not verbose,
+            leave=False,
+            file=sys.stderr,
+            unit="pose",
+            mininterval=0,
+        )
 
         def tick(done, total, bar=bar) -> None:
             bar.total = total
