@@ -387,10 +387,10 @@ class SimulateConfig(_Section):
     """Synthetic photo: scene source, grids, noise (``snr_db`` None = noiseless), true pose;
     ``ambient_frame``: also simulate an ambient frame (``sbr``'s light alone, its own noise) and
     subtract it from the photo, as ``photo.ambient`` does for a measured one; ``lamp_shadows``: the
-    occluder shadows the ambient lamps farther from the wall than it; ``lamp_distance`` / ``lamp_height``:
-    the lamps' distances from the wall and heights above the field of view's lower edge, [lo, hi] in
-    wall widths (farther: smoother light);
-    ``vignetting``: the camera's distance from the wall (m) for its natural cos^4 vignetting (null: none;
+    occluder shadows the ambient lamps farther from the wall than it; ``lamp_distance`` and
+    ``lamp_height``: the lamps' distances from the wall and heights above the field of view's lower
+    edge, [lo, hi] in wall widths (farther: smoother light); ``vignetting``: the camera's distance
+    from the wall (m) for its natural cos^4 vignetting (null: none;
     :func:`torchperiscope.simulate.vignetting`); ``flat_frame``: also simulate the camera's
     flat-field frame and divide the photo by it, as ``photo.flat`` does for a measured one."""
 
