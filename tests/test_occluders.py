@@ -72,6 +72,16 @@ def test_rotation_is_orthonormal_and_differentiable():
         axis_angle_to_matrix(torch.zeros(2, 2))
 
 
+def test_absurd_rotation_angles_are_refused_not_nan():
+    occ = card(0.05)
+    pose = torch.tensor([[0.5, 0.5, 0.3, 0.0, 0.0, 1000.0]])  # float32, the largest angle accepted
+    assert bool(torch.isfinite(occ.vertices(pose)).all())
+    for angle in (1000.5, 1e20):  # 1e20 rad squared overflows float32: the rotation would be NaN
+        pose[0, 5] = angle
+        with pytest.raises(PeriscopeError, match=r"pose: rotation angle of .* rad .*expected at most 1000 rad"):
+            occ.vertices(pose)
+
+
 def test_pose_rotation_about_reference_point():
     occ = card(0.1)
     p = torch.tensor([[0.2, 0.5, 0.1, 0.0, 0.0, np.pi / 2]], dtype=torch.float64)

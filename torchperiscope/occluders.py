@@ -119,6 +119,9 @@ class Occluder:
         return trimesh.Trimesh(np.asarray(verts), np.asarray(faces), process=False)
 
 
+MAX_ANGLE = 1000.0  # rad: the largest rotation angle (axis-angle norm) that check_pose accepts
+
+
 def check_pose(pose: torch.Tensor, name: str = "pose") -> torch.Tensor:
     """Validate occluder poses: (B, 3) translations or (B, 6) translation + axis-angle, finite."""
     if not isinstance(pose, torch.Tensor):
@@ -130,6 +133,14 @@ def check_pose(pose: torch.Tensor, name: str = "pose") -> torch.Tensor:
     if not pose.is_floating_point():
         pose = pose.to(torch.float64)
     check_finite(pose, name)
+    if pose.shape[1] == 6:
+        angle = float(pose[:, 3:].detach().double().norm(dim=-1).amax())
+        if angle > MAX_ANGLE:
+            raise PeriscopeError(
+                f"{name}: rotation angle of {angle:.3g} rad (axis-angle, radians); expected at most "
+                f"{MAX_ANGLE:g} rad (beyond that a float32 angle loses 0.1 mrad to rounding, and its "
+                "square overflows float32 from 1.8e19 rad)"
+            )
     return pose
 
 
