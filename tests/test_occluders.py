@@ -78,7 +78,9 @@ def test_absurd_rotation_angles_are_refused_not_nan():
     assert bool(torch.isfinite(occ.vertices(pose)).all())
     for angle in (1000.5, 1e20):  # 1e20 rad squared overflows float32: the rotation would be NaN
         pose[0, 5] = angle
-        with pytest.raises(PeriscopeError, match=r"pose: rotation angle of .* rad .*expected at most 1000 rad"):
+        with pytest.raises(
+            PeriscopeError, match=r"pose: rotation angle of .* rad .*expected at most 1000 rad"
+        ):
             occ.vertices(pose)
 
 
