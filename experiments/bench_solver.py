@@ -90,6 +90,14 @@ def time_to_target(trace: torch.Tensor, elapsed: torch.Tensor, ref: float, tol: 
     return None if k >= len(trace) else (k + 1, float(elapsed[k]))
 
 
+def curve(elapsed: torch.Tensor, psnr_db: torch.Tensor, points: int = 150) -> tuple[list, list]:
+    """The PSNR-against-time curve at about ``points`` log-spaced iterations (first and last kept),
+    rounded to what the plot resolves: the JSON stays small enough to diff run to run."""
+    n = elapsed.shape[0]
+    idx = torch.unique(torch.logspace(0, torch.log10(torch.tensor(float(n))), points).round().long() - 1)
+    return [float(f"{v:.4g}") for v in elapsed[idx].tolist()], [round(v, 3) for v in psnr_db[idx].tolist()]
+
+
 def bench(args, ops, y_b, truth_b) -> dict:
     y, truth = y_b[:1], truth_b[:1]
     op = ops["kronecker"]
@@ -122,7 +130,7 @@ def bench(args, ops, y_b, truth_b) -> dict:
             first = run(ops[which], y, truth, args.lam, **kw)
         tr, el, hi = first
         hit = time_to_target(tr[:, 0], el, ref)
-        curves[name] = (el.tolist(), tr[:, 0].tolist())
+        curves[name] = curve(el, tr[:, 0])
         times, setups, per_iter = [], [], []
         for _ in range(args.repeats if hit else 0):
             _, el_r, hi_r = run(ops[which], y, truth, args.lam, **{**kw, "max_iter": hit[0]})
