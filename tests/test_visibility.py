@@ -102,13 +102,13 @@ def test_merged_mesh_has_no_soft_seam(tmp_path):
 def test_visibility_rejects_vertices_outside_the_slab():
     with pytest.raises(PeriscopeError, match="behind the wall"):
         _vis(_square(0.1, 0.1, 0.2, y=1.5), torch.zeros(1, 3, dtype=torch.float64))
-    # a finite but huge rotation overflows Rodrigues to NaN vertices: refused, not compared as in range
+    # NaN vertices (a rotation that overflowed Rodrigues) are refused, not compared as in range
     with pytest.raises(PeriscopeError, match=r"occluder: posed vertices are not finite \(pose rotation"):
         check_between(_square(0.1, 0.1, 0.2) * float("nan"), D)
-    huge = pose(0.52, 0.57, 0.3, 1e155, 0, 0)
-    with pytest.raises(PeriscopeError, match="posed vertices are not finite"):
+    huge = pose(0.52, 0.57, 0.3, 1e155, 0, 0)  # refused by the pose check before that
+    with pytest.raises(PeriscopeError, match=r"pose: rotation angle of 1e\+155 rad"):
         transport_matrix(d11(), card(0.05), huge, quadrature=1)
-    with pytest.raises(PeriscopeError, match="posed vertices are not finite"):
+    with pytest.raises(PeriscopeError, match=r"pose: rotation angle of 1e\+155 rad"):
         cfov_mask(d11(), card(0.05), huge)
 
 

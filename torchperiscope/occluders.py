@@ -134,7 +134,9 @@ def check_pose(pose: torch.Tensor, name: str = "pose") -> torch.Tensor:
         pose = pose.to(torch.float64)
     check_finite(pose, name)
     if pose.shape[1] == 6:
-        angle = float(pose[:, 3:].detach().double().norm(dim=-1).amax())
+        r = pose[:, 3:].detach().double()
+        scale = r.abs().amax(-1, keepdim=True).clamp_min(1e-300)  # no overflow for absurd angles
+        angle = float((scale[:, 0] * (r / scale).norm(dim=-1)).amax())
         if angle > MAX_ANGLE:
             raise PeriscopeError(
                 f"{name}: rotation angle of {angle:.3g} rad (axis-angle, radians); expected at most "
