@@ -22,7 +22,7 @@ occluder:
 photo:
   path: null                      # simulated
   ambient: null                   # simulated here (simulate.ambient_frame); for a photo, its ambient frame
-  ambient_drift: false            # true: the frame's channels also a free nuisance (lights that drift; costs accuracy when they do not)
+  ambient_drift: false            # true: the lamps' drift since the frame (a factor per channel) profiled out of every score
   flat: null                      # the camera's flat-field frame (same lens, aperture, focus; a uniform target), divided out
   truth: null                     # what the hidden scene showed (image, or a .mat's ground_truth), for metrics of a measured photo
   resolution: [126, 126]
@@ -49,6 +49,7 @@ simulate:
   position: null
   seed: 0
   ambient_frame: true              # also take the ambient frame (the scene dark) and subtract it
+  frame_drift: 0.0                # the frame's lamps this fraction dimmer than the photo's (lights that drift)
   lamp_shadows: true              # the occluder also shadows ambient lamps farther from the wall than it
   lamp_distance: [0.3, 1.5]       # the lamps' distances from the wall (wall widths; farther: smoother light)
   lamp_height: [-1, 2]            # their heights above the field of view's lower edge (wall widths)

@@ -108,14 +108,13 @@ def main() -> None:
         for name, (path, overrides) in SETUPS.items():
             c = load_config(path, [f"occluder.search={BOX}", f"simulate.seed={seed}", *overrides])
             y = sim.photo - sim.ambient_frame if c.simulate.ambient_frame else sim.photo
-            fk = _frame_kw(c, sim.ambient_frame)
             g = build_geometry(c)
             t0 = time.perf_counter()
-            loc = localize(y, g, occ, search_box(c), **fk, **localize_options(c))
+            loc = localize(y, g, occ, search_box(c), **localize_options(c))
             t1 = time.perf_counter()
-            ref = refine(y, g, occ, loc.position, **fk, **refine_options(c))
+            ref = refine(y, g, occ, loc.position, **refine_options(c))
             t2 = time.perf_counter()
-            own = refine(y, g, occ, torch.from_numpy(TRUTH[None].copy()), **fk, **refine_options(c))
+            own = refine(y, g, occ, torch.from_numpy(TRUTH[None].copy()), **refine_options(c))
             rows.append(
                 dict(
                     seed=seed,
@@ -189,11 +188,13 @@ def main() -> None:
 def _drift(seeds) -> None:
     """The ambient-frame setup with the frame's lamps dimmer by ``e`` (its noise unchanged): the
     frame subtracted only (the shipped ``photo.ambient_drift: false``; also with a free quadratic),
-    or its channels a free nuisance too (``true``)."""
+    or each channel's drift profiled out of the refinement's score (``true``: ``frame=`` of
+    ``refine``, errors-in-variables regression on the noisy frame; the search, as the pipeline's,
+    on the plain difference: with the drift free its coarse models went 48 mm astray)."""
     variants = {
         "subtracted, constant": ([], 0),
         "subtracted, quadratic": ([], 2),
-        "free amplitude, constant": (["photo.ambient_drift=true"], 0),
+        "drift estimated, constant": (["photo.ambient_drift=true"], 0),
     }
     rows = []
     for seed in seeds:
@@ -205,9 +206,10 @@ def _drift(seeds) -> None:
             for name, (over, bg) in variants.items():
                 c = load_config(FRAME, [*base, *over, f"localize.background={bg}"])
                 g, occ = build_geometry(c), build_occluder(c)
-                kw = _frame_kw(c, frame)
-                loc = localize(sim.photo - frame, g, occ, search_box(c), **kw, **localize_options(c))
-                ref = refine(sim.photo - frame, g, occ, loc.position, **kw, **refine_options(c))
+                y, fk = sim.photo - frame, dict(frame=frame) if c.photo.ambient_drift else {}
+                loc = localize(y, g, occ, search_box(c), **localize_options(c))  # as the pipeline: plain
+                ref = refine(y, g, occ, loc.position, **fk, **refine_options(c))
+                eps = ref.drift
                 rows.append(
                     dict(
                         seed=seed,
@@ -215,23 +217,22 @@ def _drift(seeds) -> None:
                         variant=name,
                         loc_mm=_err(loc.position),
                         refined_mm=_err(ref.position),
+                        eps=None if eps is None else eps[0].tolist(),
                     )
                 )
                 r = rows[-1]
                 what = f"layout {seed}, drift {e:.0%}, {name}"
-                print(f"{what}: {r['loc_mm']:.1f} -> {r['refined_mm']:.1f} mm")
+                est = (
+                    ""
+                    if eps is None
+                    else f" (drift estimated {', '.join(f'{100 * v:+.2f}' for v in r['eps'])} %)"
+                )
+                print(f"{what}: {r['loc_mm']:.1f} -> {r['refined_mm']:.1f} mm{est}")
     print(f"\nAmbient frame under lamp drift ({machine()})")
     print_table(
         rows, ["seed", "drift", "variant", "loc_mm", "refined_mm"], {"loc_mm": ".1f", "refined_mm": ".1f"}
     )
     write_json("ambient_drift.json", dict(rows=rows, truth=TRUTH.tolist(), box=BOX))
-
-
-def _frame_kw(cfg, frame) -> dict:
-    """The ambient frame's channels as free nuisance images when ``cfg`` takes a frame and
-    ``photo.ambient_drift`` is on (as the pipeline does)."""
-    take = cfg.simulate.ambient_frame and cfg.photo.ambient_drift
-    return dict(nuisance=frame) if take else {}
 
 
 def _redraws(cfg, sim, n: int, name: str) -> list[dict]:
@@ -245,14 +246,14 @@ def _redraws(cfg, sim, n: int, name: str) -> list[dict]:
         gen = torch.Generator().manual_seed(base + k)
         noise = sim.sigma * torch.randn(sim.clean.shape, generator=gen, dtype=sim.clean.dtype)
         y = sim.clean + sim.ambient + noise
-        fk = {}
         if cfg.simulate.ambient_frame:
-            frame = sim.ambient + sim.sigma * torch.randn(
-                sim.clean.shape, generator=gen, dtype=sim.clean.dtype
+            y = (
+                y
+                - sim.ambient
+                - sim.sigma * torch.randn(sim.clean.shape, generator=gen, dtype=sim.clean.dtype)
             )
-            y, fk = y - frame, _frame_kw(cfg, frame)
-        loc = localize(y, g, occ, search_box(cfg), **fk, **localize_options(cfg))
-        ref = refine(y, g, occ, loc.position, **fk, **refine_options(cfg))
+        loc = localize(y, g, occ, search_box(cfg), **localize_options(cfg))
+        ref = refine(y, g, occ, loc.position, **refine_options(cfg))
         out.append(
             dict(
                 setup=name,

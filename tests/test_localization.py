@@ -11,6 +11,7 @@ from _setups import d11, pose
 from torchperiscope._checks import PeriscopeError
 from torchperiscope.geometry import Geometry, ScenePlane, Wall
 from torchperiscope.localization import (
+    OccluderLocalizer,
     SearchStage,
     localization_score,
     localize,
@@ -209,15 +210,20 @@ def test_refinement_gradient_matches_finite_differences(photo, extra):
         valid[..., 30:45, 60:90] = False
         valid[..., ::7, ::5] = False
         kw["valid"] = valid
-    refinement_objective(p, y, gm, card(0.05), **kw).sum().backward()
+    _assert_pose_gradient(p, y, gm, kw)
+
+
+def _assert_pose_gradient(p, y, g, kw):
+    """The refinement objective's pose gradient at ``p`` against central differences (h = 1 um)."""
+    refinement_objective(p, y, g, card(0.05), **kw).sum().backward()
     h = 1e-6
     fd = []
     for i in range(3):
         e = torch.zeros(1, 3, dtype=torch.float64)
         e[0, i] = h
         with torch.no_grad():
-            fp = refinement_objective(p + e, y, gm, card(0.05), **kw)
-            fm = refinement_objective(p - e, y, gm, card(0.05), **kw)
+            fp = refinement_objective(p + e, y, g, card(0.05), **kw)
+            fm = refinement_objective(p - e, y, g, card(0.05), **kw)
         fd.append(float((fp - fm).sum()) / (2 * h))
     torch.testing.assert_close(
         p.grad[0], torch.tensor(fd, dtype=torch.float64), rtol=1e-4, atol=1e-6 * max(map(abs, fd))
@@ -399,6 +405,116 @@ def test_nuisance_images_are_projected_out_of_the_score(photo):
             P,
             nuisance=lamps[:, None].expand(2, 3, 3, -1, -1).reshape(6, 3, *y.shape[-2:]),
         )
+
+
+SIGMA_REL = 6e-3  # the lamp photos' noise: the frame's is a few % of the light outside the model
+
+
+def _lamp_photos(gen, eps, sigma_rel, n):
+    """A card photo in D11 (4 x 5 scene, 41 x 37 wall) lit by three lamps at SBR 1 whose light is
+    ``1 + eps`` (C,) times an ambient frame's: ``n`` noise draws of (photo - frame, frame)."""
+    from torchperiscope.simulate import ambient_field
+    from torchperiscope.transport import Transport
+
+    g, p = d11((4, 5), (41, 37)), pose(0.6, 0.57, 0.25)
+    A = Transport(g, card(0.05), quadrature=2, visibility="soft", width=0.5, dtype=torch.float64)
+    clean = A(0.5 + torch.rand(1, 3, 4, 5, generator=gen, dtype=torch.float64), p)
+    lamps = float(clean.mean()) * ambient_field((1, 3, 41, 37), gen)
+    sigma = sigma_rel * float(clean.mean())
+    out = []
+    for _ in range(n):
+        noise = sigma * torch.randn(2, 3, 41, 37, generator=gen, dtype=torch.float64)
+        frame = lamps + noise[1:]
+        out.append((clean + (1 + eps)[:, None, None] * lamps + noise[:1] - frame, frame))
+    return g, p, out
+
+
+def test_a_drift_frame_is_profiled_out_by_errors_in_variables():
+    """``frame=``: the lamps' drift since the ambient frame, per channel, profiled out of the score.
+    The score is the profile of ``y - eps F`` at the Deming optimum ``eps`` with the residual
+    ``2 rss(y - eps F) / (1 + (1 + eps)^2)`` and one more free parameter (checked against the plain
+    score, whose ``rss`` is exactly quadratic in eps); over noise draws eps is unbiased where least
+    squares on the noisy frame (the plain score's own optimum) is low by a few per cent."""
+    gen = torch.Generator().manual_seed(7)
+    eps = torch.tensor([0.0, 0.03, -0.1], dtype=torch.float64)
+    g, p, draws = _lamp_photos(gen, eps, SIGMA_REL, 32)
+    y, F = (torch.cat(v) for v in zip(*draws, strict=True))  # a batch of 32 draws
+    kw = dict(method="profile", background=0, width=0.5)
+    m = 41 * 37 - 1  # valid pixels minus the constant background
+
+    def rss(e):  # the plain profile score's residual of y - e F, per draw and channel
+        s = localization_score(y - e[..., None, None] * F, g, card(0.05), p, **kw).channel[:, 0]
+        return m * torch.exp(-2 * s / m)
+
+    got = localization_score(y, g, card(0.05), p, frame=F, **kw)
+    e = got.drift[:, 0]  # (32, 3)
+    r0, rp, rm = (rss(torch.full((3,), v, dtype=torch.float64)) for v in (0.0, 0.01, -0.01))
+    ols = ((rm - rp) / 0.04) / ((rp + rm - 2 * r0) / 2e-4)  # rss(e) = r0 - 2 b e + c e^2: b / c
+    best = rss(e) / (1 + (1 + e) ** 2)  # the Deming objective at its optimum ...
+    torch.testing.assert_close(
+        got.channel[:, 0], -0.5 * (m - 1) * torch.log(2 * best / (m - 1)), rtol=1e-10, atol=1e-8
+    )
+    for d in (1e-3, -1e-3):  # ... and beside it
+        assert bool((rss(e + d) / (1 + (1 + e + d) ** 2) > best).all())
+    # sd of one estimate ~0.45 %, of the mean of 32 ~0.08 % (measured bias -0.15 / +0.03 / -0.20 %);
+    # least squares 1.5-1.9 % low
+    assert bool(((e.mean(0) - eps).abs() < 3e-3).all()), e.mean(0) - eps
+    assert bool(((ols.mean(0) - eps) < -0.01).all()), ols.mean(0) - eps
+    # the Occam factor does not depend on the data: evidence - profile is the plain score's
+    ev = localization_score(y, g, card(0.05), p, frame=F, **{**kw, "method": "evidence"})
+    plain = [
+        localization_score(y, g, card(0.05), p, **{**kw, "method": k}).score for k in ("evidence", "profile")
+    ]
+    torch.testing.assert_close(ev.score - got.score, plain[0] - plain[1], rtol=1e-10, atol=1e-8)
+    with pytest.raises(PeriscopeError, match="frame: a drift frame is profiled out by the evidence"):
+        localization_score(y, g, card(0.05), p, frame=F, method="projection")
+    with pytest.raises(PeriscopeError, match="without a wall gain"):
+        localization_score(y, g, card(0.05), p, frame=F, gain=2)
+    with pytest.raises(PeriscopeError, match=r"frame: expected shape \(\*, 3, 41, 37\)"):
+        localization_score(y, g, card(0.05), p, frame=F[:, :2])
+
+
+def test_refine_with_a_drift_frame_recovers_the_drift_and_the_pose(photo):
+    """The card photo under three lamps at SBR 1 that were 10 % dimmer in the ambient frame (its own
+    45 dB noise): refining photo - frame with the drift profiled out recovers it (measured 9.5 /
+    10.3 / 10.5 %) and lands 3.8 mm from the truth, where refining the plain difference ends
+    7.7 mm off (16^2 x 63^2 model, 8 iterations from 4.6 mm off)."""
+    from torchperiscope.simulate import ambient_field
+
+    g, y = photo
+    gen = torch.Generator().manual_seed(4)
+    lamps = float(y.mean()) * ambient_field((1, 3, 126, 126), gen)
+    noise = float(y.mean()) * 10 ** (-45 / 20) * torch.randn(lamps.shape, generator=gen, dtype=torch.float64)
+    frame = lamps / 1.1 + noise
+    d = y + lamps - frame
+    kw = dict(model_scene=[(16, 16)], model_wall=[(63, 63)], widths=[0.5], iterations=[8])
+    start = pose(0.523, 0.567, 0.303)
+    drifting = refine(d, g, card(0.05), start, frame=frame, **kw)
+    assert bool(((drifting.drift[0] - 0.1).abs() < 0.01).all()), drifting.drift
+    assert _err_mm(drifting.position) < 5.0 and _err_mm(refine(d, g, card(0.05), start, **kw).position) > 6.0
+
+
+def test_the_localizer_module_is_localize_then_refine(photo):
+    """``OccluderLocalizer`` (a fixed configuration as an ``nn.Module``) gives what the two calls give."""
+    g, y = photo
+    box = {"x": (0.47, 0.57), "y": (0.52, 0.62), "z": (0.25, 0.35)}
+    lk = dict(grid=(3, 3, 3), widths=(1.5,), scene_resolution=(8, 8), wall_resolution=(16, 16))
+    rk = dict(model_scene=[(12, 12)], model_wall=[(32, 32)], widths=[0.5], iterations=[3])
+    loc, ref = OccluderLocalizer(g, card(0.05), box, localize_kwargs=lk, refine_kwargs=rk)(y)
+    direct = localize(y, g, card(0.05), box, **lk)
+    torch.testing.assert_close(loc.position, direct.position)
+    torch.testing.assert_close(ref.position, refine(y, g, card(0.05), direct.position, **rk).position)
+    assert OccluderLocalizer(g, card(0.05), box, refine=False, localize_kwargs=lk)(y)[1] is None
+
+
+@pytest.mark.parametrize("method", ["evidence", "profile"])
+def test_the_drift_frame_score_gradient_matches_finite_differences(method):
+    """The closed-form gradient with the drift profiled out (envelope theorem in eps too)."""
+    g, _, draws = _lamp_photos(
+        torch.Generator().manual_seed(8), torch.tensor([0.02, 0.0, 0.05]), SIGMA_REL, 1
+    )
+    (y, frame), p = draws[0], pose(0.603, 0.568, 0.252).requires_grad_(True)
+    _assert_pose_gradient(p, y, g, dict(method=method, background=0, width=0.5, frame=frame))
 
 
 @pytest.mark.parametrize("differencing", [False, True])

@@ -210,7 +210,7 @@ def test_photo_stage_subtracts_an_ambient_frame(tmp_path):
         pipeline._stage_photo({"cfg": bad})
     assert "ambient" not in out  # subtracted only, by default
     drifting = replace(cfg, photo=replace(cfg.photo, ambient_drift=True))
-    frame = pipeline._stage_photo({"cfg": drifting})["ambient"]  # a free nuisance too
+    frame = pipeline._stage_photo({"cfg": drifting})["ambient"]  # kept: its drift is estimated
     assert torch.equal(frame, torch.from_numpy(dark).permute(2, 0, 1))
     sim_cfg = tiny(
         tmp_path / "s", ["simulate.sbr=1.0", "simulate.ambient_frame=true", "photo.ambient_drift=true"]
@@ -399,14 +399,29 @@ SMALL_SEARCH = [
 
 
 def test_run_with_a_drifting_ambient_frame(tmp_path):
-    """SBR 1, an ambient frame, and its channels a free nuisance in every stage (photo.ambient_drift)."""
-    extra = ["simulate.sbr=1.0", "simulate.ambient_frame=true", "photo.ambient_drift=true"]
+    """SBR 1 and an ambient frame whose lamps are 5 % dimmer than the photo's (simulate.frame_drift):
+    with ``photo.ambient_drift`` the refinement profiles that drift out of its score (the photo's
+    light 1 / 0.95 = 1.053 times the frame's) and the later stages see the photo minus that many
+    frames; subtracting the frame as it is leaves 5 % of the lamp light in the photo. (This small
+    photo bounds the drift loosely, measured 3.5-4.6 %: the estimate's accuracy is tested in
+    test_localization.py.)"""
+    extra = ["simulate.sbr=1.0", "simulate.ambient_frame=true", "simulate.frame_drift=0.05"]
     cfg = load_config(
-        CONFIGS / "paper_synthetic.yaml", [*SMALL_SEARCH, *extra, f"output.dir={tmp_path / 'r'}"]
+        CONFIGS / "paper_synthetic.yaml",
+        [*SMALL_SEARCH, *extra, "photo.ambient_drift=true", f"output.dir={tmp_path / 'r'}"],
     )
-    res = pipeline.run(cfg, tmp_path / "r")
-    assert res["localization"]["reliable"] and res["metrics"]["occluder_error_m"] < 0.015
-    assert np.isfinite(res["metrics"]["tikhonov"]["psnr"])
+    with pytest.warns(UserWarning, match="photometry: a smooth wall gain"):  # the estimate 10 mm off
+        res = pipeline.run(cfg, tmp_path / "r")
+    eps = res["refinement"]["ambient_drift"]
+    assert len(eps) == 3 and np.allclose(eps, 1 / 0.95 - 1, atol=0.025)
+    assert res["localization"]["reliable"] and np.isfinite(res["metrics"]["tikhonov"]["psnr"])
+    with pytest.warns(UserWarning, match="photometry: a smooth wall gain"):
+        stale = pipeline.run(replace(cfg, photo=replace(cfg.photo, ambient_drift=False)), tmp_path / "p")
+    assert "ambient_drift" not in stale["refinement"]
+    assert stale["metrics"]["occluder_error_m"] > res["metrics"]["occluder_error_m"] + 1e-3  # 12.1 vs 10.2 mm
+    assert res["metrics"]["psnr"] > stale["metrics"]["psnr"]
+    # the evaluation saw the corrected photo: far less smooth residual (p 3e-8 against 5e-21)
+    assert res["pose_crb"]["gain_test"]["p_value"] > 1e6 * stale["pose_crb"]["gain_test"]["p_value"]
 
 
 def test_run_localizes_and_refines_when_a_search_box_is_given(tmp_path):

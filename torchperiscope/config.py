@@ -329,10 +329,12 @@ class PhotoConfig(_Section):
     ``ambient``: an optional ambient frame -- the same camera, exposure and framing with the hidden
     scene dark -- loaded like the photo and subtracted from it (a measured ambient field instead of
     a fitted one; then the dark-room settings apply, configs/ambient_frame.yaml). ``ambient_drift``:
-    when the frame's light may differ from the photo's by a factor per channel (lamps that drift,
-    exposure), its channel images are also a free nuisance of the localization and the solvers
-    (true); false (the default) only subtracts it, which is more accurate when the lights are
-    steady (experiments/ambient_localization.py --drift). ``flat``: an optional flat-field frame
+    when the frame's light may differ from the photo's by a factor per channel (lamps that dim or
+    brighten, exposure), that factor is profiled out of every
+    candidate's score by errors-in-variables regression (``frame=`` of
+    :func:`torchperiscope.localization.localize` / ``refine``) and the photo minus that factor
+    times the frame is reconstructed (true); false (the default) only subtracts the frame
+    (experiments/ambient_localization.py --drift). ``flat``: an optional flat-field frame
     of the camera (the same lens, aperture and focus, of a uniform target), loaded like the photo;
     the photo (after the ambient frame) is divided by it (:func:`torchperiscope.camera.flat_field`).
     Lens vignetting of a few per cent otherwise moves the dark-room estimate by centimetres
@@ -386,7 +388,8 @@ class ModelConfig(_Section):
 class SimulateConfig(_Section):
     """Synthetic photo: scene source, grids, noise (``snr_db`` None = noiseless), true pose;
     ``ambient_frame``: also simulate an ambient frame (``sbr``'s light alone, its own noise) and
-    subtract it from the photo, as ``photo.ambient`` does for a measured one; ``lamp_shadows``: the
+    subtract it from the photo, as ``photo.ambient`` does for a measured one; ``frame_drift``: the
+    frame's lamps that fraction dimmer than the photo's (lights that drift); ``lamp_shadows``: the
     occluder shadows the ambient lamps farther from the wall than it; ``lamp_distance`` and
     ``lamp_height``: the lamps' distances from the wall and heights above the field of view's lower
     edge, [lo, hi] in wall widths (farther: smoother light); ``vignetting``: the camera's distance
@@ -407,6 +410,7 @@ class SimulateConfig(_Section):
     position: tuple[float, float, float] | None = _value(None, _optional(_vec3))
     seed: int = _value(0, _integer(0))
     ambient_frame: bool = _value(False, _bool)
+    frame_drift: float = _value(0.0, _number)
     lamp_shadows: bool = _value(True, _bool)
     lamp_distance: tuple[float, float] = _value((0.3, 1.5), _range)
     lamp_height: tuple[float, float] = _value((-1.0, 2.0), _range)

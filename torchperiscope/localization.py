@@ -10,7 +10,8 @@ The data are optionally differenced (``D y``, eq. 11), masked (``valid``), and a
 polynomial background (``background`` = degree; 0 = a constant, None = none) is projected out of
 data and model alike, so it is a free nuisance, not fitted by the scene: ``y~ = P T y``,
 ``K = P T A`` (``T`` = identity or ``D``, ``P`` the projector orthogonal to the background;
-``nuisance`` wall images, e.g. an ambient frame's channels, join the polynomial there).
+``nuisance`` wall images join the polynomial there; an ambient frame whose lamps may have
+drifted is ``frame``, below).
 Projecting out more than the constant also removes part of the shadow's own low-frequency signal:
 on the Table 1 photo without ambient light the refined estimate is 0.9 mm off with degree 0 and
 6 mm with degree 2, so use a background only when the room is lit (configs/ambient.yaml: degree 6
@@ -50,6 +51,20 @@ and channel) multiplies each candidate's model, one Gauss-Newton step about its 
 That takes the falloff's information away, so a coarse scene grid then biases the depth (16^2:
 +20 mm, 32^2: +5 mm on Table 1's photo) and the estimate is a centimetre off rather than a
 millimetre, but it no longer depends on the photometry (experiments/mismatch.py).
+
+**Drifting ambient light** (``frame``). After an ambient frame ``F`` (the same lamps, the scene
+dark, noise of its own) is subtracted, lamps that dimmed or brightened by ``eps`` per channel
+leave ``eps F`` in ``y = photo - F``. ``F`` is noisy, and ``y`` holds its noise with the opposite
+sign, so least squares with ``F`` as a free regressor fits that noise and is biased toward ``eps =
+-1`` (undoing the subtraction; with the frame's three channel images free in every channel, the
+own channel's coefficient was -0.43 to -0.63 on configs/ambient_frame.yaml and the reduced
+chi-square 0.72). ``frame=`` profiles ``eps`` out by errors-in-variables (Deming) regression: with
+the true frame free per pixel and ``Q`` the score's residual quadratic form, ``eps`` minimizes
+``Q(y - eps F) / (1 + t (1 + eps)^2)`` (``t``: ``frame_noise``), a quadratic equation per
+candidate and channel, and ``RSS_c = (1 + t) Q(y - eps F) / (1 + t (1 + eps)^2)`` with one more
+free parameter. A free drift trades with the falloff like any smooth term: with it free already in
+the search, the coarse models ended 48 mm off on ambient_frame.yaml, so the pipeline searches the
+plain difference and profiles the drift out in the refinement.
 
 The model's soft visibility integrates each shadow edge over the wall pixel (see
 :mod:`torchperiscope.visibility`), as the binned photo does: with pixel-centre sampling the score
@@ -203,6 +218,10 @@ class _Data:
     yt: torch.Tensor  # (B, C, m) P T y
     Q: list  # per mask: (m, nb) orthonormal nuisance basis in the data space
     blur: float = 0.0  # sd (model wall pixels) of the Gaussian blur of photo and model alike
+    # with a drift frame the channels are (photo's C, then the frame's C), and ``cross`` (B, C) holds
+    # (P T y_c) . (P T frame_c); ``frame_noise`` is the frame's noise variance over the photo's
+    cross: torch.Tensor | None = None
+    frame_noise: float = 1.0
 
     def _mask(self, b: int | None) -> torch.Tensor:
         return (self.w if b is None or self.w.shape[0] == 1 else self.w[b : b + 1])[0, 0]
@@ -227,8 +246,19 @@ class _Data:
 
 
 def _prepare(
-    photo, valid, wall_res, differencing: bool, background: int | None, nuisance=None, blur: float = 0.0
+    photo,
+    valid,
+    wall_res,
+    differencing: bool,
+    background: int | None,
+    nuisance=None,
+    blur: float = 0.0,
+    frame=None,
+    frame_noise: float = 1.0,
 ) -> _Data:
+    Cp = photo.shape[1]
+    if frame is not None:  # scored as C more channels, paired with the photo's below
+        photo = torch.cat([photo, frame.to(photo.dtype).expand(photo.shape[0], -1, -1, -1)], 1)
     y, w = _bin_masked(photo, valid, wall_res)
     B, C, H, W = y.shape
     M = H * W
@@ -274,6 +304,7 @@ def _prepare(
                 "background degree"
             )
         ms.append(rows - Q.shape[1])
+    yt = torch.cat(yts)
     return _Data(
         y,
         w,
@@ -282,9 +313,11 @@ def _prepare(
         torch.cat(yys),
         torch.tensor(ms, dtype=y.dtype, device=y.device),
         differencing,
-        torch.cat(yts),
+        yt,
         Qs,
         float(blur),
+        None if frame is None else (yt[:, :Cp] * yt[:, Cp:]).sum(-1),
+        float(frame_noise),
     )
 
 
@@ -360,12 +393,17 @@ class _Gram(torch.autograd.Function):
 def _scores_from_A(A, data: _Data, photos: Sequence[int], group: int | None, R, mu, meth: _Method):
     """Scores of candidate matrices A (P, M, N) for the photos ``photos`` (sharing mask ``group``).
 
-    Returns (score (P, b', C), fraction (P, b'), gain coefficients (P, b', C, nq) or None)."""
+    With a drift frame (``data.cross``) the data's 2 C channels are the photo's and the frame's, and
+    each photo channel's drift ``eps`` is profiled out (:func:`_deming`): the scores are then of
+    ``y - eps frame`` with the errors-in-variables residual.
+
+    Returns (score (P, b', C), fraction (P, b'), gain coefficients (P, b', C, nq) or None, drift
+    (P, b', C) or None)."""
     P, M, N = A.shape
     H, W = data.y.shape[-2:]
     gi = 0 if group is None or data.w.shape[0] == 1 else group
     if meth.method == "projection":
-        return (*_projection(A, data, photos, group, meth), None)
+        return (*_projection(A, data, photos, group, meth), None, None)
     closed = A.requires_grad and torch.is_grad_enabled() and meth.gain is None
     if closed:  # score from the detached A, its gradient attached in closed form (_ScoreGradient)
         A_in, A = A, A.detach()
@@ -405,7 +443,19 @@ def _scores_from_A(A, data: _Data, photos: Sequence[int], group: int | None, R, 
     cap = (z * x).sum(1)  # (P, b' C)
     rss = yy[None] - cap
     m = data.m[gi]
-    a = None
+    a = eps = None
+    scale = 1.0  # d rss / d (the residual's own rss): the errors-in-variables weight with a drift frame
+    if data.cross is not None:  # channels (photo's C, frame's C): the drift profiled out per channel
+        C = C // 2
+        xs, caps = x.reshape(P, N, bp, 2, C), cap.reshape(P, bp, 2, C)
+        yy = yy.reshape(bp, 2, C)
+        cross = data.cross[list(photos)] - (z.reshape(P, N, bp, 2, C)[..., 0, :] * xs[..., 1, :]).sum(1)
+        eps, rss, scale = _deming(yy[:, 0] - caps[:, :, 0], cross, yy[:, 1] - caps[:, :, 1], data.frame_noise)
+        rss, scale, cap, yy = rss.reshape(P, bp * C), scale.reshape(P, bp * C), caps[:, :, 0], yy[:, 0]
+        x = (xs[..., 0, :] - eps[:, None] * xs[..., 1, :]).reshape(P, N, bp * C)
+        ybar = ybar.reshape(bp, 2, C, M)
+        ybar = ybar[None, :, 0] - eps[..., None] * ybar[None, :, 1]  # (P, b', C, M)
+        cap, yy, m = cap.reshape(P, bp * C), yy.reshape(bp * C), m - 1
     if meth.gain is not None:
         drop, a = _gain_capture(A, x, L, data, photos, group, meth.gain)
         rss, m = rss - drop, m - a.shape[-1]
@@ -417,9 +467,29 @@ def _scores_from_A(A, data: _Data, photos: Sequence[int], group: int | None, R, 
     score = -0.5 * (m * torch.log(rss / m) + occam)
     frac = cap.reshape(P, bp, C).sum(-1) / yy.reshape(bp, C).sum(-1).clamp_min(1e-300)
     if closed:
-        args = (x, torch.where(live, m / rss, 0.0), L, meth.method == "evidence", ybar.reshape(bp * C, M))
+        weight = torch.where(live, scale * m / rss, 0.0)
+        args = (x, weight, L, meth.method == "evidence", ybar.reshape(*ybar.shape[:-3], bp * C, M))
         score = _ScoreGradient.apply(A_in, score, *args, data, group)
-    return score.reshape(P, bp, C), frac, None if a is None else a.reshape(P, bp, C, -1)
+    gain_coef = None if a is None else a.reshape(P, bp, C, -1)
+    return score.reshape(P, bp, C), frac, gain_coef, eps
+
+
+def _deming(a, b, c, t: float):
+    """Errors-in-variables drift of a noisy regressor: with ``a = Q(y, y)``, ``b = Q(y, F)``, ``c =
+    Q(F, F)`` the residual quadratic forms of data ``y`` and a frame ``F`` (white noise of variance
+    ``t`` times the data's, the true frame free per pixel), the drift ``eps`` minimizing ``Q(y - eps
+    F) / (1 + t (1 + eps)^2)`` (Deming regression; a root of a quadratic), that residual scaled to
+    ``a`` at ``eps = 0`` (``rss = (1 + t) Q(y - eps F) / (1 + t (1 + eps)^2)``) and the factor
+    ``(1 + t) / (1 + t (1 + eps)^2)`` of ``d rss`` over ``d Q(y - eps F)`` at fixed ``eps``.
+    Least squares (``b / c``) instead fits the frame's noise, which ``y = photo - frame`` holds with
+    the opposite sign, and is biased toward -1. All (...) tensors."""
+    qa, qb, qc = t * (b + c), c * (1 + t) - a * t, -(a * t + b * (1 + t))
+    disc = (qb.square() - 4 * qa * qc).clamp_min(0).sqrt()
+    roots = torch.stack([(-qb + disc) / (2 * qa), (-qb - disc) / (2 * qa)])
+    obj = (a - 2 * b * roots + c * roots.square()) / (1 + t * (1 + roots).square())
+    k = obj.argmin(0, keepdim=True)
+    eps, best = roots.gather(0, k)[0], obj.gather(0, k)[0]
+    return eps, (1 + t) * best, (1 + t) / (1 + t * (1 + eps).square())
 
 
 def _normal(X: torch.Tensor, data: _Data, group: int | None) -> torch.Tensor:
@@ -453,7 +523,8 @@ class _ScoreGradient(torch.autograd.Function):
     def backward(ctx, g):
         A, x, m_over_rss, L, ybar = ctx.saved_tensors
         a = g * m_over_rss  # (P, b' C): the weight of each channel's misfit gradient
-        residual = ybar.T - _normal(A @ x, ctx.data, ctx.group)  # (P, M, b' C)
+        data_t = ybar.mT if ybar.ndim == 3 else ybar.T  # (P | , M, b' C): per candidate with a drift
+        residual = data_t - _normal(A @ x, ctx.data, ctx.group)  # (P, M, b' C)
         dA = residual @ (x * a[:, None, :]).mT
         if ctx.evidence:
             dA = dA - _normal(A @ torch.cholesky_inverse(L), ctx.data, ctx.group) * g.sum(-1)[:, None, None]
@@ -546,7 +617,9 @@ class ScoreResult:
     (B, P) relative shadow energy of each candidate (0: its shadow misses the field of view);
     ``free`` (B,) and ``free_fraction`` (B,): the same for the model without an occluder;
     ``gain`` (B, P, C, nq): with a free wall gain, its fitted coefficients per candidate
-    (:func:`gain_image` turns them into the gain), else None."""
+    (:func:`gain_image` turns them into the gain), else None; ``drift`` (B, P, C): with a drift
+    ``frame``, each candidate's estimate of it (the photo's ambient light ``1 + drift`` times the
+    frame's), else None."""
 
     score: torch.Tensor
     channel: torch.Tensor
@@ -555,6 +628,7 @@ class ScoreResult:
     free: torch.Tensor
     free_fraction: torch.Tensor
     gain: torch.Tensor | None = None
+    drift: torch.Tensor | None = None
 
 
 def _check_valid(valid, photo: torch.Tensor, B: int) -> None:
@@ -596,6 +670,8 @@ def localization_score(
     differencing: bool = False,
     background: int | None = 0,
     nuisance: torch.Tensor | None = None,
+    frame: torch.Tensor | None = None,
+    frame_noise: float = 1.0,
     gain: int | None = None,
     alpha: float = 0.1,
     rank: int = 10,
@@ -623,8 +699,16 @@ def localization_score(
         differencing: score ``D y`` against ``D A`` (eq. 11's differencing) instead of ``y``.
         background: degree of the polynomial background projected out (None: none).
         nuisance: optional (B | 1, K, H0, W0) wall images at the photo's resolution with free
-            coefficients per photo and channel, projected out with the background (e.g. an
-            ambient frame's channels, whose brightness may have drifted since the photo).
+            coefficients per photo and channel, projected out with the background (light
+            of a known shape; a noisy ambient frame's drift is ``frame``'s, not this).
+        frame: optional (B | 1, C, H0, W0) ambient frame that was subtracted from ``photo`` (the same
+            camera and exposure, the hidden scene dark), for lights that dimmed or brightened
+            between the two: each candidate's drift ``eps`` per photo and channel (the photo's
+            ambient light ``1 + eps`` times the frame's) is profiled out by errors-in-variables
+            (Deming) regression, the frame being as noisy as the photo times ``frame_noise`` (noise
+            variance ratio: 1 for one exposure, 1 / n for the mean of n). Scores are then of
+            ``photo - eps frame``; ``ScoreResult.drift`` holds eps. Not with ``gain`` or
+            ``"projection"``.
         gain: degree of a free smooth wall gain ``1 + sum_k a_k x^i z^j`` (``1 <= i + j <= gain``,
             per photo and channel) multiplying the model (lens vignetting, uneven wall albedo; None:
             the photo's photometry is trusted). See the module docs for what it costs.
@@ -672,10 +756,22 @@ def localization_score(
         check_shape(nuisance, ["*", "K", *photo.shape[-2:]], "nuisance")
         check_finite(nuisance, "nuisance")
         check_batch(nuisance, B, "nuisance")
-    key = ("data", geometry, differencing, background, nuisance is not None, blur)
+    if frame is not None:
+        check_shape(frame, ["*", photo.shape[1], *photo.shape[-2:]], "frame")
+        check_finite(frame, "frame")
+        check_batch(frame, B, "frame")
+        frame_noise = check_positive(frame_noise, "frame_noise")
+        if gain is not None or meth.method == "projection":
+            raise PeriscopeError(
+                "frame: a drift frame is profiled out by the evidence and profile scores without a "
+                f"wall gain (got method={method!r}, gain={gain!r})"
+            )
+    key = ("data", geometry, differencing, background, nuisance is not None, blur, frame is not None)
     if key not in cache:
         wall_res = geometry.wall.resolution
-        cache[key] = _prepare(photo, valid, wall_res, differencing, background, nuisance, blur)
+        cache[key] = _prepare(
+            photo, valid, wall_res, differencing, background, nuisance, blur, frame, frame_noise
+        )
     data = cache[key]
     tkey = ("T", geometry, quadrature, visibility, float(width), tuple(emitter), id(occluder))
     if tkey not in cache:
@@ -703,6 +799,7 @@ def localization_score(
             differencing,
             background,
             nuisance is not None,
+            frame is not None,
             quadrature,
             meth.alpha,
             tuple(emitter),
@@ -722,6 +819,7 @@ def localization_score(
     score = torch.empty(B, P, C, dtype=torch.float64, device=photo.device)
     frac = torch.empty(B, P, dtype=torch.float64, device=photo.device)
     coef = None if gain is None else torch.empty(B, P, C, ng - 1, dtype=torch.float64, device=photo.device)
+    drift = None if frame is None else torch.empty(B, P, C, dtype=torch.float64, device=photo.device)
     shadow = torch.empty(flat.shape[0], dtype=torch.float64, device=photo.device)
     per_mask = data.w.shape[0] > 1
     if shared and not per_mask:
@@ -747,12 +845,14 @@ def localization_score(
                 )[0, :, 0] / A0.norm().clamp_min(1e-300)
                 shadow[rows] = sh
                 done.update(dict.fromkeys(rows))
-            s, fr, a = _scores_from_A(A, data, photos, grp, R, mu, meth)
+            s, fr, a, e = _scores_from_A(A, data, photos, grp, R, mu, meth)
             p0 = rows[0] - sl.start
             score[photos, p0 : p0 + len(rows)] = s.transpose(0, 1)
             frac[photos, p0 : p0 + len(rows)] = fr.T
             if a is not None:
                 coef[photos, p0 : p0 + len(rows)] = a.transpose(0, 1)
+            if e is not None:
+                drift[photos, p0 : p0 + len(rows)] = e.detach().transpose(0, 1)
             if progress is not None:
                 scored += len(rows)
                 progress(scored, total)
@@ -762,11 +862,11 @@ def localization_score(
         free = torch.empty(B, dtype=torch.float64, device=photo.device)
         free_frac = torch.empty(B, dtype=torch.float64, device=photo.device)
         for photos, _, grp in groups:
-            s0, f0, _ = _scores_from_A(A0[None], data, photos, grp, R, mu, meth)
+            s0, f0, _, _ = _scores_from_A(A0[None], data, photos, grp, R, mu, meth)
             free[photos], free_frac[photos] = s0[0].sum(-1), f0[0]
         cache[zkey] = free, free_frac
     free, free_frac = cache[zkey]
-    return ScoreResult(score.sum(-1), score, frac, shadow, free, free_frac, coef)
+    return ScoreResult(score.sum(-1), score, frac, shadow, free, free_frac, coef, drift)
 
 
 def gain_image(coefficients: torch.Tensor, degree: int, model_wall, resolution) -> torch.Tensor:
@@ -922,6 +1022,7 @@ class LocalizationResult:
         stages: per stage: ``box`` (B, 3, 2), ``best`` (B, 3), ``candidates``, ``seconds``.
         timings: seconds per stage name.
         reliable: (B,) False where the contrast is below the warning threshold.
+        drift: (B, C) with a drift ``frame``: its estimate at the last stage's best grid point.
     """
 
     position: torch.Tensor
@@ -933,6 +1034,7 @@ class LocalizationResult:
     stages: list[dict] = field(default_factory=list)
     timings: dict = field(default_factory=dict)
     reliable: torch.Tensor | None = None
+    drift: torch.Tensor | None = None
 
     @property
     def history(self) -> list[dict]:
@@ -974,6 +1076,8 @@ def localize(
     differencing: bool = False,
     background: int | None = 0,
     nuisance: torch.Tensor | None = None,
+    frame: torch.Tensor | None = None,
+    frame_noise: float = 1.0,
     gain: int | None = None,
     alpha: float = 0.1,
     rank: int = 10,
@@ -1038,6 +1142,8 @@ def localize(
         differencing=differencing,
         background=background,
         nuisance=nuisance,
+        frame=frame,
+        frame_noise=frame_noise,
         gain=gain,
         alpha=alpha,
         emitter=emitter,
@@ -1100,6 +1206,7 @@ def localize(
             vol = s.reshape(B, *n)
             first = dict(volume=vol, axes=axes)
             best_score = s.gather(1, i[:, None])[:, 0]
+            drift = None if res.drift is None else res.drift[torch.arange(B), i]
             spacing = torch.tensor(
                 [float(a[1] - a[0]) if len(a) > 1 else float(hi[j] - lo[j]) for j, a in enumerate(axes)],
                 dtype=torch.float64,
@@ -1120,6 +1227,7 @@ def localize(
             i = s.argmax(1)
             est = Pb[torch.arange(B), i]
             best_score = s.gather(1, i[:, None])[:, 0]
+            drift = None if res.drift is None else res.drift[torch.arange(B), i]
             n = st.grid
             spacing = torch.stack([(bhi - blo)[:, j] / max(n[j] - 1, 1) for j in range(3)], -1).amax(0)
         if interpolate and k == len(stages) - 1 and k > 0:
@@ -1173,6 +1281,7 @@ def localize(
         stages=result_stages,
         timings=timings,
         reliable=reliable,
+        drift=drift,
     )
 
 
@@ -1213,6 +1322,8 @@ class RefinementResult:
         contrast: (B,) the kept end's score contrast on the last width's model over the same model
             without an occluder (as :class:`LocalizationResult`'s); below 10 (1.02 for
             ``"projection"``) :func:`refine` warns that the photo shows no usable shadow there.
+        drift: (B, C) with a drift ``frame``: its estimate at the kept end (the photo's ambient
+            light ``1 + drift`` times the frame's).
     """
 
     position: torch.Tensor
@@ -1224,6 +1335,7 @@ class RefinementResult:
     chosen: torch.Tensor | None = None
     ambiguity: torch.Tensor | None = None
     contrast: torch.Tensor | None = None
+    drift: torch.Tensor | None = None
 
 
 _TIE = 3.0  # log-likelihood units within which two refinement ends count as tied
@@ -1353,6 +1465,8 @@ def refine(
     differencing: bool = False,
     background: int | None = 0,
     nuisance: torch.Tensor | None = None,
+    frame: torch.Tensor | None = None,
+    frame_noise: float = 1.0,
     gain: int | None = None,
     alpha: float = 0.1,
     emitter=(0.0, 0.0),
@@ -1374,7 +1488,8 @@ def refine(
     that scores best on the last width's model is kept (a wider net where the search's estimate
     lies outside the refinement model's basin). The scene is marginalized in the objective;
     recover it at the refined pose with TV-FISTA (:func:`torchperiscope.solvers.tv_fista`, as the
-    pipeline does). ``verbose``: progress lines on stderr, per width and start and per photo.
+    pipeline does; with a drift ``frame``, of ``photo - drift * frame``, ``RefinementResult.drift``).
+    ``verbose``: progress lines on stderr, per width and start and per photo.
     """
     _check_occluder(occluder)
     B = _check_photo(photo)["B"]
@@ -1406,6 +1521,7 @@ def refine(
         method=method,
         differencing=differencing,
         background=background,
+        frame_noise=frame_noise,
         gain=gain,
         alpha=alpha,
         emitter=emitter,
@@ -1415,13 +1531,14 @@ def refine(
     timings: dict = {}
     t_all = time.perf_counter()
     starts = pose[:, None, :3] + offsets
-    ends, end_scores, chosen, runs, ambiguity, contrast = [], [], [], [], [], []
+    ends, end_scores, chosen, runs, ambiguity, contrast, drift = [], [], [], [], [], [], []
     for i in range(B):
         y_i = photo[i : i + 1]
         v_i = None if valid is None else valid[i : i + 1] if valid.shape[0] == B else valid
         kw["nuisance"] = (
             None if nuisance is None else nuisance[i : i + 1] if nuisance.shape[0] == B else nuisance
         )
+        kw["frame"] = None if frame is None else frame[i : i + 1] if frame.shape[0] == B else frame
         rest = pose[i : i + 1, 3:]
         kw["_cache"] = {k: v for k, v in shared.items() if k[0] not in _PHOTO_ENTRIES}
         got = [
@@ -1447,6 +1564,8 @@ def refine(
         contrast.append(_contrast(res, method)[0])
         shared.update(kw["_cache"])
         k = int(sc.argmax())
+        if res.drift is not None:
+            drift.append(res.drift[0, k])
         dist = (e - e[k]).norm(dim=1)
         tied = sc >= sc[k] - _TIE  # all False with NaN scores
         scored = len(e) > 1 and method != "projection"  # log-likelihood units to compare
@@ -1495,13 +1614,16 @@ def refine(
         chosen=chosen_t,
         ambiguity=torch.stack(ambiguity),
         contrast=torch.stack(contrast),
+        drift=torch.stack(drift) if drift else None,
     )
 
 
 class OccluderLocalizer(torch.nn.Module):
     """A thin module around :func:`localize` and :func:`refine` with a fixed configuration.
 
-    ``forward(photo, valid=None)`` returns ``(LocalizationResult, RefinementResult | None)``.
+    ``forward(photo, valid=None, frame=None)`` returns ``(LocalizationResult, RefinementResult |
+    None)``; a drift ``frame`` (the ambient frame subtracted from ``photo``) is profiled out in the
+    refinement, the search scoring the plain difference (as the pipeline does).
     """
 
     def __init__(
@@ -1521,7 +1643,9 @@ class OccluderLocalizer(torch.nn.Module):
         self.localize_kwargs = dict(localize_kwargs or {})
         self.refine_kwargs = dict(refine_kwargs or {})
 
-    def forward(self, photo: torch.Tensor, valid: torch.Tensor | None = None):
+    def forward(
+        self, photo: torch.Tensor, valid: torch.Tensor | None = None, frame: torch.Tensor | None = None
+    ):
         loc = localize(
             photo,
             self.geometry,
@@ -1532,7 +1656,8 @@ class OccluderLocalizer(torch.nn.Module):
         )
         ref = None
         if self.do_refine:
-            ref = refine(photo, self.geometry, self.occluder, loc.position, valid=valid, **self.refine_kwargs)
+            kw = {**self.refine_kwargs, "frame": frame}
+            ref = refine(photo, self.geometry, self.occluder, loc.position, valid=valid, **kw)
         return loc, ref
 
     def extra_repr(self) -> str:

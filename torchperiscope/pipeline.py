@@ -246,8 +246,11 @@ def _stage_photo(ctx) -> dict:
         photo, sbr = subtract_ambient(photo, frame.to(photo.dtype), frame_name)
         meta["sbr_measured"] = sbr
     if flat is not None:
-        photo, out["valid"], info = flat_field(photo, flat.to(photo.dtype), out["valid"], flat_name)
+        before = out["valid"]
+        photo, out["valid"], info = flat_field(photo, flat.to(photo.dtype), before, flat_name)
         meta["flat_field"] = info
+        if frame is not None:  # the drift term is the frame's light, through the same flat
+            frame = flat_field(frame.to(photo.dtype), flat.to(photo.dtype), before, flat_name)[0]
         if frame is not None:
             frame = flat_field(frame.to(photo.dtype), flat.to(photo.dtype), out["valid"], flat_name)[0]
     mean = photo.double().mean((-2, -1))
@@ -271,10 +274,42 @@ def _stage_photo(ctx) -> dict:
     return out
 
 
-def _nuisance(ctx) -> torch.Tensor | None:
-    """(1, C, H, W): the ambient frame's channels as free nuisance images (``photo.ambient_drift``)."""
+DRIFT_WARNING = 0.1  # warn when the estimated drift of the ambient light exceeds this in a channel
+
+
+def _percent(values) -> str:
+    return " / ".join(f"{100 * float(v):+.1f}" for v in values)
+
+
+def _frame(ctx) -> torch.Tensor | None:
+    """(1, C, H, W) the ambient frame whose drift the scores profile out (``photo.ambient_drift``)."""
     a = ctx["photo"].get("ambient")
     return None if a is None else a[None].double()
+
+
+def _photo(ctx, stage: str = "refine") -> torch.Tensor:
+    """(C, H, W) the photo as ``stage``'s estimate saw it: minus ``drift`` times the ambient frame
+    when ``photo.ambient_drift`` estimated one (the photo's lamps ``1 + drift`` times the frame's)."""
+    photo, eps = ctx["photo"]["photo"], ctx[stage].get("ambient_drift")
+    if eps is None:
+        return photo
+    return photo - torch.tensor(eps, dtype=photo.dtype)[:, None, None] * ctx["photo"]["ambient"]
+
+
+def _drift_summary(drift) -> dict:
+    """The estimated drift (a (1, C) tensor or None) for a stage's output, warned when large."""
+    if drift is None:
+        return {}
+    eps = drift[0].tolist()
+    if max(abs(v) for v in eps) > DRIFT_WARNING:
+        warnings.warn(
+            f"photo.ambient_drift: the ambient light changed by {_percent(eps)} % (R, G, B) between the "
+            "ambient frame and the photo; a change that large is rarely a pure dimming (lights switched, "
+            "moved or flickering), and a change of the light's shape stays in the photo",
+            UserWarning,
+            stacklevel=3,
+        )
+    return {"ambient_drift": eps}
 
 
 def simulate_from_config(cfg: Config):
@@ -301,6 +336,7 @@ def simulate_from_config(cfg: Config):
         poisson_peak=s.poisson_peak,
         generator=torch.Generator().manual_seed(s.seed),
         ambient_frame=s.ambient_frame,
+        frame_drift=s.frame_drift,
         lamp_shadows=s.lamp_shadows,
         lamp_distance=s.lamp_distance,
         lamp_height=s.lamp_height,
@@ -313,7 +349,7 @@ def simulate_from_config(cfg: Config):
 def _stage_localize(ctx) -> dict:
     cfg: Config = ctx["cfg"]
     if cfg.occluder.search is None:
-        return {"position": list(map(float, cfg.occluder.position)), "localized": False}
+        return {"position": list(map(float, cfg.occluder.position)), "localized": False, **_known_drift(ctx)}
     from .localization import localize
 
     res = localize(
@@ -322,7 +358,6 @@ def _stage_localize(ctx) -> dict:
         build_occluder(cfg),
         search_box(cfg),
         valid=ctx["photo"]["valid"][None],
-        nuisance=_nuisance(ctx),
         verbose=progress_enabled(),
         **localize_options(cfg),
     )
@@ -337,6 +372,30 @@ def _stage_localize(ctx) -> dict:
         "score_axes": [list(map(float, a)) for a in res.score_axes],
     }
     return out
+
+
+def _known_drift(ctx) -> dict:
+    """With a known pose (no search) and ``photo.ambient_drift``: the drift scored at that pose on
+    the refinement's last model."""
+    frame = _frame(ctx)
+    if frame is None:
+        return {}
+    from .localization import localization_score
+
+    cfg: Config = ctx["cfg"]
+    scene_res, wall_res, width, background, method = _last_model(cfg, True)
+    res = localization_score(
+        ctx["photo"]["photo"][None].double(),
+        build_geometry(cfg, scene=scene_res, wall=wall_res),
+        build_occluder(cfg),
+        pose_tensor(cfg, cfg.occluder.position)[None],
+        valid=ctx["photo"]["valid"][None],
+        frame=frame,
+        **{**_score_options(cfg), "method": method, "background": background},
+        visibility="soft",
+        width=width,
+    )
+    return _drift_summary(res.drift[:, 0])
 
 
 def _operator(cfg: Config, position, geom=None, cache: dict | None = None):
@@ -388,7 +447,7 @@ def _last_model(cfg: Config, refined: bool):
     return scene_res, wall_res, width, background, method
 
 
-def _wall_gain(cfg: Config, photo, valid, position, nuisance, refined: bool):
+def _wall_gain(cfg: Config, photo, valid, position, refined: bool):
     """The free wall gain (``localize.gain``) fitted at ``position`` on the estimate's model, at the
     photo's resolution (C, H, W), or None without one."""
     degree = cfg.localize.gain
@@ -403,7 +462,6 @@ def _wall_gain(cfg: Config, photo, valid, position, nuisance, refined: bool):
         build_occluder(cfg),
         pose_tensor(cfg, position)[None],
         valid=valid[None],
-        nuisance=nuisance,
         gain=degree,
         method=method,
         background=background,
@@ -415,7 +473,7 @@ def _wall_gain(cfg: Config, photo, valid, position, nuisance, refined: bool):
     return gain_image(res.gain[0, 0], degree, wall_res, tuple(photo.shape[-2:]))
 
 
-def _solve(cfg: Config, photo, valid, position, nuisance=None, gain=None, cache=None):
+def _solve(cfg: Config, photo, valid, position, gain=None, cache=None):
     """TV-FISTA at ``position``; a fitted wall ``gain`` (C, H, W) divides the photo first;
     ``cache`` as :func:`_operator`'s."""
     from .solvers import tv_fista
@@ -425,7 +483,6 @@ def _solve(cfg: Config, photo, valid, position, nuisance=None, gain=None, cache=
     op = _operator(cfg, position, cache=cache)
     S = cfg.solver
     device, dtype = op.device, op.dtype
-    nuisance = None if nuisance is None else nuisance.to(device=device, dtype=dtype)
     with progress(total=S.iterations, desc="TV-FISTA") as bar:
 
         def tick(it, f, hist) -> None:  # a truthy return would stop the solver
@@ -442,7 +499,6 @@ def _solve(cfg: Config, photo, valid, position, nuisance=None, gain=None, cache=
             tol=S.tol,
             monotone=S.monotone,
             background=S.background,
-            nuisance=nuisance,
             callback=tick,
         )
     return f[0].float().cpu(), hist
@@ -457,10 +513,10 @@ def _gain_summary(gain) -> dict:
 
 def _stage_reconstruct(ctx) -> dict:
     cfg: Config = ctx["cfg"]
-    photo = ctx["photo"]
+    photo, valid = _photo(ctx, "localize"), ctx["photo"]["valid"]  # a known pose's drift, if any
     position = ctx["localize"]["position"]
-    gain = _wall_gain(cfg, photo["photo"], photo["valid"], position, _nuisance(ctx), refined=False)
-    f, hist = _solve(cfg, photo["photo"], photo["valid"], position, _nuisance(ctx), gain, _operators(ctx))
+    gain = _wall_gain(cfg, photo, valid, position, refined=False)
+    f, hist = _solve(cfg, photo, valid, position, gain, _operators(ctx))
     obj = torch.stack(hist.objective).double().mean((1, 2)) if hist.objective else torch.zeros(0)
     return {
         "scene": f,
@@ -474,28 +530,32 @@ def _stage_reconstruct(ctx) -> dict:
 def _stage_refine(ctx) -> dict:
     cfg: Config = ctx["cfg"]
     start = ctx["localize"]["position"]
-    if cfg.occluder.search is None or not cfg.refine.enabled:
-        return {"position": start, "scene": ctx["reconstruct"]["scene"], "refined": False}
+    if cfg.occluder.search is None or not cfg.refine.enabled:  # the localization's drift, if any
+        drift = {k: v for k, v in ctx["localize"].items() if k == "ambient_drift"}
+        return {"position": start, "scene": ctx["reconstruct"]["scene"], "refined": False, **drift}
     from .localization import refine
 
+    valid = ctx["photo"]["valid"]
     res = refine(
         ctx["photo"]["photo"][None].double(),
         build_geometry(cfg),
         build_occluder(cfg),
         pose_tensor(cfg, start),
-        valid=ctx["photo"]["valid"][None],
-        nuisance=_nuisance(ctx),
+        valid=valid[None],
+        frame=_frame(ctx),
         verbose=progress_enabled(),
         **refine_options(cfg),
     )
+    drift = _drift_summary(res.drift)
+    photo = _photo({**ctx, "refine": drift})
     position = [float(v) for v in res.position[0, :3]]
-    photo, valid = ctx["photo"]["photo"], ctx["photo"]["valid"]
-    gain = _wall_gain(cfg, photo, valid, position, _nuisance(ctx), refined=True)
-    f, _ = _solve(cfg, photo, valid, position, _nuisance(ctx), gain, _operators(ctx))
+    gain = _wall_gain(cfg, photo, valid, position, refined=True)
+    f, _ = _solve(cfg, photo, valid, position, gain, _operators(ctx))
     return {
         "position": position,
         "scene": f,
         "refined": True,
+        **drift,
         **_gain_summary(gain),
         "seconds": dict(res.timings),
         "loss": res.history["loss"].double().flatten(),
@@ -527,23 +587,19 @@ def _stage_evaluate(ctx) -> dict:
     if truth is not None:
         op = _operator(cfg, position, cache=_operators(ctx))
         gt = area_resample(torch.as_tensor(truth)[None].double(), geom.scene.resolution)
-        y = ctx["photo"]["photo"][None].to(device=op.device, dtype=op.dtype)
+        y = _photo(ctx)[None].to(device=op.device, dtype=op.dtype)
         w = ctx["photo"]["valid"][None].to(device=op.device, dtype=op.dtype)
         f = ctx["refine"]["scene"][None]
         m = out["metrics"]
-        nu = _nuisance(ctx)
-        nu = None if nu is None else nu.to(device=op.device, dtype=op.dtype)
         if ctx["photo"].get("truth_scaled"):  # photo.truth: into the photo's units through the model
             S = cfg.solver
-            gains = fit_scale(
-                op, gt.to(device=op.device, dtype=op.dtype), y, w, S.differencing, S.background, nu
-            )
+            gains = fit_scale(op, gt.to(device=op.device, dtype=op.dtype), y, w, S.differencing, S.background)
             gt = gt * gains.cpu()[..., None, None]
             m["truth_gains"] = gains[0].tolist()
         m.update(compare(f, gt))
         m["localization_only"] = compare(ctx["reconstruct"]["scene"][None], gt)
         # one Gram for LS and the grid
-        normal = NormalEquations(op, y, w, cfg.solver.differencing, cfg.solver.background, nu)
+        normal = NormalEquations(op, y, w, cfg.solver.differencing, cfg.solver.background)
         ls = normal(0.0).cpu()
         m["least_squares"] = compare(ls, gt)
         lam, tk, _ = select_lambda(lambda lam: normal(lam).cpu(), gt.to(y.dtype), TIKHONOV_GRID)
@@ -616,7 +672,7 @@ def _pose_uncertainty(ctx, position) -> dict:
     cfg: Config = ctx["cfg"]
     L = cfg.localize
     scene_res, wall_res, width, background, _ = _last_model(cfg, ctx["refine"]["refined"])
-    photo, valid = ctx["photo"]["photo"][None].double(), ctx["photo"]["valid"][None]
+    photo, valid = _photo(ctx)[None].double(), ctx["photo"]["valid"][None]
     sigma_photo = noise_sigma(photo, valid)[0]
     sigma = rebinned_sigma(float(sigma_photo.square().mean().sqrt()), tuple(photo.shape[-2:]), wall_res)
     if not sigma > 0:  # a noise-free photo (simulated without noise, or constant): no bound to give
@@ -626,8 +682,7 @@ def _pose_uncertainty(ctx, position) -> dict:
     g = build_geometry(cfg, scene=scene_res, wall=wall_res)
     model = dict(quadrature=L.quadrature, width=width, emitter=cfg.model.emitter)
     t0 = time.perf_counter()
-    nu = _nuisance(ctx)
-    fit = dict(valid=valid, background=background, nuisance=nu, **model)
+    fit = dict(valid=valid, background=background, **model)
     args = (photo, g, build_occluder(cfg), pose_tensor(cfg, position), sigma)
     test = None
     if L.gain is None:  # the photometry is trusted: test it
@@ -635,9 +690,9 @@ def _pose_uncertainty(ctx, position) -> dict:
         chi2 = test.chi2
     else:
         chi2 = fit_chi2(*args, gain=L.gain, **fit)
-    if nu is not None:
-        nu = area_resample(nu, wall_res)[0]
-        nu = nu[None].expand(photo.shape[1], -1, -1, -1)  # each channel: all K images free
+    nu, frame = None, ctx["photo"].get("ambient")
+    if frame is not None:  # each channel's drift was estimated
+        nu = area_resample(frame[None].double(), wall_res)[0][:, None]  # (C, 1, H, W)
     if L.gain is not None:  # a free wall gain, linearized at the photo: q_k * photo_c per channel
         binned = area_resample(photo, wall_res)[0]
         gain_nu = polynomial_basis(*wall_res, L.gain, False, photo.dtype) * binned[:, None]
@@ -787,7 +842,8 @@ def _summary(ctx) -> dict:
         "refinement": {
             k: v
             for k, v in ctx["refine"].items()
-            if k in ("refined", "seconds", "starts", "chosen_start", "ambiguity_m", "wall_gain")
+            if k
+            in ("refined", "seconds", "starts", "chosen_start", "ambiguity_m", "wall_gain", "ambient_drift")
         },
         "report": str(ctx["run"].root),
     }

@@ -203,6 +203,7 @@ def simulate_photo(
     poisson_peak: float | None = None,
     generator: torch.Generator | None = None,
     ambient_frame: bool = False,
+    frame_drift: float = 0.0,
     lamp_shadows: bool = True,
     lamp_distance: tuple[float, float] = (0.3, 1.5),
     lamp_height: tuple[float, float] = (-1.0, 2.0),
@@ -223,7 +224,9 @@ def simulate_photo(
 
     ``ambient_frame``: also take the *ambient frame* -- the same camera and exposure with the hidden
     scene dark, i.e. the ambient light alone with noise of its own (drawn after the photo's, so the
-    photo is the same either way) -- in ``SimulatedPhoto.ambient_frame``.
+    photo is the same either way) -- in ``SimulatedPhoto.ambient_frame``; ``frame_drift``: its lamps
+    that fraction dimmer than the photo's (lights that drifted between the exposures; the photo's
+    ambient light is then ``1 / (1 - frame_drift)`` times the frame's).
 
     ``lamp_shadows``: the occluder also shadows the ambient lamps that are farther from the wall
     than it (:func:`ambient_field`'s ``shadows``; False, or no occluder: every lamp lights the
@@ -264,7 +267,12 @@ def simulate_photo(
         vig = vignetting(geometry, vignetting_distance, dtype, clean.device)
         clean, amb = clean * vig, amb * vig
     photo, sigma = add_noise(clean + amb, snr_db, generator, poisson_peak, reference=clean)
-    frame = add_noise(amb, snr_db, generator, poisson_peak, reference=clean)[0] if ambient_frame else None
+    frame = None
+    if ambient_frame:
+        drift = float(frame_drift)
+        if not (math.isfinite(drift) and -1 < drift < 1):
+            raise PeriscopeError(f"frame_drift: expected a fraction in (-1, 1), got {frame_drift!r}")
+        frame = add_noise((1 - drift) * amb, snr_db, generator, poisson_peak, reference=clean)[0]
     flat = None
     if flat_frame:  # the mean of FLAT_EXPOSURES exposures at snr_db each
         flat_snr = None if snr_db is None else float(snr_db) + 10 * math.log10(FLAT_EXPOSURES)
@@ -279,6 +287,7 @@ def simulate_photo(
         sigma=sigma,
         scene_resolution=tuple(scene.shape[-2:]),
         ambient_frame=ambient_frame,
+        frame_drift=frame_drift,
         lamp_shadows=lamp_shadows,
         lamp_distance=tuple(lamp_distance),
         lamp_height=tuple(lamp_height),

@@ -525,8 +525,8 @@ def tv_fista(
             light from outside the scene rectangle; see the module docs); ``None``: none beyond
             what differencing cancels (with differencing, 0 is the same).
         nuisance: optional wall images (B | 1, K, H, W) with free coefficients per photo and
-            channel, minimized out with the polynomial (e.g. an ambient frame's channels, whose
-            brightness may have drifted since the photo).
+            channel, minimized out with the polynomial (light of a known shape; a noisy image
+            as regressor fits its own noise: see :mod:`torchperiscope.localization`'s drift).
 
     Returns:
         ``(f, history)``: the scene (B, C, h, w) in ``y``'s dtype and a :class:`History`.
