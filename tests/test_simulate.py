@@ -148,6 +148,14 @@ def test_ambient_frame_is_the_ambient_light_with_its_own_noise():
     assert abs(float(n2.std()) / sim.sigma - 1) < 0.05  # the same camera: the same read noise
     assert abs(float((n1 * n2).mean()) / sim.sigma**2) < 0.05  # independent of the photo's
     assert sim.meta["ambient_frame"] and not plain.meta["ambient_frame"]
+    # lamps 5 % dimmer in the frame: the same noise draws, the frame's light 0.95 x the photo's
+    dim = simulate_photo(gt, g, card(0.05), p, generator=torch.Generator().manual_seed(3),
+                         ambient_frame=True, frame_drift=0.05, **kw)
+    torch.testing.assert_close(dim.photo, sim.photo, rtol=0, atol=0)
+    torch.testing.assert_close(dim.ambient_frame - 0.95 * sim.ambient, n2, rtol=0, atol=1e-12)
+    assert dim.meta["frame_drift"] == 0.05
+    with pytest.raises(PeriscopeError, match=r"frame_drift: expected a fraction in \(-1, 1\)"):
+        simulate_photo(gt, g, card(0.05), p, ambient_frame=True, frame_drift=1.0, **kw)
 
 
 def test_lamps_behind_the_occluder_cast_its_shadow():
