@@ -245,6 +245,9 @@ def test_photo_stage_divides_by_a_flat_frame(tmp_path):
     np.testing.assert_allclose(got.reshape(-1, 3)[1:], (signal * scale).reshape(-1, 3)[1:], rtol=1e-4)
     assert not bool(out["valid"][0, 0, 0]) and int((~out["valid"]).sum()) == 1
     assert out["meta"]["flat_field"]["invalidated_fraction"] == pytest.approx(1 / 441)
+    drifting = pipeline._stage_photo({"cfg": replace(cfg, photo=replace(cfg.photo, ambient_drift=True))})
+    frame = drifting["ambient"].permute(1, 2, 0).numpy()  # kept for its drift: through the flat once
+    np.testing.assert_allclose(frame.reshape(-1, 3)[1:], (dark * scale).reshape(-1, 3)[1:], rtol=1e-4)
     with pytest.raises(PeriscopeError, match="photo.flat: a measured flat frame goes with a loaded photo"):
         pipeline._stage_photo({"cfg": tiny(tmp_path / "s", [f"photo.flat={tmp_path / 'flat.npy'}"])})
 

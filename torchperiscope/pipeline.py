@@ -246,11 +246,8 @@ def _stage_photo(ctx) -> dict:
         photo, sbr = subtract_ambient(photo, frame.to(photo.dtype), frame_name)
         meta["sbr_measured"] = sbr
     if flat is not None:
-        before = out["valid"]
-        photo, out["valid"], info = flat_field(photo, flat.to(photo.dtype), before, flat_name)
+        photo, out["valid"], info = flat_field(photo, flat.to(photo.dtype), out["valid"], flat_name)
         meta["flat_field"] = info
-        if frame is not None:  # the drift term is the frame's light, through the same flat
-            frame = flat_field(frame.to(photo.dtype), flat.to(photo.dtype), before, flat_name)[0]
         if frame is not None:
             frame = flat_field(frame.to(photo.dtype), flat.to(photo.dtype), out["valid"], flat_name)[0]
     mean = photo.double().mean((-2, -1))
