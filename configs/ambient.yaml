@@ -21,7 +21,8 @@ occluder:
 photo:
   path: null                      # simulated
   ambient: null                   # an ambient frame (same camera and exposure, the hidden scene dark), subtracted
-  ambient_drift: false            # true: the lamps' drift since the frame (a factor per channel) profiled out of every score
+  ambient_drift: false            # true: the lamps' drift since the frame (a factor per channel) profiled out of the refinement's score
+  ambient_exposures: 1            # the ambient frame is the mean of this many exposures (less noise: 1 / n)
   flat: null                      # the camera's flat-field frame (same lens, aperture, focus; a uniform target), divided out
   truth: null                     # what the hidden scene showed (image, or a .mat's ground_truth), for metrics of a measured photo
   resolution: [126, 126]

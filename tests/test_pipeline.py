@@ -427,6 +427,27 @@ def test_run_with_a_drifting_ambient_frame(tmp_path):
     assert res["pose_crb"]["gain_test"]["p_value"] > 1e6 * stale["pose_crb"]["gain_test"]["p_value"]
 
 
+def test_a_known_pose_scores_the_drift_with_the_frames_noise(tmp_path, monkeypatch):
+    """No search (the pose known) and ``photo.ambient_drift``: the drift is scored at that pose,
+    with ``photo.ambient_exposures`` = 4 frames averaged (noise variance 1/4 of the photo's), and
+    the reconstruction sees the photo minus the drift times the frame."""
+    from torchperiscope import localization
+
+    extra = ["simulate.sbr=1.0", "simulate.ambient_frame=true", "simulate.frame_drift=0.05"]
+    cfg = tiny(tmp_path, [*extra, "photo.ambient_drift=true", "photo.ambient_exposures=4"])
+    ctx = {"cfg": cfg}
+    ctx["photo"] = pipeline._stage_photo(ctx)
+    seen, real = [], localization.localization_score
+    monkeypatch.setattr(localization, "localization_score", lambda *a, **k: seen.append(k) or real(*a, **k))
+    ctx["localize"] = pipeline._stage_localize(ctx)
+    eps = ctx["localize"]["ambient_drift"]
+    assert [k["frame_noise"] for k in seen] == [0.25] and len(eps) == 3
+    expect = ctx["photo"]["photo"] - torch.tensor(eps)[:, None, None] * ctx["photo"]["ambient"]
+    torch.testing.assert_close(pipeline._photo(ctx, "localize"), expect)
+    with pytest.raises(PeriscopeError, match="photo.ambient_exposures: expected an integer >= 1"):
+        tiny(tmp_path, ["photo.ambient_exposures=0"])
+
+
 def test_run_localizes_and_refines_when_a_search_box_is_given(tmp_path):
     """Search box -> localize -> refine: the estimate, its score contrast, per-stage positions and the
     score map land in result.json and the figures (a small photo: coarse accuracy only); its

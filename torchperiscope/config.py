@@ -330,11 +330,13 @@ class PhotoConfig(_Section):
     scene dark -- loaded like the photo and subtracted from it (a measured ambient field instead of
     a fitted one; then the dark-room settings apply, configs/ambient_frame.yaml). ``ambient_drift``:
     when the frame's light may differ from the photo's by a factor per channel (lamps that dim or
-    brighten, exposure), that factor is profiled out of every
-    candidate's score by errors-in-variables regression (``frame=`` of
-    :func:`torchperiscope.localization.localize` / ``refine``) and the photo minus that factor
-    times the frame is reconstructed (true); false (the default) only subtracts the frame
-    (experiments/ambient_localization.py --drift). ``flat``: an optional flat-field frame
+    brighten, exposure), that factor is profiled out of the
+    refinement's score by errors-in-variables regression (``frame=`` of
+    :func:`torchperiscope.localization.refine`; the search scores the plain difference) and the
+    photo minus that factor times the frame is reconstructed (true); false (the default) only
+    subtracts the frame (experiments/ambient_localization.py --drift). ``ambient_exposures``: the
+    ambient frame is the mean of this many exposures (its noise variance 1 / n of the photo's, the
+    regression's ``frame_noise``). ``flat``: an optional flat-field frame
     of the camera (the same lens, aperture and focus, of a uniform target), loaded like the photo;
     the photo (after the ambient frame) is divided by it (:func:`torchperiscope.camera.flat_field`).
     Lens vignetting of a few per cent otherwise moves the dark-room estimate by centimetres
@@ -349,6 +351,7 @@ class PhotoConfig(_Section):
     flat: str | None = _value(None, _optional(_photo_path))
     truth: str | None = _value(None, _optional(_truth_path))
     ambient_drift: bool = _value(False, _bool)
+    ambient_exposures: int = _value(1, _integer(1))
     resolution: tuple[int, int] = _value((126, 126), _photo_resolution)
     corners: tuple[tuple[float, float], ...] | None = _value(
         None, _optional(_tuple(_tuple(_number, 2, "[x, y]"), 4, "4 pixel positions [x, y] (TL, TR, BR, BL)"))

@@ -373,7 +373,7 @@ def _stage_localize(ctx) -> dict:
 
 def _known_drift(ctx) -> dict:
     """With a known pose (no search) and ``photo.ambient_drift``: the drift scored at that pose on
-    the refinement's last model."""
+    the refinement's last model (its wall no finer than the photo)."""
     frame = _frame(ctx)
     if frame is None:
         return {}
@@ -381,13 +381,16 @@ def _known_drift(ctx) -> dict:
 
     cfg: Config = ctx["cfg"]
     scene_res, wall_res, width, background, method = _last_model(cfg, True)
+    photo = ctx["photo"]["photo"]
+    wall_res = tuple(min(a, b) for a, b in zip(wall_res, photo.shape[-2:], strict=True))  # never binned up
     res = localization_score(
-        ctx["photo"]["photo"][None].double(),
+        photo[None].double(),
         build_geometry(cfg, scene=scene_res, wall=wall_res),
         build_occluder(cfg),
         pose_tensor(cfg, cfg.occluder.position)[None],
         valid=ctx["photo"]["valid"][None],
         frame=frame,
+        frame_noise=1.0 / cfg.photo.ambient_exposures,
         **{**_score_options(cfg), "method": method, "background": background},
         visibility="soft",
         width=width,
@@ -540,6 +543,7 @@ def _stage_refine(ctx) -> dict:
         pose_tensor(cfg, start),
         valid=valid[None],
         frame=_frame(ctx),
+        frame_noise=1.0 / cfg.photo.ambient_exposures,
         verbose=progress_enabled(),
         **refine_options(cfg),
     )
