@@ -451,11 +451,11 @@ def _scores_from_A(A, data: _Data, photos: Sequence[int], group: int | None, R, 
         yy = yy.reshape(bp, 2, C)
         cross = data.cross[list(photos)] - (z.reshape(P, N, bp, 2, C)[..., 0, :] * xs[..., 1, :]).sum(1)
         eps, rss, scale = _deming(yy[:, 0] - caps[:, :, 0], cross, yy[:, 1] - caps[:, :, 1], data.frame_noise)
-        rss, scale, cap, yy = rss.reshape(P, bp * C), scale.reshape(P, bp * C), caps[:, :, 0], yy[:, 0]
+        rss, scale = rss.reshape(P, bp * C), scale.reshape(P, bp * C)
+        cap, yy, m = caps[:, :, 0].reshape(P, bp * C), yy[:, 0].reshape(bp * C), m - 1
         x = (xs[..., 0, :] - eps[:, None] * xs[..., 1, :]).reshape(P, N, bp * C)
         ybar = ybar.reshape(bp, 2, C, M)
         ybar = ybar[None, :, 0] - eps[..., None] * ybar[None, :, 1]  # (P, b', C, M)
-        cap, yy, m = cap.reshape(P, bp * C), yy.reshape(bp * C), m - 1
     if meth.gain is not None:
         drop, a = _gain_capture(A, x, L, data, photos, group, meth.gain)
         rss, m = rss - drop, m - a.shape[-1]
@@ -766,7 +766,8 @@ def localization_score(
                 "frame: a drift frame is profiled out by the evidence and profile scores without a "
                 f"wall gain (got method={method!r}, gain={gain!r})"
             )
-    key = ("data", geometry, differencing, background, nuisance is not None, blur, frame is not None)
+    drift_key = None if frame is None else float(frame_noise)
+    key = ("data", geometry, differencing, background, nuisance is not None, blur, drift_key)
     if key not in cache:
         wall_res = geometry.wall.resolution
         cache[key] = _prepare(
@@ -799,7 +800,7 @@ def localization_score(
             differencing,
             background,
             nuisance is not None,
-            frame is not None,
+            drift_key,
             quadrature,
             meth.alpha,
             tuple(emitter),

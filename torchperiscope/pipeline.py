@@ -284,10 +284,12 @@ def _frame(ctx) -> torch.Tensor | None:
     return None if a is None else a[None].double()
 
 
-def _photo(ctx, stage: str = "refine") -> torch.Tensor:
-    """(C, H, W) the photo as ``stage``'s estimate saw it: minus ``drift`` times the ambient frame
-    when ``photo.ambient_drift`` estimated one (the photo's lamps ``1 + drift`` times the frame's)."""
-    photo, eps = ctx["photo"]["photo"], ctx[stage].get("ambient_drift")
+def _photo(ctx, stage: str = "refine", eps=None) -> torch.Tensor:
+    """(C, H, W) the photo as ``stage``'s estimate saw it (or with drift ``eps``): minus the drift
+    times the ambient frame when ``photo.ambient_drift`` estimated one (the photo's lamps ``1 +
+    drift`` times the frame's)."""
+    photo = ctx["photo"]["photo"]
+    eps = (ctx.get(stage) or {}).get("ambient_drift") if eps is None else eps
     if eps is None:
         return photo
     return photo - torch.tensor(eps, dtype=photo.dtype)[:, None, None] * ctx["photo"]["ambient"]
@@ -548,7 +550,7 @@ def _stage_refine(ctx) -> dict:
         **refine_options(cfg),
     )
     drift = _drift_summary(res.drift)
-    photo = _photo({**ctx, "refine": drift})
+    photo = _photo(ctx, eps=drift.get("ambient_drift"))
     position = [float(v) for v in res.position[0, :3]]
     gain = _wall_gain(cfg, photo, valid, position, refined=True)
     f, _ = _solve(cfg, photo, valid, position, gain, _operators(ctx))
