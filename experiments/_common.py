@@ -11,6 +11,8 @@ from pathlib import Path
 
 import torch
 
+from torchperiscope.runner import json_ready
+
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
@@ -39,7 +41,9 @@ def write_json(name: str, data: dict, out: Path = RESULTS) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     path = out / name
     tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"machine": machine(), **data}, indent=2, default=float))
+    # strict JSON: a non-finite number (no ambiguity, an infinite bound) is written as null
+    plain = json_ready({"machine": machine(), **data}, name, default=float)
+    tmp.write_text(json.dumps(plain, indent=2, allow_nan=False))
     os.replace(tmp, path)
     return path
 

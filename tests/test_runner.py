@@ -314,3 +314,28 @@ def test_warnings_are_stored_and_emitted_again_when_reused(tmp_path):
     with pytest.warns(UserWarning, match=r"^no clear occluder shadow \(from reused stage localize\)$"):
         again = Runner(tmp_path, stages, {}, callbacks=[]).run()
     assert again["stages"]["localize"] == {**first["stages"]["localize"], "skipped": True}
+
+
+def _strict(text: str):
+    """json.loads that refuses NaN and Infinity, as JSON parsers outside Python do."""
+
+    def refuse(name):
+        raise ValueError(f"not JSON: {name}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_files_are_strict_json_with_non_finite_numbers_as_null(tmp_path):
+    def stage(ctx):
+        return {"psnr": float("inf"), "ratio": np.float32("nan"), "nested": {"v": (1.0, -float("inf"))}}
+
+    runner = Runner(tmp_path / "run", [Stage("a", stage)], {"k": 1}, callbacks=[])
+    first = runner.run()
+    expected = {"psnr": None, "ratio": None, "nested": {"v": [1.0, None]}}
+    assert first["stages"]["a"]["values"] == expected
+    assert _strict((tmp_path / "run" / "result.json").read_text())["stages"]["a"]["values"] == expected
+    assert _strict(runner.folder.marker_path("a").read_text())["values"] == expected
+    # the resumed run reloads what the fresh run handed on
+    calls = []
+    again = Runner(tmp_path / "run", [Stage("a", lambda ctx: calls.append(1) or {})], {"k": 1}, callbacks=[])
+    assert again.run()["stages"]["a"]["values"] == expected and not calls

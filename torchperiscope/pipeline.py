@@ -37,7 +37,7 @@ from ._checks import PeriscopeError
 from .camera import check_frame, flat_field, load_photo, subtract_ambient
 from .config import Config
 from .geometry import Geometry, ScenePlane, Wall
-from .runner import progress, progress_enabled
+from .runner import json_ready, progress, progress_enabled
 
 __all__ = [
     "run",
@@ -193,20 +193,20 @@ def _stage_photo(ctx) -> dict:
     cfg: Config = ctx["cfg"]
     if cfg.simulate is None:
         p = _load(cfg, cfg.photo.path)
-        out = {"photo": p.image.float(), "valid": p.valid, "meta": _jsonable(p.meta)}
+        out = {"photo": p.image.float(), "valid": p.valid, "meta": json_ready(p.meta, default=str)}
         frame = flat = None
         if cfg.photo.ambient is not None:
             a = _load(cfg, cfg.photo.ambient)
             check_frame(p, a, f"photo.ambient {cfg.photo.ambient}")
             frame, frame_name = a.image.float(), f"photo.ambient {cfg.photo.ambient}"
             out["valid"] = out["valid"] & a.valid
-            out["meta"]["ambient_frame"] = _jsonable(a.meta)
+            out["meta"]["ambient_frame"] = json_ready(a.meta, default=str)
         if cfg.photo.flat is not None:
             f = _load(cfg, cfg.photo.flat)
             check_frame(p, f, f"photo.flat {cfg.photo.flat}")
             flat, flat_name = f.image.float(), f"photo.flat {cfg.photo.flat}"
             out["valid"] = out["valid"] & f.valid
-            out["meta"]["flat_frame"] = _jsonable(f.meta)
+            out["meta"]["flat_frame"] = json_ready(f.meta, default=str)
         if cfg.photo.truth is not None:  # in unknown units: scaled to the photo's in evaluate
             out["truth_scene"] = load_scene_image(cfg.photo.truth, cfg.scene.resolution).float()
             out["truth_scaled"] = True
@@ -236,7 +236,7 @@ def _stage_photo(ctx) -> dict:
             "valid": torch.ones(1, H, W, dtype=torch.bool),
             "truth_scene": gt.float(),
             "true_position": list(map(float, truth)),
-            "meta": _jsonable(sim.meta),
+            "meta": json_ready(sim.meta, default=str),
         }
         frame, frame_name = sim.ambient_frame, "simulate.ambient_frame"
         flat, flat_name = sim.flat_frame, "simulate.flat_frame"
@@ -627,7 +627,7 @@ def _stage_evaluate(ctx) -> dict:
             **_transport_kw(cfg),
         )
         out["crb_occluded"], out["crb_unoccluded"] = cm.occluded[0].float(), cm.unoccluded[0].float()
-        out["crb_summary"] = _jsonable(cm.summary()[0])
+        out["crb_summary"] = json_ready(cm.summary()[0], default=str)
     return out
 
 
@@ -852,18 +852,6 @@ def _summary(ctx) -> dict:
     }
 
 
-def _jsonable(v):
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, float | int | str | bool) or v is None:
-        return v if not (isinstance(v, float) and not math.isfinite(v)) else str(v)
-    if isinstance(v, np.generic):
-        return _jsonable(v.item())
-    return str(v)
-
-
 # -------------------------------------------------------------------------------------- entry points
 _STAGES = [
     ("photo", _stage_photo, ("scene", "wall", "occluder", "photo", "model.emitter", "simulate")),
@@ -995,7 +983,8 @@ def crb(cfg: Config, out_dir: Path) -> dict:
     from .runner import RunFolder, atomic_open
 
     out_dir = Path(out_dir)
-    RunFolder(out_dir).prepare()
+    folder = RunFolder(out_dir)
+    folder.prepare()
     g = build_geometry(cfg, scene=cfg.analysis.crb_resolution)
     cm = crb_map(
         g,
@@ -1008,13 +997,10 @@ def crb(cfg: Config, out_dir: Path) -> dict:
         {"CRB, occluder": cm.occluded[0], "CRB, no occluder": cm.unoccluded[0]}, g, cm.polygon[0]
     )
     fig.savefig(out_dir / "crb.png", dpi=120)
-    summary = _jsonable(cm.summary()[0])
+    summary = json_ready(cm.summary()[0], default=str)
     with atomic_open(out_dir / "crb.npz", "wb") as fh:
         np.savez(
             fh, occluded=cm.occluded[0].numpy(), unoccluded=cm.unoccluded[0].numpy(), cfov=cm.cfov[0].numpy()
         )
-    import json
-
-    with atomic_open(out_dir / "result.json", "w") as fh:
-        json.dump({"crb": summary, "figure": str(out_dir / "crb.png")}, fh, indent=2)
+    folder.write_json(folder.result_path, {"crb": summary, "figure": str(out_dir / "crb.png")})
     return {"report": str(out_dir / "result.json"), "summary": summary}

@@ -4,7 +4,8 @@ A :class:`Runner` calls an ordered list of :class:`Stage` s. Each stage is ``fn(
 dict`` of outputs; ``context`` holds ``"config"`` (the plain config dict), ``"run"`` (the
 :class:`RunFolder`) and one entry per finished stage, ``context[name] -> outputs``. Outputs may be
 tensors, numpy arrays, JSON values (numbers, strings, bools, None, lists/dicts of them) and
-matplotlib figures. Run folder layout::
+matplotlib figures; JSON files are strict JSON, a non-finite number written (and reloaded) as null.
+Run folder layout::
 
     torchperiscope-run.txt      identifies a run folder (written when the runner creates it)
     config.yaml                 resolved config, rewritten at every start
@@ -44,6 +45,7 @@ import contextlib
 import csv
 import hashlib
 import json
+import math
 import os
 import re
 import sys
@@ -73,6 +75,7 @@ __all__ = [
     "RunFolder",
     "Runner",
     "atomic_open",
+    "json_ready",
     "progress",
     "progress_enabled",
 ]
@@ -232,9 +235,9 @@ class RunFolder:
         return out
 
     def write_json(self, path: Path, data: Any) -> None:
-        """Write ``data`` as indented JSON, atomically."""
+        """Write ``data`` as indented, strict JSON (see :func:`json_ready`), atomically."""
         with atomic_open(path, "w") as f:
-            json.dump(data, f, indent=2)
+            json.dump(json_ready(data, path.name), f, indent=2, allow_nan=False)
             f.write("\n")
 
     def _marker(self, stage: str) -> dict[str, Any] | None:
@@ -432,7 +435,7 @@ class Runner:
             elif hasattr(v, "savefig"):
                 figures[key] = v
             else:
-                values[key] = _json_value(v, f"stage {name!r} output {key!r}")
+                values[key] = json_ready(v, f"stage {name!r} output {key!r}")
         folder = self.folder
         written: list[Path] = []
         try:
@@ -539,16 +542,26 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool)
 
 
-def _json_value(v: Any, where: str) -> Any:
-    """``v`` as plain JSON types (numpy scalars unwrapped, tuples to lists), or TypeError."""
+def json_ready(v: Any, where: str = "value", default: Callable[[Any], Any] | None = None) -> Any:
+    """``v`` as strict JSON types: numpy scalars unwrapped, tuples as lists, dict keys as strings,
+    and non-finite floats (an infinite bound, the PSNR of identical images) as None, since JSON has
+    no NaN or infinity. Other types go through ``default`` (e.g. ``str``) or raise a TypeError that
+    names ``where``."""
     if isinstance(v, np.generic):
         v = v.item()
-    try:
-        return json.loads(json.dumps(v, allow_nan=True))
-    except (TypeError, ValueError):
-        raise TypeError(
-            f"{where}: unsupported type {type(v).__name__} (expected a tensor, array, figure or JSON value)"
-        ) from None
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if v is None or isinstance(v, str | int | bool):
+        return v
+    if isinstance(v, Mapping):
+        return {str(k): json_ready(x, f"{where}[{k!r}]", default) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [json_ready(x, f"{where}[{i}]", default) for i, x in enumerate(v)]
+    if default is not None:
+        return json_ready(default(v), where)
+    raise TypeError(
+        f"{where}: unsupported type {type(v).__name__} (expected a tensor, array, figure or JSON value)"
+    )
 
 
 def _get_dotted(config: Mapping[str, Any], key: str, stage: str) -> Any:
