@@ -474,6 +474,37 @@ def test_a_drift_frame_is_profiled_out_by_errors_in_variables():
         localization_score(y, g, card(0.05), p, frame=F[:, :2])
 
 
+def test_the_drift_is_the_bounded_minimizer_of_the_errors_in_variables_objective():
+    """``_deming`` against a fine grid on [-DRIFT_MAX, DRIFT_MAX] for noise ratios 1e-15 to 1e8,
+    with frames of no residual (c = 0, where the unbounded minimizer ran off to 1e9 and a zero
+    frame gave NaN), of a tiny one and with b + c = 0 (the quadratic's leading coefficient 0)."""
+    from torchperiscope.localization import DRIFT_MAX, _deming
+
+    gen = torch.Generator().manual_seed(3)
+    grid = torch.linspace(-DRIFT_MAX, DRIFT_MAX, 40001, dtype=torch.float64)[:, None]
+    for t in (1e-15, 1e-6, 0.25, 1.0, 1e4, 1e8):
+        a = 1e-3 + 10 * torch.rand(400, generator=gen, dtype=torch.float64)
+        c = 10 * torch.rand(400, generator=gen, dtype=torch.float64)
+        c[:50], c[50:100] = 0.0, c[50:100] * 1e-12
+        b = (2 * torch.rand(400, generator=gen, dtype=torch.float64) - 1) * (a * c).sqrt()
+        b[100:150] = -c[100:150]
+
+        def objective(e, a=a, b=b, c=c, t=t):
+            return (a - 2 * b * e + c * e**2) / (1 + t * (1 + e) ** 2)
+
+        eps, rss, scale = _deming(a, b, c, t)
+        assert bool(torch.isfinite(rss).all() & (eps.abs() <= DRIFT_MAX).all()), t
+        excess = (objective(eps) - objective(grid).amin(0)) / a
+        assert float(excess.max()) < 1e-12, (t, float(excess.max()))  # never worse than the grid
+        torch.testing.assert_close(rss, (1 + t) * objective(eps), rtol=1e-12, atol=0)
+        torch.testing.assert_close(scale, (1 + t) / (1 + t * (1 + eps) ** 2), rtol=1e-12, atol=0)
+    # a frame with no light outside the fitted background: the drift ends on its bound, finite
+    g, p, draws = _lamp_photos(torch.Generator().manual_seed(7), torch.zeros(3), SIGMA_REL, 1)
+    y = draws[0][0]
+    got = localization_score(y, g, card(0.05), p, frame=torch.zeros_like(y), method="profile", width=0.5)
+    assert bool(torch.isfinite(got.score).all()) and bool((got.drift.abs() == DRIFT_MAX).all())
+
+
 def test_refine_with_a_drift_frame_recovers_the_drift_and_the_pose(photo):
     """The card photo under three lamps at SBR 1 that were 10 % dimmer in the ambient frame (its own
     45 dB noise): refining photo - frame with the drift profiled out recovers it (measured 9.5 /

@@ -446,6 +446,29 @@ def test_a_known_pose_scores_the_drift_with_the_frames_noise(tmp_path, monkeypat
     torch.testing.assert_close(pipeline._photo(ctx, "localize"), expect)
     with pytest.raises(PeriscopeError, match="photo.ambient_exposures: expected an integer >= 1"):
         tiny(tmp_path, ["photo.ambient_exposures=0"])
+    # a search without refinement: the drift is scored at the search's estimate (the search faked)
+    from types import SimpleNamespace
+
+    box = "occluder.search={x: [0.45, 0.57], y: [0.50, 0.62], z: [0.25, 0.37]}"
+    cfg = tiny(tmp_path, [*extra, "photo.ambient_drift=true", "refine.enabled=false", box])
+    ctx = {"cfg": cfg, "photo": pipeline._stage_photo({"cfg": cfg})}
+    found = SimpleNamespace(
+        position=torch.tensor([cfg.simulate.position or cfg.occluder.position], dtype=torch.float64),
+        contrast=torch.tensor([50.0]),
+        reliable=torch.tensor([True]),
+        stages=[],
+        timings={},
+        score_map=torch.zeros(1, 2, 2, 2),
+        score_axes=[[0.0, 1.0]] * 3,
+    )
+    monkeypatch.setattr(localization, "localize", lambda *a, **k: found)
+    seen.clear()
+    ctx["localize"] = pipeline._stage_localize(ctx)
+    assert len(seen) == 1 and len(ctx["localize"]["ambient_drift"]) == 3
+    assert (
+        pipeline._stage_refine({**ctx, "reconstruct": {"scene": None}})["ambient_drift"]
+        == (ctx["localize"]["ambient_drift"])
+    )
 
 
 def test_run_localizes_and_refines_when_a_search_box_is_given(tmp_path):

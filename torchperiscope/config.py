@@ -336,7 +336,7 @@ class PhotoConfig(_Section):
     photo minus that factor times the frame is reconstructed (true); false (the default) only
     subtracts the frame (experiments/ambient_localization.py --drift). ``ambient_exposures``: the
     ambient frame is the mean of this many exposures (its noise variance 1 / n of the photo's, the
-    regression's ``frame_noise``). ``flat``: an optional flat-field frame
+    regression's ``frame_noise``; a simulated frame is made so). ``flat``: an optional flat-field frame
     of the camera (the same lens, aperture and focus, of a uniform target), loaded like the photo;
     the photo (after the ambient frame) is divided by it (:func:`torchperiscope.camera.flat_field`).
     Lens vignetting of a few per cent otherwise moves the dark-room estimate by centimetres

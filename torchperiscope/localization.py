@@ -62,7 +62,9 @@ chi-square 0.72). ``frame=`` profiles ``eps`` out by errors-in-variables (Deming
 the true frame free per pixel and ``Q`` the score's residual quadratic form, ``eps`` minimizes
 ``Q(y - eps F) / (1 + t (1 + eps)^2)`` (``t``: ``frame_noise``), a quadratic equation per
 candidate and channel, and ``RSS_c = (1 + t) Q(y - eps F) / (1 + t (1 + eps)^2)`` with one more
-free parameter. A free drift trades with the falloff like any smooth term: with it free already in
+free parameter, ``eps`` within ``+-DRIFT_MAX`` (0.5): a frame whose light lies in the fitted
+background leaves nothing to estimate ``eps`` from, and the unbounded optimum then runs off (1e9
+on a constant frame); an estimate on the bound says so. A free drift trades with the falloff like any smooth term: with it free already in
 the search, the coarse models ended 48 mm off on ambient_frame.yaml, so the pipeline searches the
 plain difference and profiles the drift out in the refinement.
 
@@ -258,7 +260,8 @@ def _prepare(
 ) -> _Data:
     Cp = photo.shape[1]
     if frame is not None:  # scored as C more channels, paired with the photo's below
-        photo = torch.cat([photo, frame.to(photo.dtype).expand(photo.shape[0], -1, -1, -1)], 1)
+        frame = frame.to(dtype=photo.dtype, device=photo.device)
+        photo = torch.cat([photo, frame.expand(photo.shape[0], -1, -1, -1)], 1)
     y, w = _bin_masked(photo, valid, wall_res)
     B, C, H, W = y.shape
     M = H * W
@@ -474,6 +477,9 @@ def _scores_from_A(A, data: _Data, photos: Sequence[int], group: int | None, R, 
     return score.reshape(P, bp, C), frac, gain_coef, eps
 
 
+DRIFT_MAX = 0.5  # the drift's bound: lamps 0.5-1.5 times as bright in the photo as in the frame
+
+
 def _deming(a, b, c, t: float):
     """Errors-in-variables drift of a noisy regressor: with ``a = Q(y, y)``, ``b = Q(y, F)``, ``c =
     Q(F, F)`` the residual quadratic forms of data ``y`` and a frame ``F`` (white noise of variance
@@ -482,10 +488,21 @@ def _deming(a, b, c, t: float):
     ``a`` at ``eps = 0`` (``rss = (1 + t) Q(y - eps F) / (1 + t (1 + eps)^2)``) and the factor
     ``(1 + t) / (1 + t (1 + eps)^2)`` of ``d rss`` over ``d Q(y - eps F)`` at fixed ``eps``.
     Least squares (``b / c``) instead fits the frame's noise, which ``y = photo - frame`` holds with
-    the opposite sign, and is biased toward -1. All (...) tensors."""
+    the opposite sign, and is biased toward -1. All (...) tensors.
+
+    ``eps`` is kept within ``[-DRIFT_MAX, DRIFT_MAX]``: where the frame's residual ``c`` is
+    little more than its noise (its light lies in the fitted background, or the frame is zero),
+    the objective falls toward ``c / t`` as ``|eps| -> inf`` whatever the scene fit, and the
+    unbounded minimizer runs off (to 1e9 on a constant frame); such an estimate ends on the bound.
+    The stationary points are the roots of ``qa eps^2 + qb eps + qc`` in the cancellation-free
+    form (``qa -> 0`` as ``t -> 0`` or ``b + c -> 0``)."""
     qa, qb, qc = t * (b + c), c * (1 + t) - a * t, -(a * t + b * (1 + t))
     disc = (qb.square() - 4 * qa * qc).clamp_min(0).sqrt()
-    roots = torch.stack([(-qb + disc) / (2 * qa), (-qb - disc) / (2 * qa)])
+    q = -0.5 * (qb + torch.where(qb < 0, -disc, disc))
+    tiny = torch.finfo(a.dtype).tiny
+    safe = lambda d: torch.where(d.abs() > tiny, d, tiny)  # noqa: E731 (an out-of-range root is dropped)
+    bound = torch.full_like(a, DRIFT_MAX)
+    roots = torch.stack([q / safe(qa), qc / safe(q), -bound, bound]).clamp(-DRIFT_MAX, DRIFT_MAX)
     obj = (a - 2 * b * roots + c * roots.square()) / (1 + t * (1 + roots).square())
     k = obj.argmin(0, keepdim=True)
     eps, best = roots.gather(0, k)[0], obj.gather(0, k)[0]
@@ -1499,6 +1516,9 @@ def refine(
     if pose.shape[0] != B:
         raise PeriscopeError(f"pose: expected one pose per photo, ({B}, 3|6), got {tuple(pose.shape)}")
     _check_valid(valid, photo, B)
+    for extra, name in ((nuisance, "nuisance"), (frame, "frame")):  # sliced per photo below
+        if isinstance(extra, torch.Tensor) and extra.ndim:
+            check_batch(extra, B, name, " (the photo batch)")
     if not widths:
         raise PeriscopeError("widths: expected a non-empty sequence of soft widths")
     for wd in widths:

@@ -299,8 +299,19 @@ def _drift_summary(drift) -> dict:
     """The estimated drift (a (1, C) tensor or None) for a stage's output, warned when large."""
     if drift is None:
         return {}
+    from .localization import DRIFT_MAX
+
     eps = drift[0].tolist()
-    if max(abs(v) for v in eps) > DRIFT_WARNING:
+    if max(abs(v) for v in eps) >= DRIFT_MAX * (1 - 1e-9):
+        warnings.warn(
+            f"photo.ambient_drift: the drift estimate {_percent(eps)} % (R, G, B) ends on its bound "
+            f"(+-{100 * DRIFT_MAX:.0f} %): the frame does not determine it (its light lies in the fitted "
+            "wall background, or it is no ambient frame of this photo); set photo.ambient_drift: false, "
+            "or lower the background degree (localize.background, refine.background)",
+            UserWarning,
+            stacklevel=3,
+        )
+    elif max(abs(v) for v in eps) > DRIFT_WARNING:
         warnings.warn(
             f"photo.ambient_drift: the ambient light changed by {_percent(eps)} % (R, G, B) between the "
             "ambient frame and the photo; a change that large is rarely a pure dimming (lights switched, "
@@ -336,6 +347,7 @@ def simulate_from_config(cfg: Config):
         generator=torch.Generator().manual_seed(s.seed),
         ambient_frame=s.ambient_frame,
         frame_drift=s.frame_drift,
+        frame_exposures=cfg.photo.ambient_exposures,
         lamp_shadows=s.lamp_shadows,
         lamp_distance=s.lamp_distance,
         lamp_height=s.lamp_height,
@@ -348,7 +360,8 @@ def simulate_from_config(cfg: Config):
 def _stage_localize(ctx) -> dict:
     cfg: Config = ctx["cfg"]
     if cfg.occluder.search is None:
-        return {"position": list(map(float, cfg.occluder.position)), "localized": False, **_known_drift(ctx)}
+        position = list(map(float, cfg.occluder.position))
+        return {"position": position, "localized": False, **_drift_at(ctx, position)}
     from .localization import localize
 
     res = localize(
@@ -370,12 +383,15 @@ def _stage_localize(ctx) -> dict:
         "score_map": res.score_map[0].float(),
         "score_axes": [list(map(float, a)) for a in res.score_axes],
     }
+    if not cfg.refine.enabled:  # no refinement to profile the drift out: it is scored at the estimate
+        out.update(_drift_at(ctx, out["position"]))
     return out
 
 
-def _known_drift(ctx) -> dict:
-    """With a known pose (no search) and ``photo.ambient_drift``: the drift scored at that pose on
-    the refinement's last model (its wall no finer than the photo)."""
+def _drift_at(ctx, position) -> dict:
+    """With ``photo.ambient_drift`` and a pose that no refinement follows (a known pose, or the
+    search's with ``refine.enabled: false``): the drift scored at that pose on the refinement's last
+    model (its wall no finer than the photo)."""
     frame = _frame(ctx)
     if frame is None:
         return {}
@@ -389,7 +405,7 @@ def _known_drift(ctx) -> dict:
         photo[None].double(),
         build_geometry(cfg, scene=scene_res, wall=wall_res),
         build_occluder(cfg),
-        pose_tensor(cfg, cfg.occluder.position)[None],
+        pose_tensor(cfg, position)[None],
         valid=ctx["photo"]["valid"][None],
         frame=frame,
         frame_noise=1.0 / cfg.photo.ambient_exposures,
