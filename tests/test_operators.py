@@ -346,6 +346,24 @@ def test_bad_inputs_name_the_argument(gen):
         gaussian_blur(torch.zeros(1, 1, H, W), 1e300)
     with pytest.raises(PeriscopeError, match="sigma: expected a finite number >= 0, got nan"):
         gaussian_blur(torch.zeros(1, 1, H, W), float("nan"))
+    Ab = Dense(_rand(gen, 3, H * W, h * w), (H, W), (h, w))  # batch (3, 1)
+    with pytest.raises(PeriscopeError, match=r"x: leading dims \(2, 1\) do not broadcast with .* \(3, 1\)"):
+        Ab.apply(torch.zeros(2, 1, h, w, dtype=F64))
+    with pytest.raises(PeriscopeError, match=r"y: leading dims \(2, 3\) do not broadcast"):
+        Ab.adjoint(torch.zeros(2, 3, H, W, dtype=F64))
+
+
+def test_sqnorm_of_a_float32_matrix_free_operator(gen):
+    """A :class:`MatrixFree` of float32-only callables that declares its dtype: the power iteration
+    runs in it (before: float64 vectors met the float32 matrix deep in torch)."""
+    A32 = _rand(gen, H * W, h * w, dtype=torch.float32)
+    op = MatrixFree(
+        lambda x: (x.flatten(-2) @ A32.T).unflatten(-1, (H, W)), None, (h, w), (H, W), dtype=torch.float32
+    )
+    got = op.sqnorm(rtol=1e-7)
+    assert got.dtype == F64
+    exact = torch.linalg.matrix_norm(A32.double(), 2) ** 2
+    torch.testing.assert_close(got, exact, rtol=1e-5, atol=0)
 
 
 def test_kronecker_sum_matches_kron_and_compresses_to_its_rank(gen):

@@ -156,6 +156,17 @@ def test_ambient_frame_is_the_ambient_light_with_its_own_noise():
     assert dim.meta["frame_drift"] == 0.05
     with pytest.raises(PeriscopeError, match=r"frame_drift: expected a fraction in \(-1, 1\)"):
         simulate_photo(gt, g, card(0.05), p, ambient_frame=True, frame_drift=1.0, **kw)
+    # the mean of 4 exposures: half the noise sd, read and shot noise alike
+    for extra in ({}, {"poisson_peak": 1e4}):
+        one, four = (
+            simulate_photo(gt, g, card(0.05), p, generator=torch.Generator().manual_seed(5),
+                           ambient_frame=True, frame_exposures=n, **{**kw, **extra})
+            for n in (1, 4)
+        )
+        ratio = float((four.ambient_frame - four.ambient).std() / (one.ambient_frame - one.ambient).std())
+        assert abs(ratio - 0.5) < 0.05, (extra, ratio)
+    with pytest.raises(PeriscopeError, match="frame_exposures: expected an integer >= 1, got 0"):
+        simulate_photo(gt, g, card(0.05), p, ambient_frame=True, frame_exposures=0, **kw)
 
 
 def test_lamps_behind_the_occluder_cast_its_shadow():
@@ -234,7 +245,7 @@ def test_bad_input_is_refused():
     for snr in (float("nan"), float("-inf")):
         with pytest.raises(PeriscopeError, match="snr_db: expected a finite number"):
             simulate_photo(gt, g, card(0.05), p, snr_db=snr, **kw)
-    with pytest.raises(PeriscopeError, match="dtype: expected a floating-point torch.dtype, got torch.int64"):
+    with pytest.raises(PeriscopeError, match="dtype: expected torch.float32 or torch.float64, got torch.int64"):
         simulate_photo(gt, g, card(0.05), p, dtype=torch.int64, **kw)
     for res in ((-2, 3), (2.5, 3)):
         with pytest.raises(PeriscopeError, match="scene.resolution: expected"):

@@ -283,6 +283,22 @@ def test_batch_of_photos_equals_looping(gen, batched):
             torch.testing.assert_close(f[b : b + 1, c : c + 1], f_bc, rtol=0, atol=1e-12)
 
 
+def test_batch_items_stop_on_their_own(gen):
+    """With a tolerance, an item that converges is held while the others go on: each result is
+    the one it gets alone (before, the batch stopped together, 81 iterations for an item that stops
+    at 59 alone: 4e-4 relative apart)."""
+    op, y, _ = _setup(gen, B=3, C=1)
+    y = y * torch.tensor([1.0, 3.0, 0.2], dtype=F64)[:, None, None, None] + torch.rand(
+        3, 1, H, W, generator=gen, dtype=F64
+    )
+    f, hist = tv_fista(op, y, 0.01, max_iter=2000, tol=1e-6)
+    alone = [tv_fista(op, y[b : b + 1], 0.01, max_iter=2000, tol=1e-6) for b in range(3)]
+    assert hist.converged and len({a[1].n_iter for a in alone}) > 1  # they stop at different steps
+    assert hist.n_iter == max(a[1].n_iter for a in alone)
+    for b, (f_b, _) in enumerate(alone):
+        torch.testing.assert_close(f[b : b + 1], f_b, rtol=0, atol=1e-12)
+
+
 def test_lambda_normalization_is_exposure_and_scale_invariant(gen):
     op, y, _ = _setup(gen)
     common = {"max_iter": 300, "tol": 1e-9}
@@ -511,6 +527,15 @@ def test_bad_inputs_raise_naming_the_argument(gen):
         tv_fista(op, y, 0.01, step=1e150, max_iter=50)
     with pytest.raises(PeriscopeError, match="t: expected finite thresholds >= 0"):
         prox_tv(y, -1.0)
+    with pytest.raises(PeriscopeError, match=r"t: expected a shape broadcastable to .* \(2, 3\)"):
+        prox_tv(y, torch.ones(5, dtype=F64))
+    # an integer v had truncated t to an integer
+    with pytest.raises(PeriscopeError, match="v: expected a floating tensor .* torch.int64"):
+        prox_tv(y.round().long(), 2.5)
+    with pytest.raises(PeriscopeError, match="v: expected finite values, found 1 NaN"):
+        prox_tv(bad.where(bad.isfinite(), float("nan")), 0.1)
+    with pytest.raises(PeriscopeError, match="x0: expected finite values"):
+        UnrolledTVFISTA(3)(op, y, x0=torch.full_like(y[..., :h, :w], float("nan")))
     with pytest.raises(PeriscopeError, match="lam: expected a finite number >= 0"):
         tikhonov(op, y, -1.0)
     mismatch = "y: dtype torch.float32 differs from the operator's torch.float64; convert one of them"

@@ -421,6 +421,21 @@ def test_render_is_linear_on_both_paths(gen):
         torch.testing.assert_close(render(-f, g, occ, p, quadrature=2), -y, rtol=1e-12, atol=0)
 
 
+def test_transport_module_follows_to_and_double(gen):
+    """``Transport`` has no parameters; ``.double()`` / ``.to(dtype)`` rebuild its setup, so it then
+    computes in float64 as a float64 module does (not in its constructor's float32)."""
+    g, p = d11(), pose(0.5, 0.5, 0.2)
+    x = torch.rand(2, 3, 7, 9, generator=gen, dtype=torch.float64)
+    T = Transport(g, card(0.05), quadrature=2).double()
+    ref = Transport(g, card(0.05), quadrature=2, dtype=torch.float64)
+    assert T.dtype == torch.float64 and T(x, p).dtype == torch.float64
+    torch.testing.assert_close(T(x, p), ref(x, p), rtol=1e-14, atol=0)
+    T.to(torch.float32)
+    assert T(x, p).dtype == torch.float32
+    with pytest.raises(PeriscopeError, match="expected torch.float32 or torch.float64, got torch.float16"):
+        T.half()
+
+
 def test_transport_module_matches_functional(gen):
     g = d11()
     T = Transport(g, card_with_bar(), quadrature=2, dtype=torch.float64)
@@ -452,7 +467,17 @@ def test_transport_module_matches_functional(gen):
         (lambda: card(0.0), "occluder.size"),
         (lambda: transport_matrix(d11(), card(0.05), torch.zeros(0, 3)), "pose: expected shape"),
         (lambda: transport_matrix(d11(), card(0.05), pose(0.5, 0.5, 0.2), dtype=torch.int64), "dtype"),
-        (lambda: Transport(d11(), card(0.05), dtype=torch.int32), "dtype: expected a floating"),
+        (lambda: Transport(d11(), card(0.05), dtype=torch.int32), "dtype: expected torch.float32 or"),
+        # half precision: a transport matrix 50 % off, silently (refused instead)
+        (lambda: transport_matrix(d11(), card(0.05), pose(0.5, 0.5, 0.2).half()), "pose: expected torch"),
+        (lambda: render(torch.ones(1, 1, 7, 9).bfloat16(), d11(), None, None), "scene: expected torch.f"),
+        (lambda: render(torch.ones(1, 1, 7, 9), d11(), None, None, dtype=torch.int32), "dtype: expected"),
+        (lambda: render(torch.ones(1, 1, 7, 9, dtype=torch.cfloat), d11(), None, None), "scene: expected t"),
+        (lambda: render(np.ones((1, 1, 7, 9)), d11(), None, None), "scene: expected a torch.Tensor"),
+        (  # a scene of batch 1 with three poses
+            lambda: render(torch.ones(1, 1, 7, 9), d11(), card(0.05), torch.tensor([[0.5, 0.5, 0.2]] * 3)),
+            r"pose: expected batch 1 \(the scene batch\), got 3",
+        ),
         (
             lambda: Transport(d11(), card(0.05))(torch.full((1, 1, 7, 9), float("nan")), pose(0.5, 0.5, 0.2)),
             "scene: expected finite",

@@ -112,6 +112,26 @@ def test_visibility_rejects_vertices_outside_the_slab():
         cfov_mask(d11(), card(0.05), huge)
 
 
+def test_visibility_refuses_sources_and_wall_samples_it_cannot_use():
+    """Sources on the wall's side of the occluder, NaN sources or wall samples, a 2-D wall axis and
+    a zero pixel size are refused by name (before: all-lit answers, or a ZeroDivisionError)."""
+    V, S = _square(0.4, 0.4, 0.2), torch.zeros(1, 3, dtype=torch.float64)
+    cases = {
+        r"sources: expected every source farther from the wall than .* \(y < 0.5\), got y up to 0.9": (
+            (V, torch.tensor([[0.5, 0.9, 0.5]], dtype=torch.float64), XS, ZS, PIX)
+        ),
+        "sources: expected finite values, found 3 NaN": (V, S * float("nan"), XS, ZS, PIX),
+        "wall_z: expected finite": (V, S, XS, ZS * float("inf"), PIX),
+        r"wall_x: expected shape \(W\), got \(2, 10\)": (V, S, XS.expand(2, -1), ZS, PIX),
+        "pixel_size: expected a finite number > 0, got 0": (V, S, XS, ZS, (0.0, 0.1)),
+    }
+    for match, (v, s, xs, zs, pix) in cases.items():
+        with pytest.raises(PeriscopeError, match=match):
+            visibility(v, s, xs, zs, D, pix)
+    behind = S + torch.tensor([[0.5, 0.49, 0.5]], dtype=torch.float64)  # just farther than the card
+    assert float(_vis(V, behind).min()) == 0.0
+
+
 def test_edge_coverage_is_the_pixel_integral_of_a_logistic_edge():
     """c(s) = int_{-1/2}^{1/2} sigmoid((s + t) / width) dt (midpoint rule, 20001 nodes), c(s) + c(-s) = 1,
     the exact box coverage clamp(s + 1/2, 0, 1) as width -> 0, finite gradients far outside."""

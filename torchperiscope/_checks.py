@@ -18,6 +18,7 @@ __all__ = [
     "check_shape",
     "check_batch",
     "check_finite",
+    "check_dtype",
     "check_positive",
     "check_range",
     "check_int",
@@ -69,7 +70,8 @@ def check_batch(x: torch.Tensor, B: int, name: str, whose: str = "") -> None:
     """Raise unless ``x``'s leading (batch) size is 1 (broadcast) or ``B``; ``whose`` names what
     ``B`` counts, e.g. ``" (the pose batch)"``."""
     if x.shape[0] not in (1, B):
-        raise PeriscopeError(f"{name}: expected batch 1 or {B}{whose}, got {x.shape[0]}")
+        allowed = "1" if B == 1 else f"1 or {B}"
+        raise PeriscopeError(f"{name}: expected batch {allowed}{whose}, got {x.shape[0]}")
 
 
 def check_finite(x: torch.Tensor, name: str) -> None:
@@ -81,6 +83,15 @@ def check_finite(x: torch.Tensor, name: str) -> None:
             f"{name}: expected finite values, found {n_nan} NaN and {int(bad.sum()) - n_nan} Inf "
             f"among {x.numel()} entries"
         )
+
+
+def check_dtype(dtype, name: str) -> torch.dtype:
+    """Raise unless ``dtype`` is ``torch.float32`` or ``torch.float64``, the dtypes the model
+    computes in (in half precision a transport matrix is off by up to 50 %: the penumbra's faint
+    contrast is below its resolution)."""
+    if dtype not in (torch.float32, torch.float64):
+        raise PeriscopeError(f"{name}: expected torch.float32 or torch.float64, got {dtype!r}")
+    return dtype
 
 
 def check_positive(value: float, name: str, *, strict: bool = True) -> float:

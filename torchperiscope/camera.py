@@ -68,7 +68,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from torchperiscope._checks import PeriscopeError, check_finite, check_shape
+from torchperiscope._checks import PeriscopeError, check_dtype, check_finite, check_shape
 from torchperiscope.geometry import area_matrix
 
 __all__ = [
@@ -149,8 +149,7 @@ def load_photo(
             shape, empty image, every pixel saturated, corners far outside the photo, bad arguments.
     """
     path = Path(path)
-    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-        raise PeriscopeError(f"dtype: expected a floating torch dtype, got {dtype!r}")
+    check_dtype(dtype, "dtype")
     if isinstance(saturation, bool) or not 0.0 < float(saturation) <= 1.0:
         raise PeriscopeError(f"saturation: expected a number in (0, 1], got {saturation!r}")
     if resolution is not None:

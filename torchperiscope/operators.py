@@ -201,9 +201,21 @@ class LinearOperator:
 
     def _check_in(self, x: torch.Tensor, name: str = "x") -> None:
         _check_trailing(x, self.in_shape, name, self.dtype if self.exact_dtype else None)
+        self._check_lead(x.shape[: x.ndim - len(self.in_shape)], name)
 
     def _check_out(self, y: torch.Tensor, name: str = "y") -> None:
         _check_trailing(y, self.out_shape, name, self.dtype if self.exact_dtype else None)
+        self._check_lead(y.shape[: y.ndim - len(self.out_shape)], name)
+
+    def _check_lead(self, lead: tuple[int, ...], name: str) -> None:
+        """Raise unless an input's leading dims broadcast with the operator's batch shape."""
+        n = min(len(lead), len(self.batch_shape))
+        for a, b in zip(lead[len(lead) - n :], self.batch_shape[len(self.batch_shape) - n :], strict=True):
+            if 1 not in (a, b) and a != b:
+                raise PeriscopeError(
+                    f"{name}: leading dims {tuple(lead)} do not broadcast with the operator's batch "
+                    f"{tuple(self.batch_shape)}"
+                )
 
     def sqnorm(
         self, *, rtol: float = 1e-6, max_iter: int = 1000, generator: torch.Generator | None = None
@@ -211,20 +223,22 @@ class LinearOperator:
         """Largest eigenvalue of ``A^T A`` (= ||A||_2^2), float64, shape ``batch_shape``.
 
         Block power iteration (subspace iteration with Rayleigh-Ritz) on 4 vectors, in float64 (the
-        operator is cast with :meth:`to`), from one random start shared by the batch items. Each
-        item stops when its top Ritz value changes by at most ``rtol`` relative, so an item's value
-        does not depend on the rest of the batch. A block rather than a single vector: one vector
-        with little weight on the top eigenvector stalls at the second eigenvalue, and the relative
-        change cannot tell (the block converges like ``(lambda_5 / lambda_1)^2`` per step, at
-        little extra cost for a matrix). Power iteration approaches the eigenvalue from below:
-        divide step sizes by a margin (e.g. ``1.05 * L``). The final Rayleigh quotient is evaluated
-        with autograd on, so the result is differentiable with respect to the operator's tensors
-        (derivative of a simple top eigenvalue). Warns when an item has not converged after
+        operator is cast with :meth:`to`; one that keeps a declared ``dtype``, e.g. a
+        :class:`MatrixFree` of float32 callables, is iterated in it), from one random start shared by
+        the batch items. Each item stops when its top Ritz value changes by at most ``rtol`` relative,
+        so an item's value does not depend on the rest of the batch. A block rather than a single
+        vector: one vector with little weight on the top eigenvector stalls at the second eigenvalue,
+        and the relative change cannot tell (the block converges like ``(lambda_5 / lambda_1)^2`` per
+        step, at little extra cost for a matrix). Power iteration approaches the eigenvalue from
+        below: divide step sizes by a margin (e.g. ``1.05 * L``). The final Rayleigh quotient is
+        evaluated with autograd on, so the result is differentiable with respect to the operator's
+        tensors (derivative of a simple top eigenvalue). Warns when an item has not converged after
         ``max_iter`` iterations.
         """
         check_positive(rtol, "rtol", strict=False)
         check_int(max_iter, "max_iter")
         op = self.to(torch.float64)
+        dt = torch.float64 if op.dtype in (None, torch.float64) else op.dtype
         device = self.device if self.device is not None else torch.device("cpu")
         gen = generator if generator is not None else torch.Generator().manual_seed(0)
         n, bs, k = self.in_size, self.batch_shape, min(4, self.in_size)
@@ -243,7 +257,7 @@ class LinearOperator:
             return val[..., -1], top.reshape(*bs, *self.in_shape)
 
         X = torch.randn(k, *(1,) * len(bs), *self.in_shape, generator=gen, dtype=torch.float64)
-        X = orth(X.to(device).expand(k, *bs, *self.in_shape))
+        X = orth(X.to(device=device, dtype=dt).expand(k, *bs, *self.in_shape))
         lam = torch.zeros(bs, dtype=torch.float64, device=device)
         done = torch.zeros(bs, dtype=torch.bool, device=device)
         with torch.no_grad():
@@ -265,7 +279,7 @@ class LinearOperator:
                     stacklevel=2,
                 )
             v = ritz(X)[1]
-        return op.apply(v).square().sum(tuple(range(-len(self.out_shape), 0))).expand(bs)
+        return op.apply(v).square().sum(tuple(range(-len(self.out_shape), 0))).double().expand(bs)
 
     def _apply_basis(self, start: int, stop: int, nb: int) -> torch.Tensor:
         """``A e_j`` for ``start <= j < stop``: (stop - start, *batch, *out_shape), ``nb`` batch dims."""
@@ -372,7 +386,8 @@ class MatrixFree(LinearOperator):
     ``forward_fn`` maps (*lead, *in_shape) -> (*lead, *out_shape) and must be linear; ``adjoint_fn``
     maps back. With ``adjoint_fn=None`` the adjoint is the vector-Jacobian product of
     ``forward_fn`` (exact for a linear map, and itself differentiable). The callables take dtype and
-    device from their input; :meth:`to` returns the operator unchanged. ``cost``: multiply-adds per
+    device from their input; :meth:`to` returns the operator unchanged (give ``dtype`` / ``device``
+    when the callables work in one dtype or on one device only). ``cost``: multiply-adds per
     image of one application (:meth:`LinearOperator.cost`; default that of a dense matrix).
     """
 

@@ -14,7 +14,15 @@ from dataclasses import dataclass, field
 
 import torch
 
-from ._checks import PeriscopeError, check_finite, check_positive, check_range, check_shape
+from ._checks import (
+    PeriscopeError,
+    check_dtype,
+    check_finite,
+    check_int,
+    check_positive,
+    check_range,
+    check_shape,
+)
 from .geometry import Geometry, _resolution, area_resample
 from .occluders import Occluder, check_pose
 from .transport import render
@@ -50,6 +58,7 @@ def ambient_field(
     shadows: tuple | None = None,
     distance: tuple[float, float] = (0.3, 1.5),
     height: tuple[float, float] = (-1.0, 2.0),
+    device=None,
 ):
     """A smooth positive ambient field of mean 1, shape (B, C, H, W): the irradiance that ``lamps``
     isotropic point lamps outside the hidden scene (random positions ``distance`` (default 0.3-1.5)
@@ -63,7 +72,8 @@ def ambient_field(
     placed in that world (the field's wall units mapped onto ``geometry.wall``'s pixel centres) and
     the occluder shadows each lamp that is farther from the wall than it (hard shadows integrated
     over each wall pixel; of a 3D mesh, only the faces wholly nearer the wall than the lamp); the
-    same random draws, so the lamps are where they are without it."""
+    same random draws, so the lamps are where they are without it. ``device``: where the field is
+    made (the generator's device, as :func:`add_noise`'s)."""
     B, C, H, W = shape
     near, far = check_range(distance, "distance")
     if not near > 0:
@@ -71,15 +81,16 @@ def ambient_field(
             f"distance: expected lamps in front of the wall (> 0 wall widths), got {distance!r}"
         )
     low, high = check_range(height, "height")
-    z = torch.linspace(1, 0, H, dtype=dtype)[:, None]  # wall coordinates in wall widths, row 0 on top
-    x = torch.linspace(0, 1, W, dtype=dtype)[None, :]
-    u = torch.rand(B, lamps, 3, generator=generator, dtype=dtype)
+    kw = dict(dtype=dtype, device=device)
+    z = torch.linspace(1, 0, H, **kw)[:, None]  # wall coordinates in wall widths, row 0 on top
+    x = torch.linspace(0, 1, W, **kw)[None, :]
+    u = torch.rand(B, lamps, 3, generator=generator, **kw)
     lx, lz, ld = 3 * u[..., 0] - 1, low + (high - low) * u[..., 1], near + (far - near) * u[..., 2]
     r2 = (x - lx[..., None, None]) ** 2 + (z - lz[..., None, None]) ** 2 + ld[..., None, None] ** 2
     E = ld[..., None, None] / r2**1.5  # (B, lamps, H, W)
     if shadows is not None:
         E = E * _lamp_visibility(shadows, lx, lz, ld, (H, W))
-    colour = 0.5 + torch.rand(B, C, lamps, generator=generator, dtype=dtype)
+    colour = 0.5 + torch.rand(B, C, lamps, generator=generator, **kw)
     field_ = torch.einsum("bcl,blhw->bchw", colour, E / E.mean((-2, -1), keepdim=True))
     span = (field_.amax((-2, -1), keepdim=True) - field_.amin((-2, -1), keepdim=True)).clamp_min(1e-12)
     field_ = 1 + variation * (field_ - field_.mean((-2, -1), keepdim=True)) / span
@@ -204,6 +215,7 @@ def simulate_photo(
     generator: torch.Generator | None = None,
     ambient_frame: bool = False,
     frame_drift: float = 0.0,
+    frame_exposures: int = 1,
     lamp_shadows: bool = True,
     lamp_distance: tuple[float, float] = (0.3, 1.5),
     lamp_height: tuple[float, float] = (-1.0, 2.0),
@@ -226,7 +238,8 @@ def simulate_photo(
     scene dark, i.e. the ambient light alone with noise of its own (drawn after the photo's, so the
     photo is the same either way) -- in ``SimulatedPhoto.ambient_frame``; ``frame_drift``: its lamps
     that fraction dimmer than the photo's (lights that drifted between the exposures; the photo's
-    ambient light is then ``1 / (1 - frame_drift)`` times the frame's).
+    ambient light is then ``1 / (1 - frame_drift)`` times the frame's); ``frame_exposures``: the
+    frame is the mean of that many exposures (its noise variance 1 / n of one exposure's).
 
     ``lamp_shadows``: the occluder also shadows the ambient lamps that are farther from the wall
     than it (:func:`ambient_field`'s ``shadows``; False, or no occluder: every lamp lights the
@@ -241,8 +254,7 @@ def simulate_photo(
     """
     check_shape(scene, ["B", "C", "h", "w"], "scene")
     check_finite(scene, "scene")
-    if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
-        raise PeriscopeError(f"dtype: expected a floating-point torch.dtype, got {dtype!r}")
+    check_dtype(dtype, "dtype")
     if bool((scene < 0).any()):
         raise PeriscopeError("scene: radiance must be non-negative")
     fine = geometry.with_resolution(scene=scene.shape[-2:], wall=photo_resolution or geometry.wall.resolution)
@@ -260,7 +272,13 @@ def simulate_photo(
         level = clean.mean((-2, -1), keepdim=True).mean(1, keepdim=True) / float(sbr)
         shadows = (geometry, occluder, pose) if lamp_shadows and occluder is not None else None
         amb = level * ambient_field(
-            clean.shape, generator, dtype, shadows=shadows, distance=lamp_distance, height=lamp_height
+            clean.shape,
+            generator,
+            dtype,
+            shadows=shadows,
+            distance=lamp_distance,
+            height=lamp_height,
+            device=clean.device,
         )
     vig = torch.ones((), dtype=dtype)
     if vignetting_distance is not None:
@@ -272,7 +290,10 @@ def simulate_photo(
         drift = float(frame_drift)
         if not (math.isfinite(drift) and -1 < drift < 1):
             raise PeriscopeError(f"frame_drift: expected a fraction in (-1, 1), got {frame_drift!r}")
-        frame = add_noise((1 - drift) * amb, snr_db, generator, poisson_peak, reference=clean)[0]
+        n = check_int(frame_exposures, "frame_exposures")
+        snr_n = None if snr_db is None else float(snr_db) + 10 * math.log10(n)
+        peak_n = None if poisson_peak is None else n * check_positive(poisson_peak, "poisson_peak")
+        frame = add_noise((1 - drift) * amb, snr_n, generator, peak_n, reference=clean)[0]
     flat = None
     if flat_frame:  # the mean of FLAT_EXPOSURES exposures at snr_db each
         flat_snr = None if snr_db is None else float(snr_db) + 10 * math.log10(FLAT_EXPOSURES)
@@ -288,6 +309,7 @@ def simulate_photo(
         scene_resolution=tuple(scene.shape[-2:]),
         ambient_frame=ambient_frame,
         frame_drift=frame_drift,
+        frame_exposures=frame_exposures,
         lamp_shadows=lamp_shadows,
         lamp_distance=tuple(lamp_distance),
         lamp_height=tuple(lamp_height),

@@ -158,13 +158,21 @@ def prox_tv(
     Returns:
         ``(u, dual)``, shapes of ``v`` and (..., 2, h, w).
     """
-    if not isinstance(v, torch.Tensor) or v.ndim < 2:
-        raise PeriscopeError(f"v: expected shape (..., h, w), got {getattr(v, 'shape', type(v).__name__)}")
+    if not isinstance(v, torch.Tensor) or v.ndim < 2 or not v.is_floating_point():
+        got = f"{tuple(v.shape)} {v.dtype}" if isinstance(v, torch.Tensor) else type(v).__name__
+        raise PeriscopeError(f"v: expected a floating tensor of shape (..., h, w), got {got}")
+    check_finite(v, "v")
     _check_box(lower, upper)
     check_int(n_iter, "n_iter")
     t = torch.as_tensor(t, dtype=v.dtype, device=v.device)
     if not bool(torch.isfinite(t).all()) or bool((t < 0).any()):
         raise PeriscopeError(f"t: expected finite thresholds >= 0, got {t.detach().flatten()[:4].tolist()}")
+    lead = tuple(v.shape[:-2])
+    pairs = zip(t.shape[::-1], lead[::-1], strict=False)
+    if t.ndim > len(lead) or any(a not in (1, b) for a, b in pairs):
+        raise PeriscopeError(
+            f"t: expected a shape broadcastable to v's leading dims {lead}, got {tuple(t.shape)}"
+        )
     p = torch.zeros(*v.shape[:-2], 2, *v.shape[-2:], dtype=v.dtype, device=v.device) if dual is None else dual
     if p.shape[-3:] != (2, *v.shape[-2:]):
         raise PeriscopeError(
@@ -479,8 +487,9 @@ def tv_fista(
 ) -> tuple[torch.Tensor, History]:
     """Solve eq. 11 (see the module docs for the objective and the meaning of ``lam``) by FISTA.
 
-    All photos and colour channels are iterated together, each with its own step, momentum and
-    stopping of the inner prox, so a photo's result does not depend on the rest of the batch. The
+    All photos and colour channels are iterated together, each with its own step, momentum,
+    stopping of the inner prox and stopping rule (an item that has converged is held while the
+    others go on), so a photo's result does not depend on the rest of the batch. The
     TV prox is :func:`prox_tv`, its dual warm-started across outer iterations. Not differentiable
     (runs under ``torch.no_grad``); see :class:`UnrolledTVFISTA`.
 
@@ -580,6 +589,7 @@ def tv_fista(
         y_, u_y = f, u_f
         tk, dual = torch.ones(B, C, dtype=y.dtype, device=y.device), None  # momentum, per item
         rel_item = torch.ones(B, C, dtype=y.dtype, device=y.device)  # per-item rel_change of the last step
+        done = torch.zeros(B, C, dtype=torch.bool, device=y.device)  # items held after converging
         hist = History(lam_eff=lam_eff, gram=prob.Q is not None)
         hist.setup_time = time.perf_counter() - t_setup
         for it in range(max_iter):
@@ -594,7 +604,7 @@ def tv_fista(
                     break
                 d = z - y_
                 q, err = prob.quad(d, u_z - u_y, u_z)
-                ok = q <= Lk * d.double().flatten(2).square().sum(-1) + err
+                ok = (q <= Lk * d.double().flatten(2).square().sum(-1) + err) | done
                 if bool(ok.all()):
                     break
                 Lk = torch.where(ok, Lk, 2 * Lk)
@@ -609,7 +619,7 @@ def tv_fista(
             nz = torch.linalg.vector_norm(z.flatten(2), dim=-1)
             dz = torch.linalg.vector_norm((z - y_).flatten(2), dim=-1)
             rel_item = dz / torch.maximum(ny, nz).clamp_min(torch.finfo(y.dtype).tiny)
-            rel = float(rel_item.max())
+            rel = float(rel_item[~done].max())
             went_up = obj_z > obj_f
             per_u = (B, C, *(1,) * (u_z.ndim - 2))  # broadcasts a (B, C) tensor over u
             if monotone:
@@ -630,14 +640,20 @@ def tv_fista(
                 tk = tk_new
             else:
                 y_, u_y = f_new, u_new
+            if bool(done.any()):  # converged items keep their state
+                hold, hold_u = done[..., None, None], done.reshape(per_u)
+                f_new, y_ = torch.where(hold, f, f_new), torch.where(hold, f, y_)
+                u_new, u_y = torch.where(hold_u, u_f, u_new), torch.where(hold_u, u_f, u_y)
+                obj_new = torch.where(done, obj_f, obj_new)
             f, u_f, obj_f = f_new, u_new, obj_new
+            done = done | (rel_item <= tol)
             hist.time.append(time.perf_counter() - t_iter)
             hist.objective.append(obj_f)
             hist.step.append(1 / Lk)
             hist.rel_change.append(rel)
             if callback is not None and callback(it, f, hist):
                 break
-            if rel <= tol:
+            if bool(done.all()):
                 hist.converged = True
                 break
     return f, hist
@@ -904,6 +920,7 @@ class UnrolledTVFISTA(nn.Module):
             f = torch.zeros(B, C, *A_op.in_shape, dtype=y.dtype, device=y.device)
         else:
             check_shape(x0, [B, C, *A_op.in_shape], "x0")
+            check_finite(x0, "x0")
             f = x0.to(y.dtype)
         f_prev = f
         dual = torch.zeros(B, C, 2, *A_op.in_shape, dtype=y.dtype, device=y.device)

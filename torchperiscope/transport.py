@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ._checks import PeriscopeError, check_batch, check_finite, check_positive, check_shape
+from ._checks import PeriscopeError, check_batch, check_dtype, check_finite, check_positive, check_shape
 from .geometry import Geometry, Quadrature, grid_quadrature
 from .occluders import Occluder, check_pose
 from .operators import Dense, KroneckerSum, LinearOperator
@@ -348,14 +348,13 @@ def _check_mode(visibility: str, width: float):
     return check_positive(width, "width")
 
 
-def _dtype_of(pose, dtype):
+def _dtype_of(x, dtype, name="pose"):
+    """``dtype`` when given, else ``x``'s floating dtype, else the default; float32 or float64."""
     if dtype is not None:
-        if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
-            raise PeriscopeError(f"dtype: expected a floating-point torch.dtype, got {dtype!r}")
-        return dtype
-    if isinstance(pose, torch.Tensor) and pose.is_floating_point():
-        return pose.dtype
-    return torch.get_default_dtype()
+        return check_dtype(dtype, "dtype")
+    if isinstance(x, torch.Tensor) and (x.is_floating_point() or x.is_complex()):
+        return check_dtype(x.dtype, name)
+    return check_dtype(torch.get_default_dtype(), "torch.get_default_dtype()")
 
 
 def _device_of(pose, device):
@@ -621,15 +620,16 @@ def _render(
     dtype=None,
     device=None,
 ):
+    name = "photo" if adjoint else "scene"
+    shape = ["B", "C", *geometry.wall.resolution] if adjoint else ["B", "C", *geometry.scene.resolution]
+    check_shape(x, shape, name)
+    check_finite(x, name)
     width = _check_mode(visibility, width)
-    dtype = dtype or (x.dtype if x.is_floating_point() else torch.get_default_dtype())
+    dtype = _dtype_of(x, dtype, name)
     device = device or x.device
     setup = _setup(geometry, quadrature, wall, emitter, dtype, device)
     pose, V = _posed(occluder, pose, setup, dtype, device)
-    shape = ["B", "C", *geometry.wall.resolution] if adjoint else ["B", "C", *geometry.scene.resolution]
-    _scene_pose(x, pose, "photo" if adjoint else "scene")
-    check_shape(x, shape, "photo" if adjoint else "scene")
-    check_finite(x, "photo" if adjoint else "scene")
+    _scene_pose(x, pose, name)
     return _apply(setup, occluder, pose, V, visibility, width, x.to(dtype), adjoint)
 
 
@@ -638,7 +638,9 @@ class Transport(nn.Module):
 
     ``T.matrix(pose)`` -> (B, M, N); ``T.operator(pose)`` -> a linear operator (factors kept);
     ``T(scene, pose)`` -> photos; ``T.adjoint(photo, pose)``.
-    Pose-independent quantities (sources, wall samples, exponential sum) are built once.
+    Pose-independent quantities (sources, wall samples, exponential sum) are built once, in the
+    module's ``dtype`` and device; inputs are converted to them, and ``.to()``, ``.double()``,
+    ``.cuda()`` rebuild them (the module has no parameters).
     """
 
     def __init__(
@@ -658,7 +660,16 @@ class Transport(nn.Module):
         self.geometry, self.occluder = geometry, occluder
         self.visibility, self.width = visibility, _check_mode(visibility, width)
         self.dtype = _dtype_of(None, dtype)
-        self._setup = _setup(geometry, quadrature, wall, emitter, dtype, torch.device(device or "cpu"))
+        self._settings = (quadrature, wall, emitter)
+        self._setup = _setup(geometry, *self._settings, self.dtype, torch.device(device or "cpu"))
+
+    def _apply(self, fn, recurse=True):
+        """Follow ``.to()``, ``.double()``, ``.cuda()``: rebuild the setup in the new dtype / device."""
+        probe = fn(torch.zeros((), dtype=self.dtype, device=self._setup.xs.device))
+        if (probe.dtype, probe.device) != (self.dtype, self._setup.xs.device):
+            self.dtype = _dtype_of(None, probe.dtype)
+            self._setup = _setup(self.geometry, *self._settings, self.dtype, probe.device)
+        return super()._apply(fn, recurse)
 
     def extra_repr(self) -> str:
         g = self.geometry

@@ -175,9 +175,18 @@ def visibility(
     """
     check_shape(vertices, ["B", "F", "K", 3], "vertices")
     check_shape(sources, ["S", 3], "sources")
-    check_finite(vertices, "vertices")
+    check_shape(wall_x, ["W"], "wall_x")
+    check_shape(wall_z, ["H"], "wall_z")
+    for t, name in ((vertices, "vertices"), (sources, "sources"), (wall_x, "wall_x"), (wall_z, "wall_z")):
+        check_finite(t, name)
     check_between(vertices, depth)
-    dz, dx = pixel_size
+    nearest = float(vertices[..., 1].detach().min())
+    if bool((sources[:, 1] >= nearest).any()):
+        raise PeriscopeError(
+            f"sources: expected every source farther from the wall than the occluder's every vertex "
+            f"(y < {nearest:.4g}), got y up to {float(sources[:, 1].detach().max()):.4g}"
+        )
+    dz, dx = (check_positive(p, "pixel_size") for p in pixel_size)
     proj = project(vertices[:, None], sources[None, :, None, :], depth)  # (B, S, F, K, 2)
     scale = torch.tensor([1 / dx, 1 / dz], dtype=proj.dtype, device=proj.device)
     lines = edge_lines(proj * scale)
