@@ -48,9 +48,9 @@ def dng_photo():
 def test_dng_black_level_and_bayer_binning(dng_photo):
     import rawpy
 
-    with rawpy.imread(str(DNG)) as raw:
-        crop = raw.raw_image_visible[:6, :10].astype(np.float64)
-        colors = raw.raw_colors_visible[:6, :10].copy()
+    with rawpy.imread(str(DNG)) as raw:  # the file's default crop starts at row 8, column 16
+        crop = raw.raw_image_visible[8:14, 16:26].astype(np.float64)
+        colors = raw.raw_colors_visible[8:14, 16:26].copy()
         black = np.asarray(raw.black_level_per_channel, dtype=np.float64)[colors]
         white = float(raw.white_level)
         desc = raw.color_desc.decode()
@@ -67,20 +67,23 @@ def test_dng_black_level_and_bayer_binning(dng_photo):
             else:
                 expected[1] += site / 2
     photo = dng_photo
-    assert tuple(photo.image.shape) == (3, 1088, 2064) and tuple(photo.valid.shape) == (1, 1088, 2064)
+    assert tuple(photo.image.shape) == (3, 1080, 2048) and tuple(photo.valid.shape) == (1, 1080, 2048)
+    assert photo.meta["raw_crop"] == [8, 16, 2160, 4096]
     np.testing.assert_allclose(photo.image[:, :3, :5].numpy(), expected.clip(min=0), rtol=0, atol=1e-12)
     assert photo.meta["black_level"] == [512.0] * 4 and photo.meta["white_level"] == 65535.0
     assert photo.meta["bayer_pattern"] == "RGGB" and photo.meta["format"] == "raw"
     assert photo.meta["exposure_factor"] == 1.0 and photo.meta["exposure_time"] is None  # not in this file
-    assert float(photo.image.min()) == 0.0 and 0 < photo.meta["negative_fraction"] < 0.01
+    # outside the crop the last 4 sensor columns read 0, below the black level: cropped away
+    assert photo.meta["negative_fraction"] == 0.0 and float(photo.image.min()) >= 0.0
 
 
 def test_dng_saturation_mask(dng_photo):
     import rawpy
 
     with rawpy.imread(str(DNG)) as raw:
-        data = raw.raw_image_visible.astype(np.float64)
-        black = np.asarray(raw.black_level_per_channel, dtype=np.float64)[raw.raw_colors_visible]
+        data = raw.raw_image_visible[8:2168, 16:4112].astype(np.float64)
+        colors = raw.raw_colors_visible[8:2168, 16:4112]
+        black = np.asarray(raw.black_level_per_channel, dtype=np.float64)[colors]
         white = float(raw.white_level)
     site = (data >= white) | ((data - black) / (white - black) >= 0.98)
     expected = site[0::2, 0::2] | site[0::2, 1::2] | site[1::2, 0::2] | site[1::2, 1::2]

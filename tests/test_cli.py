@@ -2,6 +2,7 @@
 
 import sys
 import types
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -156,3 +157,19 @@ def test_usage_errors_exit_2(capsys):
         e.value.code == 2
         and "the following arguments are required: --config, --out" in capsys.readouterr().err
     )
+
+
+def test_warnings_print_as_one_line(tmp_path, capsys, stub):
+    """A warning from the pipeline is one ``torchperiscope: warning:`` line (not the Python file and
+    source line that raised it); with ``--debug`` a Python warning as raised."""
+
+    def run(*args):
+        warnings.warn("photo: only 2.5 % of the pixels\n are valid", UserWarning, stacklevel=1)
+        return {"report": tmp_path / "report.html"}
+
+    stub.run = run
+    assert main(["run", SYNTHETIC, "--out", str(tmp_path)]) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert err == ["torchperiscope: warning: photo: only 2.5 % of the pixels are valid"]
+    with pytest.warns(UserWarning, match="photo: only 2.5 %"):
+        assert main(["run", SYNTHETIC, "--out", str(tmp_path), "--debug"]) == 0

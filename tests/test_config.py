@@ -259,8 +259,10 @@ def test_missing_input_files_are_named(tmp_path):
         load_config(cfg_file)
     with pytest.raises(PeriscopeError, match=r"photo.path: photo .*nope.npy not found"):
         Config.from_dict({"photo": {"path": str(tmp_path / "nope.npy")}})
-    with pytest.raises(PeriscopeError, match=r"photo.ambient: photo .*dark.npy not found"):
+    with pytest.raises(PeriscopeError, match=r"photo.ambient: ambient frame .*dark.npy not found"):
         Config.from_dict({"photo": {"ambient": str(tmp_path / "dark.npy")}})
+    with pytest.raises(PeriscopeError, match=r"photo.path: photo .* is a directory, not a file"):
+        Config.from_dict({"photo": {"path": str(tmp_path)}})
 
 
 def test_ambient_frame_configs():

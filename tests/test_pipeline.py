@@ -318,6 +318,11 @@ def _bad_inputs(tmp_path):
 
     tifffile.imwrite(tmp_path / "sat.tif", np.full((42, 42, 3), 65535, np.uint16))
     cases["all-saturated photo"] = (["reconstruct", str(tmp_path / "sat.tif")], "saturated")
+    np.save(tmp_path / "huge.npy", np.full((21, 21, 3), 1e20))  # float64: squares overflow float32
+    cases["values beyond float32"] = (
+        ["reconstruct", str(tmp_path / "huge.npy")],
+        "huge.npy: values up to 1e+20",
+    )
     cases["unknown key"] = (
         ["run", str(CONFIGS / "paper_synthetic.yaml"), "--set", "solver.lamda=1"],
         "solver.lamda",
@@ -348,6 +353,19 @@ def _bad_inputs(tmp_path):
         "has no 'ground_truth'",
     )
     return cases
+
+
+def test_a_mostly_saturated_photo_is_warned(tmp_path):
+    """97 % of the pixels saturated: the run goes on from the rest, and says so."""
+    import tifffile
+
+    img = np.full((42, 42, 3), 65535, np.uint16)
+    img[:7, :7] = 20000
+    tifffile.imwrite(tmp_path / "sat97.tif", img)
+    cfg = tiny(tmp_path, [f"photo.path={tmp_path / 'sat97.tif'}", "simulate=null"])
+    with pytest.warns(UserWarning, match=r"photo: only 2.0 % of the pixels are valid \(97.2 % of the native"):
+        out = pipeline._stage_photo({"cfg": cfg})
+    assert out["meta"]["valid_fraction"] == pytest.approx(out["valid"].double().mean().item())
 
 
 def test_bad_input_gives_one_line_and_no_result(tmp_path, capsys):

@@ -262,6 +262,13 @@ def test_changed_input_file_recomputes_the_stages_reading_it(tmp_path, gen):
     assert p.calls == {"a": 1, "b": 2, "c": 2}
 
 
+def test_refuses_a_file_as_the_run_folder(tmp_path):
+    (tmp_path / "important.txt").write_text("mine")
+    with pytest.raises(PeriscopeError, match="important.txt: is a file, not a folder"):
+        RunFolder(tmp_path / "important.txt").prepare()
+    assert (tmp_path / "important.txt").read_text() == "mine"
+
+
 def test_refuses_a_folder_that_is_not_a_run_folder(tmp_path, gen):
     user = tmp_path / "project"
     user.mkdir()

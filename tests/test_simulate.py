@@ -245,7 +245,7 @@ def test_bad_input_is_refused():
     for snr in (float("nan"), float("-inf")):
         with pytest.raises(PeriscopeError, match="snr_db: expected a finite number"):
             simulate_photo(gt, g, card(0.05), p, snr_db=snr, **kw)
-    with pytest.raises(PeriscopeError, match="dtype: expected torch.float32 or torch.float64, got torch.int64"):
+    with pytest.raises(PeriscopeError, match="dtype: expected torch.float32 or .*, got torch.int64"):
         simulate_photo(gt, g, card(0.05), p, dtype=torch.int64, **kw)
     for res in ((-2, 3), (2.5, 3)):
         with pytest.raises(PeriscopeError, match="scene.resolution: expected"):

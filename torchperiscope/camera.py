@@ -223,6 +223,12 @@ def load_photo(
         raise PeriscopeError(f"{path}: no valid pixel left after rectification and binning")
     meta["shape"] = list(image.shape[-2:])
     meta["valid_fraction"] = float(valid.double().mean())
+    peak = float(image.abs().max())
+    if peak * peak > torch.finfo(dtype).max:  # its squares (the fits' energies) would overflow
+        raise PeriscopeError(
+            f"{path}: values up to {peak:.3g}, too large for {dtype} (the fits square them; its range "
+            f"ends at {torch.finfo(dtype).max:.3g}): rescale the data (linear units are arbitrary)"
+        )
     for message in meta["warnings"]:
         warnings.warn(f"{path}: {message}", UserWarning, stacklevel=2)
     return Photo(image.to(dtype), valid, meta)
@@ -366,6 +372,7 @@ def _read_raw(path: Path, saturation: float, meta: dict[str, Any]) -> tuple[torc
                 )
             data = raw.raw_image_visible.copy()  # a view into LibRaw's buffer: copy inside `with`
             colors = raw.raw_colors_visible.copy()
+            sizes = raw.sizes
             black = np.asarray(raw.black_level_per_channel, dtype=np.float64)
             white = float(raw.white_level)
             desc = raw.color_desc.decode("ascii", "replace")
@@ -374,6 +381,16 @@ def _read_raw(path: Path, saturation: float, meta: dict[str, Any]) -> tuple[torc
         detail = e.args[0].decode("ascii", "replace") if e.args and isinstance(e.args[0], bytes) else str(e)
         raise PeriscopeError(f"{path}: cannot read the RAW file ({type(e).__name__}: {detail})") from None
 
+    crop = [int(getattr(sizes, k, 0) or 0) for k in ("crop_top_margin", "crop_left_margin")]
+    crop += [int(getattr(sizes, k, 0) or 0) for k in ("crop_height", "crop_width")]
+    top, left, ch, cw = crop
+    if ch > 0 and cw > 0 and (top, left, ch, cw) != (0, 0, *data.shape):
+        # the file's default crop (DNG DefaultCropOrigin / Size): the sensor's edges beyond it may be
+        # dead or masked (the Blackmagic sample's last 4 columns read 0, below its black level)
+        if top + ch > data.shape[0] or left + cw > data.shape[1]:
+            raise PeriscopeError(f"{path}: its crop {crop} exceeds the sensor area {data.shape}")
+        data, colors = data[top : top + ch, left : left + cw], colors[top : top + ch, left : left + cw]
+        meta["raw_crop"] = crop  # top, left, height, width (sensor pixels)
     h, w = data.shape[0] // 2 * 2, data.shape[1] // 2 * 2
     if (h, w) != data.shape:
         meta["cropped_to_even"] = True

@@ -29,6 +29,7 @@ import importlib
 import json
 import sys
 import traceback
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -113,7 +114,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script; returns the exit status."""
     args = build_parser().parse_args(argv)
     try:
-        return args.func(args)
+        with warnings.catch_warnings():
+            if not args.debug:  # one line per warning, not the source line that raised it
+                warnings.showwarning = _show_warning
+            return args.func(args)
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
@@ -131,6 +135,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 1
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    kind = "warning" if issubclass(category, UserWarning) else category.__name__
+    print(f"{PROG}: {kind}: {' '.join(str(message).split())}", file=sys.stderr if file is None else file)
 
 
 def _path(text: str) -> Path:

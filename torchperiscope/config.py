@@ -186,7 +186,8 @@ def _existing_file(v: Any, name: str, what: str) -> str:
     p = Path(_string(v, name)).expanduser()
     p = p if p.is_absolute() else Path.cwd() / p
     if not p.is_file():
-        raise PeriscopeError(f"{name}: {what} {p} not found")
+        found = "is a directory, not a file" if p.is_dir() else "not found"
+        raise PeriscopeError(f"{name}: {what} {p} {found}")
     return str(p)
 
 
@@ -206,7 +207,8 @@ def _scene_source(v: Any, name: str) -> str:
 
 
 def _photo_path(v: Any, name: str) -> str:
-    return _existing_file(v, name, "photo")
+    what = {"photo.ambient": "ambient frame", "photo.flat": "flat-field frame"}.get(name, "photo")
+    return _existing_file(v, name, what)
 
 
 def _truth_path(v: Any, name: str) -> str:

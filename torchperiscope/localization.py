@@ -53,20 +53,20 @@ That takes the falloff's information away, so a coarse scene grid then biases th
 millimetre, but it no longer depends on the photometry (experiments/mismatch.py).
 
 **Drifting ambient light** (``frame``). After an ambient frame ``F`` (the same lamps, the scene
-dark, noise of its own) is subtracted, lamps that dimmed or brightened by ``eps`` per channel
-leave ``eps F`` in ``y = photo - F``. ``F`` is noisy, and ``y`` holds its noise with the opposite
-sign, so least squares with ``F`` as a free regressor fits that noise and is biased toward ``eps =
--1`` (undoing the subtraction; with the frame's three channel images free in every channel, the
-own channel's coefficient was -0.43 to -0.63 on configs/ambient_frame.yaml and the reduced
-chi-square 0.72). ``frame=`` profiles ``eps`` out by errors-in-variables (Deming) regression: with
-the true frame free per pixel and ``Q`` the score's residual quadratic form, ``eps`` minimizes
-``Q(y - eps F) / (1 + t (1 + eps)^2)`` (``t``: ``frame_noise``), a quadratic equation per
-candidate and channel, and ``RSS_c = (1 + t) Q(y - eps F) / (1 + t (1 + eps)^2)`` with one more
-free parameter, ``eps`` within ``+-DRIFT_MAX`` (0.5): a frame whose light lies in the fitted
-background leaves nothing to estimate ``eps`` from, and the unbounded optimum then runs off (1e9
-on a constant frame); an estimate on the bound says so. A free drift trades with the falloff like any smooth term: with it free already in
-the search, the coarse models ended 48 mm off on ambient_frame.yaml, so the pipeline searches the
-plain difference and profiles the drift out in the refinement.
+dark, noise of its own) is subtracted, lamps that dimmed or brightened by ``eps`` per channel leave
+``eps F`` in ``y = photo - F``. ``F`` is noisy, and ``y`` holds its noise with the opposite sign, so
+least squares with ``F`` as a free regressor fits that noise and is biased toward ``eps = -1``
+(undoing the subtraction; with the frame's three channel images free in every channel, the own
+channel's coefficient was -0.43 to -0.63 on configs/ambient_frame.yaml and the reduced chi-square
+0.72). ``frame=`` profiles ``eps`` out by errors-in-variables (Deming) regression: with the true
+frame free per pixel and ``Q`` the score's residual quadratic form, ``eps`` minimizes ``Q(y - eps F)
+/ (1 + t (1 + eps)^2)`` (``t``: ``frame_noise``), a quadratic equation per candidate and channel,
+and ``RSS_c = (1 + t) Q(y - eps F) / (1 + t (1 + eps)^2)`` with one more free parameter, ``eps``
+within ``+-DRIFT_MAX`` (0.5): a frame whose light lies in the fitted background leaves nothing to
+estimate ``eps`` from, and the unbounded optimum then runs off (1e9 on a constant frame); an
+estimate on the bound says so. A free drift trades with the falloff like any smooth term: with it
+free already in the search, the coarse models ended 48 mm off on ambient_frame.yaml, so the pipeline
+searches the plain difference and profiles the drift out in the refinement.
 
 The model's soft visibility integrates each shadow edge over the wall pixel (see
 :mod:`torchperiscope.visibility`), as the binned photo does: with pixel-centre sampling the score

@@ -250,6 +250,18 @@ def _stage_photo(ctx) -> dict:
         meta["flat_field"] = info
         if frame is not None:
             frame = flat_field(frame.to(photo.dtype), flat.to(photo.dtype), out["valid"], flat_name)[0]
+    valid = float(out["valid"].double().mean())
+    meta["valid_fraction"] = valid  # after the frames' masks too (the loader's is the photo's own)
+    if valid < VALID_WARNING:
+        saturated = 100 * meta.get("saturated_fraction", 0.0)
+        warnings.warn(
+            f"photo: only {100 * valid:.1f} % of the pixels are valid ({saturated:.1f} "
+            "% of the native pixels saturated; a bin with one is invalid, and the ambient and flat frames "
+            "mask theirs): the estimate rests on what is left; expose for the wall's light, not its "
+            "brightest spot",
+            UserWarning,
+            stacklevel=2,
+        )
     mean = photo.double().mean((-2, -1))
     if bool((mean <= 0).any()):
         what = " minus its ambient frame" if frame is not None else ""
@@ -271,6 +283,7 @@ def _stage_photo(ctx) -> dict:
     return out
 
 
+VALID_WARNING = 0.5  # warn when fewer of the photo's pixels are valid (saturated, or masked by a frame)
 DRIFT_WARNING = 0.1  # warn when the estimated drift of the ambient light exceeds this in a channel
 
 

@@ -212,6 +212,8 @@ class RunFolder:
 
     def prepare(self) -> None:
         """Create the folder and its subfolders; an existing folder must be empty or a run folder."""
+        if self.root.exists() and not self.root.is_dir():
+            raise PeriscopeError(f"{self.root.absolute()}: is a file, not a folder to write the run into")
         if self.root.is_dir() and any(self.root.iterdir()) and not self.is_run_folder():
             raise PeriscopeError(
                 f"{self.root.absolute()}: not empty and not a torchperiscope run folder (no "
