@@ -677,7 +677,14 @@ def test_frames_must_have_the_photos_native_size(tmp_path):
         match=r"photo.ambient a.npy: native size 10 x 10 differs from the photo's 12 x 12 \(.*p.npy\)",
     ):
         check_frame(photo, small, "photo.ambient a.npy")
-    check_frame(photo, load_photo(tmp_path / "p.npy", resolution=(5, 5)), "photo.flat")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_frame(photo, load_photo(tmp_path / "p.npy", resolution=(5, 5)), "photo.flat")
+    import tifffile  # a 16-bit TIFF frame for a float array photo: units unknown, warned
+
+    tifffile.imwrite(tmp_path / "a.tif", np.full((12, 12, 3), 1000, np.uint16))
+    with pytest.warns(UserWarning, match="photo.ambient a.tif: a tiff/linear16 file for a npy/float photo"):
+        check_frame(photo, load_photo(tmp_path / "a.tif", resolution=(5, 5)), "photo.ambient a.tif")
 
 
 def test_subtract_ambient_frame():

@@ -775,12 +775,23 @@ def _channels_first(arr: np.ndarray, path: Path) -> torch.Tensor:
 def check_frame(photo: Photo, frame: Photo, name: str) -> None:
     """Raise :class:`PeriscopeError` naming ``name`` unless ``frame`` (an ambient or flat-field frame,
     loaded as the photo) has the photo's native size (before rectification and binning): the same
-    camera and framing, so that the same ``corners`` and ``resolution`` apply to both."""
+    camera and framing, so that the same ``corners`` and ``resolution`` apply to both. Warns when
+    the two files are of different formats or encodings: their units may differ (a 16-bit TIFF's
+    full scale against an array of raw counts), which no check can see."""
     (fh, fw), (ph, pw) = frame.meta["native_shape"], photo.meta["native_shape"]
     if (fh, fw) != (ph, pw):
         raise PeriscopeError(
             f"{name}: native size {fh} x {fw} differs from the photo's {ph} x {pw} ({photo.meta['path']}); "
             "expected a frame of the same camera and framing"
+        )
+    kinds = [tuple(p.meta.get(k) for k in ("format", "encoding")) for p in (frame, photo)]
+    if kinds[0] != kinds[1]:
+        warnings.warn(
+            f"{name}: a {'/'.join(map(str, kinds[0]))} file for a {'/'.join(map(str, kinds[1]))} photo: "
+            "their units may differ (full scale against raw counts, another exposure), and the frame "
+            "is used as it is; save both the same way",
+            UserWarning,
+            stacklevel=2,
         )
 
 
