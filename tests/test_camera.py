@@ -1,6 +1,7 @@
 """Photo input: real RAW (black level, Bayer binning, saturation), refusals, TIFF/PNG/JPEG/arrays,
 colour, rectification and area binning."""
 
+import re
 import struct
 import warnings
 import zipfile
@@ -310,6 +311,15 @@ def test_nan_and_integer_arrays(tmp_path):
         load_photo(_save_npy(tmp_path / "nan.npy", arr))
     with pytest.raises(PeriscopeError, match="int.npy: expected a float array, got dtype int64"):
         load_photo(_save_npy(tmp_path / "int.npy", np.ones((5, 7, 3), np.int64)))
+    # finite in float64 but not in the float32 the fits square them in (1e-30: the scene came back
+    # 0.65 x too dark; 1e20: Inf deep in the solver)
+    for value, size in ((1e20, "large"), (1e-30, "small")):
+        with pytest.raises(
+            PeriscopeError,
+            match=re.escape(f"far.npy: values up to {value:.3g}, too {size} for torch.float32"),
+        ):
+            load_photo(_save_npy(tmp_path / "far.npy", np.full((5, 7, 3), value)))
+    assert load_photo(_save_npy(tmp_path / "ok.npy", np.full((5, 7, 3), 1e-15))).image.dtype == torch.float32
 
 
 # ---------------------------------------------------------------- MATLAB

@@ -641,3 +641,15 @@ def test_the_run_keeps_the_last_positions_operator(tmp_path):
     torch.testing.assert_close(fresh(x.to(fresh.dtype)), a(x.to(a.dtype)), rtol=0, atol=0)
     own = pipeline._operator(cfg, [0.53, 0.57, 0.30], pipeline.build_geometry(cfg, wall=(15, 15)), cache)
     assert own is not b and list(cache.values()) == [b]  # another geometry is not cached
+
+
+def test_a_scene_recovered_as_zero_is_warned(tmp_path):
+    """A constant photo at a known pose: no shadow to attribute to the scene, which comes back 0;
+    the solver says so rather than returning a black image silently."""
+    cfg = tiny(tmp_path)
+    photo, valid = torch.ones(3, 21, 21), torch.ones(1, 21, 21, dtype=torch.bool)
+    with pytest.warns(
+        UserWarning, match=r"solver: the recovered scene is zero everywhere in channel\(s\) \[0, 1, 2\]"
+    ):
+        f, _ = pipeline._solve(cfg, photo, valid, cfg.occluder.position)
+    assert float(f.abs().max()) == 0.0

@@ -223,11 +223,12 @@ def load_photo(
         raise PeriscopeError(f"{path}: no valid pixel left after rectification and binning")
     meta["shape"] = list(image.shape[-2:])
     meta["valid_fraction"] = float(valid.double().mean())
-    peak = float(image.abs().max())
-    if peak * peak > torch.finfo(dtype).max:  # its squares (the fits' energies) would overflow
+    peak, info = float(image.abs().max()), torch.finfo(dtype)
+    if peak > 0 and not info.tiny < peak * peak < info.max:  # squares (the fits' energies) normal
+        size = "large" if peak * peak >= info.max else "small"
         raise PeriscopeError(
-            f"{path}: values up to {peak:.3g}, too large for {dtype} (the fits square them; its range "
-            f"ends at {torch.finfo(dtype).max:.3g}): rescale the data (linear units are arbitrary)"
+            f"{path}: values up to {peak:.3g}, too {size} for {dtype} (the fits square them; its normal "
+            f"range is {info.tiny:.3g} to {info.max:.3g}): rescale the data (linear units are arbitrary)"
         )
     for message in meta["warnings"]:
         warnings.warn(f"{path}: {message}", UserWarning, stacklevel=2)

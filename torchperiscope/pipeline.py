@@ -532,6 +532,15 @@ def _solve(cfg: Config, photo, valid, position, gain=None, cache=None):
             background=S.background,
             callback=tick,
         )
+    dark = [c for c in range(f.shape[1]) if not bool((f[0, c] > 0).any())]
+    if dark:
+        warnings.warn(
+            f"solver: the recovered scene is zero everywhere in channel(s) {dark}: the model attributes "
+            "none of the photo's light to the hidden scene (a photo without the occluder's shadows, e.g. "
+            "constant, or a wrong occluder pose or geometry)",
+            UserWarning,
+            stacklevel=3,
+        )
     return f[0].float().cpu(), hist
 
 
