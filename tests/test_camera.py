@@ -78,6 +78,13 @@ def test_dng_black_level_and_bayer_binning(dng_photo):
     assert photo.meta["negative_fraction"] == 0.0 and float(photo.image.min()) >= 0.0
 
 
+def test_a_raw_frame_without_its_exposure_time_is_warned(dng_photo):
+    """The Blackmagic sample has no exposure time: photo and frame cannot be normalized to one
+    exposure, and check_frame says that it takes them as exposed alike."""
+    with pytest.warns(UserWarning, match=r"photo.ambient: no exposure time in .*Blackmagic.dng"):
+        check_frame(dng_photo, dng_photo, "photo.ambient")
+
+
 def test_dng_saturation_mask(dng_photo):
     import rawpy
 

@@ -653,3 +653,12 @@ def test_a_scene_recovered_as_zero_is_warned(tmp_path):
     ):
         f, _ = pipeline._solve(cfg, photo, valid, cfg.occluder.position)
     assert float(f.abs().max()) == 0.0
+
+
+def test_score_map_cells_are_centred_on_the_grid():
+    """The score map's image puts each cell on its grid point (the extent half a cell beyond the
+    first and last centres; before, the centres were the edges: a marker half a cell off), and a
+    single-point axis gets a width instead of identical limits."""
+    from torchperiscope.plotting import centre_extent
+
+    assert centre_extent([0.1, 0.2, 0.3], [0.5]) == pytest.approx((0.05, 0.35, 0.499, 0.501))

@@ -786,6 +786,14 @@ def check_frame(photo: Photo, frame: Photo, name: str) -> None:
             "expected a frame of the same camera and framing"
         )
     kinds = [tuple(p.meta.get(k) for k in ("format", "encoding")) for p in (frame, photo)]
+    unknown = [p.meta["path"] for p in (photo, frame) if p.meta.get("exposure_time", 1) is None]
+    if unknown:  # a RAW file without its exposure time: not normalized, so equal exposures assumed
+        warnings.warn(
+            f"{name}: no exposure time in {', '.join(map(str, unknown))}: photo and frame are taken "
+            "as exposed alike (a frame at another exposure is then wrong by the ratio)",
+            UserWarning,
+            stacklevel=2,
+        )
     if kinds[0] != kinds[1]:
         warnings.warn(
             f"{name}: a {'/'.join(map(str, kinds[0]))} file for a {'/'.join(map(str, kinds[1]))} photo: "

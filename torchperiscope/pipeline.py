@@ -854,7 +854,7 @@ def _stage_report(ctx) -> dict:
     if "score_map" in ctx["localize"]:
         ax = ctx["localize"]["score_axes"]
         sm = ctx["localize"]["score_map"].numpy()
-        ext = (ax[0][0], ax[0][-1], ax[1][0], ax[1][-1])
+        ext = plotting.centre_extent(ax[0], ax[1])
         tp = ctx["photo"].get("true_position")
         figs["score_map"] = plotting.figure_score_map(
             sm, ext, truth=tp[:2] if tp else None, estimate=ctx["localize"]["position"][:2]
@@ -1003,6 +1003,8 @@ def simulate(cfg: Config, scene_path: Path, out_path: Path) -> dict:
 
     if Path(out_path).suffix.lower() != ".npy":
         raise PeriscopeError(f"--out: the simulated photo is written as .npy, got {out_path}")
+    if Path(out_path).is_dir():
+        raise PeriscopeError(f"--out: {out_path} is a directory; expected the .npy file to write")
     d = cfg.to_dict()
     d["simulate"] = {**(d.get("simulate") or {}), "scene": str(scene_path)}
     c = Config.from_dict(d)

@@ -18,6 +18,7 @@ __all__ = [
     "figure_reconstruction",
     "figure_curves",
     "figure_score_map",
+    "centre_extent",
     "figure_crb",
     "save_png",
 ]
@@ -111,8 +112,21 @@ def figure_curves(curves: dict, xlabel="iteration", ylabel="objective", logy=Tru
     return fig
 
 
+def centre_extent(xs, ys) -> tuple[float, float, float, float]:
+    """``imshow``'s extent for an image whose cells are centred on the grid ``xs`` x ``ys`` (each
+    ascending, evenly spaced): half a cell beyond the first and last centres (a single value: +-1 mm)."""
+
+    def edges(a):
+        a = np.asarray(a, dtype=np.float64)
+        half = (a[-1] - a[0]) / (len(a) - 1) / 2 if len(a) > 1 else 1e-3
+        return float(a[0] - half), float(a[-1] + half)
+
+    return (*edges(xs), *edges(ys))
+
+
 def figure_score_map(score: np.ndarray, extent, truth=None, estimate=None, labels=("x [m]", "y [m]")):
-    """A 2-D localization score slice with the truth (white +) and the estimate (red x)."""
+    """A 2-D localization score slice with the truth (white +) and the estimate (red x); ``extent``
+    the cells' outer edges (:func:`centre_extent` of the grid's centres)."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(4.6, 4))
     im = ax.imshow(np.asarray(score).T, origin="lower", extent=extent, aspect="auto", cmap="viridis")
