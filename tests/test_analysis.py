@@ -21,7 +21,7 @@ from torchperiscope.analysis import (
     rebinned_sigma,
     scene_extent,
 )
-from torchperiscope.geometry import Geometry, ScenePlane, Wall, grid_quadrature
+from torchperiscope.geometry import Geometry, ScenePlane, Wall, area_resample, grid_quadrature
 from torchperiscope.occluders import card, card_with_bar, chair
 from torchperiscope.operators import polynomial_basis
 from torchperiscope.transport import Transport
@@ -141,6 +141,8 @@ def test_crb_image_reshape(gen):
 def test_crb_bad_input(bad, match):
     with pytest.raises(PeriscopeError, match=match):
         crb(bad)
+    with pytest.raises(PeriscopeError, match="sigma: expected a noise level whose square is a normal float"):
+        crb(torch.ones(3, 2, dtype=torch.float64), 1e200)  # before: an OverflowError at sigma ** 2
 
 
 def test_crb_bad_parameters(gen):
@@ -459,7 +461,7 @@ def test_pose_crb_within_is_the_rayleigh_probability():
         (dict(background=-1), "background"),
         (dict(pose=torch.tensor([[5.0, 0.57, 0.30]], dtype=torch.float64)), "no information"),
         (dict(background=40), "nuisance terms and 3 pose parameters leave no information"),
-        (dict(sigma=1e-300), "out of floating-point range"),
+        (dict(sigma=1e-300), "sigma: expected a noise level whose square is a normal float"),
     ],
 )
 def test_pose_crb_bad_input(kw, match):
@@ -497,6 +499,17 @@ def test_noise_sigma_on_a_penumbra_photo_and_its_binning(gen):
     expected = rebinned_sigma(noise_sigma(noise), (2 * H, 2 * W), (H, W))
     assert torch.allclose(noise_sigma(binned), expected, rtol=0.05)
     assert rebinned_sigma(1.0, (126, 126), (63, 63)) == 0.5
+    # a fractional ratio: the exact area weights leave less noise than sqrt(h w / (H W)) (126 -> 32:
+    # 0.233, not 0.254; 120 -> 100: 0.611, not 0.833), measured on 200 images of unit white noise
+    for source, target in (((126, 126), (32, 32)), ((120, 100), (100, 63))):
+        noise = torch.randn(200, *source, generator=gen, dtype=torch.float64)
+        measured = float(area_resample(noise, target).square().mean().sqrt())
+        assert rebinned_sigma(1.0, source, target) == pytest.approx(measured, rel=0.01), (source, target)
+        assert rebinned_sigma(1.0, source, target) < 0.95 * math.sqrt(math.prod(target) / math.prod(source))
+    with pytest.raises(PeriscopeError, match=r"target: expected no finer a grid than the source \(10, 10\)"):
+        rebinned_sigma(1.0, (10, 10), (20, 20))
+    with pytest.raises(PeriscopeError, match="source: expected an integer >= 1, got 0"):
+        rebinned_sigma(1.0, (0, 10), (5, 5))
 
 
 def test_noise_sigma_refuses_bad_input():
@@ -548,6 +561,14 @@ def test_fit_chi2_is_one_for_the_model_and_large_for_what_it_misses(gen):
         fit_chi2(y, g, occ, p, sigma, nuisance=torch.full((1, 1, 41, 37), float("nan")))
     with pytest.raises(PeriscopeError, match="degree: expected a polynomial degree >= 1"):
         gain_test(y, g, occ, p, sigma, degree=0)
+    # before: two poses silently fitted with the first, background -1 as 0, a degree 2.5 a TypeError
+    with pytest.raises(PeriscopeError, match=r"pose: expected one pose \(1, 3 \| 6\) for the one photo"):
+        fit_chi2(y, g, occ, torch.cat([p, far]), sigma)
+    for bad in (-1, 2.5):
+        with pytest.raises(PeriscopeError, match="background: expected None or a polynomial degree >= 0"):
+            fit_chi2(y, g, occ, p, sigma, background=bad)
+    with pytest.raises(PeriscopeError, match="gain: expected a polynomial degree >= 1, got 0"):
+        fit_chi2(y, g, occ, p, sigma, gain=0)
 
 
 def test_fit_chi2_with_a_wall_gain_explains_vignetting(gen):

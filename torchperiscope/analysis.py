@@ -27,6 +27,7 @@ largest x (the hidden plane as seen from the wall); units are metres.
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -41,7 +42,7 @@ from ._checks import (
     check_positive,
     check_shape,
 )
-from .geometry import Geometry, ScenePlane, grid_quadrature
+from .geometry import Geometry, ScenePlane, area_matrix, grid_quadrature
 from .occluders import Occluder, check_pose
 from .operators import polynomial_basis
 from .visibility import check_between, edge_lines, project
@@ -416,7 +417,7 @@ def crb(
     if min(b.values()) < 1:
         raise PeriscopeError(f"A: expected non-empty dimensions, got {tuple(A.shape)}")
     check_finite(A, "A")
-    sigma = check_positive(sigma, "sigma")
+    sigma = _check_sigma(sigma)
     B, M, N = b["B"], b["M"], b["N"]
     if A.is_floating_point() and A.dtype.itemsize < 4:
         raise PeriscopeError(f"A: expected float32 or float64 (the bound is an SVD), got {A.dtype}")
@@ -642,11 +643,29 @@ def noise_sigma(photo: torch.Tensor, valid: torch.Tensor | None = None) -> torch
     return 1.4826 * dev.nanmedian(-1).values / math.sqrt(1.25)
 
 
+def _check_sigma(sigma) -> float:
+    """A noise level whose variance is a normal float64 (1e200 overflowed ``sigma ** 2``)."""
+    sigma = check_positive(sigma, "sigma")
+    if not sys.float_info.min < sigma * sigma < math.inf:
+        raise PeriscopeError(f"sigma: expected a noise level whose square is a normal float, got {sigma!r}")
+    return sigma
+
+
 def rebinned_sigma(sigma, source: tuple[int, int], target: tuple[int, int]):
     """White noise of standard deviation ``sigma`` per pixel of a ``source`` (H, W) photo, per pixel
-    once area-binned to ``target`` (h, w): ``sigma sqrt(h w / (H W))`` (k x k binning divides it by
-    k). Works on floats and tensors."""
-    return sigma * math.sqrt(target[0] * target[1] / (source[0] * source[1]))
+    once area-binned to ``target`` (h, w) (:func:`~torchperiscope.geometry.area_resample`): ``sigma``
+    times the rms over target pixels of ``sqrt(sum_j w_ij^2)``, ``w`` the exact area weights. k x k
+    binning divides it by k; a fractional ratio leaves less than ``sqrt(h w / (H W))`` (126 -> 32:
+    0.84 of that in variance, 120 -> 100: 0.61) and correlates neighbouring pixels. Works on floats
+    and tensors."""
+    H, W = (check_int(n, "source") for n in source)
+    h, w = (check_int(n, "target") for n in target)
+    if h > H or w > W:
+        raise PeriscopeError(f"target: expected no finer a grid than the source {(H, W)}, got {(h, w)}")
+    if H % h == 0 and W % w == 0:  # k x k binning: exactly sigma / k
+        return sigma * math.sqrt(h * w / (H * W))
+    wz, wx = (float(area_matrix(n, N).square().sum(1).mean()) for n, N in ((h, H), (w, W)))
+    return sigma * math.sqrt(wz * wx)
 
 
 def fit_chi2(
@@ -682,7 +701,7 @@ def fit_chi2(
             without it (the columns ``x^i z^j`` times the fitted image, per channel; as
             :func:`torchperiscope.localization.localization_score`'s ``gain``).
     """
-    sigma = check_positive(sigma, "sigma")
+    sigma = _check_sigma(sigma)
     rss, dof, _, _ = _fits(
         photo, geometry, occluder, pose, valid, background, nuisance, gain, quadrature, width, emitter
     )
@@ -730,7 +749,7 @@ def gain_test(
     the gain still explains significantly more (experiments/mismatch.py). A pose off the truth
     leaves a smooth residual too, so the test also fires there with the photometry right (a
     simulated D11 photo: p = 0 at an estimate 11.7 mm off, 0.97 at the truth)."""
-    sigma = check_positive(sigma, "sigma")
+    sigma = _check_sigma(sigma)
     degree = check_int(degree, "degree", what="a polynomial degree")
     rss, dof, nq, span = _fits(
         photo, geometry, occluder, pose, valid, background, nuisance, degree, quadrature, width, emitter
@@ -752,6 +771,11 @@ def _fits(photo, geometry, occluder, pose, valid, background, nuisance, gain, qu
 
     dims = check_shape(photo, [1, "C", "H", "W"], "photo")
     check_finite(photo, "photo")
+    if isinstance(pose, torch.Tensor) and pose.ndim == 2 and pose.shape[0] != 1:
+        raise PeriscopeError(f"pose: expected one pose (1, 3 | 6) for the one photo, got {tuple(pose.shape)}")
+    background = check_int(background, "background", 0, optional=True, what="a polynomial degree")
+    if gain is not None:
+        check_int(gain, "gain", what="a polynomial degree")
     res = geometry.wall.resolution
     y, v = bin_area(photo[0].double(), None if valid is None else valid[0], res)
     A = Transport(geometry, occluder, **_soft_model(quadrature, width, emitter, y.device)).matrix(pose)[0]
@@ -911,7 +935,7 @@ def pose_crb(
     dims = check_shape(scene, ["S", "C", *geometry.scene.resolution], "scene")
     check_batch(scene, B, "scene", " (the pose batch)")
     check_finite(scene, "scene")
-    sigma = check_positive(sigma, "sigma")
+    sigma = _check_sigma(sigma)
     step = check_positive(step, "step")
     background = check_int(background, "background", 0, optional=True, what="a polynomial degree")
     H, W = geometry.wall.resolution
