@@ -499,13 +499,14 @@ def test_noise_sigma_on_a_penumbra_photo_and_its_binning(gen):
     expected = rebinned_sigma(noise_sigma(noise), (2 * H, 2 * W), (H, W))
     assert torch.allclose(noise_sigma(binned), expected, rtol=0.05)
     assert rebinned_sigma(1.0, (126, 126), (63, 63)) == 0.5
-    # a fractional ratio: the exact area weights leave less noise than sqrt(h w / (H W)) (126 -> 32:
-    # 0.233, not 0.254; 120 -> 100: 0.611, not 0.833), measured on 200 images of unit white noise
+    # a fractional ratio (200 images of unit white noise): the level of smooth components (the sd of
+    # the image mean, times sqrt(h w)) is sqrt(h w / (H W)); the per-pixel sd is below it (126 -> 32:
+    # 0.233 against 0.254, 120 x 100 -> 100 x 63: 0.55 against 0.72)
     for source, target in (((126, 126), (32, 32)), ((120, 100), (100, 63))):
-        noise = torch.randn(200, *source, generator=gen, dtype=torch.float64)
-        measured = float(area_resample(noise, target).square().mean().sqrt())
-        assert rebinned_sigma(1.0, source, target) == pytest.approx(measured, rel=0.01), (source, target)
-        assert rebinned_sigma(1.0, source, target) < 0.95 * math.sqrt(math.prod(target) / math.prod(source))
+        binned = area_resample(torch.randn(400, *source, generator=gen, dtype=torch.float64), target)
+        smooth = float(binned.mean((-2, -1)).std()) * math.sqrt(math.prod(target))
+        assert rebinned_sigma(1.0, source, target) == pytest.approx(smooth, rel=0.1), (source, target)
+        assert float(binned.square().mean().sqrt()) < 0.95 * rebinned_sigma(1.0, source, target)
     with pytest.raises(PeriscopeError, match=r"target: expected no finer a grid than the source \(10, 10\)"):
         rebinned_sigma(1.0, (10, 10), (20, 20))
     with pytest.raises(PeriscopeError, match="source: expected an integer >= 1, got 0"):

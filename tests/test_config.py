@@ -227,7 +227,8 @@ def test_paths_relative_to_the_config_file(tmp_path, monkeypatch):
     (tmp_path / "data" / "photo.npy").write_bytes(b"")
     (tmp_path / "data" / "dark.npy").write_bytes(b"")
     (tmp_path / "data" / "truth.png").write_bytes(b"")
-    (tmp_path / "data" / "part.obj").write_text("v 0 0 0\n")
+    # a 5 cm card around the file's origin (the config checks where its vertices are posed)
+    (tmp_path / "data" / "part.obj").write_text("v 0 0 0\nv 0.05 0 0\nv 0.05 0 0.05\nv 0 0 0.05\nf 1 2 3 4\n")
     (tmp_path / "scene.png").write_bytes(b"")
     cfg_file = tmp_path / "data" / "cfg.yaml"
     cfg_file.write_text(

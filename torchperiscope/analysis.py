@@ -42,7 +42,7 @@ from ._checks import (
     check_positive,
     check_shape,
 )
-from .geometry import Geometry, ScenePlane, area_matrix, grid_quadrature
+from .geometry import Geometry, ScenePlane, grid_quadrature
 from .occluders import Occluder, check_pose
 from .operators import polynomial_basis
 from .visibility import check_between, edge_lines, project
@@ -652,20 +652,20 @@ def _check_sigma(sigma) -> float:
 
 
 def rebinned_sigma(sigma, source: tuple[int, int], target: tuple[int, int]):
-    """White noise of standard deviation ``sigma`` per pixel of a ``source`` (H, W) photo, per pixel
-    once area-binned to ``target`` (h, w) (:func:`~torchperiscope.geometry.area_resample`): ``sigma``
-    times the rms over target pixels of ``sqrt(sum_j w_ij^2)``, ``w`` the exact area weights. k x k
-    binning divides it by k; a fractional ratio leaves less than ``sqrt(h w / (H W))`` (126 -> 32:
-    0.84 of that in variance, 120 -> 100: 0.61) and correlates neighbouring pixels. Works on floats
-    and tensors."""
+    """White noise of standard deviation ``sigma`` per pixel of a ``source`` (H, W) photo, as white
+    noise of the ``target`` (h, w) grid once area-binned (:func:`~torchperiscope.geometry.area_resample`):
+    ``sigma sqrt(h w / (H W))``; k x k binning divides it by k, exactly. A fractional ratio leaves
+    noise that is not white: this is its level for smooth components (a mean over many target
+    pixels keeps the variance of the source pixels it averages), which the gain test and the
+    falloff part of the pose bound see; the per-pixel variance is lower (126 -> 32: 0.233 sigma, not
+    0.254; 120 -> 100: 0.611, not 0.833) and neighbours correlate, so a reduced chi-square over all
+    residual degrees of freedom then reads below 1 (0.53-0.82 measured on such null photos). Works
+    on floats and tensors; refuses upsampling."""
     H, W = (check_int(n, "source") for n in source)
     h, w = (check_int(n, "target") for n in target)
     if h > H or w > W:
         raise PeriscopeError(f"target: expected no finer a grid than the source {(H, W)}, got {(h, w)}")
-    if H % h == 0 and W % w == 0:  # k x k binning: exactly sigma / k
-        return sigma * math.sqrt(h * w / (H * W))
-    wz, wx = (float(area_matrix(n, N).square().sum(1).mean()) for n, N in ((h, H), (w, W)))
-    return sigma * math.sqrt(wz * wx)
+    return sigma * math.sqrt(h * w / (H * W))
 
 
 def fit_chi2(

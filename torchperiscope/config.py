@@ -564,6 +564,19 @@ class Config(_Section):
         """YAML text that :func:`load_config` reads back to an equal config."""
         return yaml.dump(self.to_dict(), Dumper=_Dumper, sort_keys=False)
 
+    def _occluder_depths(self) -> tuple[float, float]:
+        """The occluder's vertices' y relative to its reference point (min, max), with the
+        configured rotation (a mesh file's vertices are placed by the file, its origin the
+        reference)."""
+        import torch
+
+        from .occluders import from_name
+
+        occ = from_name(self.occluder.mesh, self.occluder.size)
+        rot = list(self.occluder.rotation) if self.occluder.rotation else []
+        y = occ.vertices(torch.tensor([[0.0, 0.0, 0.0, *rot]], dtype=torch.float64))[..., 1]
+        return float(y.min()), float(y.max())
+
     def _validate(self, name: str) -> None:
         depth = self.wall.depth
         if self.localize.gain is not None or self.localize.gain_fallback is not None:
@@ -574,10 +587,14 @@ class Config(_Section):
                         "evidence or profile"
                     )
 
-        def inside(y: float, what: str) -> None:
-            if not 0.0 < y < depth:
+        lo_y, hi_y = self._occluder_depths()
+
+        def inside(y: float, what: str) -> None:  # y: the reference point's; the vertices' range
+            if not (0.0 < y + lo_y and y + hi_y < depth):
+                span = f" puts its vertices at y in [{y + lo_y:.4g}, {y + hi_y:.4g}], which"
+                span = "" if lo_y == hi_y == 0 else span
                 raise PeriscopeError(
-                    f"{what}: y = {y} must lie strictly between the scene plane (0) and the wall "
+                    f"{what}: y = {y}{span} must lie strictly between the scene plane (0) and the wall "
                     f"(wall.depth = {depth})"
                 )
 

@@ -20,6 +20,8 @@ made of two triangles has no internal edge (in soft visibility every polygon edg
 
 from __future__ import annotations
 
+import functools
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,7 +30,16 @@ import torch
 
 from ._checks import PeriscopeError, as_batch, check_finite, check_positive, check_shape
 
-__all__ = ["Occluder", "card", "card_with_bar", "chair", "load_mesh", "from_polygons", "axis_angle_to_matrix"]
+__all__ = [
+    "Occluder",
+    "card",
+    "card_with_bar",
+    "chair",
+    "load_mesh",
+    "from_name",
+    "from_polygons",
+    "axis_angle_to_matrix",
+]
 
 
 @dataclass(frozen=True)
@@ -291,10 +302,36 @@ def chair(size: float = 0.075) -> Occluder:
     return from_polygons(parts, flags, name="chair")
 
 
+def from_name(name: str, size: float = 0.05) -> Occluder:
+    """A preset by name (``card``, ``card_with_bar``, ``chair``; ``size`` metres) or a mesh file's
+    path (:func:`load_mesh`; ``size`` unused)."""
+    presets = {"card": card, "card_with_bar": card_with_bar, "chair": chair}
+    if name in presets:
+        return presets[name](size)
+    path = Path(name)
+    if not path.is_file():
+        raise PeriscopeError(f"occluder.mesh: no such file: {path}")
+    st = path.stat()
+    return _load_mesh_cached(str(path.resolve()), st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=8)
+def _load_mesh_cached(path: str, mtime_ns: int, size: int) -> Occluder:
+    """:func:`load_mesh`, once per file version (the config check and the pipeline read the same)."""
+    return load_mesh(path)
+
+
 def load_mesh(path: str | Path) -> Occluder:
     """Read a mesh file (anything trimesh reads) in world metres; reference point = the file's origin.
 
     Degenerate faces are dropped; coplanar adjacent triangles forming a convex polygon are merged.
+    Warns when polygons of the result share an edge: soft visibility (the localization's and the
+    refinement's models) treats every polygon edge as a shadow edge and their shadows as
+    independent, so along such an edge it leaves a seam of up to 25 % light inside the shadow, and
+    where the faces of a closed or double-sided mesh project onto each other it darkens their
+    outline (measured against the pixel-integrated exact shadow at width 0.05 px: a closed box off by
+    0.25, a 320-face sphere by 0.68, a card as one polygon by 0.017); hard visibility, which the
+    reconstruction and the simulation use, is exact. Prefer open plates (one polygon per flat part).
     """
     import trimesh
 
@@ -312,7 +349,7 @@ def load_mesh(path: str | Path) -> Occluder:
     mesh.update_faces(mesh.nondegenerate_faces())
     if len(mesh.faces) == 0:
         raise PeriscopeError(f"occluder.mesh: every face of {path} is degenerate")
-    polygons, used = [], np.zeros(len(mesh.faces), dtype=bool)
+    polygons, owner = [], np.full(len(mesh.faces), -1)  # owner: each face's polygon
     areas = mesh.area_faces
     for facet in mesh.facets:
         pts = mesh.vertices[np.unique(mesh.faces[facet])]
@@ -322,9 +359,22 @@ def load_mesh(path: str | Path) -> Occluder:
         hull = _hull_2d(pts)
         ok = hull is not None and _defect(pts[hull[0]]) is None  # a non-planar facet keeps its triangles
         if ok and abs(hull[1] - areas[facet].sum()) <= 1e-9 * max(hull[1], 1e-300):
+            owner[facet] = len(polygons)
             polygons.append(pts[hull[0]])
-            used[facet] = True
-    polygons.extend(mesh.vertices[f] for f in mesh.faces[~used])
+    rest = np.flatnonzero(owner < 0)
+    owner[rest] = len(polygons) + np.arange(len(rest))
+    polygons.extend(mesh.vertices[f] for f in mesh.faces[rest])
+    pairs = owner[mesh.face_adjacency] if len(mesh.face_adjacency) else np.zeros((0, 2), int)
+    shared = int((pairs[:, 0] != pairs[:, 1]).sum())
+    if shared:
+        warnings.warn(
+            f"occluder.mesh: {path.name}: {len(polygons)} polygons, {shared} edge(s) shared between "
+            f"polygons{' (a closed mesh)' if mesh.is_watertight else ''}: soft visibility, used to localize "
+            "and refine, leaves seams along shared edges and darkens outlines where faces project onto "
+            "each other (hard visibility, used to reconstruct, is exact; see load_mesh)",
+            UserWarning,
+            stacklevel=2,
+        )
     return from_polygons(polygons, name=path.stem)
 
 

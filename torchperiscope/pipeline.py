@@ -71,16 +71,9 @@ def build_geometry(cfg: Config, scene=None, wall=None) -> Geometry:
 
 
 def build_occluder(cfg: Config):
-    from . import occluders
+    from .occluders import from_name
 
-    name = cfg.occluder.mesh
-    if name == "card":
-        return occluders.card(cfg.occluder.size)
-    if name == "card_with_bar":
-        return occluders.card_with_bar(cfg.occluder.size)
-    if name == "chair":
-        return occluders.chair(cfg.occluder.size)
-    return occluders.load_mesh(name)
+    return from_name(cfg.occluder.mesh, cfg.occluder.size)
 
 
 def pose_tensor(cfg: Config, position, dtype=torch.float64) -> torch.Tensor:
