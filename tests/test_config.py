@@ -307,3 +307,24 @@ def test_duplicate_keys_are_refused(tmp_path):
 def test_localize_resolutions_per_width():
     cfg = Config.from_dict({"localize": {"widths": [4, 1.5], "wall_resolution": [[32, 32], [63, 63]]}})
     assert cfg.localize.wall_resolution == ((32, 32), (63, 63)) and cfg.localize.scene_resolution == (16, 16)
+
+
+def test_a_mesh_file_is_placed_by_its_vertices(tmp_path):
+    """A mesh file is in world metres: position [0, 0, 0] puts it where the file does (before:
+    refused, the reference point being on the scene plane), and a position that moves its vertices
+    behind the wall is refused (before: accepted, the reference point being in front of it)."""
+    obj = tmp_path / "card.obj"
+    obj.write_text("v 0.5 0.57 0.2\nv 0.55 0.57 0.2\nv 0.55 0.57 0.25\nv 0.5 0.57 0.25\nf 1 2 3 4\n")
+    cfg = Config.from_dict({"occluder": {"mesh": str(obj), "position": [0, 0, 0]}, "simulate": None})
+    assert cfg.occluder.position == (0.0, 0.0, 0.0)
+    with pytest.raises(
+        PeriscopeError, match=r"occluder.position: y = 0.5 puts its vertices at y in \[1.07, 1.07\]"
+    ):
+        Config.from_dict({"occluder": {"mesh": str(obj), "position": [0, 0.5, 0]}, "simulate": None})
+    box = {"x": [-0.01, 0.01], "y": [-0.6, 0.01], "z": [-0.01, 0.01]}
+    with pytest.raises(
+        PeriscopeError, match=r"occluder.search.y: y = -0.6 puts its vertices at y in \[-0.03"
+    ):
+        Config.from_dict(
+            {"occluder": {"mesh": str(obj), "position": [0, 0, 0], "search": box}, "simulate": None}
+        )

@@ -1,5 +1,7 @@
 """Occluder meshes: presets, pose, rotation, mesh files, validation."""
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -160,3 +162,21 @@ def test_load_mesh_keeps_the_triangles_of_a_slightly_bent_quad(tmp_path):
     verts = [[0.4, 0.5, 0.2], [0.5, 0.5, 0.2], [0.5, 0.5001, 0.3], [0.4, 0.5, 0.3]]
     _write_obj(tmp_path / "bent.obj", verts, [[0, 1, 3], [1, 2, 3]])
     assert load_mesh(tmp_path / "bent.obj").n_faces == 2
+
+
+def test_load_mesh_warns_of_shared_edges_and_keeps_a_plate_quiet(tmp_path):
+    """Polygons that share an edge (a closed box) get a warning about soft visibility's seams; a
+    card in two triangles, merged into one polygon, does not."""
+    import trimesh
+
+    trimesh.creation.box(extents=(0.05, 0.01, 0.05)).export(tmp_path / "box.stl")
+    with pytest.warns(
+        UserWarning, match=r"box.stl: 6 polygons, 12 edge\(s\) shared between polygons \(a closed mesh\)"
+    ):
+        load_mesh(tmp_path / "box.stl")
+    (tmp_path / "card.obj").write_text(
+        "v 0 0.5 0\nv 0.05 0.5 0\nv 0.05 0.5 0.05\nv 0 0.5 0.05\nf 1 2 3\nf 1 3 4\n"
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert load_mesh(tmp_path / "card.obj").n_faces == 1
