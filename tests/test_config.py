@@ -321,6 +321,12 @@ def test_a_mesh_file_is_placed_by_its_vertices(tmp_path):
         PeriscopeError, match=r"occluder.position: y = 0.5 puts its vertices at y in \[1.07, 1.07\]"
     ):
         Config.from_dict({"occluder": {"mesh": str(obj), "position": [0, 0.5, 0]}, "simulate": None})
+    mm = tmp_path / "card_mm.obj"  # the same card in millimetres: 50 m across
+    mm.write_text("v 0 0 0\nv 50 0 0\nv 50 0 50\nv 0 0 50\nf 1 2 3 4\n")
+    with pytest.warns(
+        UserWarning, match="occluder.mesh: the occluder spans 50 m, .* is the mesh in millimetres"
+    ):
+        Config.from_dict({"occluder": {"mesh": str(mm), "position": [0.3, 0.5, 0.2]}, "simulate": None})
     box = {"x": [-0.01, 0.01], "y": [-0.6, 0.01], "z": [-0.01, 0.01]}
     with pytest.raises(
         PeriscopeError, match=r"occluder.search.y: y = -0.6 puts its vertices at y in \[-0.03"

@@ -567,15 +567,27 @@ class Config(_Section):
     def _occluder_depths(self) -> tuple[float, float]:
         """The occluder's vertices' y relative to its reference point (min, max), with the
         configured rotation (a mesh file's vertices are placed by the file, its origin the
-        reference)."""
+        reference); warns when the occluder is larger than the room is deep (a mesh file in
+        millimetres is read as metres)."""
+        import warnings
+
         import torch
 
         from .occluders import from_name
 
         occ = from_name(self.occluder.mesh, self.occluder.size)
         rot = list(self.occluder.rotation) if self.occluder.rotation else []
-        y = occ.vertices(torch.tensor([[0.0, 0.0, 0.0, *rot]], dtype=torch.float64))[..., 1]
-        return float(y.min()), float(y.max())
+        V = occ.vertices(torch.tensor([[0.0, 0.0, 0.0, *rot]], dtype=torch.float64))
+        V = V[occ.valid[None].expand(V.shape[:-1])]  # (n, 3), the legs' floor vertices as posed at 0
+        span = float((V.amax(0) - V.amin(0))[[0, 2]].max())
+        if span > self.wall.depth:
+            warnings.warn(
+                f"occluder.mesh: the occluder spans {span:.3g} m, more than the scene-to-wall depth "
+                f"{self.wall.depth} m: is the mesh in millimetres? (mesh files are read in metres)",
+                UserWarning,
+                stacklevel=2,
+            )
+        return float(V[:, 1].min()), float(V[:, 1].max())
 
     def _validate(self, name: str) -> None:
         depth = self.wall.depth
