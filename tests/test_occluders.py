@@ -164,19 +164,26 @@ def test_load_mesh_keeps_the_triangles_of_a_slightly_bent_quad(tmp_path):
     assert load_mesh(tmp_path / "bent.obj").n_faces == 2
 
 
-def test_load_mesh_warns_of_shared_edges_and_keeps_a_plate_quiet(tmp_path):
-    """Polygons that share an edge (a closed box) get a warning about soft visibility's seams; a
-    card in two triangles, merged into one polygon, does not."""
+def test_load_mesh_finds_surfaces_normals_and_warns_of_triangles(tmp_path):
+    """A closed box: one surface of six quads with outward normals (each points away from the
+    centre), no warning; an open card: no normals; a card left as two triangles of opposite
+    sides (not merged): warned."""
     import trimesh
 
-    trimesh.creation.box(extents=(0.05, 0.01, 0.05)).export(tmp_path / "box.stl")
-    with pytest.warns(
-        UserWarning, match=r"box.stl: 6 polygons, 12 edge\(s\) shared between polygons \(a closed mesh\)"
-    ):
-        load_mesh(tmp_path / "box.stl")
-    (tmp_path / "card.obj").write_text(
-        "v 0 0.5 0\nv 0.05 0.5 0\nv 0.05 0.5 0.05\nv 0 0.5 0.05\nf 1 2 3\nf 1 3 4\n"
+    trimesh.creation.box(extents=(0.05, 0.01, 0.05)).apply_translation((0.5, 0.5, 0.3)).export(
+        tmp_path / "box.stl"
     )
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        assert load_mesh(tmp_path / "card.obj").n_faces == 1
+        box = load_mesh(tmp_path / "box.stl")
+    assert box.n_faces == 6 and box.groups.tolist() == [0] * 6
+    centre = box.polygons[box.valid].mean(0)
+    out = ((box.polygons[:, 0] - centre) * box.normals).sum(-1)
+    assert bool((out > 0).all()) and torch.allclose(
+        box.normals.norm(dim=-1), torch.ones(6, dtype=torch.float64)
+    )
+    (tmp_path / "card.obj").write_text("v 0 0.5 0\nv 0.05 0.5 0\nv 0.05 0.5 0.05\nv 0 0.5 0.05\nf 1 2 3 4\n")
+    assert load_mesh(tmp_path / "card.obj").normals is None
+    (tmp_path / "two.obj").write_text("v 0 0.5 0\nv 0.05 0.5 0\nv 0.05 0.5 0.05\nf 1 2 3\nf 3 2 1\n")
+    with pytest.warns(UserWarning, match=r"two.obj: 2 of its faces stay triangles"):
+        load_mesh(tmp_path / "two.obj")

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from torchperiscope._checks import PeriscopeError
 from torchperiscope.geometry import Geometry, Quadrature, ScenePlane, Wall, area_resample, grid_quadrature
-from torchperiscope.occluders import card, card_with_bar, chair
+from torchperiscope.occluders import card, card_with_bar, chair, load_mesh
 from torchperiscope.transport import (
     Transport,
     expsum_inverse_square,
@@ -178,7 +178,7 @@ def test_axis_parallel_edges_match_the_general_evaluation(mode, width, monkeypat
     import torchperiscope.transport as tr
 
     seen = []
-    monkeypatch.setattr(tr, "shadow", lambda *a: seen.append(a[-1]) or visibility_shadow(*a))
+    monkeypatch.setattr(tr, "shadow", lambda *a, **k: seen.append(a[5]) or visibility_shadow(*a, **k))
     g = Geometry(  # small enough that no op is split over threads (slow on a shared machine)
         ScenePlane((0.021, 0.429), (0.136, 0.4445), (3, 5)),
         Wall(1.03, (0.543, 0.944), (0.064, 0.465), (13, 11)),
@@ -212,9 +212,16 @@ def test_axis_parallel_edges_match_the_general_evaluation(mode, width, monkeypat
         (card(0.06), [0.47, 0.55, 0.2]),
         (chair(0.06), [0.47, 0.55, 0.2]),  # the 1-D (axis-parallel) edges
         (chair(0.06), [0.47, 0.55, 0.2, 0.05, -0.1, 0.2]),
+        ("box", [0.47, 0.55, 0.2, 0.05, -0.1, 0.2]),  # one surface, back faces culled
     ],
 )
-def test_gradcheck_soft_transport(occ, p):
+def test_gradcheck_soft_transport(occ, p, tmp_path):
+    if occ == "box":
+        import trimesh
+
+        trimesh.creation.box(extents=(0.04, 0.02, 0.04)).export(tmp_path / "box.stl")
+        occ = load_mesh(tmp_path / "box.stl")
+        assert occ.normals is not None
     g = d11((3, 2), (5, 4))
     theta = torch.tensor([p], dtype=torch.float64, requires_grad=True)
     fn = lambda t: transport_matrix(g, occ, t, quadrature=2, visibility="soft", width=1.5)  # noqa: E731

@@ -112,6 +112,38 @@ def test_visibility_rejects_vertices_outside_the_slab():
         cfov_mask(d11(), card(0.05), huge)
 
 
+def test_a_closed_mesh_shadows_as_its_surface_not_as_independent_faces(tmp_path):
+    """A closed box (6 quads): with its faces as one surface and only the faces toward the source
+    shadowing, soft visibility at width 0.05 px is within 0.05 of the exact shadow integrated over
+    each pixel (24 x 24 samples), where its faces as independent shadows were off by 0.25 (seams
+    of light along shared edges, the outline darkened by the back faces); hard visibility is the
+    same either way."""
+    import trimesh
+
+    from torchperiscope.occluders import load_mesh
+
+    trimesh.creation.box(extents=(0.05, 0.01, 0.05)).apply_translation((0.525, 0.575, 0.325)).export(
+        tmp_path / "box.stl"
+    )
+    box = load_mesh(tmp_path / "box.stl")
+    S = torch.tensor([[0.25, 0.0, 0.25]], dtype=torch.float64)
+    n, H = 24, 16
+    d = 0.18 / H
+    xs = 0.62 + (torch.arange(H, dtype=torch.float64) + 0.5) * d
+    fine = 0.62 + (torch.arange(H * n, dtype=torch.float64) + 0.5) * d / n
+    zs, zfine = 1.16 - xs, 1.16 - fine  # z from 0.54 down to 0.36, the same pitch
+    V = box.vertices(torch.zeros(1, 3, dtype=torch.float64))
+    facing = box.facing(torch.zeros(1, 3, dtype=torch.float64), V, S)
+    ref = visibility(V, S, fine, zfine, 1.03, (d / n, d / n)).reshape(H, n, H, n).mean((1, 3))
+    surface = visibility(
+        V, S, xs, zs, 1.03, (d, d), mode="soft", width=0.05, groups=box.groups, facing=facing
+    )
+    faces = visibility(V, S, xs, zs, 1.03, (d, d), mode="soft", width=0.05)
+    assert float((surface[0, 0] - ref).abs().max()) < 0.05 < 0.2 < float((faces[0, 0] - ref).abs().max())
+    hard = [visibility(V, S, xs, zs, 1.03, (d, d), groups=box.groups, facing=f) for f in (facing, None)]
+    torch.testing.assert_close(hard[0], hard[1], rtol=0, atol=0)
+
+
 def test_visibility_refuses_sources_and_wall_samples_it_cannot_use():
     """Sources on the wall's side of the occluder, NaN sources or wall samples, a 2-D wall axis and
     a zero pixel size are refused by name (before: all-lit answers, or a ZeroDivisionError)."""

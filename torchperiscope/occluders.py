@@ -46,17 +46,30 @@ __all__ = [
 class Occluder:
     """Planar convex polygons ``polygons`` (F, K, 3) in local metres, ``valid`` (F, K) marks real
     vertices (shorter polygons are padded by repeating their last vertex), ``floor`` (F, K) marks
-    vertices pinned to z = 0 in world coordinates."""
+    vertices pinned to z = 0 in world coordinates.
+
+    ``groups`` (F,), optional: polygons joined by shared edges into one surface carry one group
+    id, and soft visibility adds their coverages (they tile the surface) instead of combining them
+    as independent shadows, which left a seam of light along every shared edge. ``normals``
+    (F, 3), optional, for a closed surface: outward unit normals; a polygon then shadows only the
+    sources it faces (the silhouette of a closed surface is the union of its front faces, and its
+    back faces would darken the outline twice)."""
 
     polygons: torch.Tensor
     valid: torch.Tensor
     floor: torch.Tensor
     name: str = "mesh"
+    groups: torch.Tensor | None = None
+    normals: torch.Tensor | None = None
 
     def __post_init__(self):
         b = check_shape(self.polygons, ["F", "K", 3], "occluder.polygons")
         check_shape(self.valid, [b["F"], b["K"]], "occluder.valid")
         check_shape(self.floor, [b["F"], b["K"]], "occluder.floor")
+        if self.groups is not None:
+            check_shape(self.groups, [b["F"]], "occluder.groups")
+        if self.normals is not None:
+            check_shape(self.normals, [b["F"], 3], "occluder.normals")
         if b["F"] == 0:
             raise PeriscopeError("occluder: the mesh has no faces")
         check_finite(self.polygons, "occluder.polygons")
@@ -115,6 +128,20 @@ class Occluder:
                 [V[..., :2], torch.where(floor, torch.zeros_like(V[..., 2]), V[..., 2])[..., None]], -1
             )
         return V
+
+    def facing(self, pose: torch.Tensor, V: torch.Tensor, sources: torch.Tensor) -> torch.Tensor | None:
+        """Whether each polygon faces each source, ``(B, *S, F)`` for posed vertices ``V`` (B, F, K, 3)
+        and sources (*S, 3) (None without ``normals``: every polygon counts)."""
+        if self.normals is None:
+            return None
+        n = self.normals.to(dtype=V.dtype, device=V.device)
+        if pose.shape[1] == 6:
+            n = torch.einsum("bij,fj->bfi", axis_angle_to_matrix(pose[:, 3:].to(V.dtype)), n)
+        n = n.expand(V.shape[0], -1, -1)
+        lead = sources.shape[:-1]
+        n = n.reshape(V.shape[0], *(1,) * len(lead), -1, 3)
+        c = V[:, :, 0].reshape(V.shape[0], *(1,) * len(lead), -1, 3)  # a vertex of each polygon
+        return ((sources[..., None, :] - c) * n).sum(-1).detach() > 0
 
     def to_trimesh(self, pose: torch.Tensor | None = None):
         """The polygons (fan-triangulated) as a ``trimesh.Trimesh`` in world metres."""
@@ -186,17 +213,19 @@ def _rect_z(x0, x1, y0, y1, z):
     return [[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]], [False] * 4
 
 
-def from_polygons(polygons, floor=None, name: str = "mesh") -> Occluder:
+def from_polygons(polygons, floor=None, name: str = "mesh", groups=None, normals=None) -> Occluder:
     """Build an occluder from a list of planar convex polygons (each a (k, 3) array, any vertex
-    order: they are sorted around their centroid), ``floor`` an optional list of per-vertex flags.
-    Zero-area polygons are dropped; non-finite, non-planar or non-convex ones raise."""
+    order: they are sorted around their centroid), ``floor`` an optional list of per-vertex flags,
+    ``groups`` / ``normals`` optional per-polygon surface ids and outward normals
+    (:class:`Occluder`). Zero-area polygons are dropped; non-finite, non-planar or non-convex ones
+    raise."""
     polys = [np.asarray(p, dtype=np.float64) for p in polygons]
     if not polys:
         raise PeriscopeError("occluder: the mesh has no faces")
     floor = floor if floor is not None else [[False] * len(p) for p in polys]
     if len(floor) != len(polys):
         raise PeriscopeError(f"occluder.floor: expected flags for {len(polys)} polygons, got {len(floor)}")
-    out, flags = [], []
+    out, flags, kept = [], [], []
     for i, (p, fl) in enumerate(zip(polys, floor, strict=True)):
         if p.ndim != 2 or p.shape[1] != 3 or len(p) < 3:
             raise PeriscopeError(f"occluder: each polygon must be (k >= 3, 3), got {p.shape}")
@@ -219,13 +248,16 @@ def from_polygons(polygons, floor=None, name: str = "mesh") -> Occluder:
             )
         out.append(p[order])
         flags.append(fl[order])
+        kept.append(i)
     if not out:
         raise PeriscopeError("occluder: every face is degenerate (zero area)")
     K = max(len(p) for p in out)
     P = np.stack([np.concatenate([p, np.repeat(p[-1:], K - len(p), 0)]) for p in out])
     V = np.stack([np.arange(K) < len(p) for p in out])
     Fl = np.stack([np.concatenate([f, np.repeat(f[-1:], K - len(f))]) for f in flags])
-    return Occluder(torch.from_numpy(P), torch.from_numpy(V), torch.from_numpy(Fl), name)
+    g = None if groups is None else torch.as_tensor(np.asarray(groups)[kept], dtype=torch.long)
+    n = None if normals is None else torch.as_tensor(np.asarray(normals, dtype=np.float64)[kept])
+    return Occluder(torch.from_numpy(P), torch.from_numpy(V), torch.from_numpy(Fl), name, g, n)
 
 
 def _convex_order(p: np.ndarray, tol: float = 1e-12):
@@ -325,13 +357,14 @@ def load_mesh(path: str | Path) -> Occluder:
     """Read a mesh file (anything trimesh reads) in world metres; reference point = the file's origin.
 
     Degenerate faces are dropped; coplanar adjacent triangles forming a convex polygon are merged.
-    Warns when polygons of the result share an edge: soft visibility (the localization's and the
-    refinement's models) treats every polygon edge as a shadow edge and their shadows as
-    independent, so along such an edge it leaves a seam of up to 25 % light inside the shadow, and
-    where the faces of a closed or double-sided mesh project onto each other it darkens their
-    outline (measured against the pixel-integrated exact shadow at width 0.05 px: a closed box off by
-    0.25, a 320-face sphere by 0.68, a card as one polygon by 0.017); hard visibility, which the
-    reconstruction and the simulation use, is exact. Prefer open plates (one polygon per flat part).
+    Polygons joined by shared edges form one surface (``Occluder.groups``: soft visibility adds
+    their coverages), and a closed mesh (watertight, consistently wound) gets outward normals
+    (``Occluder.normals``: only its faces toward a source shadow it). Against the pixel-integrated
+    exact shadow at width 0.05 px, soft visibility is then off by 0.038 for a closed box (0.25 with
+    its faces as independent shadows) and 0.017 for a card. Warns when triangles are left unmerged:
+    a polygon's soft coverage is the product of its edges' coverages, poor near a triangle's acute
+    corners and for faces smaller than a wall pixel (a card as two triangles: 0.23; a 320-face
+    sphere: 0.64); hard visibility, which the reconstruction and the simulation use, is exact.
     """
     import trimesh
 
@@ -362,20 +395,38 @@ def load_mesh(path: str | Path) -> Occluder:
             owner[facet] = len(polygons)
             polygons.append(pts[hull[0]])
     rest = np.flatnonzero(owner < 0)
-    owner[rest] = len(polygons) + np.arange(len(rest))
-    polygons.extend(mesh.vertices[f] for f in mesh.faces[rest])
-    pairs = owner[mesh.face_adjacency] if len(mesh.face_adjacency) else np.zeros((0, 2), int)
-    shared = int((pairs[:, 0] != pairs[:, 1]).sum())
-    if shared:
+    if len(rest):
         warnings.warn(
-            f"occluder.mesh: {path.name}: {len(polygons)} polygons, {shared} edge(s) shared between "
-            f"polygons{' (a closed mesh)' if mesh.is_watertight else ''}: soft visibility, used to localize "
-            "and refine, leaves seams along shared edges and darkens outlines where faces project onto "
-            "each other (hard visibility, used to reconstruct, is exact; see load_mesh)",
+            f"occluder.mesh: {path.name}: {len(rest)} of its faces stay triangles (not merged into "
+            "convex polygons): soft visibility, used to localize and refine, is poor near their acute "
+            "corners and for faces smaller than a wall pixel (see load_mesh); hard visibility, used to "
+            "reconstruct, is exact. Model flat parts as convex polygons where you can",
             UserWarning,
             stacklevel=2,
         )
-    return from_polygons(polygons, name=path.stem)
+    owner[rest] = len(polygons) + np.arange(len(rest))
+    polygons.extend(mesh.vertices[f] for f in mesh.faces[rest])
+    pairs = owner[mesh.face_adjacency] if len(mesh.face_adjacency) else np.zeros((0, 2), int)
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]  # edges shared between polygons
+    groups = np.arange(len(polygons))  # surfaces: polygons joined by shared edges (union-find)
+    for a, b in pairs:
+        ra, rb = _root(groups, a), _root(groups, b)
+        groups[max(ra, rb)] = min(ra, rb)
+    groups = np.array([_root(groups, i) for i in range(len(polygons))])
+    normals = None
+    if mesh.is_watertight and mesh.is_winding_consistent:  # closed: outward normals, back faces culled
+        if mesh.volume < 0:
+            mesh.invert()
+        normals = np.zeros((len(polygons), 3))
+        normals[owner] = mesh.face_normals
+    return from_polygons(polygons, name=path.stem, groups=groups, normals=normals)
+
+
+def _root(parent: np.ndarray, i: int) -> int:
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]
+        i = parent[i]
+    return int(i)
 
 
 def _hull_2d(pts: np.ndarray):

@@ -264,13 +264,15 @@ def _kernel(setup: _Setup, S: torch.Tensor, px: torch.Tensor, pz: torch.Tensor) 
 
 
 def _shadow_general(
-    setup: _Setup, V: torch.Tensor, mode: str, width: float, f=None, axes=None
+    setup: _Setup, V: torch.Tensor, mode: str, width: float, f=None, axes=None, surfaces=None
 ) -> torch.Tensor:
     """Shadowed part of the transport, (B, N, H, W): per patch, inside its shadows' window.
 
     With scenes ``f`` (B, C, N) it returns the shadowed part of the photos, (B, C, H, W), without
     holding the (B, N, H, W) tensor. ``axes``: the occluder's edge axes under a translation pose
-    (:func:`_edge_axes`), so that axis-parallel shadow edges are evaluated in 1-D."""
+    (:func:`_edge_axes`), so that axis-parallel shadow edges are evaluated in 1-D. ``surfaces``:
+    ``(occluder, pose)`` whose surface groups and outward normals the soft shadows use
+    (:class:`~torchperiscope.occluders.Occluder`)."""
     g = setup.geometry
     H, W = g.wall.resolution
     dzp, dxp = setup.pixel
@@ -303,7 +305,7 @@ def _shadow_general(
     ar_h, ar_w = torch.arange(Bh, device=V.device), torch.arange(Bw, device=V.device)
     for n0 in range(0, N, chunk):
         sl = slice(n0, n0 + chunk)
-        args = (V, P[sl], wts[sl], ia[:, sl], ja[:, sl], Bh, Bw, mode, width, axes)
+        args = (V, P[sl], wts[sl], ia[:, sl], ja[:, sl], Bh, Bw, mode, width, axes, surfaces)
         if torch.is_grad_enabled() and V.requires_grad:
             vals = torch.utils.checkpoint.checkpoint(_window_contrib, setup, *args, use_reentrant=False)
         else:
@@ -324,7 +326,7 @@ def _shadow_general(
     return out.reshape(B, N if f is None else C, H, W)
 
 
-def _window_contrib(setup, V, P, wts, ia, ja, Bh, Bw, mode, width, axes):
+def _window_contrib(setup, V, P, wts, ia, ja, Bh, Bw, mode, width, axes, surfaces=None):
     """Sum over the sources of each patch of ``w K (1 - v)`` on its window: (B, n, Bh, Bw)."""
     g = setup.geometry
     H, W = g.wall.resolution
@@ -334,10 +336,16 @@ def _window_contrib(setup, V, P, wts, ia, ja, Bh, Bw, mode, width, axes):
     ix = (ia[..., None] + torch.arange(Bw, device=V.device)).clamp(max=W - 1)  # (B, n, Bw)
     pz, px = setup.zs[iz], setup.xs[ix]
     proj = project(V[:, None, None], P[None, :, :, None], g.depth) * scale  # (B, n, S, F, K, 2)
-    lines = tuple(t[:, :, :, None, None] for t in edge_lines(proj))  # (B, n, S, 1, 1, F[, K])
+    lines, groups = edge_lines(proj), None
+    if surfaces is not None:
+        occluder, pose = surfaces
+        facing, groups = occluder.facing(pose, V, P), occluder.groups  # facing: (B, n, S, F) or None
+        if facing is not None:
+            lines = (*lines[:4], lines[4] & facing)
+    lines = tuple(t[:, :, :, None, None] for t in lines)  # (B, n, S, 1, 1, F[, K])
     u = (px / dxp)[:, :, None, None, :]  # (B, n, 1, 1, Bw)
     v = (pz / dzp)[:, :, None, :, None]  # (B, n, 1, Bh, 1)
-    sh = shadow(lines, u, v, mode, width, axes)  # (B, n, S, Bh, Bw)
+    sh = shadow(lines, u, v, mode, width, axes, groups=groups)  # (B, n, S, Bh, Bw)
     k = _kernel(setup, P[None], px[:, :, None, None, :], pz[:, :, None, :, None])
     return torch.einsum("bnsyx,ns->bnyx", sh * k, wts)
 
@@ -479,7 +487,7 @@ def _matrix(setup, occluder, pose, V, mode, width) -> torch.Tensor:
     free = _free(setup)
     if V is None:
         return free[None]
-    sh = _shadow_general(setup, V, mode, width, axes=_edge_axes(occluder, pose))
+    sh = _shadow_general(setup, V, mode, width, axes=_edge_axes(occluder, pose), surfaces=(occluder, pose))
     return (free[None] - sh.reshape(V.shape[0], g.N, H * W).transpose(1, 2)).clamp_min(0)
 
 
@@ -585,7 +593,7 @@ def _apply(setup, occluder, pose, V, mode, width, x, adjoint: bool):
         return free
     f = x.flatten(-2)
     Vb = V.expand(x.shape[0], -1, -1, -1) if V.shape[0] != x.shape[0] else V
-    return free - _shadow_general(setup, Vb, mode, width, f, _edge_axes(occluder, pose))
+    return free - _shadow_general(setup, Vb, mode, width, f, _edge_axes(occluder, pose), (occluder, pose))
 
 
 def render(

@@ -94,7 +94,7 @@ def edge_coverage(s: torch.Tensor, width: float) -> torch.Tensor:
 
 
 def shadow(
-    lines, u: torch.Tensor, v: torch.Tensor, mode: str = "hard", width: float = 1.0, axes=None
+    lines, u: torch.Tensor, v: torch.Tensor, mode: str = "hard", width: float = 1.0, axes=None, groups=None
 ) -> torch.Tensor:
     """Shadowed fraction ``1 - visibility`` at pixel-unit points (u, v).
 
@@ -108,6 +108,9 @@ def shadow(
     product of its u-, v- and other factors, so an axis-aligned rectangle's shadow costs one
     product per point: the same values (the product reordered) and gradients (``d alpha`` resp.
     ``d beta`` are 0 for such an edge) as without ``axes``.
+    ``groups`` (optional, F surface ids, :class:`~torchperiscope.occluders.Occluder`): in soft mode
+    the coverages of one surface's polygons add (clamped at 1) and surfaces combine as independent
+    shadows, ``v = prod_g (1 - min(1, sum_{f in g} p_f))``; without, every polygon is its own.
     Returns a tensor of the broadcast point shape, in [0, 1].
     """
     alpha, beta, gamma, edge_ok, face_ok = lines
@@ -127,14 +130,17 @@ def shadow(
         return torch.where(ok, edge_coverage(-d, width), torch.ones_like(d))
 
     covered, log_v = None, None
+    surface = list(range(F)) if groups is None else [int(g) for g in groups]
+    last = {g: f for f, g in enumerate(surface)}  # a surface's sum is folded in after its last polygon
+    cover: dict[int, torch.Tensor] = {}  # soft: each open surface's summed coverage, negated
     for f in range(F):
-        groups = {}  # axis -> product (soft) / conjunction (hard) of that axis' edges, in edge order
+        by_axis = {}  # axis -> product (soft) / conjunction (hard) of that axis' edges, in edge order
         for k in range(K):
             axis = axes[f][k] if axes is not None else None
             t = edge(f, k, axis)
-            prev = groups.get(axis)
-            groups[axis] = t if prev is None else (prev & t if hard else prev * t)
-        parts = [groups[a] for a in ("u", "v", None) if a in groups]
+            prev = by_axis.get(axis)
+            by_axis[axis] = t if prev is None else (prev & t if hard else prev * t)
+        parts = [by_axis[a] for a in ("u", "v", None) if a in by_axis]
         if hard:
             inside = parts[0] & face_ok[..., f]
             for t in parts[1:]:
@@ -144,6 +150,11 @@ def shadow(
             q = -parts[0] * face_ok[..., f]  # -p, negated and masked (0 or 1) on the smallest factor
             for t in parts[1:]:
                 q = q * t
+            g = surface[f]
+            q = q if g not in cover else cover.pop(g) + q
+            if last[g] > f:
+                cover[g] = q
+                continue
             lv = torch.log1p(q.clamp(min=-one_minus))
             log_v = lv if log_v is None else log_v + lv
     if hard:
@@ -162,6 +173,8 @@ def visibility(
     *,
     mode: str = "hard",
     width: float = 1.0,
+    groups=None,
+    facing: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Dense visibility of wall points from sources: 1 = lit, 0 = in the occluder's shadow.
 
@@ -170,6 +183,9 @@ def visibility(
         sources: (S, 3) points farther from the wall than every vertex (y = 0: the scene plane).
         wall_x: (W,) and wall_z: (H,) wall sample coordinates (m).
         pixel_size: (dz, dx) wall pixel size in metres (the unit of ``width``).
+        groups: optional (F,) surface ids (:func:`shadow`); facing: optional (B, S, F) bool, the
+            polygons that shadow each source (a closed surface's front faces,
+            :meth:`~torchperiscope.occluders.Occluder.facing`).
     Returns:
         (B, S, H, W) visibility in [0, 1]; differentiable in ``vertices`` when ``mode='soft'``.
     """
@@ -190,7 +206,9 @@ def visibility(
     proj = project(vertices[:, None], sources[None, :, None, :], depth)  # (B, S, F, K, 2)
     scale = torch.tensor([1 / dx, 1 / dz], dtype=proj.dtype, device=proj.device)
     lines = edge_lines(proj * scale)
+    if facing is not None:
+        lines = (*lines[:4], lines[4] & facing)
     lines = tuple(t[:, :, None, None] for t in lines)  # broadcast over (H, W)
     u = (wall_x / dx).to(proj.dtype)[None, None, None, :]
     v = (wall_z / dz).to(proj.dtype)[None, None, :, None]
-    return 1 - shadow(lines, u, v, mode, width)
+    return 1 - shadow(lines, u, v, mode, width, groups=groups)
