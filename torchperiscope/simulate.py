@@ -115,14 +115,17 @@ def _lamp_visibility(shadows, lx, lz, ld, shape) -> torch.Tensor:
     xs, zs = wall.grid(lx.dtype, lx.device)  # pixel centres: x ascending, z descending
     span = (xs[-1] - xs[0], zs[0] - zs[-1])
     lamp = torch.stack([xs[0] + lx * span[0], wall.depth - ld * span[0], zs[-1] + lz * span[1]], -1)
-    V = occluder.vertices(check_pose(pose).to(lx.dtype))  # (B | 1, F, K, 3)
+    pose = check_pose(pose).to(lx.dtype)
+    V = occluder.vertices(pose)  # (B | 1, F, K, 3)
     B, L = lx.shape
     out = torch.ones(B, L, *shape, dtype=lx.dtype, device=lx.device)
     for b in range(B):
-        Vb = V[b if V.shape[0] > 1 else 0]
+        ib = b if V.shape[0] > 1 else 0
+        Vb = V[ib]
         for i in range(L):
             faces = (Vb[..., 1] > lamp[b, i, 1]).all(-1)  # wholly nearer the wall than the lamp
             if bool(faces.any()):
+                facing = occluder.facing(pose[ib : ib + 1], Vb[None], lamp[b, i][None])  # a closed mesh's
                 vis = visibility(
                     Vb[faces][None],
                     lamp[b, i][None],
@@ -132,6 +135,8 @@ def _lamp_visibility(shadows, lx, lz, ld, shape) -> torch.Tensor:
                     wall.pixel_size,
                     mode="soft",
                     width=0.05,
+                    groups=None if occluder.groups is None else occluder.groups[faces],
+                    facing=None if facing is None else facing[..., faces],
                 )
                 out[b, i] = vis[0, 0]
     return out
