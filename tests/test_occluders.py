@@ -187,3 +187,13 @@ def test_load_mesh_finds_surfaces_normals_and_warns_of_triangles(tmp_path):
     (tmp_path / "two.obj").write_text("v 0 0.5 0\nv 0.05 0.5 0\nv 0.05 0.5 0.05\nf 1 2 3\nf 3 2 1\n")
     with pytest.warns(UserWarning, match=r"two.obj: 2 of its faces stay triangles"):
         load_mesh(tmp_path / "two.obj")
+    # a concave hexagon (an L) that the reader fan-triangulates from a vertex that does not see it
+    # whole: overlapping triangles of opposite windings, the area of the full square
+    L = [(0.5, 0.3), (0.55, 0.3), (0.55, 0.325), (0.525, 0.325), (0.525, 0.35), (0.5, 0.35)]
+    order = [1, 2, 3, 4, 5, 0]  # from (0.55, 0.3), whose fan covers the full square
+    text = "".join(f"v {x} 0.57 {z}\n" for x, z in L) + "f " + " ".join(str(i + 1) for i in order) + "\n"
+    (tmp_path / "L.obj").write_text(text)
+    with pytest.warns(
+        UserWarning, match=r"L.obj: \d pair\(s\) of neighbouring faces lie folded onto each other"
+    ):
+        load_mesh(tmp_path / "L.obj")

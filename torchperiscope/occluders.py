@@ -382,6 +382,17 @@ def load_mesh(path: str | Path) -> Occluder:
     mesh.update_faces(mesh.nondegenerate_faces())
     if len(mesh.faces) == 0:
         raise PeriscopeError(f"occluder.mesh: every face of {path} is degenerate")
+    adj, n = mesh.face_adjacency, mesh.face_normals
+    folded = int(((n[adj[:, 0]] * n[adj[:, 1]]).sum(1) < -0.999).sum()) if len(adj) else 0
+    if folded:  # neighbours folded flat onto each other: they overlap
+        warnings.warn(
+            f"occluder.mesh: {path.name}: {folded} pair(s) of neighbouring faces lie folded onto each "
+            "other (opposite normals in one plane): a double-sided sheet, or a concave polygon that the "
+            "reader fan-triangulated into overlapping triangles (an L read as a square); the shape may "
+            "not be the one meant: give one side, and split concave faces into convex ones",
+            UserWarning,
+            stacklevel=2,
+        )
     polygons, owner = [], np.full(len(mesh.faces), -1)  # owner: each face's polygon
     areas = mesh.area_faces
     for facet in mesh.facets:
