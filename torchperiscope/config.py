@@ -26,6 +26,7 @@ import copy
 import dataclasses
 import difflib
 import math
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import MISSING, dataclass, field
 from pathlib import Path
@@ -35,6 +36,7 @@ import torch
 import yaml
 
 from torchperiscope._checks import PeriscopeError, check_positive, check_range
+from torchperiscope.occluders import PRESETS, from_name
 
 __all__ = [
     "MESH_PRESETS",
@@ -55,7 +57,7 @@ __all__ = [
     "apply_overrides",
 ]
 
-MESH_PRESETS = ("card", "card_with_bar", "chair")
+MESH_PRESETS = tuple(PRESETS)
 _BUILTIN = "builtin:"
 
 Parser = Callable[[Any, str], Any]
@@ -569,12 +571,6 @@ class Config(_Section):
         configured rotation (a mesh file's vertices are placed by the file, its origin the
         reference); warns when the occluder is larger than the room is deep (a mesh file in
         millimetres is read as metres)."""
-        import warnings
-
-        import torch
-
-        from .occluders import from_name
-
         occ = from_name(self.occluder.mesh, self.occluder.size)
         rot = list(self.occluder.rotation) if self.occluder.rotation else []
         V = occ.vertices(torch.tensor([[0.0, 0.0, 0.0, *rot]], dtype=torch.float64))

@@ -337,14 +337,16 @@ def chair(size: float = 0.075) -> Occluder:
 def from_name(name: str, size: float = 0.05) -> Occluder:
     """A preset by name (``card``, ``card_with_bar``, ``chair``; ``size`` metres) or a mesh file's
     path (:func:`load_mesh`; ``size`` unused)."""
-    presets = {"card": card, "card_with_bar": card_with_bar, "chair": chair}
-    if name in presets:
-        return presets[name](size)
+    if name in PRESETS:
+        return PRESETS[name](size)
     path = Path(name)
     if not path.is_file():
         raise PeriscopeError(f"occluder.mesh: no such file: {path}")
     st = path.stat()
     return _load_mesh_cached(str(path.resolve()), st.st_mtime_ns, st.st_size)
+
+
+PRESETS = {"card": card, "card_with_bar": card_with_bar, "chair": chair}  # name -> builder(size)
 
 
 @functools.lru_cache(maxsize=8)
@@ -417,7 +419,7 @@ def load_mesh(path: str | Path) -> Occluder:
         )
     owner[rest] = len(polygons) + np.arange(len(rest))
     polygons.extend(mesh.vertices[f] for f in mesh.faces[rest])
-    pairs = owner[mesh.face_adjacency] if len(mesh.face_adjacency) else np.zeros((0, 2), int)
+    pairs = owner[adj] if len(adj) else np.zeros((0, 2), int)
     pairs = pairs[pairs[:, 0] != pairs[:, 1]]  # edges shared between polygons
     groups = np.arange(len(polygons))  # surfaces: polygons joined by shared edges (union-find)
     for a, b in pairs:
