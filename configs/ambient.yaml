@@ -61,7 +61,7 @@ solver:
   background: 2                   # ambient model: degree of the smooth wall polynomial left free (2: a lit room)
 localize:
   grid: [7, 7, 7]                 # first grid over occluder.search
-  widths: [4.0, 1.5, 0.75]        # one annealed stage per soft width (model-wall pixels)
+  widths: [3.0, 1.5, 0.75]        # one annealed stage per soft width (model-wall pixels)
   scene_resolution: [16, 16]      # the cheap search model
   wall_resolution: [63, 63]       # a free background needs the finer wall (the 32^2 search ended 9-30 mm off)
   quadrature: 2

@@ -64,7 +64,7 @@ solver:
   background: 0                   # ambient model: degree of the smooth wall polynomial left free (0: a constant; 2 in a lit room)
 localize:
   grid: [7, 7, 7]                 # first grid over occluder.search
-  widths: [4.0, 1.5, 0.75]        # one annealed stage per soft width (model-wall pixels)
+  widths: [3.0, 1.5, 0.75]        # one annealed stage per soft width (model-wall pixels)
   scene_resolution: [16, 16]      # the cheap search model
   wall_resolution: [32, 32]       # one [rows, columns], or one per width: [[32, 32], [32, 32], [63, 63]]
   quadrature: 2

@@ -60,7 +60,7 @@ SETUPS = {
         [
             "occluder.search={x: [0.1, 0.6], y: [0.1, 0.6], z: [0.0, 0.3]}",
             "localize.grid=[9, 9, 9]",
-            "localize.widths=[4.0, 4.0, 1.5, 0.75]",
+            "localize.widths=[3.0, 3.0, 1.5, 0.75]",
         ],
     ),
     "12 cm box": ("paper_synthetic.yaml", []),

@@ -106,8 +106,8 @@ def test_chair_is_localized_and_refined_on_a_finer_simulation():
 def test_localize_finds_the_card_from_an_offset_box(photo):
     g, y = photo
     box = dict(x=[0.485, 0.545], y=[0.555, 0.615], z=[0.28, 0.34])  # centre 15, 15, 10 mm off the truth
-    res = localize(y, g, card(0.05), box, grid=(5, 5, 5), widths=(4.0, 1.5, 0.75))
-    assert _err_mm(res.position) < 10.0  # measured 8.1 mm with a 15 mm first grid on the 16^2 x 32^2 model
+    res = localize(y, g, card(0.05), box, grid=(5, 5, 5), widths=(3.0, 1.5, 0.75))
+    assert _err_mm(res.position) < 10.0  # measured 5.4 mm with a 15 mm first grid on the 16^2 x 32^2 model
     assert bool(res.reliable.all()) and float(res.contrast.min()) > 100
     assert res.score_map.shape == (1, 5, 5) and res.score_volume.shape == (1, 5, 5, 5)
     assert [len(a) for a in res.score_axes] == [5, 5, 5] and len(res.stages) == 3

@@ -157,7 +157,8 @@ def _dense_reference(g, occ, theta, mode, width, emitter, q=2):
     quad = grid_quadrature(g.scene, q)
     xs, zs = g.wall.grid()
     src = quad.points.reshape(-1, 3)  # (N S, 3)
-    vis = visibility(occ.vertices(theta), src, xs, zs, g.depth, g.wall.pixel_size, mode=mode, width=width)
+    V, pairs = occ.vertices(theta), occ.edge_pairs()
+    vis = visibility(V, src, xs, zs, g.depth, g.wall.pixel_size, mode=mode, width=width, pairs=pairs)
     D2 = g.depth**2
     dx2 = (xs[None, None, :] - src[:, 0, None, None]) ** 2  # (N S, 1, W)
     dz2 = (zs[None, :, None] - src[:, 2, None, None]) ** 2  # (N S, H, 1)
@@ -171,10 +172,10 @@ def _dense_reference(g, occ, theta, mode, width, emitter, q=2):
 def test_axis_parallel_edges_match_the_general_evaluation(mode, width, monkeypatch):
     """Translation poses evaluate the chair's axis-parallel shadow edges in 1-D (its rectangles as
     a product X(u) Z(v)): the same A and pose gradient as the general edge path (the same pose with
-    a zero rotation); a rotated pose takes the general path. Hard, and soft at a width whose pad
-    spans the wall, also equal the dense (unwindowed) visibility. (At small widths the window drops
-    the product-of-edges tails that a seat plate seen nearly edge-on casts along its edges' lines,
-    up to ~9 % of an entry at 0.4 px, so the dense sum is no reference there.)"""
+    a zero rotation); a rotated pose takes the general path. Both equal the dense (unwindowed)
+    visibility. (Before the seat's antiparallel edges were paired, a seat plate seen nearly edge-on
+    cast product-of-edges tails along its edges' lines, up to ~9 % of an entry at 0.4 px, that
+    the window dropped.)"""
     import torchperiscope.transport as tr
 
     seen = []
@@ -200,10 +201,9 @@ def test_axis_parallel_edges_match_the_general_evaluation(mode, width, monkeypat
     seen.clear()
     A = transport_matrix(g, chair(), rot, **kw)
     assert seen == [None]
-    if width > 1:
-        for pose_, A_ in ((p3.detach(), fast.detach()), (rot, A)):
-            dense = _dense_reference(g, chair(), pose_, mode, width, (1, 18))
-            torch.testing.assert_close(A_, dense, rtol=0, atol=1e-9 * scale)
+    for pose_, A_ in ((p3.detach(), fast.detach()), (rot, A)):
+        dense = _dense_reference(g, chair(), pose_, mode, width, (1, 18))
+        torch.testing.assert_close(A_, dense, rtol=0, atol=1e-9 * scale)
 
 
 @pytest.mark.parametrize(

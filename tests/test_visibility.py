@@ -144,6 +144,31 @@ def test_a_closed_mesh_shadows_as_its_surface_not_as_independent_faces(tmp_path)
     torch.testing.assert_close(hard[0], hard[1], rtol=0, atol=0)
 
 
+@pytest.mark.parametrize("rotation", [None, (0.0, 0.4, 0.0)])
+def test_a_bar_narrower_than_a_pixel_shadows_its_own_area(rotation):
+    """D11's 5.5 mm bar on a 40 mm wall pixel (its shadow 0.3 px wide), upright and rolled 0.4 rad
+    about y: with its antiparallel edges paired (``Occluder.edge_pairs``) the soft shadow's area
+    (sum of 1 - v, pixels) is within 2 % of the exact one (32 x 32 samples per pixel); as a product
+    of its four edge coverages it was 1.74 / 1.78 times too large (2.6 at 0.5 px: each sub-pixel
+    strip covering at least 1/4 of a pixel)."""
+    bar = from_polygons([[[0.0, 0.0, 0.0], [0.0055, 0.0, 0.0], [0.0055, 0.0, 0.2], [0.0, 0.0, 0.2]]])
+    assert bar.edge_pairs() == ((2, 3, 0, 1),)
+    p = [0.5, 0.57, 0.1] if rotation is None else [0.5, 0.57, 0.1, *rotation]
+    V = bar.vertices(torch.tensor([p], dtype=torch.float64))
+    S = torch.tensor([[0.25, 0.0, 0.2]], dtype=torch.float64)
+    d, n, W, H = 0.04, 32, 12, 16
+    xs = 0.46 + (torch.arange(W, dtype=torch.float64) + 0.5) * d
+    zs = 0.6 - (torch.arange(H, dtype=torch.float64) + 0.5) * d
+    fx = 0.46 + (torch.arange(W * n, dtype=torch.float64) + 0.5) * d / n
+    fz = 0.6 - (torch.arange(H * n, dtype=torch.float64) + 0.5) * d / n
+    exact = float((1 - visibility(V, S, fx, fz, 1.03, (d / n, d / n))).sum()) / n**2
+    assert 2.0 < exact < 3.0
+    kw = dict(mode="soft", width=0.25)  # the refinement's last width
+    paired = float((1 - visibility(V, S, xs, zs, 1.03, (d, d), pairs=bar.edge_pairs(), **kw)).sum())
+    product = float((1 - visibility(V, S, xs, zs, 1.03, (d, d), **kw)).sum())
+    assert abs(paired / exact - 1) < 0.02 and product / exact > 1.5
+
+
 def test_visibility_refuses_sources_and_wall_samples_it_cannot_use():
     """Sources on the wall's side of the occluder, NaN sources or wall samples, a 2-D wall axis and
     a zero pixel size are refused by name (before: all-lit answers, or a ZeroDivisionError)."""

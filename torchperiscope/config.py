@@ -463,7 +463,7 @@ class LocalizeConfig(_Section):
 
     grid: tuple[int, int, int] = _value((7, 7, 7), _tuple(_integer(1), 3, "[nx, ny, nz] (positive integers)"))
     widths: tuple[float, ...] = _value(
-        (4.0, 1.5, 0.75), _tuple(_positive, None, "a non-empty list of widths")
+        (3.0, 1.5, 0.75), _tuple(_positive, None, "a non-empty list of widths")
     )
     blur: tuple[float, ...] | None = _value(None, _optional(_tuple(_nonneg, None, "a list of blur sds")))
     scene_resolution: tuple = _value((16, 16), _resolution_or_list(_resolution, _resolutions))

@@ -943,7 +943,7 @@ class SearchStage:
 
 def default_stages(
     grid=(7, 7, 7),
-    widths=(4.0, 1.5, 0.75),
+    widths=(3.0, 1.5, 0.75),
     scene_resolution=(16, 16),
     wall_resolution=(32, 32),
     quadrature: int = 2,
@@ -953,8 +953,11 @@ def default_stages(
     ``scene_resolution`` x ``wall_resolution`` model (a (rows, cols) pair, or one pair per width:
     finer walls for the sharper stages). The first spans the box with ``grid``; its
     large blur widens the true pose's basin beyond the grid spacing (measured on the Table 1 photo:
-    with width 0.5 the grid point 8 mm from the truth scores below one 37 mm away, with width 4 it
-    wins). Each later stage is a 5 x 5 x 5 grid of half the spacing around the previous best,
+    with width 0.5 the grid point 8 mm from the truth scores below one 37 mm away, with width 3 it
+    wins). It blurs the model but not the photo, so too wide a width prefers poses nearer the scene,
+    whose larger shadows make up the blurred one's contrast: on that photo's 7^3 grid the best
+    point is 17 mm from the truth (the nearest grid point) at widths 2 and 3, the box's corner
+    (100 mm) at 4. Each later stage is a 5 x 5 x 5 grid of half the spacing around the previous best,
     sharper; the last one's maximum is interpolated. ``blur``: None, or one photo-and-model blur
     sd per width (:class:`SearchStage`)."""
     if not widths:
@@ -1085,7 +1088,7 @@ def localize(
     valid: torch.Tensor | None = None,
     stages: Sequence[SearchStage] | None = None,
     grid=(7, 7, 7),
-    widths=(4.0, 1.5, 0.75),
+    widths=(3.0, 1.5, 0.75),
     scene_resolution=(16, 16),
     wall_resolution=(32, 32),
     quadrature: int = 2,

@@ -112,6 +112,14 @@ class Occluder:
             for ru, rv in zip(u, v, strict=True)
         )
 
+    def edge_pairs(self) -> tuple[tuple[int | None, ...], ...]:
+        """Per polygon and edge (F x K), the opposite edge antiparallel to it in 3-D (a
+        parallelogram's or a trapezoid's parallel sides), or None. Soft visibility covers the
+        strip between such a pair by ``c_i + c_j - 1`` (exact when their shadows are parallel:
+        a sub-pixel bar casts its true shadow area) instead of ``c_i c_j`` (:func:`~torchperiscope.
+        visibility.shadow`'s ``pairs``). Rigid poses keep 3-D directions, so the pairing is static."""
+        return _edge_pairs(self)
+
     def vertices(self, pose: torch.Tensor) -> torch.Tensor:
         """World vertices (B, F, K, 3) for poses (B, 3) or (B, 6); differentiable in ``pose``."""
         pose = check_pose(pose)
@@ -155,6 +163,26 @@ class Occluder:
             verts.extend(V[f, :k])
             faces.extend([base, base + i, base + i + 1] for i in range(1, k - 1))
         return trimesh.Trimesh(np.asarray(verts), np.asarray(faces), process=False)
+
+
+@functools.lru_cache(maxsize=64)
+def _edge_pairs(occluder: Occluder) -> tuple[tuple[int | None, ...], ...]:
+    """:meth:`Occluder.edge_pairs`, from the local polygons (once per occluder)."""
+    P = occluder.polygons.to(torch.float64)
+    E = torch.roll(P, -1, dims=1) - P  # edge k: vertex k -> k + 1 (padding: zero length)
+    L = E.norm(dim=-1)
+    out = []
+    for f in range(P.shape[0]):
+        real = [k for k in range(P.shape[1]) if float(L[f, k]) > 1e-9 * float(L[f].max())]
+        row: list[int | None] = [None] * P.shape[1]
+        n = len(real)
+        for a in range(n):
+            for b in range(a + 2, n - (a == 0)):  # not neighbours around the polygon
+                i, j = real[a], real[b]
+                if float(E[f, i] @ E[f, j]) < -(1 - 1e-9) * float(L[f, i] * L[f, j]):
+                    row[i], row[j] = j, i
+        out.append(tuple(row))
+    return tuple(out)
 
 
 MAX_ANGLE = 1000.0  # rad: the largest rotation angle (axis-angle norm) that check_pose accepts

@@ -137,6 +137,9 @@ def _lamp_visibility(shadows, lx, lz, ld, shape) -> torch.Tensor:
                     width=0.05,
                     groups=None if occluder.groups is None else occluder.groups[faces],
                     facing=None if facing is None else facing[..., faces],
+                    pairs=tuple(
+                        q for q, keep in zip(occluder.edge_pairs(), faces.tolist(), strict=True) if keep
+                    ),
                 )
                 out[b, i] = vis[0, 0]
     return out

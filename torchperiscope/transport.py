@@ -175,10 +175,14 @@ def _rectangles(occluder: Occluder, V: torch.Tensor):
     return V[..., 0, 1], V[..., 0].amin(-1), V[..., 0].amax(-1), V[..., 2].amin(-1), V[..., 2].amax(-1)
 
 
-def _step(d: torch.Tensor, mode: str, width: float) -> torch.Tensor:
-    """Coverage of a half-line ``d >= 0`` (pixels): hard indicator at the pixel centre, or the soft
-    pixel-integrated edge of :func:`~torchperiscope.visibility.edge_coverage`."""
-    return (d >= 0).to(d.dtype) if mode == "hard" else edge_coverage(d, width)
+def _strip(a: torch.Tensor, b: torch.Tensor, mode: str, width: float) -> torch.Tensor:
+    """Coverage of the interval ``a >= 0, b >= 0`` between two parallel shadow edges (pixels): the
+    hard indicator at the pixel centre, or ``c(a) + c(b) - 1`` with the soft pixel-integrated edge
+    ``c`` of :func:`~torchperiscope.visibility.edge_coverage` (the strip's own coverage: a sub-pixel
+    bar covers its width, where ``c(a) c(b)`` would be at least 1/4)."""
+    if mode == "hard":
+        return ((a >= 0) & (b >= 0)).to(a.dtype)
+    return (edge_coverage(a, width) + edge_coverage(b, width) - 1).clamp(min=0)
 
 
 def _separable_factors(setup: _Setup, occluder, V, mode, width):
@@ -217,12 +221,8 @@ def _separable_factors(setup: _Setup, occluder, V, mode, width):
         ez1 = (sz + (z1 * m)[..., None, None]) / dzp
         u = (setup.xs / dxp)[None, None, :, None, None]  # (1, 1, W, 1, 1)
         v = (setup.zs / dzp)[None, None, :, None, None]
-        X = _step(u - ex0[:, :, None], mode, width) * _step(
-            ex1[:, :, None] - u, mode, width
-        )  # (B, F, W, w, qx)
-        Z = _step(v - ez0[:, :, None], mode, width) * _step(
-            ez1[:, :, None] - v, mode, width
-        )  # (B, F, H, h, qz)
+        X = _strip(u - ex0[:, :, None], ex1[:, :, None] - u, mode, width)  # (B, F, W, w, qx)
+        Z = _strip(v - ez0[:, :, None], ez1[:, :, None] - v, mode, width)  # (B, F, H, h, qz)
         F = X.shape[1]
         for k in range(1, F + 1):
             for sub in combinations(range(F), k):
@@ -271,8 +271,8 @@ def _shadow_general(
     With scenes ``f`` (B, C, N) it returns the shadowed part of the photos, (B, C, H, W), without
     holding the (B, N, H, W) tensor. ``axes``: the occluder's edge axes under a translation pose
     (:func:`_edge_axes`), so that axis-parallel shadow edges are evaluated in 1-D. ``surfaces``:
-    ``(occluder, pose)`` whose surface groups and outward normals the soft shadows use
-    (:class:`~torchperiscope.occluders.Occluder`)."""
+    ``(occluder, pose)`` whose surface groups, outward normals and antiparallel edge pairs the soft
+    shadows use (:class:`~torchperiscope.occluders.Occluder`)."""
     g = setup.geometry
     H, W = g.wall.resolution
     dzp, dxp = setup.pixel
@@ -336,16 +336,16 @@ def _window_contrib(setup, V, P, wts, ia, ja, Bh, Bw, mode, width, axes, surface
     ix = (ia[..., None] + torch.arange(Bw, device=V.device)).clamp(max=W - 1)  # (B, n, Bw)
     pz, px = setup.zs[iz], setup.xs[ix]
     proj = project(V[:, None, None], P[None, :, :, None], g.depth) * scale  # (B, n, S, F, K, 2)
-    lines, groups = edge_lines(proj), None
+    lines, groups, pairs = edge_lines(proj), None, None
     if surfaces is not None:
         occluder, pose = surfaces
-        facing, groups = occluder.facing(pose, V, P), occluder.groups  # facing: (B, n, S, F) or None
+        facing, groups, pairs = occluder.facing(pose, V, P), occluder.groups, occluder.edge_pairs()
         if facing is not None:
             lines = (*lines[:4], lines[4] & facing)
     lines = tuple(t[:, :, :, None, None] for t in lines)  # (B, n, S, 1, 1, F[, K])
     u = (px / dxp)[:, :, None, None, :]  # (B, n, 1, 1, Bw)
     v = (pz / dzp)[:, :, None, :, None]  # (B, n, 1, Bh, 1)
-    sh = shadow(lines, u, v, mode, width, axes, groups=groups)  # (B, n, S, Bh, Bw)
+    sh = shadow(lines, u, v, mode, width, axes, groups=groups, pairs=pairs)  # (B, n, S, Bh, Bw)
     k = _kernel(setup, P[None], px[:, :, None, None, :], pz[:, :, None, :, None])
     return torch.einsum("bnsyx,ns->bnyx", sh * k, wts)
 

@@ -9,7 +9,8 @@ height), so a soft width means the same on every axis.
 * soft: the shadow as a camera pixel records it. Each edge is a logistic step of scale ``width``
   (pixels; lens blur, penumbra of a finite source) integrated over the pixel's one-pixel footprint
   across the edge (:func:`edge_coverage`); a polygon covers ``p = prod_edges coverage(-d_e)``
-  (``d_e`` the signed distance to the edge's line, positive outside) and visibility is the union
+  (``d_e`` the signed distance to the edge's line, positive outside), a pair of antiparallel edges
+  counting as one strip factor ``c_i + c_j - 1`` (``shadow``'s ``pairs``), and visibility is the union
   over polygons, ``v = exp(sum_f log1p(-p_f))``. As ``width -> 0`` an axis-aligned edge tends to the
   exact pixel-area coverage ``clamp(1/2 - d, 0, 1)`` (the box integral is exact for axis-aligned
   edges and a one-pixel approximation for oblique ones). Degenerate projections (a source in a
@@ -94,7 +95,14 @@ def edge_coverage(s: torch.Tensor, width: float) -> torch.Tensor:
 
 
 def shadow(
-    lines, u: torch.Tensor, v: torch.Tensor, mode: str = "hard", width: float = 1.0, axes=None, groups=None
+    lines,
+    u: torch.Tensor,
+    v: torch.Tensor,
+    mode: str = "hard",
+    width: float = 1.0,
+    axes=None,
+    groups=None,
+    pairs=None,
 ) -> torch.Tensor:
     """Shadowed fraction ``1 - visibility`` at pixel-unit points (u, v).
 
@@ -111,6 +119,11 @@ def shadow(
     ``groups`` (optional, F surface ids, :class:`~torchperiscope.occluders.Occluder`): in soft mode
     the coverages of one surface's polygons add (clamped at 1) and surfaces combine as independent
     shadows, ``v = prod_g (1 - min(1, sum_{f in g} p_f))``; without, every polygon is its own.
+    ``pairs`` (optional, F x K partner indices, :meth:`~torchperiscope.occluders.Occluder.edge_pairs`):
+    antiparallel edges ``i, j`` of a polygon bound a strip whose soft coverage is
+    ``max(c_i + c_j - 1, 0)`` (exact for parallel shadow edges: the strip's own coverage, so a
+    sub-pixel bar shadows its area, where the product gives at least 1/4 per pixel); without, every
+    edge is its own factor. Hard mode is unchanged by it.
     Returns a tensor of the broadcast point shape, in [0, 1].
     """
     alpha, beta, gamma, edge_ok, face_ok = lines
@@ -130,14 +143,22 @@ def shadow(
         return torch.where(ok, edge_coverage(-d, width), torch.ones_like(d))
 
     covered, log_v = None, None
+    partner = pairs if pairs is not None else ((None,) * K,) * F
     surface = list(range(F)) if groups is None else [int(g) for g in groups]
     last = {g: f for f, g in enumerate(surface)}  # a surface's sum is folded in after its last polygon
     cover: dict[int, torch.Tensor] = {}  # soft: each open surface's summed coverage, negated
     for f in range(F):
         by_axis = {}  # axis -> product (soft) / conjunction (hard) of that axis' edges, in edge order
         for k in range(K):
+            j = partner[f][k]
+            if j is not None and j < k:
+                continue  # folded in with its partner
             axis = axes[f][k] if axes is not None else None
             t = edge(f, k, axis)
+            if j is not None:  # the strip between antiparallel edges: c_k + c_j - 1, not c_k c_j
+                axis = axis if axes is not None and axes[f][j] == axis else None
+                tj = edge(f, j, axes[f][j] if axes is not None else None)
+                t = t & tj if hard else (t + tj - 1).clamp(min=0)
             prev = by_axis.get(axis)
             by_axis[axis] = t if prev is None else (prev & t if hard else prev * t)
         parts = [by_axis[a] for a in ("u", "v", None) if a in by_axis]
@@ -175,6 +196,7 @@ def visibility(
     width: float = 1.0,
     groups=None,
     facing: torch.Tensor | None = None,
+    pairs=None,
 ) -> torch.Tensor:
     """Dense visibility of wall points from sources: 1 = lit, 0 = in the occluder's shadow.
 
@@ -185,7 +207,8 @@ def visibility(
         pixel_size: (dz, dx) wall pixel size in metres (the unit of ``width``).
         groups: optional (F,) surface ids (:func:`shadow`); facing: optional (B, S, F) bool, the
             polygons that shadow each source (a closed surface's front faces,
-            :meth:`~torchperiscope.occluders.Occluder.facing`).
+            :meth:`~torchperiscope.occluders.Occluder.facing`); pairs: optional antiparallel edge
+            pairs (:func:`shadow`, :meth:`~torchperiscope.occluders.Occluder.edge_pairs`).
     Returns:
         (B, S, H, W) visibility in [0, 1]; differentiable in ``vertices`` when ``mode='soft'``.
     """
@@ -211,4 +234,4 @@ def visibility(
     lines = tuple(t[:, :, None, None] for t in lines)  # broadcast over (H, W)
     u = (wall_x / dx).to(proj.dtype)[None, None, None, :]
     v = (wall_z / dz).to(proj.dtype)[None, None, :, None]
-    return 1 - shadow(lines, u, v, mode, width, groups=groups)
+    return 1 - shadow(lines, u, v, mode, width, groups=groups, pairs=pairs)
