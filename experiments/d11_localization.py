@@ -6,7 +6,7 @@ builtin truth, 8 x 8 sources per truth pixel, a 1008^2 wall binned to 126^2, 45 
 of the model) and runs ``localize`` + ``refine`` over the published search box with three search
 schedules: as shipped (sharp model shadows, the photo and the model blurred alike with sds
 ``[4, 4, 2, 1]`` model-wall pixels, ``localize.blur``), and with soft model shadows of widths
-``[1.5, 1.5, 0.75, 0.5]`` (the previous ``d11.yaml``) or ``[4, 4, 1.5, 0.75]`` (Table 1's card)
+``[1.5, 1.5, 0.75, 0.5]`` (the previous ``d11.yaml``) or ``[3, 3, 1.5, 0.75]`` (Table 1's card)
 and the photo left sharp: a blurred model is not the binned photo, and with the LCD's strong
 vertical falloff or a smooth scene that prefers poses centimetres away.
 
@@ -34,7 +34,7 @@ CASES = {  # name: extra overrides
 SCHEDULES = {
     "shipped: blur [4, 4, 2, 1], widths 0.25": [],
     "soft widths [1.5, 1.5, 0.75, 0.5]": ["localize.blur=null", "localize.widths=[1.5, 1.5, 0.75, 0.5]"],
-    "Table 1's soft widths [4, 4, 1.5, 0.75]": ["localize.blur=null", "localize.widths=[4, 4, 1.5, 0.75]"],
+    "Table 1's soft widths [3, 3, 1.5, 0.75]": ["localize.blur=null", "localize.widths=[3, 3, 1.5, 0.75]"],
 }
 
 

@@ -197,3 +197,11 @@ def test_load_mesh_finds_surfaces_normals_and_warns_of_triangles(tmp_path):
         UserWarning, match=r"L.obj: \d pair\(s\) of neighbouring faces lie folded onto each other"
     ):
         load_mesh(tmp_path / "L.obj")
+    # a cylinder (a 0.02 m rod, 32 sections): its caps merge into 32-gons, whose outline the soft
+    # coverage under-shadows (test_visibility.py): warned; its sides are 32 quads
+    trimesh.creation.cylinder(radius=0.01, height=0.1, sections=32).apply_translation((0.5, 0.5, 0.3)).export(
+        tmp_path / "rod.stl"
+    )
+    with pytest.warns(UserWarning, match=r"rod.stl: 2 of its polygons have more than 8 sides"):
+        rod = load_mesh(tmp_path / "rod.stl")
+    assert sorted(int(v) for v in rod.valid.sum(1)) == [4] * 32 + [32, 32]

@@ -169,6 +169,35 @@ def test_a_bar_narrower_than_a_pixel_shadows_its_own_area(rotation):
     assert abs(paired / exact - 1) < 0.02 and product / exact > 1.5
 
 
+def test_a_many_sided_polygon_is_under_shadowed_along_its_outline():
+    """The known limit that load_mesh warns of: a regular 32-gon of 3 px radius, its soft coverage
+    the product of 32 edge coverages (width 0.25 px), shadows 66 % of its area (exact: 32 x 32
+    samples per pixel); an 8-gon 91 %. Near the outline several nearly parallel edges each
+    cover less than 1, and their product counts that shortfall many times over."""
+    import math
+
+    src = torch.zeros(1, 3, dtype=torch.float64)
+    xs = (torch.arange(-6, 7, dtype=torch.float64)) * 0.1
+    n = 32
+    fine = (torch.arange(13 * n, dtype=torch.float64) + 0.5) * 0.1 / n - 0.65
+    got = []
+    for sides in (32, 8):
+        ring = [
+            [
+                0.03 + 0.3 * math.cos(0.1 + 2 * math.pi * k / sides),
+                0.5,
+                0.02 + 0.3 * math.sin(0.1 + 2 * math.pi * k / sides),
+            ]
+            for k in range(sides)
+        ]
+        occ = from_polygons([[[x / 2, y, z / 2] for x, y, z in ring]])  # y = 0.5 doubles it on the wall
+        V = occ.vertices(torch.zeros(1, 3, dtype=torch.float64))
+        exact = float((1 - visibility(V, src, fine, fine.flip(0), D, (0.1 / n, 0.1 / n))).sum()) / n**2
+        soft = visibility(V, src, xs, xs.flip(0), D, PIX, mode="soft", width=0.25, pairs=occ.edge_pairs())
+        got.append(float((1 - soft).sum()) / exact)
+    assert 0.6 < got[0] < 0.72 and 0.86 < got[1] < 0.95, got  # measured
+
+
 def test_visibility_refuses_sources_and_wall_samples_it_cannot_use():
     """Sources on the wall's side of the occluder, NaN sources or wall samples, a 2-D wall axis and
     a zero pixel size are refused by name (before: all-lit answers, or a ZeroDivisionError)."""

@@ -185,6 +185,7 @@ def _edge_pairs(occluder: Occluder) -> tuple[tuple[int | None, ...], ...]:
     return tuple(out)
 
 
+MANY_SIDES = 8  # load_mesh warns of polygons with more sides (soft coverage under-shadows their outline)
 MAX_ANGLE = 1000.0  # rad: the largest rotation angle (axis-angle norm) that check_pose accepts
 
 
@@ -394,7 +395,10 @@ def load_mesh(path: str | Path) -> Occluder:
     its faces as independent shadows) and 0.017 for a card. Warns when triangles are left unmerged:
     a polygon's soft coverage is the product of its edges' coverages, poor near a triangle's acute
     corners and for faces smaller than a wall pixel (a card as two triangles: 0.23; a 320-face
-    sphere: 0.64); hard visibility, which the reconstruction and the simulation use, is exact.
+    sphere: 0.64), and when a polygon has more than ``MANY_SIDES`` sides: along an outline of many
+    short edges the product under-shadows a band about half a pixel wide (a regular 32-gon of
+    3 px radius: 34 % of its area at width 0.25 px; an 8-gon: 9 %). Hard visibility, which the
+    reconstruction and the simulation use, is exact.
     """
     import trimesh
 
@@ -435,6 +439,17 @@ def load_mesh(path: str | Path) -> Occluder:
         if ok and abs(hull[1] - areas[facet].sum()) <= 1e-9 * max(hull[1], 1e-300):
             owner[facet] = len(polygons)
             polygons.append(pts[hull[0]])
+    many = sum(len(p) > MANY_SIDES for p in polygons)
+    if many:
+        warnings.warn(
+            f"occluder.mesh: {path.name}: {many} of its polygons have more than {MANY_SIDES} sides (a "
+            "disc, a cylinder's cap): soft visibility, used to localize and refine, takes a polygon's "
+            "coverage as the product of its edges' coverages, and along an outline of many short edges "
+            "that under-shadows a band about half a wall pixel wide (a 32-gon of 3 pixels radius loses "
+            "34 % of its shadow at 0.25 px, an 8-gon 9 %); hard visibility, used to reconstruct, is exact",
+            UserWarning,
+            stacklevel=2,
+        )
     rest = np.flatnonzero(owner < 0)
     if len(rest):
         warnings.warn(
