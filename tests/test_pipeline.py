@@ -532,7 +532,7 @@ def test_vignetting_is_divided_out_by_a_flat_frame_or_fitted_as_a_wall_gain(tmp_
     degree-2 wall gain (``pipeline.with_gain``: ``refine.max_step`` 0.04), which bounds the damage
     (45 mm, the estimate on the search box's far face in y: without the falloff's information this
     coarse model's depth is biased; 24 mm with the product-of-edges coverage and a first search
-    width of 4 px, before 2026-12-17's strip coverage) and whose fit sees the falloff (the scene
+    width of 4 px, before 2026-12-18's strip coverage) and whose fit sees the falloff (the scene
     takes part of it: 0.66 for 0.76 here)."""
     from torchperiscope.simulate import vignetting
 
