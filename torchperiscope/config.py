@@ -36,6 +36,7 @@ import torch
 import yaml
 
 from torchperiscope._checks import PeriscopeError, check_positive, check_range
+from torchperiscope.localization import SEARCH_WIDTHS
 from torchperiscope.occluders import PRESETS, from_name
 
 __all__ = [
@@ -462,9 +463,7 @@ class LocalizeConfig(_Section):
     estimate with a gain of more than 3 %, run again with that gain (:func:`torchperiscope.pipeline.run`)."""
 
     grid: tuple[int, int, int] = _value((7, 7, 7), _tuple(_integer(1), 3, "[nx, ny, nz] (positive integers)"))
-    widths: tuple[float, ...] = _value(
-        (3.0, 1.5, 0.75), _tuple(_positive, None, "a non-empty list of widths")
-    )
+    widths: tuple[float, ...] = _value(SEARCH_WIDTHS, _tuple(_positive, None, "a non-empty list of widths"))
     blur: tuple[float, ...] | None = _value(None, _optional(_tuple(_nonneg, None, "a list of blur sds")))
     scene_resolution: tuple = _value((16, 16), _resolution_or_list(_resolution, _resolutions))
     wall_resolution: tuple = _value((32, 32), _resolution_or_list(_wall_resolution, _wall_resolutions))

@@ -941,9 +941,12 @@ class SearchStage:
         check_positive(self.blur, "blur", strict=False)
 
 
+SEARCH_WIDTHS = (3.0, 1.5, 0.75)  # the default search's soft widths (model wall pixels), annealed
+
+
 def default_stages(
     grid=(7, 7, 7),
-    widths=(3.0, 1.5, 0.75),
+    widths=SEARCH_WIDTHS,
     scene_resolution=(16, 16),
     wall_resolution=(32, 32),
     quadrature: int = 2,
@@ -1088,7 +1091,7 @@ def localize(
     valid: torch.Tensor | None = None,
     stages: Sequence[SearchStage] | None = None,
     grid=(7, 7, 7),
-    widths=(3.0, 1.5, 0.75),
+    widths=SEARCH_WIDTHS,
     scene_resolution=(16, 16),
     wall_resolution=(32, 32),
     quadrature: int = 2,

@@ -39,7 +39,7 @@ from ._checks import PeriscopeError, check_batch, check_dtype, check_finite, che
 from .geometry import Geometry, Quadrature, grid_quadrature
 from .occluders import Occluder, check_pose
 from .operators import Dense, KroneckerSum, LinearOperator
-from .visibility import check_between, edge_coverage, edge_lines, project, shadow
+from .visibility import check_between, edge_coverage, edge_lines, project, shadow, strip_coverage
 
 __all__ = [
     "transport_matrix",
@@ -177,12 +177,11 @@ def _rectangles(occluder: Occluder, V: torch.Tensor):
 
 def _strip(a: torch.Tensor, b: torch.Tensor, mode: str, width: float) -> torch.Tensor:
     """Coverage of the interval ``a >= 0, b >= 0`` between two parallel shadow edges (pixels): the
-    hard indicator at the pixel centre, or ``c(a) + c(b) - 1`` with the soft pixel-integrated edge
-    ``c`` of :func:`~torchperiscope.visibility.edge_coverage` (the strip's own coverage: a sub-pixel
-    bar covers its width, where ``c(a) c(b)`` would be at least 1/4)."""
+    hard indicator at the pixel centre, or :func:`~torchperiscope.visibility.strip_coverage` of the
+    soft pixel-integrated edges."""
     if mode == "hard":
         return ((a >= 0) & (b >= 0)).to(a.dtype)
-    return (edge_coverage(a, width) + edge_coverage(b, width) - 1).clamp(min=0)
+    return strip_coverage(edge_coverage(a, width), edge_coverage(b, width))
 
 
 def _separable_factors(setup: _Setup, occluder, V, mode, width):

@@ -24,7 +24,15 @@ import torch
 
 from ._checks import PeriscopeError, check_finite, check_positive, check_shape
 
-__all__ = ["project", "edge_lines", "edge_coverage", "shadow", "visibility", "check_between"]
+__all__ = [
+    "project",
+    "edge_lines",
+    "edge_coverage",
+    "strip_coverage",
+    "shadow",
+    "visibility",
+    "check_between",
+]
 
 
 def check_between(vertices: torch.Tensor, depth: float, name: str = "occluder") -> None:
@@ -94,6 +102,13 @@ def edge_coverage(s: torch.Tensor, width: float) -> torch.Tensor:
     return torch.where(s < 0, c, 1 - c)
 
 
+def strip_coverage(c_i: torch.Tensor, c_j: torch.Tensor) -> torch.Tensor:
+    """Soft coverage of the strip between two antiparallel edges from their coverages
+    (:func:`edge_coverage`): ``max(c_i + c_j - 1, 0)``, exact for parallel edges (a sub-pixel strip
+    covers its width), where the product ``c_i c_j`` gives at least 1/4."""
+    return (c_i + c_j - 1).clamp(min=0)
+
+
 def shadow(
     lines,
     u: torch.Tensor,
@@ -158,7 +173,7 @@ def shadow(
             if j is not None:  # the strip between antiparallel edges: c_k + c_j - 1, not c_k c_j
                 axis = axis if axes is not None and axes[f][j] == axis else None
                 tj = edge(f, j, axes[f][j] if axes is not None else None)
-                t = t & tj if hard else (t + tj - 1).clamp(min=0)
+                t = t & tj if hard else strip_coverage(t, tj)
             prev = by_axis.get(axis)
             by_axis[axis] = t if prev is None else (prev & t if hard else prev * t)
         parts = [by_axis[a] for a in ("u", "v", None) if a in by_axis]
