@@ -164,10 +164,10 @@ def test_load_mesh_keeps_the_triangles_of_a_slightly_bent_quad(tmp_path):
     assert load_mesh(tmp_path / "bent.obj").n_faces == 2
 
 
-def test_load_mesh_finds_surfaces_normals_and_warns_of_triangles(tmp_path):
+def test_load_mesh_finds_surfaces_normals_and_warns_of_folds(tmp_path):
     """A closed box: one surface of six quads with outward normals (each points away from the
-    centre), no warning; an open card: no normals; a card left as two triangles of opposite
-    sides (not merged): warned."""
+    centre), no warning; an open card: no normals; a card as two triangles of opposite sides (a
+    double-sided sheet) and a fan-triangulated concave L: warned; a cylinder: no warning."""
     import trimesh
 
     trimesh.creation.box(extents=(0.05, 0.01, 0.05)).apply_translation((0.5, 0.5, 0.3)).export(
@@ -185,8 +185,8 @@ def test_load_mesh_finds_surfaces_normals_and_warns_of_triangles(tmp_path):
     (tmp_path / "card.obj").write_text("v 0 0.5 0\nv 0.05 0.5 0\nv 0.05 0.5 0.05\nv 0 0.5 0.05\nf 1 2 3 4\n")
     assert load_mesh(tmp_path / "card.obj").normals is None
     (tmp_path / "two.obj").write_text("v 0 0.5 0\nv 0.05 0.5 0\nv 0.05 0.5 0.05\nf 1 2 3\nf 3 2 1\n")
-    with pytest.warns(UserWarning, match=r"two.obj: 2 of its faces stay triangles"):
-        load_mesh(tmp_path / "two.obj")
+    with pytest.warns(UserWarning, match=r"two.obj: \d pair\(s\) of neighbouring faces lie folded"):
+        assert load_mesh(tmp_path / "two.obj").n_faces == 2
     # a concave hexagon (an L) that the reader fan-triangulates from a vertex that does not see it
     # whole: overlapping triangles of opposite windings, the area of the full square
     L = [(0.5, 0.3), (0.55, 0.3), (0.55, 0.325), (0.525, 0.325), (0.525, 0.35), (0.5, 0.35)]
@@ -197,11 +197,16 @@ def test_load_mesh_finds_surfaces_normals_and_warns_of_triangles(tmp_path):
         UserWarning, match=r"L.obj: \d pair\(s\) of neighbouring faces lie folded onto each other"
     ):
         load_mesh(tmp_path / "L.obj")
-    # a cylinder (a 0.02 m rod, 32 sections): its caps merge into 32-gons, whose outline the soft
-    # coverage under-shadows (test_visibility.py): warned; its sides are 32 quads
+    # a cylinder (a 0.02 m rod, 32 sections): its caps merge into 32-gons (covered exactly by the
+    # box kernel: test_visibility.py), its sides into 32 quads; nothing to warn of
     trimesh.creation.cylinder(radius=0.01, height=0.1, sections=32).apply_translation((0.5, 0.5, 0.3)).export(
         tmp_path / "rod.stl"
     )
-    with pytest.warns(UserWarning, match=r"rod.stl: 2 of its polygons have more than 8 sides"):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
         rod = load_mesh(tmp_path / "rod.stl")
+    # an 80-face icosphere: 240 edges of triangles, each evaluated at every shadow pixel: warned
+    trimesh.creation.icosphere(1, 0.03).apply_translation((0.5, 0.5, 0.3)).export(tmp_path / "ico.stl")
+    with pytest.warns(UserWarning, match=r"ico.stl: 240 edges of polygons that are not parallelograms"):
+        load_mesh(tmp_path / "ico.stl")
     assert sorted(int(v) for v in rod.valid.sum(1)) == [4] * 32 + [32, 32]

@@ -157,8 +157,10 @@ def _dense_reference(g, occ, theta, mode, width, emitter, q=2):
     quad = grid_quadrature(g.scene, q)
     xs, zs = g.wall.grid()
     src = quad.points.reshape(-1, 3)  # (N S, 3)
-    V, pairs = occ.vertices(theta), occ.edge_pairs()
-    vis = visibility(V, src, xs, zs, g.depth, g.wall.pixel_size, mode=mode, width=width, pairs=pairs)
+    V = occ.vertices(theta)
+    facing = occ.facing(theta, V, src)
+    surface = dict(groups=occ.groups, facing=facing, pairs=occ.edge_pairs(), sides=occ.sides())
+    vis = visibility(V, src, xs, zs, g.depth, g.wall.pixel_size, mode=mode, width=width, **surface)
     D2 = g.depth**2
     dx2 = (xs[None, None, :] - src[:, 0, None, None]) ** 2  # (N S, 1, W)
     dz2 = (zs[None, :, None] - src[:, 2, None, None]) ** 2  # (N S, H, 1)
@@ -206,6 +208,26 @@ def test_axis_parallel_edges_match_the_general_evaluation(mode, width, monkeypat
         torch.testing.assert_close(A_, dense, rtol=0, atol=1e-9 * scale)
 
 
+def test_a_triangulated_mesh_takes_the_box_kernel_in_the_transport(tmp_path):
+    """A closed icosphere (20 triangles: the box kernel, one surface, back faces culled), moved and
+    rotated: the windowed general path equals the dense visibility of every source at every pixel,
+    soft at 0.4 and 3 px and hard."""
+    import trimesh
+
+    trimesh.creation.icosphere(0, 0.06).export(tmp_path / "ico.stl")
+    occ = load_mesh(tmp_path / "ico.stl")
+    assert occ.n_faces == 20 and occ.normals is not None and len(set(occ.groups.tolist())) == 1
+    scene = ScenePlane((0.021, 0.429), (0.136, 0.4445), (3, 4))
+    g = Geometry(scene, Wall(1.03, (0.543, 0.944), (0.064, 0.465), (13, 11)))
+    theta = torch.tensor([[0.47, 0.55, 0.2, 0.3, -0.2, 0.1]], dtype=torch.float64)
+    for mode, width in (("soft", 0.4), ("soft", 3.0), ("hard", 1.0)):
+        A = transport_matrix(g, occ, theta, quadrature=2, visibility=mode, width=width)
+        dense = _dense_reference(g, occ, theta, mode, width, (0, 0))
+        scale = float(dense.abs().max())
+        torch.testing.assert_close(A, dense, rtol=0, atol=1e-9 * scale)
+        assert float((A - transport_matrix(g, None, None, quadrature=2)).abs().max()) > 0.02 * scale
+
+
 @pytest.mark.parametrize(
     "occ,p",
     [
@@ -213,14 +235,17 @@ def test_axis_parallel_edges_match_the_general_evaluation(mode, width, monkeypat
         (chair(0.06), [0.47, 0.55, 0.2]),  # the 1-D (axis-parallel) edges
         (chair(0.06), [0.47, 0.55, 0.2, 0.05, -0.1, 0.2]),
         ("box", [0.47, 0.55, 0.2, 0.05, -0.1, 0.2]),  # one surface, back faces culled
+        ("ico", [0.47, 0.55, 0.2, 0.05, -0.1, 0.2]),  # triangles: the box kernel
     ],
 )
 def test_gradcheck_soft_transport(occ, p, tmp_path):
-    if occ == "box":
+    if occ in ("box", "ico"):
         import trimesh
 
-        trimesh.creation.box(extents=(0.04, 0.02, 0.04)).export(tmp_path / "box.stl")
-        occ = load_mesh(tmp_path / "box.stl")
+        ico = trimesh.creation.icosphere(0, 0.02)
+        mesh = trimesh.creation.box(extents=(0.04, 0.02, 0.04)) if occ == "box" else ico
+        mesh.export(tmp_path / "m.stl")
+        occ = load_mesh(tmp_path / "m.stl")
         assert occ.normals is not None
     g = d11((3, 2), (5, 4))
     theta = torch.tensor([p], dtype=torch.float64, requires_grad=True)

@@ -8,7 +8,7 @@ from torchperiscope._checks import PeriscopeError
 from torchperiscope.analysis import cfov_mask
 from torchperiscope.occluders import card, from_polygons, load_mesh
 from torchperiscope.transport import transport_matrix
-from torchperiscope.visibility import check_between, edge_coverage, visibility
+from torchperiscope.visibility import box_side, check_between, edge_coverage, project, visibility
 
 D = 1.0
 XS = torch.linspace(0.05, 0.95, 10, dtype=torch.float64)  # pixel pitch 0.1
@@ -144,58 +144,110 @@ def test_a_closed_mesh_shadows_as_its_surface_not_as_independent_faces(tmp_path)
     torch.testing.assert_close(hard[0], hard[1], rtol=0, atol=0)
 
 
+def _shoelace(V, S, pitch, depth):
+    """Area (pixels) of the one polygon V (1, 1, K, 3)'s shadow from source S (1, 3) on the wall."""
+    P = project(V[0, 0], S[0], depth) / pitch
+    return float(0.5 * (P[:, 0] * P.roll(-1, 0)[:, 1] - P.roll(-1, 0)[:, 0] * P[:, 1]).sum().abs())
+
+
 @pytest.mark.parametrize("rotation", [None, (0.0, 0.4, 0.0)])
 def test_a_bar_narrower_than_a_pixel_shadows_its_own_area(rotation):
-    """D11's 5.5 mm bar on a 40 mm wall pixel (its shadow 0.3 px wide), upright and rolled 0.4 rad
-    about y: with its antiparallel edges paired (``Occluder.edge_pairs``) the soft shadow's area
-    (sum of 1 - v, pixels) is within 2 % of the exact one (32 x 32 samples per pixel); as a product
-    of its four edge coverages it was 1.74 / 1.78 times too large (2.6 at 0.5 px: each sub-pixel
-    strip covering at least 1/4 of a pixel)."""
+    """D11's 5.5 mm bar on a 40 mm wall pixel (its shadow 0.25 px wide), upright and rolled 0.4 rad
+    about y, at four sub-pixel offsets: the soft shadow's area (sum of 1 - v, pixels) against the
+    projected polygon's (shoelace). As a parallelogram (``Occluder.edge_pairs``: two strips) within
+    0.1 %; as a general polygon (box kernel, Green's theorem) to 1e-9, the box being a partition of
+    unity on the pixel grid. (Until 2026-12-17, as a product of its four edge coverages, 1.74 / 1.78
+    times too large: each sub-pixel strip covered at least 1/4 of a pixel.)"""
     bar = from_polygons([[[0.0, 0.0, 0.0], [0.0055, 0.0, 0.0], [0.0055, 0.0, 0.2], [0.0, 0.0, 0.2]]])
     assert bar.edge_pairs() == ((2, 3, 0, 1),)
-    p = [0.5, 0.57, 0.1] if rotation is None else [0.5, 0.57, 0.1, *rotation]
-    V = bar.vertices(torch.tensor([p], dtype=torch.float64))
+    d, W, H = 0.04, 24, 30  # the shadow and every tail inside
+    xs = 0.22 + (torch.arange(W, dtype=torch.float64) + 0.5) * d
+    zs = 0.88 - (torch.arange(H, dtype=torch.float64) + 0.5) * d
     S = torch.tensor([[0.25, 0.0, 0.2]], dtype=torch.float64)
-    d, n, W, H = 0.04, 32, 12, 16
-    xs = 0.46 + (torch.arange(W, dtype=torch.float64) + 0.5) * d
-    zs = 0.6 - (torch.arange(H, dtype=torch.float64) + 0.5) * d
-    fx = 0.46 + (torch.arange(W * n, dtype=torch.float64) + 0.5) * d / n
-    fz = 0.6 - (torch.arange(H * n, dtype=torch.float64) + 0.5) * d / n
-    exact = float((1 - visibility(V, S, fx, fz, 1.03, (d / n, d / n))).sum()) / n**2
-    assert 2.0 < exact < 3.0
-    kw = dict(mode="soft", width=0.25)  # the refinement's last width
-    paired = float((1 - visibility(V, S, xs, zs, 1.03, (d, d), pairs=bar.edge_pairs(), **kw)).sum())
-    product = float((1 - visibility(V, S, xs, zs, 1.03, (d, d), **kw)).sum())
-    assert abs(paired / exact - 1) < 0.02 and product / exact > 1.5
+    for dx in (0.0, 0.007, 0.013, 0.031):
+        p = [0.5 + dx, 0.57, 0.1] if rotation is None else [0.5 + dx, 0.57, 0.1, *rotation]
+        V = bar.vertices(torch.tensor([p], dtype=torch.float64))
+        exact = _shoelace(V, S, d, 1.03)
+        assert 2.2 < exact < 2.3
+        for width in (0.25, 1.0):  # the refinement's last width; a coarser one
+            kw = dict(mode="soft", width=width)
+            paired = float((1 - visibility(V, S, xs, zs, 1.03, (d, d), pairs=bar.edge_pairs(), **kw)).sum())
+            box = float((1 - visibility(V, S, xs, zs, 1.03, (d, d), **kw)).sum())
+            assert abs(paired / exact - 1) < 1e-3 and abs(box / exact - 1) < 1e-9, (paired, box, exact)
 
 
-def test_a_many_sided_polygon_is_under_shadowed_along_its_outline():
-    """The known limit that load_mesh warns of: a regular 32-gon of 3 px radius, its soft coverage
-    the product of 32 edge coverages (width 0.25 px), shadows 66 % of its area (exact: 32 x 32
-    samples per pixel); an 8-gon 91 %. Near the outline several nearly parallel edges each
-    cover less than 1, and their product counts that shortfall many times over."""
+def _box_reference(V, S, xs, zs, side, n=16):
+    """Soft shadow under the square box kernel of ``side`` wall pixels (pitch 0.1): the exact hard
+    shadow on n x n samples per pixel, averaged over each pixel's box."""
+    pitch = 0.1
+    off = (torch.arange(side * n, dtype=torch.float64) + 0.5) / n * pitch - side * pitch / 2
+    fx = (xs[:, None] + off).flatten()
+    fz = (zs[:, None] - off).flatten()
+    sh = 1 - visibility(V, S, fx, fz, D, (pitch / n, pitch / n))[0, 0]
+    return sh.reshape(len(zs), side * n, len(xs), side * n).mean((1, 3))
+
+
+def test_general_polygons_are_covered_exactly_by_the_box_kernel():
+    """Polygons that are not parallelograms (a regular 32-gon of 3 px radius and of 1.2 px, an
+    8-gon, a thin and a sub-pixel triangle, a trapezoid) are covered by the box kernel exactly:
+    per pixel within 0.006 of the supersampled box (16 x 16 samples per pixel, its own error), and
+    their summed coverage is the shadow's area to 1e-9. (Until 2026-12-18 their coverage was the
+    product of edge coverages: the 32-gon of 3 px radius shadowed 66 % of its area at width 0.25 px,
+    the 8-gon 91 %.)"""
     import math
 
     src = torch.zeros(1, 3, dtype=torch.float64)
-    xs = (torch.arange(-6, 7, dtype=torch.float64)) * 0.1
-    n = 32
-    fine = (torch.arange(13 * n, dtype=torch.float64) + 0.5) * 0.1 / n - 0.65
-    got = []
-    for sides in (32, 8):
-        ring = [
-            [
-                0.03 + 0.3 * math.cos(0.1 + 2 * math.pi * k / sides),
-                0.5,
-                0.02 + 0.3 * math.sin(0.1 + 2 * math.pi * k / sides),
-            ]
-            for k in range(sides)
+    xs = (torch.arange(-7, 8, dtype=torch.float64)) * 0.1
+    zs = xs.flip(0)
+
+    def ring(k, r):
+        return [
+            [0.03 + r * math.cos(0.1 + 2 * math.pi * i / k), 0.02 + r * math.sin(0.1 + 2 * math.pi * i / k)]
+            for i in range(k)
         ]
-        occ = from_polygons([[[x / 2, y, z / 2] for x, y, z in ring]])  # y = 0.5 doubles it on the wall
+
+    shapes = {
+        "32-gon, 3 px": ring(32, 0.3),
+        "32-gon, 1.2 px": ring(32, 0.12),
+        "8-gon": ring(8, 0.25),
+        "thin triangle": [[-0.4, -0.3], [0.45, -0.17], [-0.35, -0.21]],
+        "small triangle": [[0.0, 0.0], [0.06, 0.01], [0.02, 0.07]],
+        "trapezoid": [[-0.3, -0.2], [0.35, -0.2], [0.2, 0.25], [-0.1, 0.25]],
+    }
+    for name, xz in shapes.items():
+        occ = from_polygons([[[x / 2, 0.5, z / 2] for x, z in xz]])  # y = 0.5 doubles it on the wall
         V = occ.vertices(torch.zeros(1, 3, dtype=torch.float64))
-        exact = float((1 - visibility(V, src, fine, fine.flip(0), D, (0.1 / n, 0.1 / n))).sum()) / n**2
-        soft = visibility(V, src, xs, xs.flip(0), D, PIX, mode="soft", width=0.25, pairs=occ.edge_pairs())
-        got.append(float((1 - soft).sum()) / exact)
-    assert 0.6 < got[0] < 0.72 and 0.86 < got[1] < 0.95, got  # measured
+        exact = _shoelace(V, src, 0.1, D)
+        for width, side in ((0.25, 2), (0.5, 3)):
+            assert box_side(width) == side
+            kw = dict(mode="soft", width=width, pairs=occ.edge_pairs())
+            soft = 1 - visibility(V, src, xs, zs, D, PIX, **kw)[0, 0]
+            ref = _box_reference(V, src, xs, zs, side)
+            assert float((soft - ref).abs().max()) < 0.006, (name, width)
+            assert abs(float(soft.sum()) / exact - 1) < 1e-9, (name, width)
+
+
+def test_the_box_kernel_coverage_sums_over_a_surface_and_has_true_gradients():
+    """A card cut into two triangles of one surface (``groups``) covers exactly what the card does
+    as one general polygon (the shared diagonal's terms cancel), and the coverage's gradient in
+    the vertices matches central differences (gradcheck, at a generic pose: it is piecewise
+    smooth)."""
+    verts = [[0.2, 0.5, 0.2], [0.4, 0.5, 0.2], [0.4, 0.5, 0.4], [0.2, 0.5, 0.4]]
+    src = torch.tensor([[0.013, 0.0, 0.021]], dtype=torch.float64)
+    zero = torch.zeros(1, 3, dtype=torch.float64)
+    one = from_polygons([verts]).vertices(zero)
+    two = from_polygons([verts[:3], [verts[0], verts[2], verts[3]]]).vertices(zero)
+    for width in (0.05, 0.7):
+        a = _vis(one, src, mode="soft", width=width)
+        b = _vis(two, src, mode="soft", width=width, groups=[0, 0])
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    tri = torch.tensor([[[[0.21, 0.5, 0.23], [0.43, 0.52, 0.26], [0.27, 0.48, 0.41]]]], dtype=torch.float64)
+    xs, zs = XS[3:8], ZS[2:7]
+
+    def f(V):
+        return visibility(V, src, xs, zs, D, PIX, mode="soft", width=0.3)
+
+    assert torch.autograd.gradcheck(f, (tri.requires_grad_(),))
 
 
 def test_visibility_refuses_sources_and_wall_samples_it_cannot_use():

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from ._checks import PeriscopeError, as_batch, check_finite, check_positive, check_shape
+from .visibility import general_polygons
 
 __all__ = [
     "Occluder",
@@ -120,6 +121,12 @@ class Occluder:
         visibility.shadow`'s ``pairs``). Rigid poses keep 3-D directions, so the pairing is static."""
         return _edge_pairs(self)
 
+    def sides(self) -> tuple[int, ...]:
+        """Each polygon's vertex count (F,): its real edges are 0 .. n - 2 and K - 1 (the padding
+        repeats the last vertex), so soft visibility skips the others (:func:`~torchperiscope.
+        visibility.shadow`'s ``sides``)."""
+        return tuple(int(n) for n in self.valid.sum(1).tolist())
+
     def vertices(self, pose: torch.Tensor) -> torch.Tensor:
         """World vertices (B, F, K, 3) for poses (B, 3) or (B, 6); differentiable in ``pose``."""
         pose = check_pose(pose)
@@ -185,7 +192,7 @@ def _edge_pairs(occluder: Occluder) -> tuple[tuple[int | None, ...], ...]:
     return tuple(out)
 
 
-MANY_SIDES = 8  # load_mesh warns of polygons with more sides (soft coverage under-shadows their outline)
+MANY_EDGES = 100  # load_mesh warns above this many edges of non-parallelograms (soft visibility's cost)
 MAX_ANGLE = 1000.0  # rad: the largest rotation angle (axis-angle norm) that check_pose accepts
 
 
@@ -389,16 +396,14 @@ def load_mesh(path: str | Path) -> Occluder:
 
     Degenerate faces are dropped; coplanar adjacent triangles forming a convex polygon are merged.
     Polygons joined by shared edges form one surface (``Occluder.groups``: soft visibility adds
-    their coverages), and a closed mesh (watertight, consistently wound) gets outward normals
-    (``Occluder.normals``: only its faces toward a source shadow it). Against the pixel-integrated
-    exact shadow at width 0.05 px, soft visibility is then off by 0.038 for a closed box (0.25 with
-    its faces as independent shadows) and 0.017 for a card. Warns when triangles are left unmerged:
-    a polygon's soft coverage is the product of its edges' coverages, poor near a triangle's acute
-    corners and for faces smaller than a wall pixel (a card as two triangles: 0.23; a 320-face
-    sphere: 0.64), and when a polygon has more than ``MANY_SIDES`` sides: along an outline of many
-    short edges the product under-shadows a band about half a pixel wide (a regular 32-gon of
-    3 px radius: 34 % of its area at width 0.25 px; an 8-gon: 9 %). Hard visibility, which the
-    reconstruction and the simulation use, is exact.
+    their coverages, and the box kernel's terms of a shared edge cancel), and a closed mesh
+    (watertight, consistently wound) gets outward normals (``Occluder.normals``: only its faces
+    toward a source shadow it). Against the pixel-integrated exact shadow at width 0.05 px, soft
+    visibility is then off by 0.038 for a closed box (its faces rectangles: logistic strips; 0.25
+    with its faces as independent shadows), 0.003 for a 320-face icosphere and 0.029 for a
+    32-sided cylinder (until 2026-12-18, with a polygon's coverage the product of its edges':
+    0.64 for the icosphere). Hard visibility, which the reconstruction and the simulation use, is
+    exact.
     """
     import trimesh
 
@@ -439,27 +444,7 @@ def load_mesh(path: str | Path) -> Occluder:
         if ok and abs(hull[1] - areas[facet].sum()) <= 1e-9 * max(hull[1], 1e-300):
             owner[facet] = len(polygons)
             polygons.append(pts[hull[0]])
-    many = sum(len(p) > MANY_SIDES for p in polygons)
-    if many:
-        warnings.warn(
-            f"occluder.mesh: {path.name}: {many} of its polygons have more than {MANY_SIDES} sides (a "
-            "disc, a cylinder's cap): soft visibility, used to localize and refine, takes a polygon's "
-            "coverage as the product of its edges' coverages, and along an outline of many short edges "
-            "that under-shadows a band about half a wall pixel wide (a 32-gon of 3 pixels radius loses "
-            "34 % of its shadow at 0.25 px, an 8-gon 9 %); hard visibility, used to reconstruct, is exact",
-            UserWarning,
-            stacklevel=2,
-        )
-    rest = np.flatnonzero(owner < 0)
-    if len(rest):
-        warnings.warn(
-            f"occluder.mesh: {path.name}: {len(rest)} of its faces stay triangles (not merged into "
-            "convex polygons): soft visibility, used to localize and refine, is poor near their acute "
-            "corners and for faces smaller than a wall pixel (see load_mesh); hard visibility, used to "
-            "reconstruct, is exact. Model flat parts as convex polygons where you can",
-            UserWarning,
-            stacklevel=2,
-        )
+    rest = np.flatnonzero(owner < 0)  # faces left as triangles
     owner[rest] = len(polygons) + np.arange(len(rest))
     polygons.extend(mesh.vertices[f] for f in mesh.faces[rest])
     pairs = owner[adj] if len(adj) else np.zeros((0, 2), int)
@@ -475,7 +460,23 @@ def load_mesh(path: str | Path) -> Occluder:
             mesh.invert()
         normals = np.zeros((len(polygons), 3))
         normals[owner] = mesh.face_normals
-    return from_polygons(polygons, name=path.stem, groups=groups, normals=normals)
+    occ = from_polygons(polygons, name=path.stem, groups=groups, normals=normals)
+    sides = occ.sides()
+    edges = sum(
+        sides[f] for f in general_polygons(occ.edge_pairs(), sides, occ.n_faces, occ.polygons.shape[1])
+    )
+    if edges > MANY_EDGES:
+        warnings.warn(
+            f"occluder.mesh: {path.name}: {edges} edges of polygons that are not parallelograms (of "
+            f"{occ.n_faces} polygons): soft visibility, used to localize and refine, evaluates each such "
+            "edge at every pixel of each shadow window, so its cost grows with their number (an 80-face "
+            "icosphere, 240 edges: 15 s per soft transport at 16 x 16 patches by 32 x 32 pixels, against "
+            "0.4 s for the 12-plate chair preset). Simplify the mesh (fewer, larger faces; "
+            "boxes as 6 quads) before localizing with it",
+            UserWarning,
+            stacklevel=2,
+        )
+    return occ
 
 
 def _root(parent: np.ndarray, i: int) -> int:

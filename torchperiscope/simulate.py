@@ -140,6 +140,7 @@ def _lamp_visibility(shadows, lx, lz, ld, shape) -> torch.Tensor:
                     pairs=tuple(
                         q for q, keep in zip(occluder.edge_pairs(), faces.tolist(), strict=True) if keep
                     ),
+                    sides=tuple(n for n, keep in zip(occluder.sides(), faces.tolist(), strict=True) if keep),
                 )
                 out[b, i] = vis[0, 0]
     return out

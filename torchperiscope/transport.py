@@ -39,7 +39,15 @@ from ._checks import PeriscopeError, check_batch, check_dtype, check_finite, che
 from .geometry import Geometry, Quadrature, grid_quadrature
 from .occluders import Occluder, check_pose
 from .operators import Dense, KroneckerSum, LinearOperator
-from .visibility import check_between, edge_coverage, edge_lines, project, shadow, strip_coverage
+from .visibility import (
+    check_between,
+    edge_coverage,
+    edge_lines,
+    general_polygons,
+    project,
+    shadow,
+    strip_coverage,
+)
 
 __all__ = [
     "transport_matrix",
@@ -301,6 +309,11 @@ def _shadow_general(
     C = 1 if f is None else f.shape[1]
     out = torch.zeros(B * (N if f is None else C) * H * W, dtype=V.dtype, device=V.device)
     chunk = max(1, _MAX_ELEMENTS // (B * S * Bh * Bw))
+    if mode == "soft" and surfaces is not None:  # the box kernel's polygons: all their edges at once
+        occ = surfaces[0]
+        sides = occ.sides()
+        edges = sum(sides[f] for f in general_polygons(occ.edge_pairs(), sides, occ.n_faces, V.shape[2]))
+        chunk = max(1, chunk // max(1, edges // 4))
     ar_h, ar_w = torch.arange(Bh, device=V.device), torch.arange(Bw, device=V.device)
     for n0 in range(0, N, chunk):
         sl = slice(n0, n0 + chunk)
@@ -335,16 +348,17 @@ def _window_contrib(setup, V, P, wts, ia, ja, Bh, Bw, mode, width, axes, surface
     ix = (ia[..., None] + torch.arange(Bw, device=V.device)).clamp(max=W - 1)  # (B, n, Bw)
     pz, px = setup.zs[iz], setup.xs[ix]
     proj = project(V[:, None, None], P[None, :, :, None], g.depth) * scale  # (B, n, S, F, K, 2)
-    lines, groups, pairs = edge_lines(proj), None, None
+    lines, groups, pairs, sides = edge_lines(proj), None, None, None
     if surfaces is not None:
         occluder, pose = surfaces
         facing, groups, pairs = occluder.facing(pose, V, P), occluder.groups, occluder.edge_pairs()
+        sides = occluder.sides()
         if facing is not None:
-            lines = (*lines[:4], lines[4] & facing)
-    lines = tuple(t[:, :, :, None, None] for t in lines)  # (B, n, S, 1, 1, F[, K])
+            lines = lines._replace(face_ok=lines.face_ok & facing)
+    lines = lines.map(lambda t: t[:, :, :, None, None])  # (B, n, S, 1, 1, F[, K])
     u = (px / dxp)[:, :, None, None, :]  # (B, n, 1, 1, Bw)
     v = (pz / dzp)[:, :, None, :, None]  # (B, n, 1, Bh, 1)
-    sh = shadow(lines, u, v, mode, width, axes, groups=groups, pairs=pairs)  # (B, n, S, Bh, Bw)
+    sh = shadow(lines, u, v, mode, width, axes, groups=groups, pairs=pairs, sides=sides)  # (B, n, S, Bh, Bw)
     k = _kernel(setup, P[None], px[:, :, None, None, :], pz[:, :, None, :, None])
     return torch.einsum("bnsyx,ns->bnyx", sh * k, wts)
 

@@ -6,19 +6,27 @@ Distances on the wall are measured in *wall pixels* (x scaled by 1/pixel width, 
 height), so a soft width means the same on every axis.
 
 * hard: a wall point is shadowed when it lies inside (or on the boundary of) a projected polygon.
-* soft: the shadow as a camera pixel records it. Each edge is a logistic step of scale ``width``
-  (pixels; lens blur, penumbra of a finite source) integrated over the pixel's one-pixel footprint
-  across the edge (:func:`edge_coverage`); a polygon covers ``p = prod_edges coverage(-d_e)``
-  (``d_e`` the signed distance to the edge's line, positive outside), a pair of antiparallel edges
-  counting as one strip factor ``c_i + c_j - 1`` (``shadow``'s ``pairs``), and visibility is the union
-  over polygons, ``v = exp(sum_f log1p(-p_f))``. As ``width -> 0`` an axis-aligned edge tends to the
-  exact pixel-area coverage ``clamp(1/2 - d, 0, 1)`` (the box integral is exact for axis-aligned
-  edges and a one-pixel approximation for oblique ones). Degenerate projections (a source in a
-  polygon's plane, coincident projected vertices) and zero-length edges are skipped, so values and
-  gradients stay finite.
+* soft: the shadow as a camera pixel records it, blurred by ``width`` (pixels: lens blur, the
+  penumbra of a finite source; annealed by the localization). A **parallelogram** (a card, a
+  chair's plates, a bar) covers the product of its two strips, each ``c_i + c_j - 1`` of its
+  antiparallel edges' coverages (``shadow``'s ``pairs``), an edge's coverage being a logistic step
+  of scale ``width`` integrated over the pixel's one-pixel footprint across the edge
+  (:func:`edge_coverage`): smooth, and exact for an axis-aligned rectangle under that separable
+  kernel. **Any other polygon** (triangles of a mesh, a cylinder's cap) covers exactly what a
+  square box of a whole number of pixels, :func:`box_side`, sees of it (:func:`box_polygon_coverage`,
+  by Green's theorem), so a triangulated surface sums to its outline. Visibility is the union over
+  surfaces, ``v = prod_g (1 - min(1, sum_{f in g} p_f))``. Both kernels are partitions of unity on
+  the pixel grid (a shadow's summed coverage is its area), and as ``width -> 0`` both tend to the
+  exact pixel-area coverage (the logistic one exactly for axis-aligned edges, to a one-pixel
+  approximation for oblique ones). Degenerate projections (a source in a polygon's plane,
+  coincident projected vertices) and zero-length edges are skipped, so values and gradients stay
+  finite.
 """
 
 from __future__ import annotations
+
+import math
+from typing import NamedTuple
 
 import torch
 
@@ -26,7 +34,11 @@ from ._checks import PeriscopeError, check_finite, check_positive, check_shape
 
 __all__ = [
     "project",
+    "EdgeLines",
     "edge_lines",
+    "box_side",
+    "box_polygon_coverage",
+    "general_polygons",
     "edge_coverage",
     "strip_coverage",
     "shadow",
@@ -60,17 +72,32 @@ def project(vertices: torch.Tensor, sources: torch.Tensor, depth: float) -> torc
     return torch.stack([x, z], dim=-1)
 
 
-def edge_lines(proj: torch.Tensor, eps: float = 1e-9):
-    """Edge lines of projected convex polygons, in pixel units.
+class EdgeLines(NamedTuple):
+    """Edges of projected convex polygons in pixel units (:func:`edge_lines`): ``alpha``, ``beta``,
+    ``gamma`` (..., F, K) with ``d = alpha * u + beta * v + gamma`` the signed distance (pixels,
+    positive outside) of point (u, v) to each edge's line; ``edge_ok`` (..., F, K) False for
+    zero-length (padding) edges; ``face_ok`` (..., F) False for projections of (near) zero area;
+    ``pu``, ``pv`` (..., F, K) the vertices (edge k runs from vertex k to vertex k + 1 mod K);
+    ``orient`` (..., F) the sign of each projected polygon's area (+1: counter-clockwise in (u, v))."""
 
-    Args:
-        proj: (..., F, K, 2) projected vertices in pixel units (x / dx, z / dz). Padded polygons
-            repeat their last vertex, which gives zero-length edges: they are flagged, not used.
-    Returns:
-        ``(alpha, beta, gamma, edge_ok, face_ok)``: ``d = alpha * u + beta * v + gamma`` is the
-        signed distance (pixels, positive outside) of point (u, v) to each edge; shapes (..., F, K);
-        ``face_ok`` (..., F) is False for projections of (near) zero area.
-    """
+    alpha: torch.Tensor
+    beta: torch.Tensor
+    gamma: torch.Tensor
+    edge_ok: torch.Tensor
+    face_ok: torch.Tensor
+    pu: torch.Tensor
+    pv: torch.Tensor
+    orient: torch.Tensor
+
+    def map(self, fn) -> EdgeLines:
+        """The same lines with ``fn`` applied to every field (e.g. to pad broadcast dims)."""
+        return EdgeLines(*(fn(t) for t in self))
+
+
+def edge_lines(proj: torch.Tensor, eps: float = 1e-9) -> EdgeLines:
+    """Edge lines of projected convex polygons ``proj`` (..., F, K, 2), in pixel units (x / dx,
+    z / dz). Padded polygons repeat their last vertex, which gives zero-length edges: they are
+    flagged, not used. Returns an :class:`EdgeLines`."""
     a = proj
     b = torch.roll(proj, -1, dims=-2)
     e = b - a
@@ -79,11 +106,11 @@ def edge_lines(proj: torch.Tensor, eps: float = 1e-9):
     inv_len = torch.rsqrt(torch.where(edge_ok, len2, torch.ones_like(len2)))
     area2 = (a[..., 0] * b[..., 1] - b[..., 0] * a[..., 1]).sum(-1)  # twice the signed area
     face_ok = area2.abs() > eps
-    orient = torch.where(area2 >= 0, torch.ones_like(area2), -torch.ones_like(area2))[..., None]
-    alpha = orient * e[..., 1] * inv_len
-    beta = -orient * e[..., 0] * inv_len
+    orient = torch.where(area2 >= 0, torch.ones_like(area2), -torch.ones_like(area2))
+    alpha = orient[..., None] * e[..., 1] * inv_len
+    beta = -orient[..., None] * e[..., 0] * inv_len
     gamma = -(alpha * a[..., 0] + beta * a[..., 1])
-    return alpha, beta, gamma, edge_ok, face_ok
+    return EdgeLines(alpha, beta, gamma, edge_ok, face_ok, a[..., 0], a[..., 1], orient)
 
 
 def edge_coverage(s: torch.Tensor, width: float) -> torch.Tensor:
@@ -109,8 +136,90 @@ def strip_coverage(c_i: torch.Tensor, c_j: torch.Tensor) -> torch.Tensor:
     return (c_i + c_j - 1).clamp(min=0)
 
 
+def box_side(width: float) -> int:
+    """Side (pixels) of the square box kernel for soft ``width``: the whole number nearest to
+    ``sqrt(1 + 4 pi^2 width^2)``, the side whose variance is that of :func:`edge_coverage`'s kernel
+    (a one-pixel box convolved with a logistic of scale ``width``), at least 1. Whole, so that the
+    box's copies on the pixel grid sum to one: a shadow's summed coverage is its area at every
+    sub-pixel position (a side of 1.86 px would make it wobble by 7 % with the position)."""
+    return max(1, round(math.sqrt(1 + 4 * math.pi**2 * check_positive(width, "width") ** 2)))
+
+
+def _box_edge_terms(au, av, bu, bv, u, v, side: int) -> torch.Tensor:
+    """``int 1[|x - u| < side/2] clamp(t(x), 0, 1) dx`` along each edge a -> b (signed by its x
+    direction), ``t = (y(x) - v) / side + 1/2`` on the edge's line: the edges' parts of
+    :func:`box_polygon_coverage` (times -orient / side). With ``t`` running from ``t_p`` to
+    ``t_q = t_p + A w`` over the clipped x range of width ``w`` (``A = dt/dx``), the integral is
+    ``(F(t_q) - F(t_p)) / A``, ``F`` the antiderivative of the clamp, written as differences of
+    nearby numbers (no cancellation), and ``w clamp(mid)`` where ``|A w| <= sqrt(eps)``."""
+    h = side / 2
+    du = bu - au  # per edge (no point dims yet)
+    A = (bv - av) / torch.where(du != 0, du, torch.ones_like(du)) / side
+    base = av / side - A * au + 0.5 - v / side  # t at x = 0
+    p = torch.maximum(torch.minimum(au, bu), u - h)
+    w = (torch.minimum(torch.maximum(au, bu), u + h) - p).clamp(min=0)
+    tp = A * p + base
+    d = A * w
+    tq = tp + d
+    cp, cq = tp.clamp(0, 1), tq.clamp(0, 1)
+    num = (cq - cp) * (cq + cp) * 0.5 + (tq.clamp(min=1) - tp.clamp(min=1))
+    small = d.abs() <= torch.finfo(d.dtype).eps ** 0.5
+    safe = torch.where(A != 0, A, torch.ones_like(A))
+    return torch.where(small, ((tp + tq) * 0.5).clamp(0, 1) * w, num / safe) * torch.sign(du)
+
+
+def box_polygon_coverage(lines: EdgeLines, u, v, side: int, faces=None, sides=None) -> torch.Tensor:
+    """Exact fraction of a square box of side ``side`` (pixels, centred on each point (u, v))
+    covered by each projected polygon, by Green's theorem: ``c = -(orient / side) sum_e int_e
+    1[|x - u| < side/2] clamp(t, 0, 1) dx``, t the box's cumulative profile across y on the edge.
+    Any convex polygon (triangles, slivers, many-sided outlines) is exact, and an edge shared by two
+    polygons of one surface adds opposite terms, so their coverages sum to their union's.
+
+    ``lines`` and the points as :func:`shadow`; ``faces``: the polygons to cover (default all);
+    ``sides``: their vertex counts (:meth:`~torchperiscope.occluders.Occluder.sides`), so that the
+    padding edges are skipped (they add 0 anyway). Returns (broadcast point shape, len(faces)) in
+    [0, 1], masked by ``face_ok``; continuous and piecewise smooth in the vertices.
+    """
+    F, K = lines.alpha.shape[-2], lines.alpha.shape[-1]
+    faces = list(range(F)) if faces is None else list(faces)
+    n_of = [K if sides is None else int(sides[f]) for f in faces]
+    U, V = u[..., None, None], v[..., None, None]
+    out, order = [], []
+    for n in sorted(set(n_of)):  # polygons of one vertex count at once: (..., P, F_n, n) tensors
+        fs = [f for f, m in zip(faces, n_of, strict=True) if m == n]
+        ks = torch.tensor([*range(n - 1), K - 1], device=lines.pu.device)
+        idx = torch.tensor(fs, device=lines.pu.device)
+
+        def take(t, shift=False, idx=idx, ks=ks):
+            t = t.index_select(-2, idx)
+            return t.index_select(-1, (ks + 1) % K if shift else ks)
+
+        terms = _box_edge_terms(
+            take(lines.pu), take(lines.pv), take(lines.pu, True), take(lines.pv, True), U, V, side
+        )
+        o = lines.orient.index_select(-1, idx)  # (..., [1 per point dim], F_n)
+        ok = lines.face_ok.index_select(-1, idx)
+        out.append((-o / side * terms.sum(-1)).clamp(0, 1) * ok)
+        order += fs
+    c = torch.cat(out, -1) if len(out) > 1 else out[0]
+    if order != faces:
+        c = c.index_select(-1, torch.tensor([order.index(f) for f in faces], device=c.device))
+    return c
+
+
+def general_polygons(pairs, sides, F: int, K: int) -> list[int]:
+    """The polygons that :func:`shadow` covers by the box kernel: all but the parallelograms (four
+    real edges, each with its antiparallel partner in ``pairs``)."""
+
+    def para(f):
+        real = range(K) if sides is None else (*range(int(sides[f]) - 1), K - 1)
+        return pairs is not None and len(real) == 4 and all(pairs[f][k] is not None for k in real)
+
+    return [f for f in range(F) if not para(f)]
+
+
 def shadow(
-    lines,
+    lines: EdgeLines,
     u: torch.Tensor,
     v: torch.Tensor,
     mode: str = "hard",
@@ -118,36 +227,48 @@ def shadow(
     axes=None,
     groups=None,
     pairs=None,
+    sides=None,
 ) -> torch.Tensor:
     """Shadowed fraction ``1 - visibility`` at pixel-unit points (u, v).
 
     ``lines`` from :func:`edge_lines` with shapes (..., F, K); ``u`` and ``v`` broadcast against
     ``(..., P)`` where P indexes points (e.g. (..., 1, Wb) and (..., Hb, 1) for a window; then the
     leading dims of ``lines`` must be padded with singleton point dims by the caller).
+
+    Soft coverage of a polygon, two rules:
+
+    * a **parallelogram** (``pairs``, F x K partner indices,
+      :meth:`~torchperiscope.occluders.Occluder.edge_pairs`, pairs every edge with its antiparallel
+      one): the product of its two strips, each ``max(c_i + c_j - 1, 0)`` of the pixel-integrated
+      logistic edges (:func:`edge_coverage`, :func:`strip_coverage`): exact for parallel shadow
+      edges (a sub-pixel bar shadows its area) and smooth. An axis-aligned rectangle is the
+      separable kernel's exact coverage.
+    * **any other polygon** (a triangle, a trapezoid, a many-sided outline; every polygon without
+      ``pairs``): the exact coverage of a square box of side :func:`box_side` ``(width)``, which has
+      the logistic kernel's variance (:func:`box_polygon_coverage`, Green's theorem). The product of
+      edge coverages is wrong there: too dark at a triangle's acute corners, too light along an
+      outline of many short edges (a 32-gon of 3 px radius lost a third of its shadow).
+
     ``axes`` (optional, F x K codes): ``"u"`` for an edge whose line is vertical on the wall for
     every source (``beta == 0`` exactly, so ``d`` depends on ``u`` only), ``"v"`` for a horizontal
     one (``alpha == 0``), None otherwise (:meth:`~torchperiscope.occluders.Occluder.edge_axes`).
-    Such an edge is evaluated on the shape of ``u`` (``v``) alone and the face's coverage is the
-    product of its u-, v- and other factors, so an axis-aligned rectangle's shadow costs one
-    product per point: the same values (the product reordered) and gradients (``d alpha`` resp.
-    ``d beta`` are 0 for such an edge) as without ``axes``.
+    Such an edge is evaluated on the shape of ``u`` (``v``) alone (the same values and gradients),
+    so an axis-aligned rectangle's shadow costs one product per point.
     ``groups`` (optional, F surface ids, :class:`~torchperiscope.occluders.Occluder`): in soft mode
     the coverages of one surface's polygons add (clamped at 1) and surfaces combine as independent
     shadows, ``v = prod_g (1 - min(1, sum_{f in g} p_f))``; without, every polygon is its own.
-    ``pairs`` (optional, F x K partner indices, :meth:`~torchperiscope.occluders.Occluder.edge_pairs`):
-    antiparallel edges ``i, j`` of a polygon bound a strip whose soft coverage is
-    ``max(c_i + c_j - 1, 0)`` (exact for parallel shadow edges: the strip's own coverage, so a
-    sub-pixel bar shadows its area, where the product gives at least 1/4 per pixel); without, every
-    edge is its own factor. Hard mode is unchanged by it.
-    Returns a tensor of the broadcast point shape, in [0, 1].
+    ``sides`` (optional, F vertex counts, :meth:`~torchperiscope.occluders.Occluder.sides`): the
+    padding edges of shorter polygons are skipped instead of evaluated and masked.
+    Hard mode is the point-in-polygon test. Returns a tensor of the broadcast point shape, in [0, 1].
     """
-    alpha, beta, gamma, edge_ok, face_ok = lines
+    alpha, beta, gamma, edge_ok, face_ok = lines[:5]
     F, K = alpha.shape[-2], alpha.shape[-1]
     if mode not in ("hard", "soft"):
         raise PeriscopeError(f"visibility: expected mode 'hard' or 'soft', got {mode!r}")
     hard = mode == "hard"
     if not hard:
         width = check_positive(width, "width")
+        side = box_side(width)
         one_minus = 1 - torch.finfo(alpha.dtype).eps * 4
 
     def edge(f, k, axis):  # hard: inside the edge's half-plane (or a skipped edge); soft: its coverage
@@ -157,14 +278,9 @@ def shadow(
             return (d <= 0) | ~ok
         return torch.where(ok, edge_coverage(-d, width), torch.ones_like(d))
 
-    covered, log_v = None, None
-    partner = pairs if pairs is not None else ((None,) * K,) * F
-    surface = list(range(F)) if groups is None else [int(g) for g in groups]
-    last = {g: f for f, g in enumerate(surface)}  # a surface's sum is folded in after its last polygon
-    cover: dict[int, torch.Tensor] = {}  # soft: each open surface's summed coverage, negated
-    for f in range(F):
+    def strips(f, real):  # hard: inside every edge; soft: a parallelogram's product of strips
         by_axis = {}  # axis -> product (soft) / conjunction (hard) of that axis' edges, in edge order
-        for k in range(K):
+        for k in real:
             j = partner[f][k]
             if j is not None and j < k:
                 continue  # folded in with its partner
@@ -176,13 +292,43 @@ def shadow(
                 t = t & tj if hard else strip_coverage(t, tj)
             prev = by_axis.get(axis)
             by_axis[axis] = t if prev is None else (prev & t if hard else prev * t)
-        parts = [by_axis[a] for a in ("u", "v", None) if a in by_axis]
-        if hard:
+        return [by_axis[a] for a in ("u", "v", None) if a in by_axis]
+
+    covered, log_v = None, None
+    partner = pairs if pairs is not None else ((None,) * K,) * F
+    surface = list(range(F)) if groups is None else [int(g) for g in groups]
+
+    def real(f):
+        return range(K) if sides is None else (*range(int(sides[f]) - 1), K - 1)
+
+    if hard:
+        for f in range(F):
+            parts = strips(f, real(f))
             inside = parts[0] & face_ok[..., f]
             for t in parts[1:]:
                 inside = inside & t
             covered = inside if covered is None else covered | inside
-        else:
+    else:
+        general = general_polygons(pairs, sides, F, K)
+        para = sorted(set(range(F)) - set(general))
+        extra = {}  # soft: the general polygons' summed coverage of surfaces that also have parallelograms
+        if general:
+            c = box_polygon_coverage(lines, u, v, side, general, sides)  # (..., P, F_g)
+            gid = sorted({surface[f] for f in general})
+            if len(gid) < len(general):  # sum over each surface's polygons
+                col = {g: i for i, g in enumerate(gid)}
+                at = torch.tensor([col[surface[f]] for f in general], device=c.device)
+                c = torch.zeros(*c.shape[:-1], len(gid), dtype=c.dtype, device=c.device).index_add(-1, at, c)
+            mixed = {surface[f] for f in para}
+            pure = [i for i, g in enumerate(gid) if g not in mixed]
+            if pure:
+                keep = c if len(pure) == len(gid) else c[..., pure]
+                log_v = torch.log1p(-keep.clamp(max=one_minus)).sum(-1)
+            extra = {g: c[..., i] for i, g in enumerate(gid) if g in mixed}
+        last = {surface[f]: f for f in para}  # a surface's sum is folded in after its last polygon
+        cover: dict[int, torch.Tensor] = {}  # each open surface's summed coverage, negated
+        for f in para:
+            parts = strips(f, real(f))
             q = -parts[0] * face_ok[..., f]  # -p, negated and masked (0 or 1) on the smallest factor
             for t in parts[1:]:
                 q = q * t
@@ -191,6 +337,8 @@ def shadow(
             if last[g] > f:
                 cover[g] = q
                 continue
+            if g in extra:
+                q = q - extra.pop(g)
             lv = torch.log1p(q.clamp(min=-one_minus))
             log_v = lv if log_v is None else log_v + lv
     if hard:
@@ -212,6 +360,7 @@ def visibility(
     groups=None,
     facing: torch.Tensor | None = None,
     pairs=None,
+    sides=None,
 ) -> torch.Tensor:
     """Dense visibility of wall points from sources: 1 = lit, 0 = in the occluder's shadow.
 
@@ -223,7 +372,8 @@ def visibility(
         groups: optional (F,) surface ids (:func:`shadow`); facing: optional (B, S, F) bool, the
             polygons that shadow each source (a closed surface's front faces,
             :meth:`~torchperiscope.occluders.Occluder.facing`); pairs: optional antiparallel edge
-            pairs (:func:`shadow`, :meth:`~torchperiscope.occluders.Occluder.edge_pairs`).
+            pairs (:func:`shadow`, :meth:`~torchperiscope.occluders.Occluder.edge_pairs`); sides:
+            optional polygon vertex counts (:meth:`~torchperiscope.occluders.Occluder.sides`).
     Returns:
         (B, S, H, W) visibility in [0, 1]; differentiable in ``vertices`` when ``mode='soft'``.
     """
@@ -245,8 +395,8 @@ def visibility(
     scale = torch.tensor([1 / dx, 1 / dz], dtype=proj.dtype, device=proj.device)
     lines = edge_lines(proj * scale)
     if facing is not None:
-        lines = (*lines[:4], lines[4] & facing)
-    lines = tuple(t[:, :, None, None] for t in lines)  # broadcast over (H, W)
+        lines = lines._replace(face_ok=lines.face_ok & facing)
+    lines = lines.map(lambda t: t[:, :, None, None])  # broadcast over (H, W)
     u = (wall_x / dx).to(proj.dtype)[None, None, None, :]
     v = (wall_z / dz).to(proj.dtype)[None, None, :, None]
-    return 1 - shadow(lines, u, v, mode, width, groups=groups, pairs=pairs)
+    return 1 - shadow(lines, u, v, mode, width, groups=groups, pairs=pairs, sides=sides)
