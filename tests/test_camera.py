@@ -670,7 +670,7 @@ def test_fov_mostly_outside_the_photo_warns_and_far_corners_are_refused(tmp_path
         load_photo(f, corners=[[0, 0], [1e7, 0], [1e7, 1e7], [0, 1e7]])
 
 
-def test_binning_to_another_aspect_ratio_warns(tmp_path):
+def test_a_photo_whose_aspect_ratio_is_not_the_fovs_warns(tmp_path):
     f = _save_npy(tmp_path / "p.npy", np.ones((40, 60, 3)))
     with pytest.warns(
         UserWarning,
@@ -683,6 +683,17 @@ def test_binning_to_another_aspect_ratio_warns(tmp_path):
         load_photo(f, resolution=(10, 15))
         load_photo(f, resolution=(21, 30))  # within 5 %
         load_photo(f, resolution=(10, 10), corners=[[0, 0], [39, 0], [39, 39], [0, 39]])  # the FOV chosen
+    # with the FOV's own aspect ratio (m / m), the photo is compared with it, not with the binning:
+    # a 3:2 photo of a 3:2 FOV binned to square cells is right, a 3:2 photo of a square FOV is not
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_photo(f, resolution=(10, 10), fov_aspect=0.6 / 0.4)
+    with pytest.warns(
+        UserWarning,
+        match=r"p.npy: the whole 40 x 60 photo \(width / height 1.5\) is taken as the wall's FOV, whose "
+        r"width / height is 1 \(wall.x and wall.z spans\), a factor 1.5 apart",
+    ):
+        load_photo(f, resolution=(10, 15), fov_aspect=1.0)
 
 
 def test_frames_must_have_the_photos_native_size(tmp_path):

@@ -119,6 +119,10 @@ def test_reconstruct_simulate_crb(tmp_path, capsys, stub):
     assert "photo.truth: ground-truth image" in _one_error_line(capsys)
     assert main(["reconstruct", str(tmp_path / "nope.npy"), "--config", D11, "--out", str(tmp_path)]) == 2
     assert "photo.path: photo" in _one_error_line(capsys)
+    # the simulate section is dropped, not validated: its scene image need not exist
+    gone = ["--set", "simulate.scene=gone.png"]
+    assert main(["reconstruct", str(photo), "--config", SYNTHETIC, "--out", str(tmp_path), *gone]) == 0
+    assert stub.calls[-1][1][1].simulate is None
 
     assert main(["simulate", D11, "--scene", "builtin:bars", "--out", str(tmp_path / "sim.npy")]) == 0
     name, (cfg, scene, out_path) = stub.calls[-1]

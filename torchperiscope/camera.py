@@ -8,8 +8,9 @@ Processing order: decode (per format, below) -> white balance -> camera matrix -
 clipped to 0 (count in ``meta["negative_fraction"]``: black-level noise and colour matrices produce
 them; clipping is the conventional, slightly biased choice) -> rectification from the FOV corners
 -> area binning to ``resolution``. A warning is given when less than half (``INSIDE_MIN``) of the
-rectified FOV lies inside the photo, and, without corners, when binning to ``resolution`` changes
-the aspect ratio by more than 5 % (``ASPECT_TOLERANCE``).
+rectified FOV lies inside the photo, and, without corners, when the photo's aspect ratio differs
+by more than 5 % (``ASPECT_TOLERANCE``) from the FOV's (``fov_aspect``, m / m; without it, from
+``resolution``'s).
 
 Formats (by file suffix):
 
@@ -68,7 +69,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from torchperiscope._checks import PeriscopeError, check_dtype, check_finite, check_shape
+from torchperiscope._checks import PeriscopeError, check_dtype, check_finite, check_positive, check_shape
 from torchperiscope.geometry import area_matrix
 
 __all__ = [
@@ -116,6 +117,7 @@ def load_photo(
     dtype: torch.dtype = torch.float32,
     variable: str | Sequence[str] | None = None,
     mosaic: bool = True,
+    fov_aspect: float | None = None,
 ) -> Photo:
     """Load a photo of the wall as linear RGB (see the module docstring for formats and order).
 
@@ -134,6 +136,10 @@ def load_photo(
             file holds, else the default (``image`` or the file's one numeric image array).
         mosaic: a ``.mat`` file's 2-D array is an RGGB Bayer mosaic (True) or a grayscale image
             (False, e.g. a ground-truth scene).
+        fov_aspect: the FOV's width / height on the wall (m / m). Without ``corners`` the whole
+            photo is the FOV, so its aspect ratio should be this one (a camera facing the wall);
+            warned when it differs by more than ``ASPECT_TOLERANCE``. Without it, ``resolution``'s
+            aspect stands in for it (square wall pixels).
 
     Returns:
         :class:`Photo` with ``meta`` keys ``path``, ``format``, ``encoding``, ``native_shape``,
@@ -211,14 +217,25 @@ def load_photo(
                 f"{path}: resolution {tuple(resolution)} exceeds the photo's {(hh, ww)} "
                 "(binning cannot upsample)"
             )
-        stretch = (w / h) / (ww / hh)
-        if corners is None and max(stretch, 1 / stretch) > ASPECT_TOLERANCE:
-            meta["warnings"].append(
-                f"binning the {hh} x {ww} photo to {h} x {w} changes its aspect ratio by a factor "
-                f"{max(stretch, 1 / stretch):.3g} (warned above {ASPECT_TOLERANCE}): the whole photo is "
-                "taken as the FOV; give corners to select the wall's FOV"
-            )
+        if corners is None and fov_aspect is None:
+            stretch = (w / h) / (ww / hh)
+            if max(stretch, 1 / stretch) > ASPECT_TOLERANCE:
+                meta["warnings"].append(
+                    f"binning the {hh} x {ww} photo to {h} x {w} changes its aspect ratio by a factor "
+                    f"{max(stretch, 1 / stretch):.3g} (warned above {ASPECT_TOLERANCE}): the whole photo "
+                    "is taken as the FOV; give corners to select the wall's FOV"
+                )
         image, valid = bin_area(image, valid, resolution)
+    if corners is None and fov_aspect is not None:
+        hh, ww = meta["native_shape"]
+        stretch = check_positive(fov_aspect, "fov_aspect") / (ww / hh)
+        if max(stretch, 1 / stretch) > ASPECT_TOLERANCE:
+            meta["warnings"].append(
+                f"the whole {hh} x {ww} photo (width / height {ww / hh:.3g}) is taken as the wall's FOV, "
+                f"whose width / height is {fov_aspect:.3g} (wall.x and wall.z spans), a factor "
+                f"{max(stretch, 1 / stretch):.3g} apart (warned above {ASPECT_TOLERANCE}): give "
+                "photo.corners to select the FOV in the photo, or check wall.x and wall.z"
+            )
     if not bool(valid.any()):
         raise PeriscopeError(f"{path}: no valid pixel left after rectification and binning")
     meta["shape"] = list(image.shape[-2:])

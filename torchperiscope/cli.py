@@ -189,7 +189,10 @@ def _reconstruct(args: argparse.Namespace) -> int:
     frame = [f"photo.ambient={_quoted(args.ambient)}"] if args.ambient else []
     frame += [f"photo.flat={_quoted(args.flat)}"] if args.flat else []
     frame += [f"photo.truth={_quoted(args.truth)}"] if args.truth else []
-    cfg = _config(args, f"photo.path={_quoted(args.photo)}", f"output.dir={_quoted(args.out)}", *frame)
+    # the photo replaces the simulation: its section is dropped before validation (a scene image
+    # or photo_resolution meant for simulating must not block reconstructing a photograph)
+    photo = [f"photo.path={_quoted(args.photo)}", f"output.dir={_quoted(args.out)}", "simulate=null"]
+    cfg = _config(args, *photo, *frame)
     if args.print_config:
         return _print_config(cfg)
     out = Path(cfg.output.dir)

@@ -179,6 +179,7 @@ def _load(cfg: Config, path: str):
         white_balance=cfg.photo.white_balance,
         camera_matrix=cfg.photo.camera_matrix,
         saturation=cfg.photo.saturation,
+        fov_aspect=(cfg.wall.x[1] - cfg.wall.x[0]) / (cfg.wall.z[1] - cfg.wall.z[0]),
     )
 
 
