@@ -18,7 +18,7 @@ from torchperiscope.localization import (
     refine,
     refinement_objective,
 )
-from torchperiscope.occluders import card, chair
+from torchperiscope.occluders import card, chair, from_polygons
 from torchperiscope.simulate import builtin_scene, simulate_photo
 from torchperiscope.transport import render
 
@@ -124,6 +124,23 @@ def test_refine_recovers_a_perturbed_pose(photo):
     assert float(loss[-1]) < float(loss[0])  # the objective went down
     assert res.history["position"].shape == (len(loss), 1, 3)
     assert res.history["width"].dtype == torch.float64 and set(res.history["width"].tolist()) == {0.5}
+
+
+def test_refine_through_the_box_kernel_recovers_a_perturbed_pose(photo):
+    """The same card as two triangles of one surface, so that soft visibility takes the box
+    kernel (Green's theorem; piecewise smooth, 2 px at width 0.25) instead of the separable
+    logistic strips: refinement from 4.7 mm off ends within 1.4 mm (measured 2026-12-18: 0.7 mm in
+    13 evaluations; the card's strips on the same model 3.1 mm, at width 0.5 the box 3.3 mm).
+    The general path: about 10 s."""
+    g, y = photo
+    corners = [[0.0, 0.0, 0.0], [0.05, 0.0, 0.0], [0.05, 0.0, 0.05], [0.0, 0.0, 0.05]]
+    halves = from_polygons([corners[:3], [corners[0], corners[2], corners[3]]], groups=[0, 0])
+    start = pose(*TRUTH) + torch.tensor([[0.003, -0.003, 0.002]], dtype=torch.float64)  # 4.7 mm off
+    kw = dict(model_scene=(24, 24), model_wall=(42, 42), widths=(0.25,), iterations=12)
+    res = refine(y, g, halves, start, **kw)
+    assert _err_mm(res.position) < 0.3 * _err_mm(start), _err_mm(res.position)
+    loss = res.history["loss"][:, 0]
+    assert float(loss[-1]) < float(loss[0])
 
 
 def test_refinement_of_a_batch_equals_refining_each_photo(photo):

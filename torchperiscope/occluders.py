@@ -29,7 +29,6 @@ import numpy as np
 import torch
 
 from ._checks import PeriscopeError, as_batch, check_finite, check_positive, check_shape
-from .visibility import general_polygons
 
 __all__ = [
     "Occluder",
@@ -192,7 +191,7 @@ def _edge_pairs(occluder: Occluder) -> tuple[tuple[int | None, ...], ...]:
     return tuple(out)
 
 
-MANY_EDGES = 100  # load_mesh warns above this many edges of non-parallelograms (soft visibility's cost)
+MANY_OBLIQUE = 32  # load_mesh warns above this many oblique shadow edges (soft visibility's cost)
 MAX_ANGLE = 1000.0  # rad: the largest rotation angle (axis-angle norm) that check_pose accepts
 
 
@@ -461,18 +460,16 @@ def load_mesh(path: str | Path) -> Occluder:
         normals = np.zeros((len(polygons), 3))
         normals[owner] = mesh.face_normals
     occ = from_polygons(polygons, name=path.stem, groups=groups, normals=normals)
-    sides = occ.sides()
-    edges = sum(
-        sides[f] for f in general_polygons(occ.edge_pairs(), sides, occ.n_faces, occ.polygons.shape[1])
-    )
-    if edges > MANY_EDGES:
+    axes, sides, K = occ.edge_axes(), occ.sides(), occ.polygons.shape[1]
+    oblique = sum(axes[f][k] is None for f in range(occ.n_faces) for k in (*range(sides[f] - 1), K - 1))
+    if oblique > MANY_OBLIQUE:
         warnings.warn(
-            f"occluder.mesh: {path.name}: {edges} edges of polygons that are not parallelograms (of "
-            f"{occ.n_faces} polygons): soft visibility, used to localize and refine, evaluates each such "
-            "edge at every pixel of each shadow window, so its cost grows with their number (an 80-face "
-            "icosphere, 240 edges: 15 s per soft transport at 16 x 16 patches by 32 x 32 pixels, against "
-            "0.4 s for the 12-plate chair preset). Simplify the mesh (fewer, larger faces; "
-            "boxes as 6 quads) before localizing with it",
+            f"occluder.mesh: {path.name}: {oblique} of its edges cast oblique shadow edges (neither "
+            "vertical nor horizontal on the wall): soft visibility, used to localize and refine, "
+            "evaluates each of them at every pixel of each shadow window, so its cost grows with their "
+            "number (a 16-sided can, 64 such edges: 8 s per soft transport at 16 x 16 patches by 32 x 32 "
+            "pixels, an 80-face icosphere, 224: 15 s, against 0.4 s for the chair preset, 4). Simplify "
+            "the mesh (fewer, larger faces; boxes as 6 quads) before localizing with it",
             UserWarning,
             stacklevel=2,
         )
