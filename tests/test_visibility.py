@@ -287,3 +287,40 @@ def test_edge_coverage_is_the_pixel_integral_of_a_logistic_edge():
     for width in (0.0, -0.3, float("nan")):
         with pytest.raises(PeriscopeError, match="width: expected a finite number > 0"):
             edge_coverage(s, width)
+
+
+def test_a_closed_mesh_with_caps_and_quads_takes_one_kernel(tmp_path):
+    """A closed 16-sided cylinder (two 16-gon caps, 16 side quads, one surface, back faces culled):
+    every polygon takes the box kernel (``general_polygons``), so the shared edges of caps and
+    sides cancel: per pixel within 0.021 of the supersampled box (24 x 24 samples per pixel: its
+    own error), and the same shadow area at every width. (With the quads as logistic strips beside
+    box-kernel caps:
+    0.07 off, and 0.7 % of the area lost at 0.5 px.)"""
+    import trimesh
+
+    from torchperiscope.visibility import general_polygons
+
+    mesh = trimesh.creation.cylinder(0.02, 0.05, sections=16)
+    mesh.apply_translation((0.525, 0.575, 0.325)).export(tmp_path / "can.stl")
+    can = load_mesh(tmp_path / "can.stl")
+    assert can.n_faces == 18 and general_polygons(can.edge_pairs(), can.sides(), 18, 16) == list(range(18))
+    S = torch.tensor([[0.25, 0.0, 0.25]], dtype=torch.float64)
+    H, n = 16, 24
+    pitch = 0.18 / H
+    xs = 0.62 + (torch.arange(H, dtype=torch.float64) + 0.5) * pitch
+    zs = 1.16 - xs
+    zero = torch.zeros(1, 3, dtype=torch.float64)
+    V = can.vertices(zero)
+    surface = dict(groups=can.groups, facing=can.facing(zero, V, S))
+    areas = []
+    for width in (0.05, 0.25, 0.5):
+        side = box_side(width)
+        off = (torch.arange(side * n, dtype=torch.float64) + 0.5) / n * pitch - side * pitch / 2
+        fx, fz = (xs[:, None] + off).flatten(), (zs[:, None] - off).flatten()
+        fine = 1 - visibility(V, S, fx, fz, 1.03, (pitch / n, pitch / n), **surface)[0, 0]
+        ref = fine.reshape(H, side * n, H, side * n).mean((1, 3))
+        kw = dict(mode="soft", width=width, pairs=can.edge_pairs(), sides=can.sides(), **surface)
+        soft = 1 - visibility(V, S, xs, zs, 1.03, (pitch, pitch), **kw)[0, 0]
+        assert float((soft - ref).abs().max()) < 0.021, width
+        areas.append(float(soft.sum()))
+    assert max(areas) - min(areas) < 1e-9 * areas[0], areas

@@ -399,7 +399,7 @@ def load_mesh(path: str | Path) -> Occluder:
     (watertight, consistently wound) gets outward normals (``Occluder.normals``: only its faces
     toward a source shadow it). Against the pixel-integrated exact shadow at width 0.05 px, soft
     visibility is then off by 0.038 for a closed box (its faces rectangles: logistic strips; 0.25
-    with its faces as independent shadows), 0.003 for a 320-face icosphere and 0.029 for a
+    with its faces as independent shadows), 0.003 for a 320-face icosphere and 0.013 for a
     32-sided cylinder (until 2026-12-18, with a polygon's coverage the product of its edges':
     0.64 for the icosphere). Hard visibility, which the reconstruction and the simulation use, is
     exact.
@@ -467,7 +467,7 @@ def load_mesh(path: str | Path) -> Occluder:
             f"occluder.mesh: {path.name}: {oblique} of its edges cast oblique shadow edges (neither "
             "vertical nor horizontal on the wall): soft visibility, used to localize and refine, "
             "evaluates each of them at every pixel of each shadow window, so its cost grows with their "
-            "number (a 16-sided can, 64 such edges: 8 s per soft transport at 16 x 16 patches by 32 x 32 "
+            "number (a 16-sided can, 64 such edges: 7 s per soft transport at 16 x 16 patches by 32 x 32 "
             "pixels, an 80-face icosphere, 224: 15 s, against 0.4 s for the chair preset, 4). Simplify "
             "the mesh (fewer, larger faces; boxes as 6 quads) before localizing with it",
             UserWarning,

@@ -12,9 +12,10 @@ height), so a soft width means the same on every axis.
   antiparallel edges' coverages (``shadow``'s ``pairs``), an edge's coverage being a logistic step
   of scale ``width`` integrated over the pixel's one-pixel footprint across the edge
   (:func:`edge_coverage`): smooth, and exact for an axis-aligned rectangle under that separable
-  kernel. **Any other polygon** (triangles of a mesh, a cylinder's cap) covers exactly what a
-  square box of a whole number of pixels, :func:`box_side`, sees of it (:func:`box_polygon_coverage`,
-  by Green's theorem), so a triangulated surface sums to its outline. Visibility is the union over
+  kernel. An occluder with **any other polygon** (triangles of a mesh, a cylinder's cap) has every
+  polygon cover exactly what a square box of a whole number of pixels, :func:`box_side`, sees of it
+  (:func:`box_polygon_coverage`, by Green's theorem): one kernel, so that the terms of an edge shared
+  within a surface cancel and a triangulated surface sums to its outline. Visibility is the union over
   surfaces, ``v = prod_g (1 - min(1, sum_{f in g} p_f))``. Both kernels are partitions of unity on
   the pixel grid (a shadow's summed coverage is its area), and as ``width -> 0`` both tend to the
   exact pixel-area coverage (the logistic one exactly for axis-aligned edges, to a one-pixel
@@ -208,14 +209,15 @@ def box_polygon_coverage(lines: EdgeLines, u, v, side: int, faces=None, sides=No
 
 
 def general_polygons(pairs, sides, F: int, K: int) -> list[int]:
-    """The polygons that :func:`shadow` covers by the box kernel: all but the parallelograms (four
-    real edges, each with its antiparallel partner in ``pairs``)."""
+    """The polygons that :func:`shadow` covers by the box kernel: none when every polygon is a
+    parallelogram (four real edges, each with its antiparallel partner in ``pairs``), else all of
+    them, so that one kernel covers the whole occluder (a surface's shared edges then cancel)."""
 
     def para(f):
         real = range(K) if sides is None else (*range(int(sides[f]) - 1), K - 1)
         return pairs is not None and len(real) == 4 and all(pairs[f][k] is not None for k in real)
 
-    return [f for f in range(F) if not para(f)]
+    return [] if all(para(f) for f in range(F)) else list(range(F))
 
 
 def shadow(
@@ -243,11 +245,13 @@ def shadow(
       logistic edges (:func:`edge_coverage`, :func:`strip_coverage`): exact for parallel shadow
       edges (a sub-pixel bar shadows its area) and smooth. An axis-aligned rectangle is the
       separable kernel's exact coverage.
-    * **any other polygon** (a triangle, a trapezoid, a many-sided outline; every polygon without
-      ``pairs``): the exact coverage of a square box of side :func:`box_side` ``(width)``, which has
-      the logistic kernel's variance (:func:`box_polygon_coverage`, Green's theorem). The product of
-      edge coverages is wrong there: too dark at a triangle's acute corners, too light along an
-      outline of many short edges (a 32-gon of 3 px radius lost a third of its shadow).
+    * when **any polygon** is not a parallelogram (a triangle, a trapezoid, a many-sided outline;
+      every polygon without ``pairs``), every polygon (:func:`general_polygons`): the exact coverage
+      of a square box of side :func:`box_side` ``(width)``, which has the logistic kernel's variance
+      (:func:`box_polygon_coverage`, Green's theorem); one kernel for all, so that a surface's
+      shared edges cancel. The product of edge coverages is wrong there: too dark at a triangle's
+      acute corners, too light along an outline of many short edges (a 32-gon of 3 px radius lost a
+      third of its shadow).
 
     ``axes`` (optional, F x K codes): ``"u"`` for an edge whose line is vertical on the wall for
     every source (``beta == 0`` exactly, so ``d`` depends on ``u`` only), ``"v"`` for a horizontal
