@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from ._checks import PeriscopeError, as_batch, check_finite, check_positive, check_shape
+from .visibility import real_edges
 
 __all__ = [
     "Occluder",
@@ -121,9 +122,9 @@ class Occluder:
         return _edge_pairs(self)
 
     def sides(self) -> tuple[int, ...]:
-        """Each polygon's vertex count (F,): its real edges are 0 .. n - 2 and K - 1 (the padding
-        repeats the last vertex), so soft visibility skips the others (:func:`~torchperiscope.
-        visibility.shadow`'s ``sides``)."""
+        """Each polygon's vertex count (F,); its real edges are :func:`~torchperiscope.visibility.
+        real_edges` (the padding repeats the last vertex), which soft visibility evaluates alone
+        (:func:`~torchperiscope.visibility.shadow`'s ``sides``)."""
         return tuple(int(n) for n in self.valid.sum(1).tolist())
 
     def vertices(self, pose: torch.Tensor) -> torch.Tensor:
@@ -461,7 +462,7 @@ def load_mesh(path: str | Path) -> Occluder:
         normals[owner] = mesh.face_normals
     occ = from_polygons(polygons, name=path.stem, groups=groups, normals=normals)
     axes, sides, K = occ.edge_axes(), occ.sides(), occ.polygons.shape[1]
-    oblique = sum(axes[f][k] is None for f in range(occ.n_faces) for k in (*range(sides[f] - 1), K - 1))
+    oblique = sum(axes[f][k] is None for f in range(occ.n_faces) for k in real_edges(sides[f], K))
     if oblique > MANY_OBLIQUE:
         warnings.warn(
             f"occluder.mesh: {path.name}: {oblique} of its edges cast oblique shadow edges (neither "

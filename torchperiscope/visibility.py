@@ -40,6 +40,7 @@ __all__ = [
     "box_side",
     "box_polygon_coverage",
     "general_polygons",
+    "real_edges",
     "edge_coverage",
     "strip_coverage",
     "shadow",
@@ -188,7 +189,7 @@ def box_polygon_coverage(lines: EdgeLines, u, v, side: int, faces=None, sides=No
     out, order = [], []
     for n in sorted(set(n_of)):  # polygons of one vertex count at once: (..., P, F_n, n) tensors
         fs = [f for f, m in zip(faces, n_of, strict=True) if m == n]
-        ks = torch.tensor([*range(n - 1), K - 1], device=lines.pu.device)
+        ks = torch.tensor(real_edges(n, K), device=lines.pu.device)
         idx = torch.tensor(fs, device=lines.pu.device)
 
         def take(t, shift=False, idx=idx, ks=ks):
@@ -208,13 +209,19 @@ def box_polygon_coverage(lines: EdgeLines, u, v, side: int, faces=None, sides=No
     return c
 
 
+def real_edges(n: int, K: int) -> tuple[int, ...]:
+    """The edge indices of a polygon of ``n`` vertices padded to ``K`` (the padding repeats the
+    last vertex): 0 .. n - 2 and the closing edge K - 1."""
+    return (*range(n - 1), K - 1)
+
+
 def general_polygons(pairs, sides, F: int, K: int) -> list[int]:
     """The polygons that :func:`shadow` covers by the box kernel: none when every polygon is a
     parallelogram (four real edges, each with its antiparallel partner in ``pairs``), else all of
     them, so that one kernel covers the whole occluder (a surface's shared edges then cancel)."""
 
     def para(f):
-        real = range(K) if sides is None else (*range(int(sides[f]) - 1), K - 1)
+        real = range(K) if sides is None else real_edges(int(sides[f]), K)
         return pairs is not None and len(real) == 4 and all(pairs[f][k] is not None for k in real)
 
     return [] if all(para(f) for f in range(F)) else list(range(F))
@@ -303,7 +310,7 @@ def shadow(
     surface = list(range(F)) if groups is None else [int(g) for g in groups]
 
     def real(f):
-        return range(K) if sides is None else (*range(int(sides[f]) - 1), K - 1)
+        return range(K) if sides is None else real_edges(int(sides[f]), K)
 
     if hard:
         for f in range(F):
