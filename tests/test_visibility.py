@@ -291,19 +291,19 @@ def test_edge_coverage_is_the_pixel_integral_of_a_logistic_edge():
 
 def test_a_closed_mesh_with_caps_and_quads_takes_one_kernel(tmp_path):
     """A closed 16-sided cylinder (two 16-gon caps, 16 side quads, one surface, back faces culled):
-    every polygon takes the box kernel (``general_polygons``), so the shared edges of caps and
+    every polygon takes the box kernel (``takes_box_kernel``), so the shared edges of caps and
     sides cancel: per pixel within 0.021 of the supersampled box (24 x 24 samples per pixel: its
     own error), and the same shadow area at every width. (With the quads as logistic strips beside
     box-kernel caps:
     0.07 off, and 0.7 % of the area lost at 0.5 px.)"""
     import trimesh
 
-    from torchperiscope.visibility import general_polygons
+    from torchperiscope.visibility import takes_box_kernel
 
     mesh = trimesh.creation.cylinder(0.02, 0.05, sections=16)
     mesh.apply_translation((0.525, 0.575, 0.325)).export(tmp_path / "can.stl")
     can = load_mesh(tmp_path / "can.stl")
-    assert can.n_faces == 18 and general_polygons(can.edge_pairs(), can.sides(), 18, 16) == list(range(18))
+    assert can.n_faces == 18 and takes_box_kernel(can.edge_pairs(), can.sides(), 18, 16)
     S = torch.tensor([[0.25, 0.0, 0.25]], dtype=torch.float64)
     H, n = 16, 24
     pitch = 0.18 / H

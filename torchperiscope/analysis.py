@@ -149,9 +149,8 @@ def _partial_shadow(V: torch.Tensor, src: torch.Tensor, wall) -> torch.Tensor:
     xs, zs = wall.grid(V.dtype, V.device)
     proj = project(V[:, None], src[None, :, None, :], wall.depth)  # (B, S, F, K, 2)
     scale = torch.tensor([1 / dx, 1 / dz], dtype=V.dtype, device=V.device)
-    alpha, beta, gamma, edge_ok, face_ok = edge_lines(proj * scale).map(lambda t: t[..., None])[
-        :5
-    ]  # (B, S, F, K, 1)
+    lines = edge_lines(proj * scale).map(lambda t: t[..., None])
+    alpha, beta, gamma, edge_ok, face_ok = lines[:5]  # (B, S, F, K, 1)
     u = xs / dx  # (W,) pixel units
     r = alpha * u + gamma  # an edge admits (u, v) iff r + beta v <= 0
     pos, neg = edge_ok & (beta > 0), edge_ok & (beta < 0)

@@ -470,8 +470,7 @@ def load_mesh(path: str | Path) -> Occluder:
             "evaluates each of them at every pixel of each shadow window, so its cost grows with their "
             "number (a 16-sided can, 64 such edges: 5.5 s per soft transport at 3 px, 16 x 16 patches by "
             "32 x 32 pixels, an 80-face icosphere, 224: 5.6 s at 0.5 px, against 0.4 s for the chair "
-            "preset, 4). Simplify "
-            "the mesh (fewer, larger faces; boxes as 6 quads) before localizing with it",
+            "preset, 4). Simplify the mesh (fewer, larger faces; boxes as 6 quads) before localizing with it",
             UserWarning,
             stacklevel=2,
         )

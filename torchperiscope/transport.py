@@ -44,10 +44,10 @@ from .visibility import (
     check_between,
     edge_coverage,
     edge_lines,
-    general_polygons,
     project,
     shadow,
     strip_coverage,
+    takes_box_kernel,
 )
 
 __all__ = [
@@ -291,10 +291,10 @@ def _shadow_general(
     x0p, z0p = float(setup.xs[0]) / dxp, float(setup.zs[0]) / dzp  # pixel coords of sample (0, 0)
     sx = 1.0 if float(setup.xs[-1] - setup.xs[0]) >= 0 else -1.0  # index direction along x
     sz = 1.0 if float(setup.zs[-1] - setup.zs[0]) >= 0 else -1.0
-    boxed = []  # the polygons that the box kernel covers (all of them or none)
+    boxed = False  # whether the box kernel covers the occluder's polygons (else logistic strips)
     if mode == "soft" and surfaces is not None:
         occ, sides = surfaces[0], surfaces[0].sides()
-        boxed = general_polygons(occ.edge_pairs(), sides, occ.n_faces, V.shape[2])
+        boxed = takes_box_kernel(occ.edge_pairs(), sides, occ.n_faces, V.shape[2])
     # the window's margin: the logistic strips' coverage is < 1e-7 past 16 widths (the tails are
     # dropped); the box kernel's support ends half its side past the shadow (exact)
     pad = 0.0 if mode == "hard" else box_side(width) / 2 + 0.5 if boxed else 0.5 + 16.0 * width
@@ -316,8 +316,8 @@ def _shadow_general(
     C = 1 if f is None else f.shape[1]
     out = torch.zeros(B * (N if f is None else C) * H * W, dtype=V.dtype, device=V.device)
     chunk = max(1, _MAX_ELEMENTS // (B * S * Bh * Bw))
-    if boxed:  # the box kernel evaluates all its polygons' edges at once
-        chunk = max(1, chunk // max(1, sum(sides[f] for f in boxed) // 4))
+    if boxed:  # the box kernel evaluates all the polygons' edges at once
+        chunk = max(1, chunk // max(1, sum(sides) // 4))
     ar_h, ar_w = torch.arange(Bh, device=V.device), torch.arange(Bw, device=V.device)
     for n0 in range(0, N, chunk):
         sl = slice(n0, n0 + chunk)

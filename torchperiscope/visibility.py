@@ -39,7 +39,7 @@ __all__ = [
     "edge_lines",
     "box_side",
     "box_polygon_coverage",
-    "general_polygons",
+    "takes_box_kernel",
     "real_edges",
     "edge_coverage",
     "strip_coverage",
@@ -170,20 +170,20 @@ def _box_edge_terms(au, av, bu, bv, u, v, side: int) -> torch.Tensor:
     return torch.where(small, ((tp + tq) * 0.5).clamp(0, 1) * w, num / safe) * torch.sign(du)
 
 
-def box_polygon_coverage(lines: EdgeLines, u, v, side: int, faces=None, sides=None) -> torch.Tensor:
+def box_polygon_coverage(lines: EdgeLines, u, v, side: int, sides=None) -> torch.Tensor:
     """Exact fraction of a square box of side ``side`` (pixels, centred on each point (u, v))
     covered by each projected polygon, by Green's theorem: ``c = -(orient / side) sum_e int_e
     1[|x - u| < side/2] clamp(t, 0, 1) dx``, t the box's cumulative profile across y on the edge.
     Any convex polygon (triangles, slivers, many-sided outlines) is exact, and an edge shared by two
     polygons of one surface adds opposite terms, so their coverages sum to their union's.
 
-    ``lines`` and the points as :func:`shadow`; ``faces``: the polygons to cover (default all);
-    ``sides``: their vertex counts (:meth:`~torchperiscope.occluders.Occluder.sides`), so that the
-    padding edges are skipped (they add 0 anyway). Returns (broadcast point shape, len(faces)) in
-    [0, 1], masked by ``face_ok``; continuous and piecewise smooth in the vertices.
+    ``lines`` and the points as :func:`shadow`; ``sides``: the polygons' vertex counts
+    (:meth:`~torchperiscope.occluders.Occluder.sides`), so that the padding edges are skipped
+    (they add 0 anyway). Returns (broadcast point shape, F) in [0, 1], masked by ``face_ok``;
+    continuous and piecewise smooth in the vertices.
     """
     F, K = lines.alpha.shape[-2], lines.alpha.shape[-1]
-    faces = list(range(F)) if faces is None else list(faces)
+    faces = list(range(F))
     n_of = [K if sides is None else int(sides[f]) for f in faces]
     U, V = u[..., None, None], v[..., None, None]
     out, order = [], []
@@ -215,16 +215,16 @@ def real_edges(n: int, K: int) -> tuple[int, ...]:
     return (*range(n - 1), K - 1)
 
 
-def general_polygons(pairs, sides, F: int, K: int) -> list[int]:
-    """The polygons that :func:`shadow` covers by the box kernel: none when every polygon is a
-    parallelogram (four real edges, each with its antiparallel partner in ``pairs``), else all of
-    them, so that one kernel covers the whole occluder (a surface's shared edges then cancel)."""
+def takes_box_kernel(pairs, sides, F: int, K: int) -> bool:
+    """Whether :func:`shadow` covers the occluder's polygons by the box kernel: unless every polygon
+    is a parallelogram (four real edges, each with its antiparallel partner in ``pairs``). Then all
+    of them, so that one kernel covers the whole occluder (a surface's shared edges cancel)."""
 
     def para(f):
         real = range(K) if sides is None else real_edges(int(sides[f]), K)
         return pairs is not None and len(real) == 4 and all(pairs[f][k] is not None for k in real)
 
-    return [] if all(para(f) for f in range(F)) else list(range(F))
+    return not all(para(f) for f in range(F))
 
 
 def shadow(
@@ -253,12 +253,12 @@ def shadow(
       edges (a sub-pixel bar shadows its area) and smooth. An axis-aligned rectangle is the
       separable kernel's exact coverage.
     * when **any polygon** is not a parallelogram (a triangle, a trapezoid, a many-sided outline;
-      every polygon without ``pairs``), every polygon (:func:`general_polygons`): the exact coverage
-      of a square box of side :func:`box_side` ``(width)``, which has the logistic kernel's variance
-      (:func:`box_polygon_coverage`, Green's theorem); one kernel for all, so that a surface's
-      shared edges cancel. The product of edge coverages is wrong there: too dark at a triangle's
-      acute corners, too light along an outline of many short edges (a 32-gon of 3 px radius lost a
-      third of its shadow).
+      every polygon without ``pairs``), every polygon (:func:`takes_box_kernel`): the exact
+      coverage of a square box of side :func:`box_side` ``(width)``, which has the logistic
+      kernel's variance (:func:`box_polygon_coverage`, Green's theorem); one kernel for all, so
+      that a surface's shared edges cancel. The product of edge coverages is wrong there: too dark
+      at a triangle's acute corners, too light along an outline of many short edges (a 32-gon of
+      3 px radius lost a third of its shadow).
 
     ``axes`` (optional, F x K codes): ``"u"`` for an edge whose line is vertical on the wall for
     every source (``beta == 0`` exactly, so ``d`` depends on ``u`` only), ``"v"`` for a horizontal
@@ -320,38 +320,29 @@ def shadow(
                 inside = inside & t
             covered = inside if covered is None else covered | inside
     else:
-        general = general_polygons(pairs, sides, F, K)
-        para = sorted(set(range(F)) - set(general))
-        extra = {}  # soft: the general polygons' summed coverage of surfaces that also have parallelograms
-        if general:
-            c = box_polygon_coverage(lines, u, v, side, general, sides)  # (..., P, F_g)
-            gid = sorted({surface[f] for f in general})
-            if len(gid) < len(general):  # sum over each surface's polygons
+        if takes_box_kernel(pairs, sides, F, K):  # every polygon by the box kernel
+            c = box_polygon_coverage(lines, u, v, side, sides)  # (..., P, F)
+            gid = sorted(set(surface))
+            if len(gid) < F:  # sum over each surface's polygons
                 col = {g: i for i, g in enumerate(gid)}
-                at = torch.tensor([col[surface[f]] for f in general], device=c.device)
+                at = torch.tensor([col[g] for g in surface], device=c.device)
                 c = torch.zeros(*c.shape[:-1], len(gid), dtype=c.dtype, device=c.device).index_add(-1, at, c)
-            mixed = {surface[f] for f in para}
-            pure = [i for i, g in enumerate(gid) if g not in mixed]
-            if pure:
-                keep = c if len(pure) == len(gid) else c[..., pure]
-                log_v = torch.log1p(-keep.clamp(max=one_minus)).sum(-1)
-            extra = {g: c[..., i] for i, g in enumerate(gid) if g in mixed}
-        last = {surface[f]: f for f in para}  # a surface's sum is folded in after its last polygon
-        cover: dict[int, torch.Tensor] = {}  # each open surface's summed coverage, negated
-        for f in para:
-            parts = strips(f, real(f))
-            q = -parts[0] * face_ok[..., f]  # -p, negated and masked (0 or 1) on the smallest factor
-            for t in parts[1:]:
-                q = q * t
-            g = surface[f]
-            q = q if g not in cover else cover.pop(g) + q
-            if last[g] > f:
-                cover[g] = q
-                continue
-            if g in extra:
-                q = q - extra.pop(g)
-            lv = torch.log1p(q.clamp(min=-one_minus))
-            log_v = lv if log_v is None else log_v + lv
+            log_v = torch.log1p(-c.clamp(max=one_minus)).sum(-1)
+        else:  # parallelograms: products of strips
+            last = {g: f for f, g in enumerate(surface)}  # a surface is folded in after its last polygon
+            cover: dict[int, torch.Tensor] = {}  # each open surface's summed coverage, negated
+            for f in range(F):
+                parts = strips(f, real(f))
+                q = -parts[0] * face_ok[..., f]  # -p, negated and masked (0 or 1) on the smallest factor
+                for t in parts[1:]:
+                    q = q * t
+                g = surface[f]
+                q = q if g not in cover else cover.pop(g) + q
+                if last[g] > f:
+                    cover[g] = q
+                    continue
+                lv = torch.log1p(q.clamp(min=-one_minus))
+                log_v = lv if log_v is None else log_v + lv
     if hard:
         covered = covered.expand(torch.broadcast_shapes(covered.shape, u.shape, v.shape))
         return covered.to(u.dtype if u.is_floating_point() else alpha.dtype)
