@@ -131,7 +131,7 @@ def test_refine_through_the_box_kernel_recovers_a_perturbed_pose(photo):
     kernel (Green's theorem; piecewise smooth, 2 px at width 0.25) instead of the separable
     logistic strips: refinement from 4.7 mm off ends within 1.4 mm (measured 2026-12-18: 0.7 mm in
     13 evaluations; the card's strips on the same model 3.1 mm, at width 0.5 the box 3.3 mm).
-    The general path: about 10 s."""
+    The general path: about 6 s."""
     g, y = photo
     corners = [[0.0, 0.0, 0.0], [0.05, 0.0, 0.0], [0.05, 0.0, 0.05], [0.0, 0.0, 0.05]]
     halves = from_polygons([corners[:3], [corners[0], corners[2], corners[3]]], groups=[0, 0])

@@ -40,11 +40,13 @@ from .geometry import Geometry, Quadrature, grid_quadrature
 from .occluders import Occluder, check_pose
 from .operators import Dense, KroneckerSum, LinearOperator
 from .visibility import (
+    box_edge_terms,
     box_side,
     check_between,
     edge_coverage,
     edge_lines,
     project,
+    real_edges,
     shadow,
     strip_coverage,
     takes_box_kernel,
@@ -359,12 +361,81 @@ def _window_contrib(setup, V, P, wts, ia, ja, Bh, Bw, mode, width, axes, surface
         sides = occluder.sides()
         if facing is not None:
             lines = lines._replace(face_ok=lines.face_ok & facing)
-    lines = lines.map(lambda t: t[:, :, :, None, None])  # (B, n, S, 1, 1, F[, K])
-    u = (px / dxp)[:, :, None, None, :]  # (B, n, 1, 1, Bw)
-    v = (pz / dzp)[:, :, None, :, None]  # (B, n, 1, Bh, 1)
-    sh = shadow(lines, u, v, mode, width, axes, groups=groups, pairs=pairs, sides=sides)  # (B, n, S, Bh, Bw)
+    if mode == "soft" and takes_box_kernel(pairs, sides, V.shape[1], V.shape[2]):
+        sh = _box_window_shadow(setup, proj, lines.face_ok, ia, ja, Bh, Bw, box_side(width), groups, sides)
+    else:
+        lines = lines.map(lambda t: t[:, :, :, None, None])  # (B, n, S, 1, 1, F[, K])
+        u = (px / dxp)[:, :, None, None, :]  # (B, n, 1, 1, Bw)
+        v = (pz / dzp)[:, :, None, :, None]  # (B, n, 1, Bh, 1)
+        sh = shadow(lines, u, v, mode, width, axes, groups=groups, pairs=pairs, sides=sides)
     k = _kernel(setup, P[None], px[:, :, None, None, :], pz[:, :, None, :, None])
     return torch.einsum("bnsyx,ns->bnyx", sh * k, wts)
+
+
+def _box_window_shadow(setup, proj, face_ok, ia, ja, Bh, Bw, side: int, groups, sides) -> torch.Tensor:
+    """The box kernel's shadowed fraction (B, n, S, Bh, Bw) on each patch's window, band-limited:
+    the same Green's-theorem terms as :func:`~torchperiscope.visibility.box_polygon_coverage`, but
+    each edge's only where they vary. In window index coordinates (column c, row r) an edge's term
+    is 0 outside the columns its x-range reaches (plus half the box), its clipped width ``L(c)`` in
+    every row whose box lies wholly on the inside of it, and the full expression only in the band
+    of rows its y-range reaches: so the band is evaluated and scattered, and ``L`` is scattered
+    once at the rows where it starts and stops and summed down the columns. The cost is the
+    bands' area, not (window x edges). ``proj`` (B, n, S, F, K, 2) projected vertices in pixel
+    units, ``face_ok`` (B, n, S, F) (facing folded in), ``ia``, ``ja`` (B, n) the windows' first
+    column and row."""
+    B, n, S, F, K = proj.shape[:5]
+    dev = proj.device
+    dzp, dxp = setup.pixel
+    sx = 1.0 if float(setup.xs[-1] - setup.xs[0]) >= 0 else -1.0
+    sz = 1.0 if float(setup.zs[-1] - setup.zs[0]) >= 0 else -1.0
+    col = sx * (proj[..., 0] - float(setup.xs[0]) / dxp) - ia[:, :, None, None, None]  # (B, n, S, F, K)
+    row = sz * (proj[..., 1] - float(setup.zs[0]) / dzp) - ja[:, :, None, None, None]
+    lines = edge_lines(torch.stack([col, row], -1))  # orientation in index coordinates
+    edges = [(f, k) for f in range(F) for k in real_edges(K if sides is None else sides[f], K)]
+    fe, ke = zip(*edges, strict=True)
+    fe_t, ke_t = torch.tensor(fe, device=dev), torch.tensor(ke, device=dev)
+    ke1 = (ke_t + 1) % K
+    ca, ra = col[..., fe_t, ke_t], row[..., fe_t, ke_t]  # (B, n, S, E): each edge's ends
+    cb, rb = col[..., fe_t, ke1], row[..., fe_t, ke1]
+    ok = (face_ok & lines.face_ok).to(proj.dtype)
+    weight = (-lines.orient * ok / side)[..., fe_t]  # (B, n, S, E)
+    surface = list(range(F)) if groups is None else [int(g) for g in groups]
+    gid = sorted(set(surface))
+    ge = torch.tensor([gid.index(surface[f]) for f in fe], device=dev)
+    G, h = len(gid), side / 2
+    with torch.no_grad():  # the bands: index ranges (exact supports, clamped to the window)
+        c0 = torch.ceil(torch.minimum(ca, cb) - h).clamp(0, Bw).long()
+        c1 = torch.floor(torch.maximum(ca, cb) + h).clamp(-1, Bw - 1).long()
+        r0 = torch.ceil(torch.minimum(ra, rb) - h).clamp(0, Bh).long()  # rows before: wholly inside
+        r1 = torch.floor(torch.maximum(ra, rb) + h).clamp(-1, Bh - 1).long()
+        Wb = max(1, int((c1 - c0 + 1).max()))
+        Hb = max(1, int((r1 - r0 + 1).max()))
+    cc = c0[..., None] + torch.arange(Wb, device=dev)  # (B, n, S, E, Wb)
+    rr = r0[..., None] + torch.arange(Hb, device=dev)  # (B, n, S, E, Hb)
+    cc_ok, rr_ok = cc <= c1[..., None], rr <= r1[..., None]
+    e4 = [t[..., None, None] for t in (ca, ra, cb, rb)]
+    band = box_edge_terms(*e4, cc[..., None, :].to(proj.dtype), rr[..., :, None].to(proj.dtype), side)
+    band = band * (weight[..., None, None] * (rr_ok[..., :, None] & cc_ok[..., None, :]))
+    stride = (Bh + 1) * (Bw + 1)  # a dummy row and column take what falls outside
+    cc_i = torch.where(cc_ok, cc, Bw)
+    rr_i = torch.where(rr_ok, rr, Bh)
+    at = ge[..., None, None] * stride + rr_i[..., :, None] * (Bw + 1) + cc_i[..., None, :]
+    total = torch.zeros(B, n, S, G * stride, dtype=proj.dtype, device=dev)
+    total = total.scatter_add(-1, at.flatten(3), band.flatten(3))
+    # rows wholly inside the edge (before its band): its clipped width, summed down the columns
+    lo = torch.minimum(ca, cb)[..., None]
+    hi = torch.maximum(ca, cb)[..., None]
+    ccf = cc.to(proj.dtype)
+    L = (torch.minimum(hi, ccf + h) - torch.maximum(lo, ccf - h)).clamp(min=0)
+    L = L * (torch.sign(cb - ca) * weight)[..., None] * cc_ok  # (B, n, S, E, Wb)
+    start = ge[..., None] * stride + cc_i  # row 0
+    stop = ge[..., None] * stride + r0[..., None] * (Bw + 1) + cc_i  # row r0 (Bh: the dummy row)
+    steps = torch.zeros(B, n, S, G * stride, dtype=proj.dtype, device=dev)
+    steps = steps.scatter_add(-1, torch.cat([start, stop], -1).flatten(3), torch.cat([L, -L], -1).flatten(3))
+    steps = steps.reshape(B, n, S, G, Bh + 1, Bw + 1).cumsum(-2)
+    cover = (total.reshape(B, n, S, G, Bh + 1, Bw + 1) + steps)[..., :Bh, :Bw].clamp(0, 1)
+    one_minus = 1 - torch.finfo(proj.dtype).eps * 4
+    return -torch.expm1(torch.log1p(-cover.clamp(max=one_minus)).sum(3))
 
 
 def _check_mode(visibility: str, width: float):

@@ -39,6 +39,7 @@ __all__ = [
     "edge_lines",
     "box_side",
     "box_polygon_coverage",
+    "box_edge_terms",
     "takes_box_kernel",
     "real_edges",
     "edge_coverage",
@@ -147,7 +148,7 @@ def box_side(width: float) -> int:
     return max(1, round(math.sqrt(1 + 4 * math.pi**2 * check_positive(width, "width") ** 2)))
 
 
-def _box_edge_terms(au, av, bu, bv, u, v, side: int) -> torch.Tensor:
+def box_edge_terms(au, av, bu, bv, u, v, side: int) -> torch.Tensor:
     """``int 1[|x - u| < side/2] clamp(t(x), 0, 1) dx`` along each edge a -> b (signed by its x
     direction), ``t = (y(x) - v) / side + 1/2`` on the edge's line: the edges' parts of
     :func:`box_polygon_coverage` (times -orient / side). With ``t`` running from ``t_p`` to
@@ -196,7 +197,7 @@ def box_polygon_coverage(lines: EdgeLines, u, v, side: int, sides=None) -> torch
             t = t.index_select(-2, idx)
             return t.index_select(-1, (ks + 1) % K if shift else ks)
 
-        terms = _box_edge_terms(
+        terms = box_edge_terms(
             take(lines.pu), take(lines.pv), take(lines.pu, True), take(lines.pv, True), U, V, side
         )
         o = lines.orient.index_select(-1, idx)  # (..., [1 per point dim], F_n)
