@@ -468,10 +468,10 @@ def load_mesh(path: str | Path) -> Occluder:
             f"occluder.mesh: {path.name}: {oblique} of its edges cast oblique shadow edges (neither "
             "vertical nor horizontal on the wall): soft visibility, used to localize and refine, "
             "evaluates each of them over the band of pixels it reaches, so its cost grows with their "
-            "number (a 16-sided can, 64 such edges: 3.4 s per soft transport at 3 px, 16 x 16 patches by "
-            "32 x 32 pixels, 0.5 s at 0.75 px; an 80-face icosphere, 224: 0.6 s at 0.5 px; the chair "
-            "preset, 4: 0.3 s). Simplify the mesh (fewer, larger faces; boxes as 6 quads) before "
-            "localizing with it",
+            "number (a 16-sided can, 64 such edges: 1-3 s per soft transport at 3 px, 16 x 16 patches by "
+            "32 x 32 pixels; an 80-face icosphere, 224: 0.3-0.8 s at 0.5 px; the chair preset, 4: "
+            "0.2-0.4 s). Simplify the mesh (fewer, larger faces; boxes as 6 quads) before localizing "
+            "with it",
             UserWarning,
             stacklevel=2,
         )

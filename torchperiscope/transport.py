@@ -318,8 +318,8 @@ def _shadow_general(
     C = 1 if f is None else f.shape[1]
     out = torch.zeros(B * (N if f is None else C) * H * W, dtype=V.dtype, device=V.device)
     chunk = max(1, _MAX_ELEMENTS // (B * S * Bh * Bw))
-    if boxed:  # the box kernel evaluates all the polygons' edges at once
-        chunk = max(1, chunk // max(1, sum(sides) // 4))
+    if boxed:  # the box kernel evaluates all the polygons' edges at once (over their bands)
+        chunk = max(1, chunk // max(1, sum(sides) // 16))
     ar_h, ar_w = torch.arange(Bh, device=V.device), torch.arange(Bw, device=V.device)
     for n0 in range(0, N, chunk):
         sl = slice(n0, n0 + chunk)
