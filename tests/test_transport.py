@@ -210,8 +210,8 @@ def test_axis_parallel_edges_match_the_general_evaluation(mode, width, monkeypat
 
 def test_a_triangulated_mesh_takes_the_box_kernel_in_the_transport(tmp_path):
     """A closed icosphere (20 triangles: the box kernel, one surface, back faces culled), moved and
-    rotated: the windowed general path equals the dense visibility of every source at every pixel,
-    soft at 0.4 and 3 px and hard."""
+    rotated, and an 8-sided can, moved: the windowed, band-limited general path equals the dense
+    visibility of every source at every pixel, soft at 0.4 and 3 px and hard."""
     import trimesh
 
     trimesh.creation.icosphere(0, 0.06).export(tmp_path / "ico.stl")
@@ -220,12 +220,17 @@ def test_a_triangulated_mesh_takes_the_box_kernel_in_the_transport(tmp_path):
     scene = ScenePlane((0.021, 0.429), (0.136, 0.4445), (3, 4))
     g = Geometry(scene, Wall(1.03, (0.543, 0.944), (0.064, 0.465), (13, 11)))
     theta = torch.tensor([[0.47, 0.55, 0.2, 0.3, -0.2, 0.1]], dtype=torch.float64)
-    for mode, width in (("soft", 0.4), ("soft", 3.0), ("hard", 1.0)):
-        A = transport_matrix(g, occ, theta, quadrature=2, visibility=mode, width=width)
-        dense = _dense_reference(g, occ, theta, mode, width, (0, 0))
-        scale = float(dense.abs().max())
-        torch.testing.assert_close(A, dense, rtol=0, atol=1e-9 * scale)
-        assert float((A - transport_matrix(g, None, None, quadrature=2)).abs().max()) > 0.02 * scale
+    # and an 8-sided can under a translation: its vertical side edges skipped (they add nothing)
+    trimesh.creation.cylinder(0.04, 0.08, sections=8).export(tmp_path / "can.stl")
+    can = load_mesh(tmp_path / "can.stl")
+    assert "u" in {a for row in can.edge_axes() for a in row}
+    for occ_, theta_ in ((occ, theta), (can, theta[:, :3])):
+        for mode, width in (("soft", 0.4), ("soft", 3.0), ("hard", 1.0)):
+            A = transport_matrix(g, occ_, theta_, quadrature=2, visibility=mode, width=width)
+            dense = _dense_reference(g, occ_, theta_, mode, width, (0, 0))
+            scale = float(dense.abs().max())
+            torch.testing.assert_close(A, dense, rtol=0, atol=1e-9 * scale)
+            assert float((A - transport_matrix(g, None, None, quadrature=2)).abs().max()) > 0.02 * scale
 
 
 @pytest.mark.parametrize(

@@ -362,7 +362,9 @@ def _window_contrib(setup, V, P, wts, ia, ja, Bh, Bw, mode, width, axes, surface
         if facing is not None:
             lines = lines._replace(face_ok=lines.face_ok & facing)
     if mode == "soft" and takes_box_kernel(pairs, sides, V.shape[1], V.shape[2]):
-        sh = _box_window_shadow(setup, proj, lines.face_ok, ia, ja, Bh, Bw, box_side(width), groups, sides)
+        sh = _box_window_shadow(
+            setup, proj, lines.face_ok, ia, ja, Bh, Bw, box_side(width), groups, sides, axes
+        )
     else:
         lines = lines.map(lambda t: t[:, :, :, None, None])  # (B, n, S, 1, 1, F[, K])
         u = (px / dxp)[:, :, None, None, :]  # (B, n, 1, 1, Bw)
@@ -372,7 +374,7 @@ def _window_contrib(setup, V, P, wts, ia, ja, Bh, Bw, mode, width, axes, surface
     return torch.einsum("bnsyx,ns->bnyx", sh * k, wts)
 
 
-def _box_window_shadow(setup, proj, face_ok, ia, ja, Bh, Bw, side: int, groups, sides) -> torch.Tensor:
+def _box_window_shadow(setup, proj, face_ok, ia, ja, Bh, Bw, side: int, groups, sides, axes) -> torch.Tensor:
     """The box kernel's shadowed fraction (B, n, S, Bh, Bw) on each patch's window, band-limited:
     the same Green's-theorem terms as :func:`~torchperiscope.visibility.box_polygon_coverage`, but
     each edge's only where they vary. In window index coordinates (column c, row r) an edge's term
@@ -382,7 +384,8 @@ def _box_window_shadow(setup, proj, face_ok, ia, ja, Bh, Bw, side: int, groups, 
     once at the rows where it starts and stops and summed down the columns. The cost is the
     bands' area, not (window x edges). ``proj`` (B, n, S, F, K, 2) projected vertices in pixel
     units, ``face_ok`` (B, n, S, F) (facing folded in), ``ia``, ``ja`` (B, n) the windows' first
-    column and row."""
+    column and row; ``axes`` (:func:`_edge_axes`, or None): edges vertical on the wall (``"u"``)
+    add nothing (no x-range) and are skipped."""
     B, n, S, F, K = proj.shape[:5]
     dev = proj.device
     dzp, dxp = setup.pixel
@@ -391,7 +394,12 @@ def _box_window_shadow(setup, proj, face_ok, ia, ja, Bh, Bw, side: int, groups, 
     col = sx * (proj[..., 0] - float(setup.xs[0]) / dxp) - ia[:, :, None, None, None]  # (B, n, S, F, K)
     row = sz * (proj[..., 1] - float(setup.zs[0]) / dzp) - ja[:, :, None, None, None]
     lines = edge_lines(torch.stack([col, row], -1))  # orientation in index coordinates
-    edges = [(f, k) for f in range(F) for k in real_edges(K if sides is None else sides[f], K)]
+    edges = [
+        (f, k)
+        for f in range(F)
+        for k in real_edges(K if sides is None else sides[f], K)
+        if axes is None or axes[f][k] != "u"
+    ]
     fe, ke = zip(*edges, strict=True)
     fe_t, ke_t = torch.tensor(fe, device=dev), torch.tensor(ke, device=dev)
     ke1 = (ke_t + 1) % K
