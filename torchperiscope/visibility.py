@@ -184,30 +184,15 @@ def box_polygon_coverage(lines: EdgeLines, u, v, side: int, sides=None) -> torch
     continuous and piecewise smooth in the vertices.
     """
     F, K = lines.alpha.shape[-2], lines.alpha.shape[-1]
-    faces = list(range(F))
-    n_of = [K if sides is None else int(sides[f]) for f in faces]
-    U, V = u[..., None, None], v[..., None, None]
-    out, order = [], []
-    for n in sorted(set(n_of)):  # polygons of one vertex count at once: (..., P, F_n, n) tensors
-        fs = [f for f, m in zip(faces, n_of, strict=True) if m == n]
-        ks = torch.tensor(real_edges(n, K), device=lines.pu.device)
-        idx = torch.tensor(fs, device=lines.pu.device)
-
-        def take(t, shift=False, idx=idx, ks=ks):
-            t = t.index_select(-2, idx)
-            return t.index_select(-1, (ks + 1) % K if shift else ks)
-
-        terms = box_edge_terms(
-            take(lines.pu), take(lines.pv), take(lines.pu, True), take(lines.pv, True), U, V, side
-        )
-        o = lines.orient.index_select(-1, idx)  # (..., [1 per point dim], F_n)
-        ok = lines.face_ok.index_select(-1, idx)
-        out.append((-o / side * terms.sum(-1)).clamp(0, 1) * ok)
-        order += fs
-    c = torch.cat(out, -1) if len(out) > 1 else out[0]
-    if order != faces:
-        c = c.index_select(-1, torch.tensor([order.index(f) for f in faces], device=c.device))
-    return c
+    dev = lines.pu.device
+    edges = [(f, k) for f in range(F) for k in real_edges(K if sides is None else int(sides[f]), K)]
+    fe, ke = (torch.tensor(t, device=dev) for t in zip(*edges, strict=True))
+    ke1 = (ke + 1) % K
+    a = (lines.pu[..., fe, ke], lines.pv[..., fe, ke])  # (..., E): every real edge's ends
+    b = (lines.pu[..., fe, ke1], lines.pv[..., fe, ke1])
+    terms = box_edge_terms(*a, *b, u[..., None], v[..., None], side)  # (..., P, E)
+    per_face = torch.zeros(*terms.shape[:-1], F, dtype=terms.dtype, device=dev).index_add(-1, fe, terms)
+    return (-lines.orient / side * per_face).clamp(0, 1) * lines.face_ok
 
 
 def real_edges(n: int, K: int) -> tuple[int, ...]:
