@@ -323,7 +323,7 @@ def _shadow_general(
     ar_h, ar_w = torch.arange(Bh, device=V.device), torch.arange(Bw, device=V.device)
     for n0 in range(0, N, chunk):
         sl = slice(n0, n0 + chunk)
-        args = (V, P[sl], wts[sl], ia[:, sl], ja[:, sl], Bh, Bw, mode, width, axes, surfaces)
+        args = (V, P[sl], wts[sl], ia[:, sl], ja[:, sl], Bh, Bw, mode, width, axes, surfaces, boxed)
         if torch.is_grad_enabled() and V.requires_grad:
             vals = torch.utils.checkpoint.checkpoint(_window_contrib, setup, *args, use_reentrant=False)
         else:
@@ -344,8 +344,9 @@ def _shadow_general(
     return out.reshape(B, N if f is None else C, H, W)
 
 
-def _window_contrib(setup, V, P, wts, ia, ja, Bh, Bw, mode, width, axes, surfaces=None):
-    """Sum over the sources of each patch of ``w K (1 - v)`` on its window: (B, n, Bh, Bw)."""
+def _window_contrib(setup, V, P, wts, ia, ja, Bh, Bw, mode, width, axes, surfaces=None, boxed=False):
+    """Sum over the sources of each patch of ``w K (1 - v)`` on its window: (B, n, Bh, Bw).
+    ``boxed``: soft shadows by the box kernel (:func:`_box_window_shadow`), else :func:`shadow`."""
     g = setup.geometry
     H, W = g.wall.resolution
     dzp, dxp = setup.pixel
@@ -361,7 +362,7 @@ def _window_contrib(setup, V, P, wts, ia, ja, Bh, Bw, mode, width, axes, surface
         sides = occluder.sides()
         if facing is not None:
             lines = lines._replace(face_ok=lines.face_ok & facing)
-    if mode == "soft" and takes_box_kernel(pairs, sides, V.shape[1], V.shape[2]):
+    if boxed:
         sh = _box_window_shadow(
             setup, proj, lines.face_ok, ia, ja, Bh, Bw, box_side(width), groups, sides, axes
         )
