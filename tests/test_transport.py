@@ -175,7 +175,8 @@ def test_axis_parallel_edges_match_the_general_evaluation(mode, width, monkeypat
     """Translation poses evaluate the chair's axis-parallel shadow edges in 1-D (its rectangles as
     a product X(u) Z(v)): the same A and pose gradient as the general edge path (the same pose with
     a zero rotation); a rotated pose takes the general path. Both equal the dense (unwindowed)
-    visibility. (Before the seat's antiparallel edges were paired, a seat plate seen nearly edge-on
+    visibility; hard shadows, evaluated by scanlines (``transport._hard_window_shadow``), too.
+    (Before the seat's antiparallel edges were paired, a seat plate seen nearly edge-on
     cast product-of-edges tails along its edges' lines, up to ~9 % of an entry at 0.4 px, that
     the window dropped.)"""
     import torchperiscope.transport as tr
@@ -190,7 +191,8 @@ def test_axis_parallel_edges_match_the_general_evaluation(mode, width, monkeypat
     p3 = torch.tensor([[0.52, 0.60, 0.23], [0.4712, 0.5533, 0.2011]], dtype=torch.float64, requires_grad=True)
     p6 = torch.cat([p3, torch.zeros(2, 3, dtype=torch.float64)], 1)
     fast, general = transport_matrix(g, chair(), p3, **kw), transport_matrix(g, chair(), p6, **kw)
-    assert seen[0] == chair().edge_axes() and seen[1] is None
+    if mode == "soft":  # hard shadows take the scanlines for any pose (no per-edge evaluation)
+        assert seen[0] == chair().edge_axes() and seen[1] is None
     scale = float(general.detach().max())
     torch.testing.assert_close(fast, general, rtol=1e-12, atol=1e-14 * scale)
     if mode == "soft":
@@ -202,7 +204,7 @@ def test_axis_parallel_edges_match_the_general_evaluation(mode, width, monkeypat
     rot = torch.tensor([[0.52, 0.60, 0.23, 0.05, -0.1, 0.2]], dtype=torch.float64)
     seen.clear()
     A = transport_matrix(g, chair(), rot, **kw)
-    assert seen == [None]
+    assert seen == ([None] if mode == "soft" else [])
     for pose_, A_ in ((p3.detach(), fast.detach()), (rot, A)):
         dense = _dense_reference(g, chair(), pose_, mode, width, (1, 18))
         torch.testing.assert_close(A_, dense, rtol=0, atol=1e-9 * scale)
@@ -211,7 +213,8 @@ def test_axis_parallel_edges_match_the_general_evaluation(mode, width, monkeypat
 def test_a_triangulated_mesh_takes_the_box_kernel_in_the_transport(tmp_path):
     """A closed icosphere (20 triangles: the box kernel, one surface, back faces culled), moved and
     rotated, and an 8-sided can, moved: the windowed, band-limited general path equals the dense
-    visibility of every source at every pixel, soft at 0.4 and 3 px and hard."""
+    visibility of every source at every pixel, soft at 0.25, 0.4 and 3 px (box sides 2, 3, 19: the
+    widened one-pixel coverage box-filtered, shifted by half a pixel for the even side) and hard."""
     import trimesh
 
     trimesh.creation.icosphere(0, 0.06).export(tmp_path / "ico.stl")
@@ -225,7 +228,7 @@ def test_a_triangulated_mesh_takes_the_box_kernel_in_the_transport(tmp_path):
     can = load_mesh(tmp_path / "can.stl")
     assert "u" in {a for row in can.edge_axes() for a in row}
     for occ_, theta_ in ((occ, theta), (can, theta[:, :3])):
-        for mode, width in (("soft", 0.4), ("soft", 3.0), ("hard", 1.0)):
+        for mode, width in (("soft", 0.25), ("soft", 0.4), ("soft", 3.0), ("hard", 1.0)):
             A = transport_matrix(g, occ_, theta_, quadrature=2, visibility=mode, width=width)
             dense = _dense_reference(g, occ_, theta_, mode, width, (0, 0))
             scale = float(dense.abs().max())

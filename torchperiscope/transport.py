@@ -62,6 +62,7 @@ __all__ = [
 ]
 
 _MAX_ELEMENTS = 1 << 18  # elements per chunk tensor in the general path (cache-sized: faster than larger)
+_MAX_FAST_ELEMENTS = 1 << 20  # the box kernel's and hard scanlines': many small steps, larger is faster
 
 
 @lru_cache(maxsize=32)
@@ -317,9 +318,17 @@ def _shadow_general(
         Bw, Bh = int((ib - ia + 1).max()), int((jb - ja + 1).max())
     C = 1 if f is None else f.shape[1]
     out = torch.zeros(B * (N if f is None else C) * H * W, dtype=V.dtype, device=V.device)
-    chunk = max(1, _MAX_ELEMENTS // (B * S * Bh * Bw))
-    if boxed:  # the box kernel evaluates all the polygons' edges at once (over their bands)
-        chunk = max(1, chunk // max(1, sum(sides) // 16))
+    per_source, fast = Bh * Bw, boxed or mode == "hard"  # elements per source in a chunk's tensors
+    if fast:  # every edge at once over its band (box) or its columns (hard), and the window's sums
+        E = sum(surfaces[0].sides()) if surfaces is not None else V.shape[1] * V.shape[2]
+        with torch.no_grad():
+            ext = (torch.roll(proj, -1, dims=-2) - proj).abs().flatten(0, -2).amax(0) + 2  # (2,) pixels
+        if boxed:  # per surface, the window widened by the box
+            side, G = box_side(width), occ.n_faces if occ.groups is None else len(set(occ.groups.tolist()))
+            per_source = G * (Bh + side) * (Bw + side) + E * int(ext.prod())
+        else:
+            per_source = (Bh + 1) * Bw + E * int(ext[0])
+    chunk = max(1, (_MAX_FAST_ELEMENTS if fast else _MAX_ELEMENTS) // (B * S * per_source))
     ar_h, ar_w = torch.arange(Bh, device=V.device), torch.arange(Bw, device=V.device)
     for n0 in range(0, N, chunk):
         sl = slice(n0, n0 + chunk)
@@ -346,7 +355,8 @@ def _shadow_general(
 
 def _window_contrib(setup, V, P, wts, ia, ja, Bh, Bw, mode, width, axes, surfaces=None, boxed=False):
     """Sum over the sources of each patch of ``w K (1 - v)`` on its window: (B, n, Bh, Bw).
-    ``boxed``: soft shadows by the box kernel (:func:`_box_window_shadow`), else :func:`shadow`."""
+    Hard shadows by :func:`_hard_window_shadow`; soft ones by the box kernel
+    (:func:`_box_window_shadow`) when ``boxed``, else by :func:`shadow`'s strips."""
     g = setup.geometry
     H, W = g.wall.resolution
     dzp, dxp = setup.pixel
@@ -366,6 +376,8 @@ def _window_contrib(setup, V, P, wts, ia, ja, Bh, Bw, mode, width, axes, surface
         sh = _box_window_shadow(
             setup, proj, lines.face_ok, ia, ja, Bh, Bw, box_side(width), groups, sides, axes
         )
+    elif mode == "hard":
+        sh = _hard_window_shadow(setup, proj, lines.face_ok, ia, ja, Bh, Bw, sides)
     else:
         lines = lines.map(lambda t: t[:, :, :, None, None])  # (B, n, S, 1, 1, F[, K])
         u = (px / dxp)[:, :, None, None, :]  # (B, n, 1, 1, Bw)
@@ -375,25 +387,77 @@ def _window_contrib(setup, V, P, wts, ia, ja, Bh, Bw, mode, width, axes, surface
     return torch.einsum("bnsyx,ns->bnyx", sh * k, wts)
 
 
-def _box_window_shadow(setup, proj, face_ok, ia, ja, Bh, Bw, side: int, groups, sides, axes) -> torch.Tensor:
-    """The box kernel's shadowed fraction (B, n, S, Bh, Bw) on each patch's window, band-limited:
-    the same Green's-theorem terms as :func:`~torchperiscope.visibility.box_polygon_coverage`, but
-    each edge's only where they vary. In window index coordinates (column c, row r) an edge's term
-    is 0 outside the columns its x-range reaches (plus half the box), its clipped width ``L(c)`` in
-    every row whose box lies wholly on the inside of it, and the full expression only in the band
-    of rows its y-range reaches: so the band is evaluated and scattered, and ``L`` is scattered
-    once at the rows where it starts and stops and summed down the columns. The cost is the
-    bands' area, not (window x edges). ``proj`` (B, n, S, F, K, 2) projected vertices in pixel
-    units, ``face_ok`` (B, n, S, F) (facing folded in), ``ia``, ``ja`` (B, n) the windows' first
-    column and row; ``axes`` (:func:`_edge_axes`, or None): edges vertical on the wall (``"u"``)
-    add nothing (no x-range) and are skipped."""
-    B, n, S, F, K = proj.shape[:5]
-    dev = proj.device
+def _window_index(setup, proj, ia, ja, shift: float = 0.0):
+    """Projected vertices (B, n, S, F, K, 2) in pixel units -> (column, row) (B, n, S, F, K) each in
+    the index coordinates of each patch's window (first column ``ia``, row ``ja``, (B, n)), plus
+    ``shift``: pixel (c, r) of the window is at integer (c + shift, r + shift)."""
     dzp, dxp = setup.pixel
     sx = 1.0 if float(setup.xs[-1] - setup.xs[0]) >= 0 else -1.0
     sz = 1.0 if float(setup.zs[-1] - setup.zs[0]) >= 0 else -1.0
-    col = sx * (proj[..., 0] - float(setup.xs[0]) / dxp) - ia[:, :, None, None, None]  # (B, n, S, F, K)
-    row = sz * (proj[..., 1] - float(setup.zs[0]) / dzp) - ja[:, :, None, None, None]
+    col = sx * (proj[..., 0] - float(setup.xs[0]) / dxp) - ia[:, :, None, None, None] + shift
+    row = sz * (proj[..., 1] - float(setup.zs[0]) / dzp) - ja[:, :, None, None, None] + shift
+    return col, row
+
+
+def _hard_window_shadow(setup, proj, face_ok, ia, ja, Bh, Bw, sides=None) -> torch.Tensor:
+    """Hard shadows (B, n, S, Bh, Bw), 1 where a pixel centre lies inside a projected convex
+    polygon (or on its boundary, but for a right edge or vertex exactly on a column of centres:
+    the point-in-polygon test of :func:`~torchperiscope.visibility.shadow`, by scanlines). In each
+    window column a polygon covers the rows between its two boundary chains; every edge crosses
+    the columns ``[ceil(u_min), ceil(u_max))`` of its u-range (so the edges of a chain tile the
+    polygon's columns exactly, shared vertices being the same numbers), and marks +1 at the first
+    row at or past its crossing on the near chain, -1 at the first row past it on the far one; the
+    marks of all polygons are summed down the columns, and covered is where the count is positive.
+    The cost is each edge's column span per source, not (edges x window). ``proj``, ``face_ok``,
+    ``ia``, ``ja`` as :func:`_box_window_shadow`; ``sides``: the polygons' vertex counts (padding
+    edges skipped)."""
+    B, n, S, F, K = proj.shape[:5]
+    dev, dt = proj.device, proj.dtype
+    col, row = _window_index(setup, proj, ia, ja)
+    lines = edge_lines(torch.stack([col, row], -1))
+    edges = [(f, k) for f in range(F) for k in real_edges(K if sides is None else sides[f], K)]
+    fe, ke = (torch.tensor(t, device=dev) for t in zip(*edges, strict=True))
+    ke1 = (ke + 1) % K
+    ca, ra, cb, rb = col[..., fe, ke], row[..., fe, ke], col[..., fe, ke1], row[..., fe, ke1]  # (B, n, S, E)
+    with torch.no_grad():
+        c0 = torch.ceil(torch.minimum(ca, cb)).clamp(-1, Bw)
+        c1 = torch.ceil(torch.maximum(ca, cb)).clamp(-1, Bw)  # exclusive
+        Wb = max(1, int((c1 - c0).max()))
+    cc = c0[..., None] + torch.arange(Wb, dtype=dt, device=dev)  # (B, n, S, E, Wb)
+    du = cb - ca
+    t = (cc - ca[..., None]) / torch.where(du != 0, du, torch.ones_like(du))[..., None]
+    r = ra[..., None] + (rb - ra)[..., None] * t  # each edge's row on each column it crosses
+    near = ((lines.orient[..., fe] * du) > 0)[..., None]  # the chain of smaller rows: +1 at ceil(r)
+    at = torch.where(near, torch.ceil(r), torch.floor(r) + 1).clamp(0, Bh)
+    ok = (cc < c1[..., None]) & (cc >= 0) & (cc < Bw) & (face_ok & lines.face_ok)[..., fe, None]
+    sign = torch.where(near, 1.0, -1.0).to(dt) * ok
+    idx = (at.long() * Bw + cc.long().clamp(0, Bw - 1)).flatten(3)
+    count = torch.zeros(B, n, S, (Bh + 1) * Bw, dtype=dt, device=dev)
+    count = count.scatter_add(-1, idx, sign.flatten(3))
+    return (count.reshape(B, n, S, Bh + 1, Bw)[..., :Bh, :].cumsum(-2) > 0.5).to(dt)
+
+
+def _box_window_shadow(setup, proj, face_ok, ia, ja, Bh, Bw, side: int, groups, sides, axes) -> torch.Tensor:
+    """The box kernel's shadowed fraction (B, n, S, Bh, Bw) on each patch's window, band-limited.
+
+    A box of ``side`` whole pixels is the union of ``side x side`` unit cells (centred on pixel
+    centres for an odd side, on pixel corners for an even one), so each surface's coverage is the
+    mean over those cells of its exact one-pixel coverage: that is evaluated once on a window
+    widened by ``side - 1`` (shifted by half a pixel for an even side) and box-filtered, so the
+    cost of a wide kernel is about that of a one-pixel one. The one-pixel coverage is the
+    Green's-theorem sum of :func:`~torchperiscope.visibility.box_polygon_coverage`, each edge's term
+    evaluated only where it varies: in window index coordinates (column c, row r) it is 0 outside
+    the columns its x-range reaches (plus half a pixel), its clipped width ``L(c)`` in every row
+    wholly on the inside of it, and the full expression only in the band of rows its y-range
+    reaches; the band is evaluated and scattered, and ``L`` is scattered once at the rows where it
+    starts and stops and summed down the columns. ``proj`` (B, n, S, F, K, 2) projected vertices
+    in pixel units, ``face_ok`` (B, n, S, F) (facing folded in), ``ia``, ``ja`` (B, n) the windows'
+    first column and row; ``axes`` (:func:`_edge_axes`, or None): edges vertical on the wall
+    (``"u"``) add nothing (no x-range) and are skipped."""
+    B, n, S, F, K = proj.shape[:5]
+    dev = proj.device
+    Bh, Bw = Bh + side - 1, Bw + side - 1  # the widened window of unit cells
+    col, row = _window_index(setup, proj, ia, ja, (side - 1) / 2)
     lines = edge_lines(torch.stack([col, row], -1))  # orientation in index coordinates
     edges = [
         (f, k)
@@ -407,11 +471,11 @@ def _box_window_shadow(setup, proj, face_ok, ia, ja, Bh, Bw, side: int, groups, 
     ca, ra = col[..., fe_t, ke_t], row[..., fe_t, ke_t]  # (B, n, S, E): each edge's ends
     cb, rb = col[..., fe_t, ke1], row[..., fe_t, ke1]
     ok = (face_ok & lines.face_ok).to(proj.dtype)
-    weight = (-lines.orient * ok / side)[..., fe_t]  # (B, n, S, E)
+    weight = (-lines.orient * ok)[..., fe_t]  # (B, n, S, E)
     surface = list(range(F)) if groups is None else [int(g) for g in groups]
     gid = sorted(set(surface))
     ge = torch.tensor([gid.index(surface[f]) for f in fe], device=dev)
-    G, h = len(gid), side / 2
+    G, h = len(gid), 0.5
     with torch.no_grad():  # the bands: index ranges (exact supports, clamped to the window)
         c0 = torch.ceil(torch.minimum(ca, cb) - h).clamp(0, Bw).long()
         c1 = torch.floor(torch.maximum(ca, cb) + h).clamp(-1, Bw - 1).long()
@@ -423,7 +487,7 @@ def _box_window_shadow(setup, proj, face_ok, ia, ja, Bh, Bw, side: int, groups, 
     rr = r0[..., None] + torch.arange(Hb, device=dev)  # (B, n, S, E, Hb)
     cc_ok, rr_ok = cc <= c1[..., None], rr <= r1[..., None]
     e4 = [t[..., None, None] for t in (ca, ra, cb, rb)]
-    band = box_edge_terms(*e4, cc[..., None, :].to(proj.dtype), rr[..., :, None].to(proj.dtype), side)
+    band = box_edge_terms(*e4, cc[..., None, :].to(proj.dtype), rr[..., :, None].to(proj.dtype), 1)
     band = band * (weight[..., None, None] * (rr_ok[..., :, None] & cc_ok[..., None, :]))
     stride = (Bh + 1) * (Bw + 1)  # a dummy row and column take what falls outside
     cc_i = torch.where(cc_ok, cc, Bw)
@@ -443,8 +507,17 @@ def _box_window_shadow(setup, proj, face_ok, ia, ja, Bh, Bw, side: int, groups, 
     steps = steps.scatter_add(-1, torch.cat([start, stop], -1).flatten(3), torch.cat([L, -L], -1).flatten(3))
     steps = steps.reshape(B, n, S, G, Bh + 1, Bw + 1).cumsum(-2)
     cover = (total.reshape(B, n, S, G, Bh + 1, Bw + 1) + steps)[..., :Bh, :Bw].clamp(0, 1)
+    if side > 1:  # the mean over each box's unit cells (separable running sums)
+        cover = _running_mean(_running_mean(cover, side, -1), side, -2)
     one_minus = 1 - torch.finfo(proj.dtype).eps * 4
     return -torch.expm1(torch.log1p(-cover.clamp(max=one_minus)).sum(3))
+
+
+def _running_mean(x: torch.Tensor, k: int, dim: int) -> torch.Tensor:
+    """Means of ``k`` consecutive entries along ``dim`` (its length shrinks by ``k - 1``)."""
+    c = torch.nn.functional.pad(x.cumsum(dim), (0, 0) * (-1 - dim) + (1, 0))
+    n = c.shape[dim]
+    return (c.narrow(dim, k, n - k) - c.narrow(dim, 0, n - k)) / k
 
 
 def _check_mode(visibility: str, width: float):
