@@ -813,3 +813,21 @@ def test_a_background_that_absorbs_the_smooth_transport_still_scores():
         res = localization_score(y, g, card(0.05), pose(*TRUTH), method=method, background=8)
         assert bool(torch.isfinite(res.score).all()) and bool(torch.isfinite(res.free).all())
         assert float(res.score[0, 0]) > float(res.free[0])
+
+
+def test_the_sub_grid_peak_fits_the_best_points_neighbours():
+    """The last stage's sub-grid estimate (``_quadratic_peak`` with the grid's ``step``): a quadratic
+    score is found exactly; a score sharper than the grid (a cone, its peak 0.2 steps inside the
+    grid's face) is not quadratic over the whole 5^3 grid, whose fit extrapolates to the face
+    (0.2 off), while the fit of the best point's 27 neighbours stays 0.125 off."""
+    from torchperiscope.localization import _grid, _quadratic_peak
+
+    P, _ = _grid([[-2, 2], [-2, 2], [-2, 2]], (5, 5, 5))
+    lo, hi, step = P.amin(0), P.amax(0), torch.ones(3, dtype=P.dtype)
+    x0 = torch.tensor([0.3, -0.35, 0.2], dtype=P.dtype)
+    exact = _quadratic_peak(P, -(P - x0).square().sum(-1), lo, hi, step)
+    torch.testing.assert_close(exact, x0, rtol=0, atol=1e-9)
+    x1 = torch.tensor([1.8, 0.0, 0.0], dtype=P.dtype)
+    cone = -((P - x1).square().sum(-1) + 0.05).sqrt()
+    local, whole = _quadratic_peak(P, cone, lo, hi, step), _quadratic_peak(P, cone, lo, hi)
+    assert float((local - x1).norm()) < 0.13 < 0.19 < float((whole - x1).norm())

@@ -530,10 +530,12 @@ def test_vignetting_is_divided_out_by_a_flat_frame_or_fitted_as_a_wall_gain(tmp_
     (simulate.flat_frame, as photo.flat) brings it back (2.8 mm); with ``localize.gain_fallback``
     the run's gain test rejects the trusted photometry and the run is repeated with a free
     degree-2 wall gain (``pipeline.with_gain``: ``refine.max_step`` 0.04), which bounds the damage
-    (45 mm, the estimate on the search box's far face in y: without the falloff's information this
-    coarse model's depth is biased; 24 mm with the product-of-edges coverage and a first search
-    width of 4 px, before 2026-12-18's strip coverage) and whose fit sees the falloff (the scene
-    takes part of it: 0.66 for 0.76 here)."""
+    (53 mm, the estimate on the search box's far face in y: without the falloff's information this
+    coarse model's depth is biased; 45 mm until 2026-12-18's local sub-grid fit, whose peak stays
+    within one grid step of the best point where the whole-grid quadratic pulled 7.5 mm inward by
+    extrapolation; 24 mm with the product-of-edges coverage and a first search width of 4 px,
+    before the strip coverage) and whose fit sees the falloff (the scene takes part of it: 0.66
+    for 0.76 here)."""
     from torchperiscope.simulate import vignetting
 
     base = [*SMALL_SEARCH, "simulate.vignetting=0.8"]
@@ -554,7 +556,7 @@ def test_vignetting_is_divided_out_by_a_flat_frame_or_fitted_as_a_wall_gain(tmp_
     assert fallback["trusted"]["occluder_position"] == runs["trusted"]["occluder_position"]
     assert "photometry_fallback" not in runs["flat"]
     err = {k: r["metrics"]["occluder_error_m"] for k, r in runs.items()}
-    assert err["trusted"] > 0.08 and err["flat"] < 0.005 and err["gain"] < 0.05, err
+    assert err["trusted"] > 0.08 and err["flat"] < 0.005 and err["gain"] < 0.06, err
     assert runs["flat"]["stages"]["photo"]["values"]["meta"]["flat_field"]["gain_min"][0] < 0.85
     fitted = runs["gain"]["stages"]["refine"]["values"]["wall_gain"]
     v = vignetting(pipeline.build_geometry(cfg), 0.8)

@@ -1001,12 +1001,19 @@ def _grid(box, n) -> tuple[torch.Tensor, list[torch.Tensor]]:
     return torch.stack([X.flatten(), Y.flatten(), Z.flatten()], -1), axes
 
 
-def _quadratic_peak(P: torch.Tensor, s: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor):
+def _quadratic_peak(P: torch.Tensor, s: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, step=None):
     """Maximum of a quadratic fitted (least squares) to scores ``s`` (n,) at points ``P`` (n, 3),
     clamped to the box [lo, hi]; falls back to the best point when the fit is not concave.
-    Candidates without a score (-inf: no shadow in the field of view) are left out of the fit."""
+    Candidates without a score (-inf: no shadow in the field of view) are left out of the fit.
+    ``step`` (3,): the grid's spacing; then only the best point's neighbours (within one step
+    per axis: 27 on a grid) are fitted and the peak is clamped to within one step of it (a score
+    sharper than the grid is not quadratic over the whole grid)."""
     best = P[int(s.argmax())]
     keep = torch.isfinite(s)
+    if step is not None:
+        near = ((P - best).abs() <= step * (1 + 1e-9)).all(-1)
+        keep = keep & near
+        lo, hi = torch.maximum(lo, best - step), torch.minimum(hi, best + step)
     P, s = P[keep], s[keep]
     c0, sc = P.mean(0), (P.amax(0) - P.amin(0)).clamp_min(1e-12) / 2
     X = (P - c0) / sc
@@ -1255,8 +1262,10 @@ def localize(
             n = st.grid
             spacing = torch.stack([(bhi - blo)[:, j] / max(n[j] - 1, 1) for j in range(3)], -1).amax(0)
         if interpolate and k == len(stages) - 1 and k > 0:
+            cells = (torch.tensor(st.grid, dtype=boxes.dtype) - 1).clamp_min(1)
+            steps = (boxes[..., 1] - boxes[..., 0]) / cells  # (B, 3) the last grid's spacing
             est = torch.stack(
-                [_quadratic_peak(Pb[j], s[j], boxes[j, :, 0], boxes[j, :, 1]) for j in range(B)]
+                [_quadratic_peak(Pb[j], s[j], boxes[j, :, 0], boxes[j, :, 1], steps[j]) for j in range(B)]
             )
         bar.close()
         dt = time.perf_counter() - t0
