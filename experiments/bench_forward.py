@@ -3,8 +3,12 @@ sources per block, card + bar).
 
 Measures the hard transport matrix's build time and peak memory, soft forward + backward of
 0.5 |A(theta) f - y|^2 with respect to theta, the general (any-mesh) path on the same problem, and
-a speed-against-error table for q = 1..8 sources per axis (error relative to q = 16).
-Writes ``results/bench_forward.json`` and ``results/bench_forward.png``.
+a speed-against-error table for q = 1..8 sources per axis (error relative to q = 16). Then meshes
+read from files (``load_mesh``: a 16-sided can, icospheres of 80 and 320 triangles, the chair
+preset; the box kernel or the strips) on the localization's search model (16^2 patches x 32^2
+pixels, 2 x 2 sources): soft transport forward and backward at the first search width (3 px) and at
+0.5 px, and a hard render on 25^2 x 126^2 with 4 x 4 sources (the reconstruction's and the
+simulation's path). Writes ``results/bench_forward.json`` and ``results/bench_forward.png``.
 
     python experiments/bench_forward.py [--quick]
 """
@@ -14,6 +18,7 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import resource
+import warnings
 
 import torch
 from _common import RESULTS, machine, median_time, print_table, write_json
@@ -64,6 +69,61 @@ def peak_memory(q=6, dtype="float32", pose6=False):
     out = a.recv()
     p.join()
     return out
+
+
+def _meshes(folder) -> dict:
+    import trimesh
+
+    from torchperiscope.occluders import chair, load_mesh
+
+    shapes = {
+        "can (16-sided, 5 cm)": trimesh.creation.cylinder(0.025, 0.05, sections=16),
+        "icosphere, 80 faces": trimesh.creation.icosphere(1, 0.03),
+        "icosphere, 320 faces": trimesh.creation.icosphere(2, 0.03),
+    }
+    out = {}
+    for name, mesh in shapes.items():
+        path = f"{folder}/{len(out)}.stl"
+        mesh.export(path)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the many-edges warning
+            out[name] = load_mesh(path)
+    out["chair preset (rotated)"] = chair(0.075)
+    return out
+
+
+def mesh_rows(reps: int) -> list[dict]:
+    """Soft forward / backward on the search model and a hard render, per mesh (see the docs)."""
+    import tempfile
+
+    from torchperiscope.transport import render
+
+    search = G.with_resolution(scene=(16, 16), wall=(32, 32))
+    fine = G.with_resolution(scene=(25, 25), wall=(126, 126))
+    f = torch.rand(1, 3, 25, 25, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    rows = []
+    with tempfile.TemporaryDirectory() as folder:
+        for name, occ in _meshes(folder).items():
+            pose = [0.45, 0.55, 0.2] if name.startswith("chair") else [0.52, 0.57, 0.30]
+            pose = torch.tensor([pose + [0.1, 0.2, 0.1]], dtype=torch.float64)
+            row = dict(mesh=name, faces=occ.n_faces)
+            for w in (3.0, 0.5):
+                th = pose.clone().requires_grad_(True)
+                t_f, A = median_time(
+                    lambda w=w, th=th, o=occ: transport_matrix(
+                        search, o, th, quadrature=2, visibility="soft", width=w
+                    ),
+                    reps,
+                )
+                t_b, _ = median_time(
+                    lambda A=A, th=th: torch.autograd.grad(A.square().sum(), th, retain_graph=True), reps
+                )
+                row[f"soft_{w:g}px_fwd_s"], row[f"soft_{w:g}px_bwd_s"] = t_f, t_b
+            row["hard_render_s"], _ = median_time(
+                lambda occ=occ, pose=pose: render(f, fine, occ, pose, quadrature=4), max(1, reps // 2)
+            )
+            rows.append(row)
+    return rows
 
 
 def main():
@@ -125,6 +185,23 @@ def main():
     results["reference_q"] = qref
     print(f"\nspeed against error (float32, error vs q = {qref} in float64):")
     print_table(table, ["q", "seconds", "rel_error"], {"seconds": ".3f", "rel_error": ".2e"})
+    rows = mesh_rows(3 if args.quick else 5)
+    results["meshes"] = dict(
+        setup="rotated by (0.1, 0.2, 0.1) rad; soft: 16^2 x 32^2, q 2 (forward, then the backward of "
+        "sum A^2); hard: render of a 25^2 x 126^2 scene, q 4",
+        rows=rows,
+    )
+    print("\nmeshes from files (medians):")
+    cols = [
+        "mesh",
+        "faces",
+        "soft_3px_fwd_s",
+        "soft_3px_bwd_s",
+        "soft_0.5px_fwd_s",
+        "soft_0.5px_bwd_s",
+        "hard_render_s",
+    ]
+    print_table(rows, cols, {c: ".3f" for c in cols[2:]})
     path = write_json("bench_forward.json", results)
 
     import matplotlib

@@ -11,7 +11,7 @@ from torchperiscope._checks import PeriscopeError
 from torchperiscope.config import Config, apply_overrides, load_config
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-NAMES = ["paper_synthetic", "d11", "chair", "ambient", "ambient_frame", "crb"]
+NAMES = ["paper_synthetic", "d11", "chair", "ambient", "ambient_frame", "crb", "mesh"]
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -69,6 +69,17 @@ def test_shipped_config_values():
     assert no_ambient == syn
     crb = load_config(CONFIGS / "crb.yaml")
     assert crb.analysis.crb is True and replace(crb, analysis=d11.analysis, output=d11.output) == d11
+    # a mesh file (resolved against the config's folder), a blurred-alike search, a 252^2 simulation
+    mesh = load_config(CONFIGS / "mesh.yaml")
+    assert mesh.occluder.mesh == str(CONFIGS / "meshes" / "can.obj")
+    assert (mesh.localize.widths, mesh.localize.blur) == ((0.25, 0.25, 0.25), (4.0, 2.0, 1.0))
+    assert replace(
+        mesh,
+        occluder=replace(mesh.occluder, mesh="card"),
+        localize=syn.localize,
+        simulate=replace(mesh.simulate, photo_resolution=(1008, 1008), quadrature=8),
+        output=syn.output,
+    ) == syn
 
 
 def test_defaults_and_plain_dict():

@@ -816,18 +816,34 @@ def test_a_background_that_absorbs_the_smooth_transport_still_scores():
 
 
 def test_the_sub_grid_peak_fits_the_best_points_neighbours():
-    """The last stage's sub-grid estimate (``_quadratic_peak`` with the grid's ``step``): a quadratic
-    score is found exactly; a score sharper than the grid (a cone, its peak 0.2 steps inside the
-    grid's face) is not quadratic over the whole 5^3 grid, whose fit extrapolates to the face
-    (0.2 off), while the fit of the best point's 27 neighbours stays 0.125 off."""
+    """The last stage's sub-grid estimate (``_quadratic_peak``): a quadratic score is found
+    exactly; a score sharper than the grid (a cone near the grid's face) is not quadratic over the
+    whole 5^3 grid, whose fit lands 0.28 and 0.43 steps off (computed here), while the fit of the
+    best point's 27 neighbours is within 0.02; a peak beyond the grid's face keeps the face's
+    coordinate and fits the other axes on that plane (their quadratic term is otherwise not
+    identified, and the rank-deficient fit's answer varied from run to run: 5.5-9.7 mm on Table 1's
+    published box, whose face the truth lies on)."""
     from torchperiscope.localization import _grid, _quadratic_peak
 
     P, _ = _grid([[-2, 2], [-2, 2], [-2, 2]], (5, 5, 5))
     lo, hi, step = P.amin(0), P.amax(0), torch.ones(3, dtype=P.dtype)
     x0 = torch.tensor([0.3, -0.35, 0.2], dtype=P.dtype)
-    exact = _quadratic_peak(P, -(P - x0).square().sum(-1), lo, hi, step)
-    torch.testing.assert_close(exact, x0, rtol=0, atol=1e-9)
-    x1 = torch.tensor([1.8, 0.0, 0.0], dtype=P.dtype)
-    cone = -((P - x1).square().sum(-1) + 0.05).sqrt()
-    local, whole = _quadratic_peak(P, cone, lo, hi, step), _quadratic_peak(P, cone, lo, hi)
-    assert float((local - x1).norm()) < 0.13 < 0.19 < float((whole - x1).norm())
+    quad = -(P - x0).square().sum(-1) - 0.3 * (P[:, 0] - x0[0]) * (P[:, 1] - x0[1])
+    torch.testing.assert_close(_quadratic_peak(P, quad, lo, hi, step), x0, rtol=0, atol=1e-9)
+    for x1, whole in (([1.3, 0.2, -0.4], 0.276), ([1.45, -0.3, 0.3], 0.427)):
+        x1 = torch.tensor(x1, dtype=P.dtype)
+        cone = -((P - x1).square().sum(-1) + 0.05).sqrt()
+        pairs = [(a, b) for a in range(3) for b in range(a, 3)]  # the whole grid's fit, for the record
+        Phi = torch.stack(
+            [torch.ones(len(P), dtype=P.dtype), *P.unbind(-1), *(P[:, a] * P[:, b] for a, b in pairs)], 1
+        )
+        c = torch.linalg.lstsq(Phi, cone[:, None]).solution[:, 0]
+        H = torch.zeros(3, 3, dtype=P.dtype)
+        for v, (a, b) in zip(c[4:], pairs, strict=True):
+            H[a, b] += v
+            H[b, a] += v
+        assert abs(float((torch.linalg.solve(H, -c[1:4]) - x1).norm()) - whole) < 1e-3
+        assert float((_quadratic_peak(P, cone, lo, hi, step) - x1).norm()) < 0.02
+    x2 = torch.tensor([0.4, 2.3, -0.2], dtype=P.dtype)  # beyond the face y = 2
+    face = _quadratic_peak(P, -(P - x2).square().sum(-1), lo, hi, step)
+    torch.testing.assert_close(face, torch.tensor([0.4, 2.0, -0.2], dtype=P.dtype), rtol=0, atol=1e-9)

@@ -198,14 +198,18 @@ def test_load_mesh_finds_surfaces_normals_and_warns_of_folds(tmp_path):
     ):
         load_mesh(tmp_path / "L.obj")
     # a cylinder (a 0.02 m rod, 32 sections): its caps merge into 32-gons (covered exactly by the
-    # box kernel: test_visibility.py), its sides into 32 quads; 128 oblique edges: the cost warned
+    # box kernel: test_visibility.py), its sides into 32 quads; 128 oblique edges: not many (the
+    # scanlines' cost is each edge's pixels), nor an 80-face icosphere's 224 of 240
     trimesh.creation.cylinder(radius=0.01, height=0.1, sections=32).apply_translation((0.5, 0.5, 0.3)).export(
         tmp_path / "rod.stl"
     )
-    with pytest.warns(UserWarning, match=r"rod.stl: 128 of its edges cast oblique shadow edges"):
-        rod = load_mesh(tmp_path / "rod.stl")
-    # an 80-face icosphere: 224 of its 240 edges oblique on the wall, each evaluated at every shadow pixel
     trimesh.creation.icosphere(1, 0.03).apply_translation((0.5, 0.5, 0.3)).export(tmp_path / "ico.stl")
-    with pytest.warns(UserWarning, match=r"ico.stl: 224 of its edges cast oblique shadow edges"):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        rod = load_mesh(tmp_path / "rod.stl")
         load_mesh(tmp_path / "ico.stl")
+    # a 1280-face icosphere: 3776 oblique edges, 2 s per soft transport on the search model: warned
+    trimesh.creation.icosphere(3, 0.03).apply_translation((0.5, 0.5, 0.3)).export(tmp_path / "ico3.stl")
+    with pytest.warns(UserWarning, match=r"ico3.stl: 3776 of its edges cast oblique shadow edges"):
+        load_mesh(tmp_path / "ico3.stl")
     assert sorted(int(v) for v in rod.valid.sum(1)) == [4] * 32 + [32, 32]

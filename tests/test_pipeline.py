@@ -666,3 +666,19 @@ def test_score_map_cells_are_centred_on_the_grid():
     from torchperiscope.plotting import centre_extent
 
     assert centre_extent([0.1, 0.2, 0.3], [0.5]) == pytest.approx((0.05, 0.35, 0.499, 0.501))
+
+
+@pytest.mark.slow
+def test_a_mesh_file_is_localized_with_the_blurred_alike_search(tmp_path):
+    """configs/mesh.yaml (the can of configs/meshes/can.obj, simulated with hard shadows on a finer
+    model) on the small problem: its search (sharp shadows, photo and model blurred alike) ends
+    within 5 mm after refinement (measured 14.3 mm localized, 4.4 mm refined), where Table 1's soft
+    widths, which blur the model only, are led 47 mm off (33 mm refined). About 50 s per run."""
+    err = {}
+    for name, extra in (("blur", []), ("soft", ["localize.widths=[3.0, 1.5, 0.75]", "localize.blur=null"])):
+        cfg = load_config(CONFIGS / "mesh.yaml", [*SMALL_SEARCH, *extra, f"output.dir={tmp_path / name}"])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = pipeline.run(cfg, tmp_path / name)
+        err[name] = (res["metrics"]["localization_error_m"], res["metrics"]["occluder_error_m"])
+    assert err["blur"][1] < 0.005 and err["soft"][0] > 0.03 and err["soft"][1] > 0.02, err

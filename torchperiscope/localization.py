@@ -1001,38 +1001,34 @@ def _grid(box, n) -> tuple[torch.Tensor, list[torch.Tensor]]:
     return torch.stack([X.flatten(), Y.flatten(), Z.flatten()], -1), axes
 
 
-def _quadratic_peak(P: torch.Tensor, s: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, step=None):
-    """Maximum of a quadratic fitted (least squares) to scores ``s`` (n,) at points ``P`` (n, 3),
-    clamped to the box [lo, hi]; falls back to the best point when the fit is not concave.
-    Candidates without a score (-inf: no shadow in the field of view) are left out of the fit.
-    ``step`` (3,): the grid's spacing; then only the best point's neighbours (within one step
-    per axis: 27 on a grid) are fitted and the peak is clamped to within one step of it (a score
-    sharper than the grid is not quadratic over the whole grid)."""
+def _quadratic_peak(P: torch.Tensor, s: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, step: torch.Tensor):
+    """Sub-grid maximum of scores ``s`` (n,) on a grid of points ``P`` (n, 3) with spacing ``step``
+    (3,): a quadratic fitted (least squares) to the best point's neighbours within one step per
+    axis (27 inside the grid; a score sharper than the grid is not quadratic over all of it), its
+    maximum clamped to within one step of the best point and to the box [lo, hi]. An axis on which
+    the best point has no neighbour on one side (it lies on the grid's face) keeps the best point's
+    coordinate and the other axes are fitted on that plane; the best point itself where the fit is
+    not concave. Candidates without a score (-inf: no shadow in the field of view) are left out."""
     best = P[int(s.argmax())]
-    keep = torch.isfinite(s)
-    if step is not None:
-        near = ((P - best).abs() <= step * (1 + 1e-9)).all(-1)
-        keep = keep & near
-        lo, hi = torch.maximum(lo, best - step), torch.minimum(hi, best + step)
-    P, s = P[keep], s[keep]
-    c0, sc = P.mean(0), (P.amax(0) - P.amin(0)).clamp_min(1e-12) / 2
-    X = (P - c0) / sc
-    x, y, z = X.unbind(-1)
-    Phi = torch.stack([torch.ones_like(x), x, y, z, x * x, y * y, z * z, x * y, x * z, y * z], 1)
-    if P.shape[0] < 10 or bool((sc <= 1e-12).any()):
+    off = (P - best) / step  # grid steps from the best point
+    near = torch.isfinite(s) & (off.abs() <= 1 + 1e-6).all(-1)
+    lo, hi = torch.maximum(lo, best - step), torch.minimum(hi, best + step)
+    active = [a for a in range(3) if len(torch.unique(off[near, a].round())) == 3]
+    on = near & (off[:, [a for a in range(3) if a not in active]].abs() <= 1e-6).all(-1)
+    k, X = len(active), off[on][:, active]
+    pairs = [(a, b) for a in range(k) for b in range(a, k)]
+    Phi = torch.stack([torch.ones_like(X[:, 0]), *X.unbind(-1), *(X[:, a] * X[:, b] for a, b in pairs)], 1)
+    if not active or Phi.shape[0] < Phi.shape[1]:
         return best
-    coef = torch.linalg.lstsq(Phi, (s - s.max())[:, None]).solution[:, 0]
-    g = coef[1:4]
-    Hm = torch.stack(
-        [
-            torch.stack([2 * coef[4], coef[7], coef[8]]),
-            torch.stack([coef[7], 2 * coef[5], coef[9]]),
-            torch.stack([coef[8], coef[9], 2 * coef[6]]),
-        ]
-    )
+    coef = torch.linalg.lstsq(Phi, (s[on] - s.max())[:, None]).solution[:, 0]
+    g, Hm = coef[1 : 1 + k], torch.zeros(k, k, dtype=coef.dtype)
+    for c, (a, b) in zip(coef[1 + k :], pairs, strict=True):
+        Hm[a, b] += c
+        Hm[b, a] += c  # the diagonal twice: d^2/dx^2 of c x^2 is 2 c
     if not bool((torch.linalg.eigvalsh(Hm) < 0).all()):
         return best
-    peak = c0 + sc * torch.linalg.solve(Hm, -g)
+    peak = best.clone()
+    peak[active] = best[active] + step[active] * torch.linalg.solve(Hm, -g)
     return torch.minimum(torch.maximum(peak, lo), hi)
 
 

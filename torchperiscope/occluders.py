@@ -192,7 +192,7 @@ def _edge_pairs(occluder: Occluder) -> tuple[tuple[int | None, ...], ...]:
     return tuple(out)
 
 
-MANY_OBLIQUE = 32  # load_mesh warns above this many oblique shadow edges (soft visibility's cost)
+MANY_OBLIQUE = 1024  # load_mesh warns above this many oblique shadow edges (soft visibility's cost)
 MAX_ANGLE = 1000.0  # rad: the largest rotation angle (axis-angle norm) that check_pose accepts
 
 
@@ -467,11 +467,11 @@ def load_mesh(path: str | Path) -> Occluder:
         warnings.warn(
             f"occluder.mesh: {path.name}: {oblique} of its edges cast oblique shadow edges (neither "
             "vertical nor horizontal on the wall): soft visibility, used to localize and refine, "
-            "evaluates each of them over the band of pixels it reaches, so its cost grows with their "
-            "number (a 16-sided can, 64 such edges: 1-3 s per soft transport at 3 px, 16 x 16 patches by "
-            "32 x 32 pixels; an 80-face icosphere, 224: 0.3-0.8 s at 0.5 px; the chair preset, 4: "
-            "0.2-0.4 s). Simplify the mesh (fewer, larger faces; boxes as 6 quads) before localizing "
-            "with it",
+            "evaluates each of them over the pixels it crosses, so its cost grows with their number "
+            "(per soft transport at 16 x 16 patches by 32 x 32 pixels, 2 threads: a 16-sided can, 64 "
+            "such edges, 0.2 s; a 320-face icosphere, about 900, 0.7 s; a 1280-face one, 3776, 2.1 s; "
+            "a 5120-face one, 15232, 16 s; thousands of evaluations make a search). Simplify the mesh "
+            "(fewer, larger faces; boxes as 6 quads) before localizing with it",
             UserWarning,
             stacklevel=2,
         )

@@ -1,0 +1,93 @@
+# Your own occluder mesh, here a closed can (configs/meshes/can.obj: a 16-sided cylinder 5 cm across
+# and 5 cm tall, centred on the file's origin) in Table 1's setup (configs/paper_synthetic.yaml):
+# simulated with hard shadows at 252^2, then localized and refined through the soft visibility.
+# A mesh read from a file is in world metres and its reference point is the file's origin, so
+# occluder.position is where that origin goes (here the can's centre); occluder.size is unused.
+# A mesh with any face that is not a parallelogram (triangles, the can's 16-gon caps) takes the box
+# kernel for all its faces. Its search blurs the photo and the model alike (localize.blur) with
+# sharp model shadows: a wide soft width blurs the model only, and for the can the score then
+# prefers the search box's corner nearest the scene (Table 1's soft widths [3, 1.5, 0.75]: 82 mm
+# localized, 53 mm refined; this schedule 2.6 mm, 0.7 mm; README, "Meshes from files").
+# Run:  torchperiscope run configs/mesh.yaml   (or --set occluder.mesh=PATH for another mesh)
+scene:
+  x: [0.021, 0.429]
+  z: [0.136, 0.4445]
+  resolution: [50, 50]
+wall:
+  depth: 1.03
+  x: [0.521, 0.9582]
+  z: [0.048, 0.4852]
+occluder:
+  mesh: meshes/can.obj            # a file (relative to this config's folder), read by trimesh
+  size: 0.05                      # presets only
+  position: [0.52, 0.57, 0.30]    # the file's origin (the can's centre): the true pose, also the simulation's
+  rotation: null
+  search: {x: [0.45, 0.57], y: [0.50, 0.62], z: [0.25, 0.37]}   # localize in this box (the truth is off its grid points)
+photo:
+  path: null                      # simulated
+  ambient: null                   # an ambient frame (same camera and exposure, the hidden scene dark), subtracted
+  ambient_drift: false            # true: the lamps' drift since the frame (a factor per channel) profiled out of the refinement's score
+  ambient_exposures: 1            # the ambient frame is the mean of this many exposures (less noise: 1 / n)
+  flat: null                      # the camera's flat-field frame (same lens, aperture, focus; a uniform target), divided out
+  truth: null                     # what the hidden scene showed (image, or a .mat's ground_truth), for metrics of a measured photo
+  resolution: [126, 126]
+  corners: null
+  white_balance: null
+  camera_matrix: null
+  saturation: 0.98
+model:
+  quadrature: 6                   # sources per scene patch (the published 6 x 6; 4 x 4 loses 0.65 dB at 50^2, 2 dB at 25^2)
+  emitter: [0, 0]                 # Lambertian scene
+  visibility: hard
+  soft_width: 1.0
+  dtype: float32
+  device: auto
+simulate:
+  scene: builtin:shapes           # a torchperiscope.simulate.BUILTIN_SCENES name, or an image path
+  resolution: [100, 100]
+  photo_resolution: [252, 252]    # hard shadows of a mesh cost per wall pixel (the card's are separable): 252^2, binned to 126^2
+  quadrature: 4                   # 4 x 4 sources per truth pixel: still finer than every model of the inversion
+  snr_db: 45
+  sbr: null
+  poisson_peak: null
+  emitter: null
+  position: null
+  seed: 0
+  lamp_shadows: true              # the occluder also shadows ambient lamps farther from the wall than it
+solver:
+  lam: 0.001                     # normalized TV weight: within 0.3 dB of the best at 25^2-50^2 (experiments/fig5_fig7_reconstruction.py)
+  iterations: 200                 # within 0.01 dB of 500 at 50^2 (2.4 s vs 11 s)
+  tol: 1.0e-5
+  monotone: false
+  differencing: true
+  upper_bound: null
+  background: 0                   # ambient model: degree of the smooth wall polynomial left free (0: a constant; 2 in a lit room)
+localize:
+  grid: [7, 7, 7]                 # first grid over occluder.search
+  widths: [0.25, 0.25, 0.25]      # sharp model shadows (model-wall pixels) ...
+  blur: [4, 2, 1]                 # ... with the photo and the model blurred alike (sd, model-wall pixels), one per stage
+  scene_resolution: [16, 16]      # the cheap search model
+  wall_resolution: [32, 32]       # one [rows, columns], or one per width: [[32, 32], [32, 32], [63, 63]]
+  quadrature: 2
+  method: evidence                # or profile (no Occam factor: lit rooms, configs/ambient.yaml) or projection (eq. 10 as published)
+  background: 0                   # ambient model: degree of the wall polynomial projected out (0: a constant)
+  rank: 10
+  gain: null                      # degree of a free smooth wall gain (2) for photos not flat-fielded: vignetting, uneven wall (experiments/mismatch.py)
+refine:
+  enabled: true
+  widths: [0.5, 0.25]             # soft widths (model-wall pixels), annealed
+  scene_resolutions: [[24, 24], [32, 32]]
+  wall_resolutions: [[42, 42], [63, 63]]
+  iterations: [8, 8]              # L-BFGS iterations per width (converged: 4 at the last width stopped 0.7 mm short)
+  spread: []                     # extra starts at +-s (m) along x, y, z, the best-scoring end kept
+  max_step: 0.01                  # metres one width may move a start (0.04 with localize.gain: its coarse models are biased in depth)
+  method: null                    # the refinement's score (null: localize.method)
+  background: null                # and ambient model (null: localize.background)
+analysis:
+  cfov: true
+  crb: false
+  crb_resolution: [10, 10]
+  noise_sigma: 1.0
+  pose_crb: true                  # the estimated pose's Cramér–Rao bound (noise estimated from the photo); warns when it exceeds 5 mm
+output:
+  dir: runs/mesh
