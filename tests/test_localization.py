@@ -847,3 +847,6 @@ def test_the_sub_grid_peak_fits_the_best_points_neighbours():
     x2 = torch.tensor([0.4, 2.3, -0.2], dtype=P.dtype)  # beyond the face y = 2
     face = _quadratic_peak(P, -(P - x2).square().sum(-1), lo, hi, step)
     torch.testing.assert_close(face, torch.tensor([0.4, 2.0, -0.2], dtype=P.dtype), rtol=0, atol=1e-9)
+    P2, _ = _grid([[0, 1], [0, 1], [0, 1]], (2, 2, 2))  # no axis with neighbours on both sides
+    s2 = torch.arange(8, dtype=P2.dtype)
+    assert _quadratic_peak(P2, s2, P2.amin(0), P2.amax(0), step).tolist() == [1.0, 1.0, 1.0]

@@ -78,7 +78,8 @@ without an occluder: a log Bayes factor below 10 means the photo holds no usable
 **Search** (:func:`localize`): a grid over the search box, then grids of half the spacing around
 the best point, one stage per soft width (annealed: the first, blurred model widens the true pose's
 basin beyond the grid spacing), on a cheap model (:class:`SearchStage`); the last stage's estimate
-is the maximum of a quadratic fitted to its grid (sub-grid accuracy). A soft width blurs the
+is the maximum of a quadratic fitted to the best grid point's neighbours (sub-grid accuracy,
+within one grid step of it). A soft width blurs the
 model's shadows but not the photo; ``blur`` instead blurs the binned photo and the model alike
 (with sharp shadows), which widens the basin without moving it (needed with the LCD's directional
 emitter and smooth scenes: experiments/d11_localization.py).
@@ -1017,11 +1018,11 @@ def _quadratic_peak(P: torch.Tensor, s: torch.Tensor, lo: torch.Tensor, hi: torc
     on = near & (off[:, [a for a in range(3) if a not in active]].abs() <= 1e-6).all(-1)
     k, X = len(active), off[on][:, active]
     pairs = [(a, b) for a in range(k) for b in range(a, k)]
-    Phi = torch.stack([torch.ones_like(X[:, 0]), *X.unbind(-1), *(X[:, a] * X[:, b] for a, b in pairs)], 1)
-    if not active or Phi.shape[0] < Phi.shape[1]:
+    if not active or X.shape[0] < 1 + k + len(pairs):
         return best
+    Phi = torch.stack([torch.ones_like(X[:, 0]), *X.unbind(-1), *(X[:, a] * X[:, b] for a, b in pairs)], 1)
     coef = torch.linalg.lstsq(Phi, (s[on] - s.max())[:, None]).solution[:, 0]
-    g, Hm = coef[1 : 1 + k], torch.zeros(k, k, dtype=coef.dtype)
+    g, Hm = coef[1 : 1 + k], torch.zeros(k, k, dtype=coef.dtype, device=coef.device)
     for c, (a, b) in zip(coef[1 + k :], pairs, strict=True):
         Hm[a, b] += c
         Hm[b, a] += c  # the diagonal twice: d^2/dx^2 of c x^2 is 2 c
