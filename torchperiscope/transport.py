@@ -44,9 +44,9 @@ from .visibility import (
     box_side,
     check_between,
     edge_coverage,
+    edge_index,
     edge_lines,
     project,
-    real_edges,
     shadow,
     strip_coverage,
     takes_box_kernel,
@@ -415,9 +415,7 @@ def _hard_window_shadow(setup, proj, face_ok, ia, ja, Bh, Bw, sides=None) -> tor
     dev, dt = proj.device, proj.dtype
     col, row = _window_index(setup, proj, ia, ja)
     lines = edge_lines(torch.stack([col, row], -1))
-    edges = [(f, k) for f in range(F) for k in real_edges(K if sides is None else sides[f], K)]
-    fe, ke = (torch.tensor(t, device=dev) for t in zip(*edges, strict=True))
-    ke1 = (ke + 1) % K
+    fe, ke, ke1 = edge_index(F, K, sides, device=dev)
     ca, ra, cb, rb = col[..., fe, ke], row[..., fe, ke], col[..., fe, ke1], row[..., fe, ke1]  # (B, n, S, E)
     with torch.no_grad():
         c0 = torch.ceil(torch.minimum(ca, cb)).clamp(-1, Bw)
@@ -459,22 +457,15 @@ def _box_window_shadow(setup, proj, face_ok, ia, ja, Bh, Bw, side: int, groups, 
     Bh, Bw = Bh + side - 1, Bw + side - 1  # the widened window of unit cells
     col, row = _window_index(setup, proj, ia, ja, (side - 1) / 2)
     lines = edge_lines(torch.stack([col, row], -1))  # orientation in index coordinates
-    edges = [
-        (f, k)
-        for f in range(F)
-        for k in real_edges(K if sides is None else sides[f], K)
-        if axes is None or axes[f][k] != "u"
-    ]
-    fe, ke = zip(*edges, strict=True)
-    fe_t, ke_t = torch.tensor(fe, device=dev), torch.tensor(ke, device=dev)
-    ke1 = (ke_t + 1) % K
-    ca, ra = col[..., fe_t, ke_t], row[..., fe_t, ke_t]  # (B, n, S, E): each edge's ends
-    cb, rb = col[..., fe_t, ke1], row[..., fe_t, ke1]
+    vertical = None if axes is None else (lambda f, k: axes[f][k] == "u")
+    fe, ke, ke1 = edge_index(F, K, sides, vertical, dev)
+    ca, ra = col[..., fe, ke], row[..., fe, ke]  # (B, n, S, E): each edge's ends
+    cb, rb = col[..., fe, ke1], row[..., fe, ke1]
     ok = (face_ok & lines.face_ok).to(proj.dtype)
-    weight = (-lines.orient * ok)[..., fe_t]  # (B, n, S, E)
+    weight = (-lines.orient * ok)[..., fe]  # (B, n, S, E)
     surface = list(range(F)) if groups is None else [int(g) for g in groups]
     gid = sorted(set(surface))
-    ge = torch.tensor([gid.index(surface[f]) for f in fe], device=dev)
+    ge = torch.tensor([gid.index(surface[f]) for f in fe.tolist()], device=dev)
     G, h = len(gid), 0.5
     with torch.no_grad():  # the bands: index ranges (exact supports, clamped to the window)
         c0 = torch.ceil(torch.minimum(ca, cb) - h).clamp(0, Bw).long()

@@ -42,6 +42,7 @@ __all__ = [
     "box_edge_terms",
     "takes_box_kernel",
     "real_edges",
+    "edge_index",
     "edge_coverage",
     "strip_coverage",
     "shadow",
@@ -185,9 +186,7 @@ def box_polygon_coverage(lines: EdgeLines, u, v, side: int, sides=None) -> torch
     """
     F, K = lines.alpha.shape[-2], lines.alpha.shape[-1]
     dev = lines.pu.device
-    edges = [(f, k) for f in range(F) for k in real_edges(K if sides is None else int(sides[f]), K)]
-    fe, ke = (torch.tensor(t, device=dev) for t in zip(*edges, strict=True))
-    ke1 = (ke + 1) % K
+    fe, ke, ke1 = edge_index(F, K, sides, device=dev)
     a = (lines.pu[..., fe, ke], lines.pv[..., fe, ke])  # (..., E): every real edge's ends
     b = (lines.pu[..., fe, ke1], lines.pv[..., fe, ke1])
     terms = box_edge_terms(*a, *b, u[..., None], v[..., None], side)  # (..., P, E)
@@ -199,6 +198,20 @@ def real_edges(n: int, K: int) -> tuple[int, ...]:
     """The edge indices of a polygon of ``n`` vertices padded to ``K`` (the padding repeats the
     last vertex): 0 .. n - 2 and the closing edge K - 1."""
     return (*range(n - 1), K - 1)
+
+
+def edge_index(F: int, K: int, sides=None, skip=None, device=None):
+    """Index tensors ``(face, start, end)``, each (E,), of every real edge of ``F`` polygons padded
+    to ``K`` vertices (:func:`real_edges`; ``sides`` None: all ``K``); edge ``k`` of face ``f`` runs
+    from vertex ``start`` to ``end``; ``skip(f, k)`` True leaves an edge out."""
+    edges = [
+        (f, k)
+        for f in range(F)
+        for k in real_edges(K if sides is None else int(sides[f]), K)
+        if skip is None or not skip(f, k)
+    ]
+    fe, ke = (torch.tensor(t, device=device) for t in zip(*edges, strict=True))
+    return fe, ke, (ke + 1) % K
 
 
 def takes_box_kernel(pairs, sides, F: int, K: int) -> bool:
