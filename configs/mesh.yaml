@@ -7,7 +7,8 @@
 # kernel for all its faces. Its search blurs the photo and the model alike (localize.blur) with
 # sharp model shadows: a wide soft width blurs the model only, and for the can the score then
 # prefers the search box's corner nearest the scene (Table 1's soft widths [3, 1.5, 0.75]: 82 mm
-# localized, 53 mm refined; blurred alike 0.1 mm, 0.8 mm; README, "Your own occluder mesh").
+# localized, 53 mm refined without localize.moves; with it the sharper stages walk back, 0.3 /
+# 0.9 mm, but in twice the time; blurred alike 1.4 / 0.8 mm; README, "Your own occluder mesh").
 # Run:  torchperiscope run configs/mesh.yaml   (or --set occluder.mesh=PATH for another mesh)
 scene:
   x: [0.021, 0.429]

@@ -59,6 +59,7 @@ solver:
 localize:
   grid: [7, 7, 7]                 # first grid over occluder.search
   widths: [3.0, 1.5, 0.75]        # one annealed stage per soft width (model-wall pixels)
+  moves: 2                        # times a later stage re-centres its grid on a best point at its face
   scene_resolution: [16, 16]      # the cheap search model
   wall_resolution: [32, 32]       # one [rows, columns], or one per width: [[32, 32], [32, 32], [63, 63]]
   quadrature: 2

@@ -850,3 +850,30 @@ def test_the_sub_grid_peak_fits_the_best_points_neighbours():
     P2, _ = _grid([[0, 1], [0, 1], [0, 1]], (2, 2, 2))  # no axis with neighbours on both sides
     s2 = torch.arange(8, dtype=P2.dtype)
     assert _quadratic_peak(P2, s2, P2.amin(0), P2.amax(0), step).tolist() == [1.0, 1.0, 1.0]
+
+
+def test_a_stage_follows_its_best_point_past_its_grid(photo):
+    """Pattern search: a later stage whose best point lies on its own grid's face is scored again
+    re-centred there (``moves``), so it reaches a peak beyond the previous stage's neighbourhood,
+    the one found from a box centred on the truth; without moves it stops at its face. The first
+    stage is one point 30 mm off in x; the second's grid spans +-10 mm around it. (The cheap
+    16^2-scene model's peak is itself 8.8 mm from the truth.)"""
+    g, y = photo
+
+    def run(x, moves):
+        stages = [
+            SearchStage((1, 1, 1), (16, 16), (32, 32), width=1.0),
+            SearchStage((5, 5, 5), (16, 16), (32, 32), width=1.0, shrink=0.125, moves=moves),
+        ]
+        return localize(y, g, card(0.05), dict(x=x, y=(0.55, 0.59), z=(0.28, 0.32)), stages=stages)
+
+    peak = run((0.48, 0.56), 2).position[0]
+    stuck, moved = run((0.51, 0.59), 0), run((0.51, 0.59), 3)
+    assert stuck.stages[1]["moves"] == 0 and stuck.stages[1]["candidates"] == 125
+    assert float(stuck.position[0, 0]) == pytest.approx(0.54)  # the grid's face
+    assert 1e3 * float((stuck.position[0] - peak).norm()) > 10.0
+    assert moved.stages[1]["moves"] >= 1
+    assert moved.stages[1]["candidates"] == 125 * (1 + moved.stages[1]["moves"])
+    assert 1e3 * float((moved.position[0] - peak).norm()) < 1.0
+    with pytest.raises(PeriscopeError, match="moves: expected an integer >= 0"):
+        SearchStage(moves=-1)

@@ -672,13 +672,17 @@ def test_score_map_cells_are_centred_on_the_grid():
 def test_a_mesh_file_is_localized_with_the_blurred_alike_search(tmp_path):
     """configs/mesh.yaml (the can of configs/meshes/can.obj, simulated with hard shadows on a finer
     model) on the small problem: its search (sharp shadows, photo and model blurred alike) ends
-    within 5 mm after refinement (measured 14.3 mm localized, 4.4 mm refined), where Table 1's soft
-    widths, which blur the model only, are led 47 mm off (33 mm refined). About 50 s per run."""
+    within 5 mm after refinement (measured 4.4 mm localized, 3.9 mm refined). Table 1's soft widths,
+    which blur the model only, lead the first stage 47 mm off; the sharper later stages bring it
+    back only by re-centring (``localize.moves``: measured 2.2 / 3.3 mm with the default 2 moves;
+    without moves 46.8 / 33.4 mm). About 50 s per run."""
     err = {}
-    for name, extra in (("blur", []), ("soft", ["localize.widths=[3.0, 1.5, 0.75]", "localize.blur=null"])):
+    soft = ["localize.widths=[3.0, 1.5, 0.75]", "localize.blur=null"]
+    for name, extra in (("blur", []), ("soft", soft), ("soft_no_moves", [*soft, "localize.moves=0"])):
         cfg = load_config(CONFIGS / "mesh.yaml", [*SMALL_SEARCH, *extra, f"output.dir={tmp_path / name}"])
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             res = pipeline.run(cfg, tmp_path / name)
         err[name] = (res["metrics"]["localization_error_m"], res["metrics"]["occluder_error_m"])
-    assert err["blur"][1] < 0.005 and err["soft"][0] > 0.03 and err["soft"][1] > 0.02, err
+    assert err["blur"][1] < 0.005 and err["soft"][1] < 0.005, err
+    assert err["soft_no_moves"][0] > 0.03 and err["soft_no_moves"][1] > 0.02, err

@@ -452,7 +452,8 @@ class LocalizeConfig(_Section):
     sources per patch, the score ``method``, the ambient-light model (``background``: degree of the
     wall polynomial projected out; 0 = a constant, 2 for rooms with ambient light), ``blur``: null
     or one sd per width (model wall pixels) of a Gaussian blur of the photo and the model alike
-    (instead of a wide soft width, which blurs the model only), ``rank`` for
+    (instead of a wide soft width, which blurs the model only), ``moves``: how many times a later
+    stage may re-centre its grid on a best point at the grid's face (0: never), ``rank`` for
     ``method: projection``; ``gain``: degree of a free smooth wall gain multiplying the scene's
     light (lens vignetting, uneven wall albedo; null: the photometry is trusted), used by the
     search, the refinement and the scene recovery. A photo that is not flat-fielded
@@ -465,6 +466,7 @@ class LocalizeConfig(_Section):
     grid: tuple[int, int, int] = _value((7, 7, 7), _tuple(_integer(1), 3, "[nx, ny, nz] (positive integers)"))
     widths: tuple[float, ...] = _value(SEARCH_WIDTHS, _tuple(_positive, None, "a non-empty list of widths"))
     blur: tuple[float, ...] | None = _value(None, _optional(_tuple(_nonneg, None, "a list of blur sds")))
+    moves: int = _value(2, _integer(0))
     scene_resolution: tuple = _value((16, 16), _resolution_or_list(_resolution, _resolutions))
     wall_resolution: tuple = _value((32, 32), _resolution_or_list(_wall_resolution, _wall_resolutions))
     quadrature: int = _value(2, _integer(1))

@@ -920,7 +920,10 @@ class SearchStage:
     visibility width in model wall pixels (None: hard). ``shrink``: this stage's box spans
     ``+- shrink`` times the previous stage's grid spacing around the previous estimate (ignored for
     the first stage, which spans the search box). ``blur``: sd (model wall pixels) of a Gaussian
-    blur of the photo and the model alike (0: none; see :func:`localize`).
+    blur of the photo and the model alike (0: none; see :func:`localize`). ``moves``: how many
+    times a later stage whose best point lies on its own grid's face (not the search box's) is
+    scored again on the same grid re-centred there, so that it follows the score beyond the
+    previous stage's neighbourhood (a pattern search; ignored for the first stage).
     """
 
     grid: tuple[int, int, int] = (7, 7, 7)
@@ -930,6 +933,7 @@ class SearchStage:
     width: float | None = 1.0
     shrink: float = 1.0
     blur: float = 0.0
+    moves: int = 2
 
     def __post_init__(self):
         grid = tuple(self.grid)
@@ -940,6 +944,7 @@ class SearchStage:
             check_positive(self.width, "width", strict=False)
         check_positive(self.shrink, "shrink")
         check_positive(self.blur, "blur", strict=False)
+        check_int(self.moves, "moves", minimum=0)
 
 
 SEARCH_WIDTHS = (3.0, 1.5, 0.75)  # the default search's soft widths (model wall pixels), annealed
@@ -952,6 +957,7 @@ def default_stages(
     wall_resolution=(32, 32),
     quadrature: int = 2,
     blur=None,
+    moves: int = 2,
 ) -> tuple[SearchStage, ...]:
     """The default search, annealed: one stage per soft width (model wall pixels), on the cheap
     ``scene_resolution`` x ``wall_resolution`` model (a (rows, cols) pair, or one pair per width:
@@ -962,8 +968,9 @@ def default_stages(
     whose larger shadows make up the blurred one's contrast: on that photo's 7^3 grid the best
     point is 17 mm from the truth (the nearest grid point) at widths 2 and 3, the box's corner
     (100 mm) at 4. Each later stage is a 5 x 5 x 5 grid of half the spacing around the previous best,
-    sharper; the last one's maximum is interpolated. ``blur``: None, or one photo-and-model blur
-    sd per width (:class:`SearchStage`)."""
+    sharper, re-centred up to ``moves`` times on a best point at its face; the last one's maximum
+    is interpolated. ``blur``: None, or one photo-and-model blur sd per width
+    (:class:`SearchStage`)."""
     if not widths:
         raise PeriscopeError("widths: expected at least one soft width")
     n = len(widths)
@@ -973,7 +980,7 @@ def default_stages(
     if len(blurs) != n:
         raise PeriscopeError(f"blur: expected one sd per width ({n}), got {len(blurs)}")
     return tuple(
-        SearchStage(tuple(grid) if k == 0 else (5, 5, 5), sc, wl, quadrature, wd, 1.0, bl)
+        SearchStage(tuple(grid) if k == 0 else (5, 5, 5), sc, wl, quadrature, wd, 1.0, bl, moves)
         for k, (wd, sc, wl, bl) in enumerate(zip(widths, scenes, walls, blurs, strict=True))
     )
 
@@ -1033,6 +1040,17 @@ def _quadratic_peak(P: torch.Tensor, s: torch.Tensor, lo: torch.Tensor, hi: torc
     return torch.minimum(torch.maximum(peak, lo), hi)
 
 
+def _on_inner_face(i: torch.Tensor, n, blo, bhi, lo, hi) -> torch.Tensor:
+    """(B,) whether flat grid index ``i`` (B,) of an ``n`` = (nx, ny, nz) grid over the boxes
+    [``blo``, ``bhi``] (B, 3) lies on a face of its grid that is not a face of the search box
+    [``lo``, ``hi``] (3,)."""
+    idx = torch.stack([i // (n[1] * n[2]), (i // n[2]) % n[1], i % n[2]], -1)
+    last = torch.tensor(n, device=i.device) - 1
+    tol = 1e-9 * (hi - lo)
+    inner = ((idx == 0) & (blo > lo + tol)) | ((idx == last) & (bhi < hi - tol))
+    return (inner & (last > 0)).any(-1)
+
+
 @dataclass
 class LocalizationResult:
     """What :func:`localize` found, per photo.
@@ -1047,7 +1065,8 @@ class LocalizationResult:
         score_map: (B, nx, ny) first-stage scores, maximized over z (for plotting, x by y).
         score_volume: (B, nx, ny, nz) first-stage scores.
         score_axes: the first stage's (xs, ys, zs) axes.
-        stages: per stage: ``box`` (B, 3, 2), ``best`` (B, 3), ``candidates``, ``seconds``.
+        stages: per stage: ``box`` (B, 3, 2, its last grid's), ``best`` (B, 3), ``candidates``
+            (scored per photo), ``moves`` (times re-centred), ``seconds``.
         timings: seconds per stage name.
         reliable: (B,) False where the contrast is below the warning threshold.
         drift: (B, C) with a drift ``frame``: its estimate at the last stage's best grid point.
@@ -1100,6 +1119,7 @@ def localize(
     wall_resolution=(32, 32),
     quadrature: int = 2,
     blur=None,
+    moves: int = 2,
     method: str = "evidence",
     differencing: bool = False,
     background: int | None = 0,
@@ -1118,11 +1138,11 @@ def localize(
     """Localize the occluder's reference point in ``search`` from photos (B, C, H0, W0).
 
     Coarse-to-fine (see :class:`SearchStage`; default :func:`default_stages` from ``grid``,
-    ``widths``, ``scene_resolution``, ``wall_resolution``, ``quadrature``): the first grid
-    spans the box and is shared by all photos; later grids follow each photo's estimate (clamped to
-    the box). ``rotation`` (3,) fixes an axis-angle orientation of the occluder (translation
-    search only). Scoring options as :func:`localization_score`. ``verbose``: a progress line per
-    stage on stderr.
+    ``widths``, ``scene_resolution``, ``wall_resolution``, ``quadrature``, ``blur``, ``moves``):
+    the first grid spans the box and is shared by all photos; later grids follow each photo's
+    estimate (clamped to the box). ``rotation`` (3,) fixes an axis-angle orientation of the
+    occluder (translation search only). Scoring options as :func:`localization_score`.
+    ``verbose``: a progress line per stage on stderr.
 
     ``blur`` (one sd per width, model wall pixels, or None) blurs the binned photo and every
     candidate's model with the same Gaussian. A soft ``width`` alone blurs the model's shadows but
@@ -1152,7 +1172,7 @@ def localize(
     stages = (
         tuple(stages)
         if stages is not None
-        else default_stages(grid, widths, scene_resolution, wall_resolution, quadrature, blur)
+        else default_stages(grid, widths, scene_resolution, wall_resolution, quadrature, blur, moves)
     )
     if not stages:
         raise PeriscopeError("stages: expected at least one SearchStage")
@@ -1200,6 +1220,7 @@ def localize(
         kw["progress"] = tick
         g = geometry.with_resolution(scene=st.scene, wall=st.wall)
         vis = dict(visibility="soft", width=st.width) if st.width else dict(visibility="hard", width=1.0)
+        moves = 0
         if k == 0:
             P, axes = _grid(box.tolist(), st.grid)
             boxes = box[None].expand(B, 3, 2)
@@ -1241,22 +1262,28 @@ def localize(
             )
             Pb = P[None].expand(B, -1, -1)
         else:
-            half = st.shrink * spacing
-            blo = torch.maximum(est - half, lo)
-            bhi = torch.minimum(est + half, hi)
-            Pb = torch.stack(
-                [_grid(torch.stack([blo[j], bhi[j]], -1).tolist(), st.grid)[0] for j in range(B)]
-            )
-            boxes = torch.stack([blo, bhi], -1)
-            res = localization_score(
-                photo, g, occluder, posed(Pb), quadrature=st.quadrature, blur=st.blur, **{**kw, **vis}
-            )
-            s = torch.where(res.shadow > 1e-12, res.score, torch.full_like(res.score, -math.inf))
-            i = s.argmax(1)
-            est = Pb[torch.arange(B), i]
+            n, half, centre = st.grid, st.shrink * spacing, est
+            while True:
+                blo = torch.maximum(centre - half, lo)
+                bhi = torch.minimum(centre + half, hi)
+                Pb = torch.stack(
+                    [_grid(torch.stack([blo[j], bhi[j]], -1).tolist(), n)[0] for j in range(B)]
+                )
+                boxes = torch.stack([blo, bhi], -1)
+                res = localization_score(
+                    photo, g, occluder, posed(Pb), quadrature=st.quadrature, blur=st.blur, **{**kw, **vis}
+                )
+                s = torch.where(res.shadow > 1e-12, res.score, torch.full_like(res.score, -math.inf))
+                i = s.argmax(1)
+                est = Pb[torch.arange(B), i]
+                face = _on_inner_face(i, n, blo, bhi, lo, hi)  # (B,) the best point on a face to move past
+                if moves == st.moves or not bool(face.any()):
+                    break
+                moves += 1
+                centre = torch.where(face[:, None], est, centre)  # the others: the same grid again
+                bar.reset()
             best_score = s.gather(1, i[:, None])[:, 0]
             drift = None if res.drift is None else res.drift[torch.arange(B), i]
-            n = st.grid
             spacing = torch.stack([(bhi - blo)[:, j] / max(n[j] - 1, 1) for j in range(3)], -1).amax(0)
         if interpolate and k == len(stages) - 1 and k > 0:
             cells = (torch.tensor(st.grid, dtype=boxes.dtype) - 1).clamp_min(1)
@@ -1272,7 +1299,8 @@ def localize(
             dict(
                 box=boxes.clone(),
                 best=est.clone(),
-                candidates=int(Pb.shape[1]),
+                candidates=int(Pb.shape[1]) * (1 + moves),
+                moves=moves,
                 seconds=dt,
                 scene=st.scene,
                 wall=st.wall,
@@ -1282,7 +1310,8 @@ def localize(
         )
         if verbose:
             print(
-                f"localize {name}: {Pb.shape[1]} candidates, scene {st.scene}, wall {st.wall}: "
+                f"localize {name}: {result_stages[-1]['candidates']} candidates"
+                f"{f' ({moves} re-centred)' if moves else ''}, scene {st.scene}, wall {st.wall}: "
                 f"{' '.join(_fmt(e) for e in est.tolist())} m ({dt:.2f} s)",
                 file=sys.stderr,
                 flush=True,

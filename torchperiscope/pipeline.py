@@ -110,6 +110,7 @@ def localize_options(cfg: Config) -> dict:
         grid=L.grid,
         widths=L.widths,
         blur=L.blur,
+        moves=L.moves,
         scene_resolution=L.scene_resolution,
         wall_resolution=L.wall_resolution,
         rank=L.rank,
