@@ -917,12 +917,13 @@ class SearchStage:
     """One grid of the coarse-to-fine search.
 
     ``grid``: points per axis (x, y, z). ``scene``/``wall``: model resolutions. ``width``: soft
-    visibility width in model wall pixels (None: hard). ``shrink``: this stage's box spans
-    ``+- shrink`` times the previous stage's grid spacing around the previous estimate (ignored for
-    the first stage, which spans the search box). ``blur``: sd (model wall pixels) of a Gaussian
-    blur of the photo and the model alike (0: none; see :func:`localize`). ``moves``: how many
-    times a later stage whose best point lies on its own grid's face (not the search box's) is
-    scored again on the same grid re-centred there, so that it follows the score beyond the
+    visibility width in model wall pixels (None or 0: hard, pixel-centre shadows). ``shrink``:
+    this stage's box spans ``+- shrink`` times the previous stage's grid spacing around the
+    previous estimate (ignored for the first stage, which spans the search box). ``blur``: sd
+    (model wall pixels) of a Gaussian blur of the photo and the model alike (0: none; see
+    :func:`localize`). ``moves``: how many times a later stage whose best point lies on its own
+    grid's face (not the search box's) is scored again on the same grid re-centred there, so that
+    it follows the score beyond the
     previous stage's neighbourhood (a pattern search; ignored for the first stage).
     """
 
