@@ -923,8 +923,8 @@ class SearchStage:
     (model wall pixels) of a Gaussian blur of the photo and the model alike (0: none; see
     :func:`localize`). ``moves``: how many times a later stage whose best point lies on its own
     grid's face (not the search box's) is scored again on the same grid re-centred there, so that
-    it follows the score beyond the
-    previous stage's neighbourhood (a pattern search; ignored for the first stage).
+    it follows the score beyond the previous stage's neighbourhood (a pattern search; ignored for
+    the first stage).
     """
 
     grid: tuple[int, int, int] = (7, 7, 7)
