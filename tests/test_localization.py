@@ -857,23 +857,32 @@ def test_a_stage_follows_its_best_point_past_its_grid(photo):
     re-centred there (``moves``), so it reaches a peak beyond the previous stage's neighbourhood,
     the one found from a box centred on the truth; without moves it stops at its face. The first
     stage is one point 30 mm off in x; the second's grid spans +-10 mm around it. (The cheap
-    16^2-scene model's peak is itself 8.8 mm from the truth.)"""
+    16^2-scene model's peak is itself 8.8 mm from the truth.) In a batch only the photos that
+    move are scored again, and each photo ends where it ends alone."""
     g, y = photo
 
-    def run(x, moves):
+    def run(y, x, moves):
         stages = [
             SearchStage((1, 1, 1), (16, 16), (32, 32), width=1.0),
             SearchStage((5, 5, 5), (16, 16), (32, 32), width=1.0, shrink=0.125, moves=moves),
         ]
         return localize(y, g, card(0.05), dict(x=x, y=(0.55, 0.59), z=(0.28, 0.32)), stages=stages)
 
-    peak = run((0.48, 0.56), 2).position[0]
-    stuck, moved = run((0.51, 0.59), 0), run((0.51, 0.59), 3)
-    assert stuck.stages[1]["moves"] == 0 and stuck.stages[1]["candidates"] == 125
+    peak = run(y, (0.48, 0.56), 2).position[0]
+    stuck, moved = run(y, (0.51, 0.59), 0), run(y, (0.51, 0.59), 3)
+    assert stuck.stages[1]["moves"].tolist() == [0] and stuck.stages[1]["candidates"] == 125
     assert float(stuck.position[0, 0]) == pytest.approx(0.54)  # the grid's face
     assert 1e3 * float((stuck.position[0] - peak).norm()) > 10.0
-    assert moved.stages[1]["moves"] >= 1
-    assert moved.stages[1]["candidates"] == 125 * (1 + moved.stages[1]["moves"])
+    m = int(moved.stages[1]["moves"][0])
+    assert m >= 1 and moved.stages[1]["candidates"] == 125 * (1 + m)
     assert 1e3 * float((moved.position[0] - peak).norm()) < 1.0
+    # a second photo whose card is at the first stage's point: it does not move
+    scene40, g40 = builtin_scene("shapes", (40, 40))[None], d11((40, 40), (126, 126))
+    y2 = render(scene40, g40, card(0.05), pose(0.55, 0.57, 0.30), quadrature=2)
+    alone = run(y2, (0.51, 0.59), 3)
+    assert alone.stages[1]["moves"].tolist() == [0]
+    both = run(torch.cat([y, y2]), (0.51, 0.59), 3)
+    assert both.stages[1]["moves"].tolist() == [m, 0]
+    torch.testing.assert_close(both.position, torch.cat([moved.position, alone.position]), rtol=0, atol=1e-9)
     with pytest.raises(PeriscopeError, match="moves: expected an integer >= 0"):
         SearchStage(moves=-1)

@@ -1041,6 +1041,11 @@ def _quadratic_peak(P: torch.Tensor, s: torch.Tensor, lo: torch.Tensor, hi: torc
     return torch.minimum(torch.maximum(peak, lo), hi)
 
 
+def _rows(x, idx, B: int):
+    """``x[idx]`` of a tensor batched over the ``B`` photos; None and shared (1, ...) ones as they are."""
+    return x[idx] if isinstance(x, torch.Tensor) and x.ndim and x.shape[0] == B else x
+
+
 def _on_inner_face(i: torch.Tensor, n, blo, bhi, lo, hi) -> torch.Tensor:
     """(B,) whether flat grid index ``i`` (B,) of an ``n`` = (nx, ny, nz) grid over the boxes
     [``blo``, ``bhi``] (B, 3) lies on a face of its grid that is not a face of the search box
@@ -1067,7 +1072,7 @@ class LocalizationResult:
         score_volume: (B, nx, ny, nz) first-stage scores.
         score_axes: the first stage's (xs, ys, zs) axes.
         stages: per stage: ``box`` (B, 3, 2, its last grid's), ``best`` (B, 3), ``candidates``
-            (scored per photo), ``moves`` (times re-centred), ``seconds``.
+            (the most that one photo scored), ``moves`` (B,) (times re-centred), ``seconds``.
         timings: seconds per stage name.
         reliable: (B,) False where the contrast is below the warning threshold.
         drift: (B, C) with a drift ``frame``: its estimate at the last stage's best grid point.
@@ -1221,7 +1226,7 @@ def localize(
         kw["progress"] = tick
         g = geometry.with_resolution(scene=st.scene, wall=st.wall)
         vis = dict(visibility="soft", width=st.width) if st.width else dict(visibility="hard", width=1.0)
-        moves = 0
+        moved = torch.zeros(B, dtype=torch.long, device=photo.device)  # re-centrings per photo
         if k == 0:
             P, axes = _grid(box.tolist(), st.grid)
             boxes = box[None].expand(B, 3, 2)
@@ -1264,27 +1269,40 @@ def localize(
             Pb = P[None].expand(B, -1, -1)
         else:
             n, half, centre = st.grid, st.shrink * spacing, est
+            todo, s, drifts = torch.arange(B, device=photo.device), None, None  # the photos to (re)score
             while True:
                 blo = torch.maximum(centre - half, lo)
                 bhi = torch.minimum(centre + half, hi)
-                Pb = torch.stack(
-                    [_grid(torch.stack([blo[j], bhi[j]], -1).tolist(), n)[0] for j in range(B)]
-                )
+                Pb = torch.stack([_grid(torch.stack([blo[j], bhi[j]], -1).tolist(), n)[0] for j in range(B)])
                 boxes = torch.stack([blo, bhi], -1)
+                sub = {key: _rows(kw[key], todo, B) for key in ("valid", "nuisance", "frame")}
                 res = localization_score(
-                    photo, g, occluder, posed(Pb), quadrature=st.quadrature, blur=st.blur, **{**kw, **vis}
+                    photo[todo],
+                    g,
+                    occluder,
+                    posed(Pb[todo]),
+                    quadrature=st.quadrature,
+                    blur=st.blur,
+                    **{**kw, **vis, **sub},
                 )
-                s = torch.where(res.shadow > 1e-12, res.score, torch.full_like(res.score, -math.inf))
+                new = torch.where(res.shadow > 1e-12, res.score, torch.full_like(res.score, -math.inf))
+                if s is None:
+                    s, drifts = new, res.drift
+                else:
+                    s[todo] = new
+                    if drifts is not None:
+                        drifts[todo] = res.drift
                 i = s.argmax(1)
                 est = Pb[torch.arange(B), i]
                 face = _on_inner_face(i, n, blo, bhi, lo, hi)  # (B,) the best point on a face to move past
-                if moves == st.moves or not bool(face.any()):
+                if int(moved.max()) == st.moves or not bool(face.any()):
                     break
-                moves += 1
-                centre = torch.where(face[:, None], est, centre)  # the others: the same grid again
+                moved = moved + face
+                todo = torch.nonzero(face).flatten()
+                centre = torch.where(face[:, None], est, centre)
                 bar.reset()
             best_score = s.gather(1, i[:, None])[:, 0]
-            drift = None if res.drift is None else res.drift[torch.arange(B), i]
+            drift = None if drifts is None else drifts[torch.arange(B), i]
             spacing = torch.stack([(bhi - blo)[:, j] / max(n[j] - 1, 1) for j in range(3)], -1).amax(0)
         if interpolate and k == len(stages) - 1 and k > 0:
             cells = (torch.tensor(st.grid, dtype=boxes.dtype) - 1).clamp_min(1)
@@ -1300,8 +1318,8 @@ def localize(
             dict(
                 box=boxes.clone(),
                 best=est.clone(),
-                candidates=int(Pb.shape[1]) * (1 + moves),
-                moves=moves,
+                candidates=int(Pb.shape[1]) * (1 + int(moved.max())),
+                moves=moved.clone(),
                 seconds=dt,
                 scene=st.scene,
                 wall=st.wall,
@@ -1312,7 +1330,8 @@ def localize(
         if verbose:
             print(
                 f"localize {name}: {result_stages[-1]['candidates']} candidates"
-                f"{f' ({moves} re-centred)' if moves else ''}, scene {st.scene}, wall {st.wall}: "
+                f"{f' (re-centred {moved.tolist()} times)' if bool(moved.any()) else ''}, "
+                f"scene {st.scene}, wall {st.wall}: "
                 f"{' '.join(_fmt(e) for e in est.tolist())} m ({dt:.2f} s)",
                 file=sys.stderr,
                 flush=True,
@@ -1597,11 +1616,8 @@ def refine(
     ends, end_scores, chosen, runs, ambiguity, contrast, drift = [], [], [], [], [], [], []
     for i in range(B):
         y_i = photo[i : i + 1]
-        v_i = None if valid is None else valid[i : i + 1] if valid.shape[0] == B else valid
-        kw["nuisance"] = (
-            None if nuisance is None else nuisance[i : i + 1] if nuisance.shape[0] == B else nuisance
-        )
-        kw["frame"] = None if frame is None else frame[i : i + 1] if frame.shape[0] == B else frame
+        v_i = _rows(valid, slice(i, i + 1), B)
+        kw["nuisance"], kw["frame"] = _rows(nuisance, slice(i, i + 1), B), _rows(frame, slice(i, i + 1), B)
         rest = pose[i : i + 1, 3:]
         kw["_cache"] = {k: v for k, v in shared.items() if k[0] not in _PHOTO_ENTRIES}
         got = [
