@@ -1294,8 +1294,9 @@ def localize(
                         drifts[todo] = res.drift
                 i = s.argmax(1)
                 est = Pb[torch.arange(B), i]
-                face = _on_inner_face(i, n, blo, bhi, lo, hi)  # (B,) the best point on a face to move past
-                if int(moved.max()) == st.moves or not bool(face.any()):
+                # (B,) photos whose best point lies on a face to move past, with moves left
+                face = _on_inner_face(i, n, blo, bhi, lo, hi) & (moved < st.moves)
+                if not bool(face.any()):
                     break
                 moved = moved + face
                 todo = torch.nonzero(face).flatten()
