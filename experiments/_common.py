@@ -158,3 +158,23 @@ def error_bars(cases: list[str], series: dict[str, list[float]], title: str, pat
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def finish_error_psnr(
+    fig, ax, cases: list[str], offset: float, line_mm: float, name: str, rotation=25
+) -> None:
+    """Label a two-panel bar plot of refined occluder error (log axis, a dotted line at
+    ``line_mm``) and PSNR per case (bars from ``offset`` on), and save it as results/``name``."""
+    import numpy as np
+
+    for a, title in zip(
+        ax, ["occluder error after refinement (mm)", "reconstruction PSNR (dB)"], strict=True
+    ):
+        a.set_xticks(np.arange(len(cases)) + offset, cases, rotation=rotation, ha="right", fontsize=8)
+        a.set_title(title, fontsize=9)
+    ax[0].set_yscale("log")
+    ax[0].axhline(line_mm, color="k", lw=0.6, ls=":")
+    ax[0].legend(fontsize=8)
+    fig.tight_layout()
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    fig.savefig(RESULTS / name, dpi=120)

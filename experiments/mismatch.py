@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _common import RESULTS, machine, print_table, write_json
+from _common import finish_error_psnr, machine, print_table, write_json
 
 from torchperiscope.config import load_config
 from torchperiscope.geometry import area_resample
@@ -165,16 +165,7 @@ def _plot(rows) -> None:
             )
             ax[0].bar(i + j * w, r["refined_mm"], w, color=f"C{j}", label=lab)
             ax[1].bar(i + j * w, r["psnr"], w, color=f"C{j}")
-    for a, title in zip(
-        ax, ["occluder error after refinement (mm)", "reconstruction PSNR (dB)"], strict=True
-    ):
-        a.set_xticks(np.arange(len(cases)) + w, cases, rotation=25, ha="right", fontsize=8)
-        a.set_title(title, fontsize=9)
-    ax[0].set_yscale("log")
-    ax[0].axhline(5, color="k", lw=0.6, ls=":")
-    ax[0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(RESULTS / "mismatch.png", dpi=120)
+    finish_error_psnr(fig, ax, cases, w, 5, "mismatch.png", rotation=25)
 
 
 if __name__ == "__main__":

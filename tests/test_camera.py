@@ -21,6 +21,7 @@ from torchperiscope.camera import (
     flat_field,
     load_photo,
     rectify,
+    repair_impulses,
     subtract_ambient,
 )
 
@@ -533,9 +534,14 @@ def test_pfm_orientation_byte_order_and_refusals(tmp_path, gen):
 def test_negative_values_are_clipped_and_counted(tmp_path):
     arr = np.full((5, 7, 3), 0.5)
     arr[0, 0, 0], arr[2, 3, 1] = -0.1, -2.0
-    photo = load_photo(_save_npy(tmp_path / "p.npy", arr), dtype=torch.float64)
+    f = _save_npy(tmp_path / "p.npy", arr)
+    photo = load_photo(f, dtype=torch.float64, impulses=None)
     assert float(photo.image.min()) == 0.0 and photo.image[0, 0, 0] == 0.0 and photo.image[0, 0, 1] == 0.5
-    assert photo.meta["negative_fraction"] == pytest.approx(2 / 105)
+    assert photo.meta["negative_fraction"] == pytest.approx(2 / 105) and "impulses" not in photo.meta
+    # by default both, each below all its neighbours, are impulses: repaired before the clip
+    photo = load_photo(f, dtype=torch.float64)
+    assert bool((photo.image == 0.5).all()) and photo.meta["impulses"]["count"] == [1, 1, 0]
+    assert photo.meta["negative_fraction"] == 0.0
 
 
 def test_white_balance_and_camera_matrix(tmp_path):
@@ -554,6 +560,89 @@ def test_white_balance_and_camera_matrix(tmp_path):
         PeriscopeError, match=r"resolution: expected 2 positive integers \(H, W\), got \[0, 5\]"
     ):
         load_photo(f, resolution=[0, 5])
+
+
+# ---------------------------------------------------------------- impulse pixels
+def _wall(gen, n=160, sigma=0.004):
+    """A wall photo (3, n, n) float64: a falloff, a soft penumbra, a sharp shadow step, a dark
+    one-pixel line and a bright textured patch, white noise ``sigma`` times the level; and its
+    noise-free version."""
+    z, x = torch.meshgrid(*(torch.linspace(-1, 1, n, dtype=torch.float64),) * 2, indexing="ij")
+    clean = 0.4 / (1 + 0.5 * (x**2 + z**2)) * (1 - 0.5 * torch.sigmoid((x - 0.2) / 0.05))
+    clean = clean * torch.where((z > 0.3) & (x < -0.2), 0.3, 1.0)  # a hard-edged shadow
+    clean[:, n // 4] *= 0.5  # a one-pixel dark line
+    tex = torch.rand(n // 8, n // 8, generator=gen, dtype=torch.float64)  # rough texture, 20 %
+    clean[n // 8 : n // 4, n // 8 : n // 4] *= 1 + 0.2 * tex
+    clean = clean[None] * torch.tensor([1.0, 0.8, 0.6], dtype=torch.float64)[:, None, None]
+    return clean + sigma * clean * torch.randn(clean.shape, generator=gen, dtype=torch.float64), clean
+
+
+def test_impulses_are_found_and_repaired_and_nothing_else(gen):
+    """Fireflies (every channel), hot and dead sites (one channel) on a wall photo with edges, a
+    line, texture and noise: exactly those values are found, and each is replaced by its neighbours'
+    mean (within the noise of the clean value); the photo without them, and its noise-free
+    version, are left as they are. (On the 20 % texture a weak hot site is within the texture's
+    own range and may be kept: no impulse is put there.)"""
+    noisy, clean = _wall(gen)
+    for image in (noisy, clean):
+        fixed, hit = repair_impulses(image)
+        assert int(hit.sum()) == 0 and torch.equal(fixed, image)
+    spoiled, want = noisy.clone(), torch.zeros_like(noisy, dtype=torch.bool)
+    lattice = [(2 + 4 * a, 2 + 4 * b) for a in range(40) for b in range(40)]  # none adjacent
+    lattice = [(i, j) for i, j in lattice if not (18 <= i < 42 and 18 <= j < 42)]  # off the texture
+    spots = torch.randperm(len(lattice), generator=gen)[:45]
+    for k, idx in enumerate(spots.tolist()):
+        i, j = lattice[idx]
+        if k < 15:  # a firefly, 10-1000 times the level
+            spoiled[:, i, j] += 10 ** (1 + 2 * k / 14) * clean[:, i, j]
+            want[:, i, j] = True
+        else:  # a hot site (+ 5-50 % of full scale) or a dead one, in one channel
+            c = k % 3
+            spoiled[c, i, j] = 0.0 if k % 2 else spoiled[c, i, j] + 0.05 * (k - 14) / 3
+            want[c, i, j] = True
+    fixed, hit = repair_impulses(spoiled)
+    assert torch.equal(hit, want)
+    ring = torch.ones(3, 1, 3, 3, dtype=torch.float64)
+    ring[:, :, 1, 1] = 0
+    around = torch.nn.functional.conv2d(clean[None], ring / 8, padding=1, groups=3)[0]
+    err = ((fixed - around).abs() / around)[want]  # off the clean neighbours' mean (7 of them are used)
+    assert float(err.median()) < 0.004 and float(err.max()) < 0.03  # the noise; at an edge, its 8th
+    assert torch.equal(fixed[~want], spoiled[~want])
+
+    def binned_off(image):  # binned 8 x 8, how far from the photo without impulses (of its mean)
+        return float((bin_area(image, None, (20, 20))[0] - bin_area(noisy, None, (20, 20))[0]).abs().max())
+
+    assert binned_off(fixed) < 5e-3 * float(noisy.mean()) and binned_off(spoiled) > 2 * float(noisy.mean())
+    # an impulse next to an unusable pixel has fewer than 8 neighbours to judge by: kept
+    valid = torch.ones(1, *noisy.shape[-2:], dtype=torch.bool)
+    first = want.any(0).nonzero()[0]
+    valid[0, first[0] + 1, first[1]] = False
+    _, hit = repair_impulses(spoiled, valid)
+    assert not bool(hit[:, first[0], first[1]].any()) and int(hit.sum()) == int(want.sum()) - int(
+        want[:, first[0], first[1]].sum()
+    )
+    with pytest.raises(PeriscopeError, match=r"image: expected shape \(C, H, W\)"):
+        repair_impulses(noisy[0])
+    with pytest.raises(PeriscopeError, match="threshold"):
+        repair_impulses(noisy, threshold=0.0)
+
+
+def test_load_photo_repairs_impulses_and_reports_them(tmp_path, gen):
+    noisy, clean = _wall(gen)
+    spoiled = noisy.clone()
+    spoiled[:, 50, 60] += 100 * clean[:, 50, 60]
+    f = _save_npy(tmp_path / "p.npy", spoiled.permute(1, 2, 0).numpy())
+    photo = load_photo(f, dtype=torch.float64)
+    assert photo.meta["impulses"]["count"] == [1, 1, 1] and photo.meta["impulses"]["threshold"] == 8.0
+    assert float((photo.image[:, 50, 60] / clean[:, 50, 60] - 1).abs().max()) < 0.02
+    raw = load_photo(f, dtype=torch.float64, impulses=None)
+    assert torch.equal(raw.image, spoiled) and "impulses" not in raw.meta
+    many = noisy.clone()
+    many[:, 2:-2:4, 2:-2:4] *= 50  # 1 in 16 pixels: far more than a sensor's defects
+    with pytest.warns(UserWarning, match=r"4563 isolated pixel values \(5\.9 %\) .* replaced"):
+        load_photo(_save_npy(tmp_path / "many.npy", many.permute(1, 2, 0).numpy()))
+    with pytest.raises(PeriscopeError, match="impulses"):
+        load_photo(f, impulses=-1.0)
 
 
 # ---------------------------------------------------------------- rectification and binning

@@ -237,7 +237,10 @@ def test_photo_stage_divides_by_a_flat_frame(tmp_path):
     flat[0, 0] = 0  # beyond the image circle
     np.save(tmp_path / "flat.npy", flat)
     paths = [f"photo.path={tmp_path / 'photo.npy'}", f"photo.ambient={tmp_path / 'dark.npy'}"]
-    cfg = load_config(CONFIGS / "paper_synthetic.yaml", [*TINY, "simulate=null", *paths])
+    # the flat's one dark pixel stands for a region beyond the image circle: alone, the impulse
+    # repair would take it for a dead site (and mend it), so it is off here
+    over = [*TINY, "simulate=null", "photo.impulses=null", *paths]
+    cfg = load_config(CONFIGS / "paper_synthetic.yaml", over)
     cfg = replace(cfg, photo=replace(cfg.photo, flat=str(tmp_path / "flat.npy")))
     out = pipeline._stage_photo({"cfg": cfg})
     scale = float(response.reshape(-1)[1:].mean())  # the flat's mean over its valid pixels

@@ -4,10 +4,12 @@
 (False = saturated, outside the photo or otherwise unusable) and ``meta`` (JSON-serialisable).
 Row 0 is the top of the camera's field of view, column 0 its smallest x.
 
-Processing order: decode (per format, below) -> white balance -> camera matrix -> negative values
-clipped to 0 (count in ``meta["negative_fraction"]``: black-level noise and colour matrices produce
-them; clipping is the conventional, slightly biased choice) -> rectification from the FOV corners
--> area binning to ``resolution``. A warning is given when less than half (``INSIDE_MIN``) of the
+Processing order: decode (per format, below) -> isolated impulse pixels (hot or dead sites,
+fireflies) replaced by their neighbours' mean (:func:`repair_impulses`; count in
+``meta["impulses"]``) -> white balance -> camera matrix -> negative values clipped to 0 (count in
+``meta["negative_fraction"]``: black-level noise and colour matrices produce them; clipping is the
+conventional, slightly biased choice) -> rectification from the FOV corners -> area binning to
+``resolution``. A warning is given when less than half (``INSIDE_MIN``) of the
 rectified FOV lies inside the photo, and, without corners, when the photo's aspect ratio differs
 by more than 5 % (``ASPECT_TOLERANCE``) from the FOV's (``fov_aspect``, m / m; without it, from
 ``resolution``'s).
@@ -80,6 +82,7 @@ __all__ = [
     "flat_field",
     "rectify",
     "bin_area",
+    "repair_impulses",
     "RAW_SUFFIXES",
 ]
 
@@ -118,6 +121,7 @@ def load_photo(
     variable: str | Sequence[str] | None = None,
     mosaic: bool = True,
     fov_aspect: float | None = None,
+    impulses: float | None = 8.0,
 ) -> Photo:
     """Load a photo of the wall as linear RGB (see the module docstring for formats and order).
 
@@ -140,6 +144,9 @@ def load_photo(
             photo is the FOV, so its aspect ratio should be this one (a camera facing the wall);
             warned when it differs by more than ``ASPECT_TOLERANCE``. Without it, ``resolution``'s
             aspect stands in for it (square wall pixels).
+        impulses: isolated pixels beyond all but one of their 8 neighbours by more than this many
+            noise levels (hot or dead sensor sites, fireflies) are replaced by their neighbours'
+            mean, on the decoded grid (:func:`repair_impulses`); None leaves them (a scene image).
 
     Returns:
         :class:`Photo` with ``meta`` keys ``path``, ``format``, ``encoding``, ``native_shape``,
@@ -148,7 +155,9 @@ def load_photo(
         ``white_level``, ``exposure_time``, ``iso``, ``frames``, ``exposure_factor``, ``variable``
         (MATLAB), ``white_balance``,
         ``camera_matrix``, ``corners``, ``rectified_shape``, ``inside_fraction`` (the fraction of the
-        rectified FOV inside the photo), ``cropped_to_even``, ``channels`` (EXR).
+        rectified FOV inside the photo), ``cropped_to_even``, ``channels`` (EXR), ``impulses``
+        (threshold, repaired pixel values per channel and their fraction; warned above
+        ``IMPULSE_WARNING``).
 
     Raises:
         PeriscopeError: unreadable, unsupported or corrupt file (named), NaN/Inf, wrong array
@@ -160,6 +169,8 @@ def load_photo(
         raise PeriscopeError(f"saturation: expected a number in (0, 1], got {saturation!r}")
     if resolution is not None:
         _check_resolution(resolution)
+    if impulses is not None:
+        check_positive(impulses, "impulses")
     if not path.is_file():
         raise PeriscopeError(f"{path}: no such photo file")
     suffix = path.suffix.lower()
@@ -189,6 +200,21 @@ def load_photo(
     meta["saturated_fraction"] = float((~valid).double().mean())
     if not bool(valid.any()):
         raise PeriscopeError(f"{path}: every pixel is saturated (>= {saturation} of full scale)")
+    if impulses is not None and min(image.shape[-2:]) >= 3:
+        image, hit = repair_impulses(image, valid, impulses)
+        fraction = float(hit.double().mean())
+        meta["impulses"] = {
+            "threshold": float(impulses),
+            "count": hit.sum((1, 2)).tolist(),
+            "fraction": fraction,
+        }
+        if fraction > IMPULSE_WARNING:
+            meta["warnings"].append(
+                f"{int(hit.sum())} isolated pixel values ({100 * fraction:.2g} %) lay beyond all their "
+                f"neighbours by more than {impulses:g} noise levels and were replaced by the neighbours' "
+                "mean: more than a sensor's hot pixels (a render with too few samples, a noisy or "
+                "textured photo?)"
+            )
 
     if white_balance is not None:
         gains = _as_tensor(white_balance, (3,), "white_balance")
@@ -788,6 +814,76 @@ def _channels_first(arr: np.ndarray, path: Path) -> torch.Tensor:
             f"{path}: expected an RGB array of shape (H, W, 3) or (3, H, W), got {arr.shape}"
         )
     return torch.from_numpy(np.ascontiguousarray(arr, dtype=np.float64))
+
+
+SPREAD = 3.0  # an impulse lies beyond its 7 other neighbours by more than this many times their range
+IMPULSE_WARNING = 1e-3  # warn when more than this fraction of the pixel values were repaired as impulses
+
+
+def repair_impulses(
+    image: torch.Tensor, valid: torch.Tensor | None = None, threshold: float = 8.0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Replace isolated impulse pixels -- hot, dead or stuck sensor sites, a render's fireflies -- by
+    the mean of their neighbours, per channel.
+
+    A pixel value is an impulse when it lies above all its 8 neighbours but (at most) the largest,
+    or below all but the smallest -- so that two adjacent impulses are found too -- by more than
+    ``SPREAD`` times those 7 neighbours' own range and by more than ``threshold`` times the noise there: the
+    channel's white-noise level (:func:`~torchperiscope.analysis.noise_sigma`, robust), times
+    ``sqrt(m / median m)`` where the neighbours' level ``m`` is above its median (shot noise grows
+    with the level), and at least ``1e-3 m`` (a noise-free render). It is replaced by the mean of
+    those 7. Edges and corners of a shadow, one-pixel lines (but their last pixel) and texture
+    within its own range are kept; three impulses in a row are not all found. Binned, one
+    impulse of ``a`` shifts its k x k bin by ``a / k^2``: a firefly a thousand times the wall's level
+    spoils a 126^2 bin of a 1008^2 render fifteen times over, while masking it would drop the whole
+    bin (:func:`bin_area`). On the image's border the neighbours are mirrored; a pixel next to one
+    that is not ``valid`` is kept as it is.
+
+    Args:
+        image: (C, H, W) linear image, H, W >= 3.
+        valid: optional (1, H, W) bool mask (False: saturated or unusable, never repaired nor used).
+        threshold: noise multiples (> 0).
+
+    Returns:
+        ``(repaired (C, H, W), impulses (C, H, W) bool)``, the image's dtype.
+
+    Example:
+        >>> y = torch.full((1, 5, 5), 0.5, dtype=torch.float64)
+        >>> y[0, 2, 2] = 40.0  # a firefly
+        >>> fixed, hit = repair_impulses(y)
+        >>> float(fixed[0, 2, 2]), int(hit.sum())
+        (0.5, 1)
+    """
+    from torchperiscope.analysis import noise_sigma
+
+    dims = check_shape(image, ["C", "H", "W"], "image")
+    check_finite(image, "image")
+    threshold = check_positive(threshold, "threshold")
+    if dims["H"] < 3 or dims["W"] < 3:
+        raise PeriscopeError(f"image: expected at least 3 x 3 pixels, got {dims['H']} x {dims['W']}")
+    v = _valid_or_ones(valid, dims["H"], dims["W"], image.device)
+    y = image.double()
+    sigma = noise_sigma(y[None], v[None])[0][:, None, None] if int(v.sum()) >= 100 else torch.zeros(())
+    H, W = dims["H"], dims["W"]
+    # on the border the neighbours are mirrored (row -1 = row 1): 5 (3 in a corner) judge there
+    pad, pad_v = (torch.nn.functional.pad(t, (1, 1, 1, 1), mode="reflect") for t in (y, v.double()))
+    hi1, hi2 = torch.full_like(y, -math.inf), torch.full_like(y, -math.inf)  # the neighbours' 2 largest
+    lo1, lo2 = torch.full_like(y, math.inf), torch.full_like(y, math.inf)  # and 2 smallest
+    total, count = torch.zeros_like(y), torch.zeros_like(y[:1])
+    for i, j in [(i, j) for i in range(3) for j in range(3) if (i, j) != (1, 1)]:  # no 8-fold stack
+        x = pad[:, i : i + H, j : j + W]
+        hi2, hi1 = torch.maximum(hi2, torch.minimum(hi1, x)), torch.maximum(hi1, x)
+        lo2, lo1 = torch.minimum(lo2, torch.maximum(lo1, x)), torch.minimum(lo1, x)
+        total, count = total + x, count + pad_v[:, i : i + H, j : j + W]
+    level = ((total - hi1 - lo1) / 6).abs()  # the neighbours' level without their extremes
+    med = torch.where(v, level, torch.nan).flatten(1).nanmedian(1).values[:, None, None]
+    shot = (level / med.clamp_min(torch.finfo(torch.float64).tiny)).clamp_min(1).sqrt()
+    noise = threshold * torch.maximum(sigma * shot, 1e-3 * level)
+    bright = (y - hi2) > torch.maximum(noise, SPREAD * (hi2 - lo1))  # beyond the 7 others
+    dark = (lo2 - y) > torch.maximum(noise, SPREAD * (hi1 - lo2))
+    hit = v & (count == 8) & (bright | dark)
+    value = torch.where(bright, total - hi1, total - lo1) / 7  # the 7 others' mean
+    return torch.where(hit, value, y).to(image.dtype), hit
 
 
 def check_frame(photo: Photo, frame: Photo, name: str) -> None:

@@ -349,7 +349,10 @@ class PhotoConfig(_Section):
     files sRGB-decoded; a ``.mat`` file's ``ground_truth`` variable when it has one, as the published
     data files do), for the metrics of a measured photo; its units are unknown, so it is first
     scaled per channel to the photo's through the model at the refined pose
-    (:func:`torchperiscope.solvers.fit_scale`)."""
+    (:func:`torchperiscope.solvers.fit_scale`). ``impulses``: isolated pixels beyond all their
+    neighbours by more than this many noise levels (hot or dead sensor sites, a render's fireflies)
+    are replaced by their neighbours' mean before binning (:func:`torchperiscope.camera.repair_impulses`;
+    null: off)."""
 
     path: str | None = _value(None, _optional(_photo_path))
     ambient: str | None = _value(None, _optional(_photo_path))
@@ -366,6 +369,7 @@ class PhotoConfig(_Section):
     )
     camera_matrix: tuple[tuple[float, float, float], ...] | None = _value(None, _optional(_matrix3))
     saturation: float = _value(0.98, _fraction)
+    impulses: float | None = _value(8.0, _optional(_positive))
 
 
 @dataclass(frozen=True)

@@ -153,7 +153,7 @@ def load_scene_image(source: str, resolution) -> torch.Tensor:
     named = ("ground_truth",) if Path(source).suffix.lower() == ".mat" else None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the 8-bit warning is about photos of the wall, not scenes
-        p = load_photo(source, dtype=torch.float64, variable=named, mosaic=False)  # 2-D: grayscale
+        p = load_photo(source, dtype=torch.float64, variable=named, mosaic=False, impulses=None)  # 2-D: grey
     if p.meta.get("format") == "mat" and p.meta.get("variable") == "image":
         raise PeriscopeError(
             f"{source}: has no 'ground_truth', and its 'image' is a photo of the wall, not the hidden scene"
@@ -180,6 +180,7 @@ def _load(cfg: Config, path: str):
         white_balance=cfg.photo.white_balance,
         camera_matrix=cfg.photo.camera_matrix,
         saturation=cfg.photo.saturation,
+        impulses=cfg.photo.impulses,
         fov_aspect=(cfg.wall.x[1] - cfg.wall.x[0]) / (cfg.wall.z[1] - cfg.wall.z[0]),
     )
 
@@ -873,6 +874,7 @@ def _summary(ctx) -> dict:
         "scene_path": ctx["report"]["scene_path"],
         "scene_shape": list(ctx["refine"]["scene"].shape),
         "metrics": ev.get("metrics", {}),
+        "photo": ctx["photo"]["meta"],
         "pose_crb": ev.get("pose_crb"),
         "localization": {k: v for k, v in ctx["localize"].items() if k not in ("score_map", "score_axes")},
         "refinement": {

@@ -775,8 +775,9 @@ def fit_scale(
         >>> gen = torch.Generator().manual_seed(0)
         >>> op = Dense(torch.rand(13 * 11, 7 * 5, generator=gen, dtype=torch.float64), (13, 11), (7, 5))
         >>> f = torch.rand(1, 3, 7, 5, generator=gen, dtype=torch.float64)
-        >>> fit_scale(op, f, op.apply(f * torch.tensor([2.0, 3.0, 4.0])[:, None, None]) + 5.0, background=0)
-        tensor([[2.0000, 3.0000, 4.0000]], dtype=torch.float64)
+        >>> y = op.apply(f * torch.tensor([2.0, 3.0, 4.0])[:, None, None]) + 5.0
+        >>> fit_scale(op, f, y, background=0).round(decimals=9).tolist()
+        [[2.0, 3.0, 4.0]]
     """
     y = _real_data(A_op, y)
     prob = _build(A_op, y, 0.0, weights, differencing, False, 1, background, nuisance)
