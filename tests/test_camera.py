@@ -539,7 +539,8 @@ def test_negative_values_are_clipped_and_counted(tmp_path):
     assert float(photo.image.min()) == 0.0 and photo.image[0, 0, 0] == 0.0 and photo.image[0, 0, 1] == 0.5
     assert photo.meta["negative_fraction"] == pytest.approx(2 / 105) and "impulses" not in photo.meta
     # by default both, each below all its neighbours, are impulses: repaired before the clip
-    photo = load_photo(f, dtype=torch.float64)
+    with pytest.warns(UserWarning, match=r"2 isolated pixel values \(1\.9 %\)"):
+        photo = load_photo(f, dtype=torch.float64)
     assert bool((photo.image == 0.5).all()) and photo.meta["impulses"]["count"] == [1, 1, 0]
     assert photo.meta["negative_fraction"] == 0.0
 

@@ -600,6 +600,9 @@ class PoseCRB:
         return (e.norm(dim=-1) <= radius).to(C.dtype).mean(-1)
 
 
+NOISE_SAMPLES = 2**20  # noise_sigma's medians: a regular stride through more residuals than this
+
+
 def noise_sigma(photo: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
     """Robust per-channel estimate (B, C) of a photo's white-noise standard deviation per pixel.
 
@@ -608,6 +611,7 @@ def noise_sigma(photo: torch.Tensor, valid: torch.Tensor | None = None) -> torch
     so ``sigma = 1.4826 MAD(r) / sqrt(1.25)``: the median ignores the edges' minority. Smooth
     curvature and unresolved texture bias it up, never down, for noise that is not white (a
     demosaiced or compressed photo) it is a typical level, for shot noise a mid-brightness one.
+    The medians take at most about ``2 NOISE_SAMPLES`` residuals per channel (every k-th of a larger photo).
 
     Args:
         photo: (B, C, H, W) linear photos, H, W >= 3.
@@ -640,6 +644,7 @@ def noise_sigma(photo: torch.Tensor, valid: torch.Tensor | None = None) -> torch
     if int(keep.sum(-1).min()) < 25:
         raise PeriscopeError("photo: fewer than 25 valid 3 x 3 neighbourhoods to estimate the noise from")
     r = torch.where(keep, r.flatten(-2), torch.nan)
+    r = r[..., :: max(1, r.shape[-1] // NOISE_SAMPLES)]  # a regular stride through a large photo
     dev = (r - r.nanmedian(-1, keepdim=True).values).abs()
     return 1.4826 * dev.nanmedian(-1).values / math.sqrt(1.25)
 

@@ -862,28 +862,45 @@ def repair_impulses(
     if dims["H"] < 3 or dims["W"] < 3:
         raise PeriscopeError(f"image: expected at least 3 x 3 pixels, got {dims['H']} x {dims['W']}")
     v = _valid_or_ones(valid, dims["H"], dims["W"], image.device)
-    y = image.double()
-    sigma = noise_sigma(y[None], v[None])[0][:, None, None] if int(v.sum()) >= 100 else torch.zeros(())
-    H, W = dims["H"], dims["W"]
+    out, hits = image.clone(), torch.zeros(image.shape, dtype=torch.bool, device=image.device)
+    for c in range(dims["C"]):  # a channel at a time: a 4096^2 render's temporaries stay ~1 GB
+        y = image[c : c + 1].double()
+        sigma = float(noise_sigma(y[None], v[None])[0, 0]) if int(v.sum()) >= 100 else 0.0
+        value, hit = _impulses(y, v, threshold, sigma)
+        out[c : c + 1] = torch.where(hit, value, y).to(image.dtype)
+        hits[c : c + 1] = hit
+    return out, hits
+
+
+def _impulses(y: torch.Tensor, v: torch.Tensor, threshold: float, sigma: float):
+    """:func:`repair_impulses` on one channel ``y`` (1, H, W) float64 with noise level ``sigma``:
+    the repaired values and the impulses (1, H, W)."""
+    from torchperiscope.analysis import NOISE_SAMPLES
+
+    H, W = y.shape[-2:]
     # on the border the neighbours are mirrored (row -1 = row 1): 5 (3 in a corner) judge there
     pad, pad_v = (torch.nn.functional.pad(t, (1, 1, 1, 1), mode="reflect") for t in (y, v.double()))
     hi1, hi2 = torch.full_like(y, -math.inf), torch.full_like(y, -math.inf)  # the neighbours' 2 largest
     lo1, lo2 = torch.full_like(y, math.inf), torch.full_like(y, math.inf)  # and 2 smallest
-    total, count = torch.zeros_like(y), torch.zeros_like(y[:1])
+    total, count, tmp = torch.zeros_like(y), torch.zeros_like(y), torch.empty_like(y)
     for i, j in [(i, j) for i in range(3) for j in range(3) if (i, j) != (1, 1)]:  # no 8-fold stack
         x = pad[:, i : i + H, j : j + W]
-        hi2, hi1 = torch.maximum(hi2, torch.minimum(hi1, x)), torch.maximum(hi1, x)
-        lo2, lo1 = torch.minimum(lo2, torch.maximum(lo1, x)), torch.minimum(lo1, x)
-        total, count = total + x, count + pad_v[:, i : i + H, j : j + W]
-    level = ((total - hi1 - lo1) / 6).abs()  # the neighbours' level without their extremes
-    med = torch.where(v, level, torch.nan).flatten(1).nanmedian(1).values[:, None, None]
-    shot = (level / med.clamp_min(torch.finfo(torch.float64).tiny)).clamp_min(1).sqrt()
-    noise = threshold * torch.maximum(sigma * shot, 1e-3 * level)
+        torch.maximum(hi2, torch.minimum(hi1, x, out=tmp), out=hi2)
+        torch.maximum(hi1, x, out=hi1)
+        torch.minimum(lo2, torch.maximum(lo1, x, out=tmp), out=lo2)
+        torch.minimum(lo1, x, out=lo1)
+        total += x
+        count += pad_v[:, i : i + H, j : j + W]
+    level = ((total - hi1 - lo1) / 6).abs_()  # the neighbours' level without their extremes
+    sample = torch.where(v, level, torch.nan).flatten()
+    med = sample[:: max(1, sample.numel() // NOISE_SAMPLES)].nanmedian()  # a strided sample
+    shot = (level / med.clamp_min(torch.finfo(torch.float64).tiny)).clamp_min_(1).sqrt_()
+    noise = torch.maximum(sigma * shot, 1e-3 * level).mul_(threshold)
     bright = (y - hi2) > torch.maximum(noise, SPREAD * (hi2 - lo1))  # beyond the 7 others
     dark = (lo2 - y) > torch.maximum(noise, SPREAD * (hi1 - lo2))
     hit = v & (count == 8) & (bright | dark)
-    value = torch.where(bright, total - hi1, total - lo1) / 7  # the 7 others' mean
-    return torch.where(hit, value, y).to(image.dtype), hit
+    value = torch.where(bright, total - hi1, total - lo1).div_(7)  # the 7 others' mean
+    return value, hit
 
 
 def check_frame(photo: Photo, frame: Photo, name: str) -> None:
