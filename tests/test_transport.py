@@ -504,6 +504,14 @@ def test_transport_module_matches_functional(gen):
             r"scene: expected shape",
         ),
         (lambda: render(torch.full((1, 1, 7, 9), float("inf")), d11(), None, None), "scene: expected finite"),
+        (  # shape inference on the meta device: refused by name, not torch's .item() error
+            lambda: render(torch.ones(1, 1, 7, 9, device="meta"), d11(), card(0.05), pose(0.5, 0.5, 0.2)),
+            "scene: a tensor on the meta device holds no values",
+        ),
+        (
+            lambda: transport_matrix(d11(), card(0.05), pose(0.5, 0.5, 0.2).to("meta")),
+            "pose: a tensor on the meta device",
+        ),
         (lambda: card(0.0), "occluder.size"),
         (lambda: transport_matrix(d11(), card(0.05), torch.zeros(0, 3)), "pose: expected shape"),
         (lambda: transport_matrix(d11(), card(0.05), pose(0.5, 0.5, 0.2), dtype=torch.int64), "dtype"),

@@ -75,7 +75,12 @@ def check_batch(x: torch.Tensor, B: int, name: str, whose: str = "") -> None:
 
 
 def check_finite(x: torch.Tensor, name: str) -> None:
-    """Raise if ``x`` holds NaN or Inf, saying how many."""
+    """Raise if ``x`` holds NaN or Inf, saying how many (or, on the meta device, no values at all)."""
+    if x.device.type == "meta":
+        raise PeriscopeError(
+            f"{name}: a tensor on the meta device holds no values to compute with; expected one on "
+            "the CPU or a GPU"
+        )
     bad = ~torch.isfinite(x)
     if bool(bad.any()):
         n_nan = int(torch.isnan(x).sum())

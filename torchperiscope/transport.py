@@ -527,9 +527,16 @@ def _dtype_of(x, dtype, name="pose"):
 
 
 def _device_of(pose, device):
-    if device is not None:
-        return torch.device(device)
-    return pose.device if isinstance(pose, torch.Tensor) else torch.device("cpu")
+    """``device`` when given, else ``pose``'s, else the CPU; never the meta device (no values)."""
+    out = torch.device(device) if device is not None else None
+    if out is None:
+        out = pose.device if isinstance(pose, torch.Tensor) else torch.device("cpu")
+    if out.type == "meta":
+        raise PeriscopeError(
+            f"{'device' if device is not None else 'pose'}: a tensor on the meta device holds no values "
+            "to compute with; expected one on the CPU or a GPU"
+        )
+    return out
 
 
 def transport_matrix(
