@@ -554,6 +554,17 @@ def test_fit_chi2_is_one_for_the_model_and_large_for_what_it_misses(gen):
     rss = ((Y - X @ np.linalg.lstsq(X, Y, rcond=1e-10)[0]) ** 2).sum(0)
     got = fit_chi2(y, g, occ, far, sigma, background=2).numpy()
     assert np.allclose(got, rss / (sigma**2 * (X.shape[0] - rank)), rtol=1e-6)
+    # a noise level per channel: each channel's chi-square against its own
+    own = torch.tensor([0.5, 1.0, 2.0], dtype=torch.float64) * sigma
+    torch.testing.assert_close(fit_chi2(y, g, occ, p, own, background=2), chi / own.square() * sigma**2)
+    both = gain_test(y, g, occ, p, own, background=2)
+    torch.testing.assert_close(
+        both.delta, gain_test(y, g, occ, p, sigma, background=2).delta * sigma**2 / own**2
+    )
+    with pytest.raises(
+        PeriscopeError, match=r"sigma: expected one noise level or 3 \(one per channel\), got 2"
+    ):
+        fit_chi2(y, g, occ, p, [sigma, sigma])
     with pytest.raises(PeriscopeError, match=r"photo: expected shape \(1, C, H, W\), got \(2, 3, 41, 37\)"):
         fit_chi2(torch.cat([y, y]), g, occ, p, sigma)
     with pytest.raises(PeriscopeError, match="valid: no valid pixel"):

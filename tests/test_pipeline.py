@@ -434,17 +434,21 @@ def test_run_with_a_drifting_ambient_frame(tmp_path):
         CONFIGS / "paper_synthetic.yaml",
         [*SMALL_SEARCH, *extra, "photo.ambient_drift=true", f"output.dir={tmp_path / 'r'}"],
     )
-    with pytest.warns(UserWarning, match="photometry: a smooth wall gain"):  # the estimate 12 mm off
+    with warnings.catch_warnings(record=True) as caught:  # the estimate 9 mm off
+        warnings.simplefilter("always")
         res = pipeline.run(cfg, tmp_path / "r")
+    # against the noise and this small model's own error (1.4-1.8e-3 of the RMS) the corrected
+    # photo's gain is not worth a warning (p 4e-4, 1.9 %); the stale photo's is (below)
+    assert not any("photometry: a smooth wall gain" in str(w.message) for w in caught)
     eps = res["refinement"]["ambient_drift"]
     assert len(eps) == 3 and np.allclose(eps, 1 / 0.95 - 1, atol=0.025)
     assert res["localization"]["reliable"] and np.isfinite(res["metrics"]["tikhonov"]["psnr"])
     with pytest.warns(UserWarning, match="photometry: a smooth wall gain"):
         stale = pipeline.run(replace(cfg, photo=replace(cfg.photo, ambient_drift=False)), tmp_path / "p")
     assert "ambient_drift" not in stale["refinement"]
-    assert stale["metrics"]["occluder_error_m"] > res["metrics"]["occluder_error_m"] + 1e-3  # 13.6 vs 11.9 mm
+    assert stale["metrics"]["occluder_error_m"] > res["metrics"]["occluder_error_m"] + 1e-3  # 12.6 vs 9.1 mm
     assert res["metrics"]["psnr"] > stale["metrics"]["psnr"]
-    # the evaluation saw the corrected photo: far less smooth residual (p 1e-8 against 2e-21)
+    # the evaluation saw the corrected photo: far less smooth residual (p 4e-4 against 4e-16)
     assert res["pose_crb"]["gain_test"]["p_value"] > 1e6 * stale["pose_crb"]["gain_test"]["p_value"]
 
 
@@ -616,6 +620,21 @@ def test_a_photo_the_model_cannot_explain_is_flagged(tmp_path):
     with pytest.warns(UserWarning, match=r"pose_crb: the model explains the photo only to .* the noise"):
         res = pipeline.reconstruct(tmp_path / "photo.npy", cfg, tmp_path / "rec")
     assert max(res["pose_crb"]["fit_chi2"]) > 4 and "suspect" in res["pose_crb"]["fit_warning"]
+
+
+def test_a_noise_free_render_is_explained_to_the_models_own_error(tmp_path):
+    """A photo without noise (a clean render): its residual is the model's own discretization
+    error, not unmodelled light, so neither the fit nor the photometry check warns; the run reports
+    that error (``model_floor``, relative to the photo's RMS) and the fit's noise level with it."""
+    over = [*SMALL_SEARCH, "simulate.snr_db=null", f"output.dir={tmp_path / 'r'}"]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = pipeline.run(load_config(CONFIGS / "paper_synthetic.yaml", over), tmp_path / "r")
+    crb = res["pose_crb"]
+    assert not [w for w in caught if "photometry" in str(w.message) or "explains the photo" in str(w.message)]
+    assert all(1e-5 < f < 1e-2 for f in crb["model_floor"]) and max(crb["fit_chi2"]) < 4
+    noise = crb["noise_sigma_model"]
+    assert all(s > 10 * noise for s in crb["noise_sigma_fit"])  # the model's error dominates
 
 
 def test_localize_and_refine_options_come_from_the_config():

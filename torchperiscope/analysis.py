@@ -657,6 +657,17 @@ def _check_sigma(sigma) -> float:
     return sigma
 
 
+def _channel_sigma(sigma, C: int) -> torch.Tensor:
+    """A noise level per channel (C,) float64 from one number or ``C`` of them (each as
+    :func:`_check_sigma`)."""
+    values = sigma.tolist() if isinstance(sigma, torch.Tensor) else sigma
+    values = [values] if not isinstance(values, list | tuple) else list(values)
+    if len(values) not in (1, C):
+        raise PeriscopeError(f"sigma: expected one noise level or {C} (one per channel), got {len(values)}")
+    out = torch.tensor([_check_sigma(v) for v in values], dtype=torch.float64)
+    return out.expand(C)
+
+
 def rebinned_sigma(sigma, source: tuple[int, int], target: tuple[int, int]):
     """White noise of standard deviation ``sigma`` per pixel of a ``source`` (H, W) photo, as white
     noise of the ``target`` (h, w) grid once area-binned (:func:`~torchperiscope.geometry.area_resample`):
@@ -679,7 +690,7 @@ def fit_chi2(
     geometry: Geometry,
     occluder: Occluder,
     pose: torch.Tensor,
-    sigma: float,
+    sigma,
     *,
     valid: torch.Tensor | None = None,
     background: int | None = 0,
@@ -700,18 +711,19 @@ def fit_chi2(
     Args:
         photo: (1, C, H, W), area-binned to ``geometry.wall.resolution`` inside.
         geometry, occluder, pose: the model and a pose (1, 3 | 6).
-        sigma: noise standard deviation per pixel of ``geometry.wall.resolution``.
+        sigma: noise standard deviation per pixel of ``geometry.wall.resolution``: a number, or
+            one per channel (C,).
         valid: optional (1, 1, H, W) bool mask at the photo's resolution.
         nuisance: optional (1, K, H, W) wall images at the photo's resolution.
         gain: degree of a free smooth wall gain multiplying the model, linearized about the fit
             without it (the columns ``x^i z^j`` times the fitted image, per channel; as
             :func:`torchperiscope.localization.localization_score`'s ``gain``).
     """
-    sigma = _check_sigma(sigma)
+    sigma = _channel_sigma(sigma, check_shape(photo, [1, "C", "H", "W"], "photo")["C"])
     rss, dof, _, _ = _fits(
         photo, geometry, occluder, pose, valid, background, nuisance, gain, quadrature, width, emitter
     )
-    return rss[-1] / (sigma**2 * dof[-1])
+    return rss[-1] / (sigma.to(rss.device) ** 2 * dof[-1])
 
 
 @dataclass
@@ -737,7 +749,7 @@ def gain_test(
     geometry: Geometry,
     occluder: Occluder,
     pose: torch.Tensor,
-    sigma: float,
+    sigma,
     *,
     degree: int = 2,
     valid: torch.Tensor | None = None,
@@ -755,11 +767,12 @@ def gain_test(
     the gain still explains significantly more (experiments/mismatch.py). A pose off the truth
     leaves a smooth residual too, so the test also fires there with the photometry right (a
     simulated D11 photo: p = 0 at an estimate 11.7 mm off, 0.97 at the truth)."""
-    sigma = _check_sigma(sigma)
+    sigma = _channel_sigma(sigma, check_shape(photo, [1, "C", "H", "W"], "photo")["C"])
     degree = check_int(degree, "degree", what="a polynomial degree")
     rss, dof, nq, span = _fits(
         photo, geometry, occluder, pose, valid, background, nuisance, degree, quadrature, width, emitter
     )
+    sigma = sigma.to(rss.device)
     delta = (rss[0] - rss[1]) / sigma**2
     k = photo.shape[1] * nq
     p = float(torch.special.gammaincc(torch.tensor(k / 2, dtype=torch.float64), delta.sum().clamp_min(0) / 2))

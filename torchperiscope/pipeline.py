@@ -679,13 +679,44 @@ def _gain_matters(p_value: float, span: float) -> bool:
     return p_value < GAIN_FALLBACK_P and span > GAIN_FALLBACK_RANGE
 
 
-GAIN_TEST_P_WARNING = 1e-4  # warn when a degree-2 wall gain explains this significantly more
+GAIN_TEST_P_WARNING = 1e-4  # warn when a degree-2 wall gain explains this significantly more ...
+# ... and varies by more than this peak to peak: right photometry reads 0.2 % (a noise-free render,
+# the model's own error) to 1.6 % (45 dB), a 2 % albedo error 4.6 % at the estimate it moved 22 mm
+GAIN_WARNING_RANGE = 0.02
 
 
 def _warn(out: dict, key: str, message: str) -> None:
     """Warn (pointing at the stage that called the check) and keep the message in ``out[key]``."""
     warnings.warn(message, UserWarning, stacklevel=3)
     out[key] = message
+
+
+def _model_floor(cfg: Config, scene: torch.Tensor, position, geometry, model: dict) -> torch.Tensor:
+    """The estimate's model's own error per channel (C,), relative to a photo's RMS: how closely it
+    fits the recovered ``scene`` (C, h, w) as the finer reconstruction model (``cfg.model``: its
+    quadrature and visibility, the photo's resolution) renders it at ``position``, the scene free on
+    ``geometry``'s grid (``model``: background, quadrature, width, emitter). No model explains a
+    photo better than that, whatever the noise: a noise-free render of Table 1's card leaves
+    1.6-2.5e-4 of its RMS to the 32^2 x 63^2 refinement model, and this reads 2.5-2.9e-4 there."""
+    from .analysis import fit_chi2
+    from .geometry import area_resample
+    from .transport import render
+
+    occ, pose = build_occluder(cfg), pose_tensor(cfg, position)
+    M = cfg.model
+    fine = render(
+        scene[None].double(),
+        build_geometry(cfg),
+        occ,
+        pose,
+        quadrature=M.quadrature,
+        visibility=M.visibility,
+        width=M.soft_width,
+        emitter=M.emitter,
+    )
+    chi2 = fit_chi2(fine, geometry, occ, pose, 1.0, **model)
+    rms = area_resample(fine, geometry.wall.resolution)[0].square().mean((-2, -1)).sqrt()
+    return torch.where(rms > 0, chi2.sqrt() / rms.clamp_min(torch.finfo(rms.dtype).tiny), 0.0)
 
 
 def _pose_uncertainty(ctx, position) -> dict:
@@ -699,9 +730,12 @@ def _pose_uncertainty(ctx, position) -> dict:
     from :func:`~torchperiscope.analysis.fit_chi2` on the same model, when the model leaves more
     than ``FIT_CHI2_WARNING`` times the noise variance unexplained; and when the photometry is
     trusted (no ``localize.gain``), from :func:`~torchperiscope.analysis.gain_test`, when a degree-2
-    wall gain would explain significantly more (p below ``GAIN_TEST_P_WARNING``, or a gain that
-    matters, :func:`_gain_matters`): vignetting or an uneven wall, which such a model reads as
-    occluder position."""
+    wall gain would explain significantly more and vary by more than ``GAIN_WARNING_RANGE`` (p
+    below ``GAIN_TEST_P_WARNING``), or matters (:func:`_gain_matters`): vignetting or an uneven
+    wall, which such a model reads as occluder position. Both tests measure the residual against
+    the noise and the model's own error (:func:`_model_floor`) together, ``sqrt(sigma^2 + (floor
+    rms)^2)`` per channel: a noise-free render is explained to the model's error, not to zero; the
+    pose bound is the noise's alone."""
     from .analysis import fit_chi2, gain_test, noise_sigma, pose_crb, rebinned_sigma
     from .geometry import area_resample
     from .operators import polynomial_basis
@@ -720,7 +754,10 @@ def _pose_uncertainty(ctx, position) -> dict:
     model = dict(quadrature=L.quadrature, width=width, emitter=cfg.model.emitter)
     t0 = time.perf_counter()
     fit = dict(valid=valid, background=background, **model)
-    args = (photo, g, build_occluder(cfg), pose_tensor(cfg, position), sigma)
+    floor = _model_floor(cfg, ctx["refine"]["scene"], position, g, dict(background=background, **model))
+    rms = area_resample(photo, wall_res)[0].square().mean((-2, -1)).sqrt()  # (C,)
+    sigma_fit = (sigma**2 + (floor * rms) ** 2).sqrt()  # the noise and the model's own error
+    args = (photo, g, build_occluder(cfg), pose_tensor(cfg, position), sigma_fit)
     test = None
     if L.gain is None:  # the photometry is trusted: test it
         test = gain_test(*args, **fit)
@@ -763,6 +800,8 @@ def _pose_uncertainty(ctx, position) -> dict:
             "gain": L.gain,
             "width": width,
         },
+        "model_floor": floor.tolist(),
+        "noise_sigma_fit": sigma_fit.tolist(),
         "fit_chi2": chi2.tolist(),
         "seconds": time.perf_counter() - t0,
     }
@@ -773,8 +812,9 @@ def _pose_uncertainty(ctx, position) -> dict:
             "p_value": test.p_value,
             "range": test.range.tolist(),
         }
-        if test.p_value < GAIN_TEST_P_WARNING or _gain_matters(test.p_value, float(test.range.max())):
-            terms, span = photo.shape[1] * test.dof, 100 * float(test.range.max())
+        p, span = test.p_value, float(test.range.max())
+        if (p < GAIN_TEST_P_WARNING and span > GAIN_WARNING_RANGE) or _gain_matters(p, span):
+            terms, span = photo.shape[1] * test.dof, 100 * span
             message = (
                 f"photometry: a smooth wall gain explains significantly more of the photo at the "
                 f"estimate (chi-square drop {float(test.delta.sum()):.0f} for {terms} terms, p = "
