@@ -31,7 +31,7 @@ photo:
   white_balance: null
   camera_matrix: null
   saturation: 0.98
-  impulses: 8.0                   # pixels beyond all 8 neighbours by > 8 noise levels (hot, dead, fireflies): repaired; null: off
+  impulses: 8.0                   # pixels beyond 7 of their 8 neighbours by > 8 noise levels (hot, dead, fireflies): repaired; null: off
 model:
   quadrature: 6                   # sources per scene patch (the published 6 x 6; 4 x 4 loses 0.65 dB at 50^2, 2 dB at 25^2)
   emitter: [0, 0]                 # Lambertian scene

@@ -26,7 +26,7 @@ photo:
   white_balance: null
   camera_matrix: null
   saturation: 0.98
-  impulses: 8.0                   # pixels beyond all 8 neighbours by > 8 noise levels (hot, dead, fireflies): repaired; null: off
+  impulses: 8.0                   # pixels beyond 7 of their 8 neighbours by > 8 noise levels (hot, dead, fireflies): repaired; null: off
 model:
   quadrature: 6            # the published reconstruction used 6 x 6 sources per block
   emitter: [1, 18]         # the published LCD model: cos^1 horizontally, cos^18 vertically

@@ -210,10 +210,10 @@ def load_photo(
         }
         if fraction > IMPULSE_WARNING:
             meta["warnings"].append(
-                f"{int(hit.sum())} isolated pixel values ({100 * fraction:.2g} %) lay beyond all their "
-                f"neighbours by more than {impulses:g} noise levels and were replaced by the neighbours' "
-                "mean: more than a sensor's hot pixels (a render with too few samples, a noisy or "
-                "textured photo?)"
+                f"{int(hit.sum())} isolated pixel values ({100 * fraction:.2g} %) lay beyond all but at "
+                f"most one of their 8 neighbours by more than {impulses:g} noise levels and were replaced "
+                "by the others' mean: more than a sensor's hot pixels (a render with too few samples, a "
+                "noisy or textured photo?)"
             )
 
     if white_balance is not None:
@@ -828,8 +828,8 @@ def repair_impulses(
 
     A pixel value is an impulse when it lies above all its 8 neighbours but (at most) the largest,
     or below all but the smallest -- so that two adjacent impulses are found too -- by more than
-    ``SPREAD`` times those 7 neighbours' own range and by more than ``threshold`` times the noise there: the
-    channel's white-noise level (:func:`~torchperiscope.analysis.noise_sigma`, robust), times
+    ``SPREAD`` times those 7 neighbours' own range and by more than ``threshold`` times the noise
+    there: the channel's white-noise level (:func:`~torchperiscope.analysis.noise_sigma`, robust), times
     ``sqrt(m / median m)`` where the neighbours' level ``m`` is above its median (shot noise grows
     with the level), and at least ``1e-3 m`` (a noise-free render). It is replaced by the mean of
     those 7. Edges and corners of a shadow, one-pixel lines (but their last pixel) and texture

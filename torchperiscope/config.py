@@ -349,8 +349,8 @@ class PhotoConfig(_Section):
     files sRGB-decoded; a ``.mat`` file's ``ground_truth`` variable when it has one, as the published
     data files do), for the metrics of a measured photo; its units are unknown, so it is first
     scaled per channel to the photo's through the model at the refined pose
-    (:func:`torchperiscope.solvers.fit_scale`). ``impulses``: isolated pixels beyond all their
-    neighbours by more than this many noise levels (hot or dead sensor sites, a render's fireflies)
+    (:func:`torchperiscope.solvers.fit_scale`). ``impulses``: isolated pixels beyond all but one of
+    their 8 neighbours by more than this many noise levels (hot or dead sensor sites, a render's fireflies)
     are replaced by their neighbours' mean before binning (:func:`torchperiscope.camera.repair_impulses`;
     null: off)."""
 
