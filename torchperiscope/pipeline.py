@@ -755,7 +755,8 @@ def _pose_uncertainty(ctx, position) -> dict:
     t0 = time.perf_counter()
     fit = dict(valid=valid, background=background, **model)
     floor = _model_floor(cfg, ctx["refine"]["scene"], position, g, dict(background=background, **model))
-    rms = area_resample(photo, wall_res)[0].square().mean((-2, -1)).sqrt()  # (C,)
+    binned = area_resample(photo, wall_res)[0]  # (C, h, w)
+    rms = binned.square().mean((-2, -1)).sqrt()
     sigma_fit = (sigma**2 + (floor * rms) ** 2).sqrt()  # the noise and the model's own error
     args = (photo, g, build_occluder(cfg), pose_tensor(cfg, position), sigma_fit)
     test = None
@@ -768,7 +769,6 @@ def _pose_uncertainty(ctx, position) -> dict:
     if frame is not None:  # each channel's drift was estimated
         nu = area_resample(frame[None].double(), wall_res)[0][:, None]  # (C, 1, H, W)
     if L.gain is not None:  # a free wall gain, linearized at the photo: q_k * photo_c per channel
-        binned = area_resample(photo, wall_res)[0]
         gain_nu = polynomial_basis(*wall_res, L.gain, False, photo.dtype) * binned[:, None]
         nu = gain_nu if nu is None else torch.cat([nu, gain_nu], 1)
     scene = area_resample(ctx["refine"]["scene"][None].double(), scene_res)
