@@ -646,6 +646,26 @@ def test_load_photo_repairs_impulses_and_reports_them(tmp_path, gen):
         load_photo(f, impulses=-1.0)
 
 
+def test_an_eight_bit_photos_codes_are_not_impulses(tmp_path):
+    """An 8-bit sRGB photo of a smooth wall with noise below one code: its flat areas read one code
+    apart, which is the data's step, not an impulse (1.9 % of the values were taken for impulses
+    before the step counted); a hot site 60 codes up and a dead one are found, nothing else."""
+    gen = np.random.default_rng(0)
+    z, x = np.meshgrid(np.linspace(-1, 1, 300), np.linspace(-1, 1, 300), indexing="ij")
+    lin = 0.18 / (1 + 0.5 * (x**2 + z**2)) * (1 + 0.002 * gen.standard_normal((300, 300)))
+    code = np.rint(255 * np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * lin ** (1 / 2.4) - 0.055))
+    img = np.repeat(code[..., None], 3, axis=2).astype(np.uint8)
+    img[150, 150, 0] += 60
+    img[100, 200, 1] = 0
+    import imageio.v3 as iio
+
+    iio.imwrite(tmp_path / "p.png", img)
+    with pytest.warns(UserWarning, match="8-bit"):
+        photo = load_photo(tmp_path / "p.png", dtype=torch.float64)
+    assert photo.meta["impulses"]["count"] == [1, 1, 0]
+    assert len(photo.meta["warnings"]) == 1  # the 8-bit warning only
+
+
 # ---------------------------------------------------------------- rectification and binning
 def _homography(src, dst) -> np.ndarray:
     rows = []

@@ -201,7 +201,8 @@ def load_photo(
     if not bool(valid.any()):
         raise PeriscopeError(f"{path}: every pixel is saturated (>= {saturation} of full scale)")
     if impulses is not None and min(image.shape[-2:]) >= 3:
-        image, hit = repair_impulses(image, valid, impulses)
+        quantum = _srgb_steps(image) if meta.get("encoding") == "srgb8" else None
+        image, hit = repair_impulses(image, valid, impulses, quantum)
         fraction = float(hit.double().mean())
         meta["impulses"] = {
             "threshold": float(impulses),
@@ -556,6 +557,18 @@ def _read_tiff(path: Path) -> np.ndarray:
         return np.moveaxis(arr, 0, -1) if page.planarconfig == tifffile.PLANARCONFIG.SEPARATE else arr
 
 
+def _srgb_steps(image: torch.Tensor) -> torch.Tensor:
+    """The quantization step (C, H, W) of 8-bit sRGB values decoded to linear ``image``: the larger
+    linear difference to the neighbouring codes."""
+    import colour
+
+    code = np.rint(np.asarray(colour.cctf_encoding(image.numpy(), function="sRGB")) * 255)
+    at = _srgb_decode(code / 255)
+    up = _srgb_decode(np.minimum(code + 1, 255) / 255) - at
+    down = at - _srgb_decode(np.maximum(code - 1, 0) / 255)
+    return torch.from_numpy(np.maximum(up, down))
+
+
 def _srgb_decode(v: np.ndarray) -> np.ndarray:
     """sRGB-encoded values in [0, 1] to linear (IEC 61966-2-1) with colour-science."""
     import colour
@@ -821,7 +834,10 @@ IMPULSE_WARNING = 1e-3  # warn when more than this fraction of the pixel values 
 
 
 def repair_impulses(
-    image: torch.Tensor, valid: torch.Tensor | None = None, threshold: float = 8.0
+    image: torch.Tensor,
+    valid: torch.Tensor | None = None,
+    threshold: float = 8.0,
+    quantum: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Replace isolated impulse pixels -- hot, dead or stuck sensor sites, a render's fireflies -- by
     the mean of their neighbours, per channel.
@@ -829,20 +845,23 @@ def repair_impulses(
     A pixel value is an impulse when it lies above all its 8 neighbours but (at most) the largest,
     or below all but the smallest -- so that two adjacent impulses are found too -- by more than
     ``SPREAD`` times those 7 neighbours' own range and by more than ``threshold`` times the noise
-    there: the channel's white-noise level (:func:`~torchperiscope.analysis.noise_sigma`, robust), times
-    ``sqrt(m / median m)`` where the neighbours' level ``m`` is above its median (shot noise grows
-    with the level), and at least ``1e-3 m`` (a noise-free render). It is replaced by the mean of
+    there: the channel's white-noise level (:func:`~torchperiscope.analysis.noise_sigma`, robust),
+    times ``sqrt(m / median m)`` where the neighbours' level ``m`` is above its median (shot noise
+    grows with the level), at least ``1e-3 m`` (a noise-free render) and at least the data's
+    ``quantum`` (an 8-bit photo's flat areas read one code apart). It is replaced by the mean of
     those 7. Edges and corners of a shadow, one-pixel lines (but their last pixel) and texture
-    within its own range are kept; three impulses in a row are not all found. Binned, one
-    impulse of ``a`` shifts its k x k bin by ``a / k^2``: a firefly a thousand times the wall's level
-    spoils a 126^2 bin of a 1008^2 render fifteen times over, while masking it would drop the whole
-    bin (:func:`bin_area`). On the image's border the neighbours are mirrored; a pixel next to one
-    that is not ``valid`` is kept as it is.
+    within its own range are kept; three impulses in a row are not all found. Binned, one impulse
+    of ``a`` shifts its k x k bin by ``a / k^2``: a firefly a thousand times the wall's level spoils
+    a 126^2 bin of a 1008^2 render fifteen times over, while masking it would drop the whole bin
+    (:func:`bin_area`). On the image's border the neighbours are mirrored; a pixel next to one that
+    is not ``valid`` is kept as it is.
 
     Args:
         image: (C, H, W) linear image, H, W >= 3.
         valid: optional (1, H, W) bool mask (False: saturated or unusable, never repaired nor used).
         threshold: noise multiples (> 0).
+        quantum: optional (C | 1, H, W) quantization step of each value (linear units: the
+            difference to the next code), or None.
 
     Returns:
         ``(repaired (C, H, W), impulses (C, H, W) bool)``, the image's dtype.
@@ -862,19 +881,23 @@ def repair_impulses(
     if dims["H"] < 3 or dims["W"] < 3:
         raise PeriscopeError(f"image: expected at least 3 x 3 pixels, got {dims['H']} x {dims['W']}")
     v = _valid_or_ones(valid, dims["H"], dims["W"], image.device)
+    if quantum is not None:
+        check_shape(quantum, ["C", dims["H"], dims["W"]], "quantum")
+        quantum = quantum.to(device=image.device, dtype=torch.float64).expand_as(image)
     out, hits = image.clone(), torch.zeros(image.shape, dtype=torch.bool, device=image.device)
     for c in range(dims["C"]):  # a channel at a time: a 4096^2 render's temporaries stay ~1 GB
         y = image[c : c + 1].double()
         sigma = float(noise_sigma(y[None], v[None])[0, 0]) if int(v.sum()) >= 100 else 0.0
-        value, hit = _impulses(y, v, threshold, sigma)
+        q = None if quantum is None else quantum[c : c + 1]
+        value, hit = _impulses(y, v, threshold, sigma, q)
         out[c : c + 1] = torch.where(hit, value, y).to(image.dtype)
         hits[c : c + 1] = hit
     return out, hits
 
 
-def _impulses(y: torch.Tensor, v: torch.Tensor, threshold: float, sigma: float):
-    """:func:`repair_impulses` on one channel ``y`` (1, H, W) float64 with noise level ``sigma``:
-    the repaired values and the impulses (1, H, W)."""
+def _impulses(y: torch.Tensor, v: torch.Tensor, threshold: float, sigma: float, quantum=None):
+    """:func:`repair_impulses` on one channel ``y`` (1, H, W) float64 with noise level ``sigma``
+    and quantization steps ``quantum`` (1, H, W) or None: the repaired values and the impulses."""
     from torchperiscope.analysis import NOISE_SAMPLES
 
     H, W = y.shape[-2:]
@@ -895,7 +918,10 @@ def _impulses(y: torch.Tensor, v: torch.Tensor, threshold: float, sigma: float):
     sample = torch.where(v, level, torch.nan).flatten()
     med = sample[:: max(1, sample.numel() // NOISE_SAMPLES)].nanmedian()  # a strided sample
     shot = (level / med.clamp_min(torch.finfo(torch.float64).tiny)).clamp_min_(1).sqrt_()
-    noise = torch.maximum(sigma * shot, 1e-3 * level).mul_(threshold)
+    noise = torch.maximum(sigma * shot, 1e-3 * level)
+    if quantum is not None:
+        noise = torch.maximum(noise, quantum)
+    noise = noise.mul_(threshold)
     bright = (y - hi2) > torch.maximum(noise, SPREAD * (hi2 - lo1))  # beyond the 7 others
     dark = (lo2 - y) > torch.maximum(noise, SPREAD * (hi1 - lo2))
     hit = v & (count == 8) & (bright | dark)
