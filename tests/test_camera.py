@@ -626,6 +626,10 @@ def test_impulses_are_found_and_repaired_and_nothing_else(gen):
         repair_impulses(noisy[0])
     with pytest.raises(PeriscopeError, match="threshold"):
         repair_impulses(noisy, threshold=0.0)
+    with pytest.raises(
+        PeriscopeError, match=r"quantum: expected batch 1 or 3 \(the image's channels\), got 2"
+    ):
+        repair_impulses(noisy, quantum=torch.ones(2, *noisy.shape[-2:]))
 
 
 def test_load_photo_repairs_impulses_and_reports_them(tmp_path, gen):

@@ -71,7 +71,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from torchperiscope._checks import PeriscopeError, check_dtype, check_finite, check_positive, check_shape
+from torchperiscope._checks import (
+    PeriscopeError,
+    check_batch,
+    check_dtype,
+    check_finite,
+    check_positive,
+    check_shape,
+)
 from torchperiscope.geometry import area_matrix
 
 __all__ = [
@@ -883,6 +890,7 @@ def repair_impulses(
     v = _valid_or_ones(valid, dims["H"], dims["W"], image.device)
     if quantum is not None:
         check_shape(quantum, ["C", dims["H"], dims["W"]], "quantum")
+        check_batch(quantum, dims["C"], "quantum", " (the image's channels)")
         quantum = quantum.to(device=image.device, dtype=torch.float64).expand_as(image)
     out, hits = image.clone(), torch.zeros(image.shape, dtype=torch.bool, device=image.device)
     for c in range(dims["C"]):  # a channel at a time: a 4096^2 render's temporaries stay ~1 GB
