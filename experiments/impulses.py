@@ -9,6 +9,8 @@ load) with the shipped config (``impulses: 8``) and with ``photo.impulses=null``
 
 * ``fireflies``: a fraction of the pixels gets ``a`` times the photo's mean level in a random
   colour, ``a`` log-uniform in [10, 1000] (a path tracer's rare high-energy samples);
+* ``splatted fireflies``: the same, spread as a renderer splats them over a Gaussian
+  reconstruction filter (0.5 px standard deviation, 5 x 5: 62 % in the centre pixel);
 * ``hot / dead sites``: a fraction of the pixel values, one channel each, half raised by ``a``
   times the mean level (``a`` log-uniform in [1, 30]), half read as 0.
 
@@ -38,7 +40,8 @@ CONFIG = Path(__file__).resolve().parents[1] / "configs" / "paper_synthetic.yaml
 TRUTH = np.array([0.52, 0.57, 0.30])
 FINE = 1008  # the rendered wall grid, binned 8 x 8 to the config's 126^2 at load
 CASES = {"none": ("none", 0.0), "fireflies 1e-5": ("firefly", 1e-5), "fireflies 1e-4": ("firefly", 1e-4)}
-CASES |= {"fireflies 1e-3": ("firefly", 1e-3), "hot / dead sites 1e-4": ("site", 1e-4)}
+CASES |= {"fireflies 1e-3": ("firefly", 1e-3), "splatted fireflies 1e-4": ("splat", 1e-4)}
+CASES |= {"hot / dead sites 1e-4": ("site", 1e-4)}
 
 
 def add_impulses(photo: torch.Tensor, kind: str, fraction: float, gen: torch.Generator) -> torch.Tensor:
@@ -51,10 +54,16 @@ def add_impulses(photo: torch.Tensor, kind: str, fraction: float, gen: torch.Gen
         return out
     idx = torch.randperm(H * W, generator=gen)[:n]
     i, j = idx // W, idx % W
-    if kind == "firefly":
+    if kind in ("firefly", "splat"):
         a = 10 ** (1 + 2 * torch.rand(n, generator=gen, dtype=photo.dtype))
         colour = torch.rand(C, n, generator=gen, dtype=photo.dtype)
-        out[:, i, j] += a * level * colour / colour.mean(0)
+        spikes = torch.zeros_like(photo)
+        spikes[:, i, j] = a * level * colour / colour.mean(0)
+        if kind == "splat":  # spread over a Gaussian reconstruction filter, 0.5 px, 5 x 5
+            r = torch.arange(-2, 3, dtype=photo.dtype)
+            k = torch.exp(-(r[:, None] ** 2 + r[None] ** 2) / 0.5)
+            spikes = torch.nn.functional.conv2d(spikes[:, None], (k / k.sum())[None, None], padding=2)[:, 0]
+        out += spikes
     else:
         c = torch.randint(C, (n,), generator=gen)
         a = 10 ** (math.log10(30) * torch.rand(n, generator=gen, dtype=photo.dtype))

@@ -42,8 +42,8 @@ def _save_npy(path: Path, arr: np.ndarray) -> Path:
 
 
 @pytest.fixture(scope="module")
-def dng_photo():
-    return load_photo(_need(DNG), dtype=torch.float64)
+def dng_photo():  # a natural scene, not a wall: the impulse repair would flatten some of its texture
+    return load_photo(_need(DNG), dtype=torch.float64, impulses=None)
 
 
 # ---------------------------------------------------------------- RAW
@@ -630,6 +630,36 @@ def test_impulses_are_found_and_repaired_and_nothing_else(gen):
         PeriscopeError, match=r"quantum: expected batch 1 or 3 \(the image's channels\), got 2"
     ):
         repair_impulses(noisy, quantum=torch.ones(2, *noisy.shape[-2:]))
+
+
+def test_fireflies_splatted_over_a_reconstruction_filter_are_repaired(gen):
+    """Fireflies as a renderer splats them (a Gaussian filter of 0.5 px: 62 % in the centre pixel,
+    8 % in each edge neighbour) on the wall photo: the 3 x 3 block rule takes them out, binned to
+    1.5 % of the photo without them at worst (unrepaired: 31 times the photo's level). (On a
+    hard shadow edge a splat may keep 42 % of its energy, the edge's range hiding it, or its block
+    take the mean level of both sides, 20 % off: none is put there.)"""
+    noisy, clean = _wall(gen)
+    r = torch.arange(-2, 3, dtype=torch.float64)
+    kernel = torch.exp(-(r[:, None] ** 2 + r[None] ** 2) / 0.5)
+    spikes = torch.zeros_like(noisy)
+    for k, (i, j) in enumerate([(a, b) for a in range(6, 154, 12) for b in range(6, 154, 12)][::7]):
+        edge = abs(i - 104) <= 4 or (i > 100 and abs(j - 64) <= 4)  # the hard shadow's edges
+        if not (12 <= i < 48 and 12 <= j < 48) and not edge:  # off the texture and the hard edges
+            spikes[:, i, j] = 10 ** (1 + 2 * (k % 5) / 4) * clean[:, i, j]
+    splat = torch.nn.functional.conv2d(spikes[:, None], (kernel / kernel.sum())[None, None], padding=2)[:, 0]
+    fixed, hit = repair_impulses(noisy + splat)
+
+    def binned_off(image):
+        return float((bin_area(image, None, (20, 20))[0] - bin_area(noisy, None, (20, 20))[0]).abs().max())
+
+    # binned 8 x 8: 1.5 % of the mean at worst (a 1000-fold splat's last 0.2 %, a flattened block on
+    # the falloff), against 31 times the mean unrepaired; of the splats' energy 0.2 % is left
+    mean = float(noisy.mean())
+    assert binned_off(fixed) < 0.02 * mean and binned_off(noisy + splat) > 20 * mean
+    assert float((fixed - noisy).abs().sum() / splat.sum()) < 5e-3
+    near = torch.nn.functional.max_pool2d((spikes > 0).double()[:, None], 9, 1, 4)[:, 0] > 0
+    assert not bool((hit & ~near).any())  # nothing farther than 4 pixels from a splat's centre
+    assert int(hit.sum()) <= 25 * int((spikes > 0).sum())  # at most two 3 x 3 blocks and a few pixels
 
 
 def test_load_photo_repairs_impulses_and_reports_them(tmp_path, gen):

@@ -856,8 +856,13 @@ def repair_impulses(
     times ``sqrt(m / median m)`` where the neighbours' level ``m`` is above its median (shot noise
     grows with the level), at least ``1e-3 m`` (a noise-free render) and at least the data's
     ``quantum`` (an 8-bit photo's flat areas read one code apart). It is replaced by the mean of
-    those 7. Edges and corners of a shadow, one-pixel lines (but their last pixel) and texture
-    within its own range are kept; three impulses in a row are not all found. Binned, one impulse
+    those 7. Then the same rule on sums of 3 x 3 blocks, at each of the 9 alignments of the block
+    grid, finds fireflies a renderer splatted over its reconstruction filter (a Gaussian of 0.5 px
+    puts 62 % in the centre pixel, 8 % in each edge neighbour); such a block is set to the level of
+    its 7 others, and what a block caught off centre leaves (a row or column of the splat) goes by
+    the pixel rule once more. Edges and corners of a shadow, one-pixel lines (but their last
+    pixel) and texture within its own range are kept; three impulses in a row, and a splat on a
+    hard shadow edge, are not all found. Binned, one impulse
     of ``a`` shifts its k x k bin by ``a / k^2``: a firefly a thousand times the wall's level spoils
     a 126^2 bin of a 1008^2 render fifteen times over, while masking it would drop the whole bin
     (:func:`bin_area`). On the image's border the neighbours are mirrored; a pixel next to one that
@@ -898,9 +903,40 @@ def repair_impulses(
         sigma = float(noise_sigma(y[None], v[None])[0, 0]) if int(v.sum()) >= 100 else 0.0
         q = None if quantum is None else quantum[c : c + 1]
         value, hit = _impulses(y, v, threshold, sigma, q)
-        out[c : c + 1] = torch.where(hit, value, y).to(image.dtype)
-        hits[c : c + 1] = hit
+        y, splats = _splats(torch.where(hit, value, y), v, threshold, sigma, q)
+        if bool(splats.any()):  # a splat's row or column left over
+            value, rest = _impulses(y, v, threshold, sigma, q)
+            y, splats = torch.where(rest, value, y), splats | rest
+        out[c : c + 1] = y.to(image.dtype)
+        hits[c : c + 1] = hit | splats
     return out, hits
+
+
+def _splats(y: torch.Tensor, v: torch.Tensor, threshold: float, sigma: float, quantum=None):
+    """Impulses spread over about 3 x 3 pixels (a renderer splatting a firefly over its
+    reconstruction filter: 62 % in the centre, 8 % in each edge neighbour for a Gaussian of 0.5 px)
+    on one channel (1, H, W): the rule of :func:`_impulses` on sums of 3 x 3 blocks, at each of the
+    9 alignments of the block grid (noise 3 sigma, steps 3 quantum); a block found is set to its
+    7 others' mean level. Returns the image and the pixels set."""
+    H, W = y.shape[-2:]
+    y, hits = y.clone(), torch.zeros_like(y, dtype=torch.bool)
+
+    def up(t):  # a block's value on its 3 x 3 pixels
+        return t.repeat_interleave(3, -2).repeat_interleave(3, -1)
+
+    for a, b in [(a, b) for a in range(3) for b in range(3)]:
+        h, w = (H - a) // 3, (W - b) // 3
+        if h < 3 or w < 3:
+            continue
+        at = (slice(None), slice(a, a + 3 * h), slice(b, b + 3 * w))
+        blocks = torch.nn.functional.avg_pool2d(y[at][None], 3)[0] * 9
+        ok = torch.nn.functional.avg_pool2d(v[at].double()[None], 3)[0] > 1 - 1e-9  # all 9 valid
+        q = None if quantum is None else 3 * torch.nn.functional.max_pool2d(quantum[at][None], 3)[0]
+        value, hit = _impulses(blocks, ok, threshold, 3 * sigma, q)
+        if bool(hit.any()):
+            y[at] = torch.where(up(hit), up(value / 9), y[at])
+            hits[at] |= up(hit)
+    return y, hits
 
 
 def _impulses(y: torch.Tensor, v: torch.Tensor, threshold: float, sigma: float, quantum=None):
