@@ -917,7 +917,8 @@ def _splats(y: torch.Tensor, v: torch.Tensor, threshold: float, sigma: float, qu
     reconstruction filter: 62 % in the centre, 8 % in each edge neighbour for a Gaussian of 0.5 px)
     on one channel (1, H, W): the rule of :func:`_impulses` on sums of 3 x 3 blocks, at each of the
     9 alignments of the block grid (noise 3 sigma, steps 3 quantum); a block found is set to its
-    7 others' mean level. Returns the image and the pixels set."""
+    7 others' mean level. Border blocks are not judged: mirrored, a smooth photo's falloff peaking
+    on its border reads as a block impulse on a 63^2 photo. Returns the image and the pixels set."""
     H, W = y.shape[-2:]
     y, hits = y.clone(), torch.zeros_like(y, dtype=torch.bool)
 
@@ -932,21 +933,23 @@ def _splats(y: torch.Tensor, v: torch.Tensor, threshold: float, sigma: float, qu
         blocks = torch.nn.functional.avg_pool2d(y[at][None], 3)[0] * 9
         ok = torch.nn.functional.avg_pool2d(v[at].double()[None], 3)[0] > 1 - 1e-9  # all 9 valid
         q = None if quantum is None else 3 * torch.nn.functional.max_pool2d(quantum[at][None], 3)[0]
-        value, hit = _impulses(blocks, ok, threshold, 3 * sigma, q)
+        value, hit = _impulses(blocks, ok, threshold, 3 * sigma, q, mirror=False)
         if bool(hit.any()):
             y[at] = torch.where(up(hit), up(value / 9), y[at])
             hits[at] |= up(hit)
     return y, hits
 
 
-def _impulses(y: torch.Tensor, v: torch.Tensor, threshold: float, sigma: float, quantum=None):
+def _impulses(y: torch.Tensor, v: torch.Tensor, threshold: float, sigma: float, quantum=None, mirror=True):
     """:func:`repair_impulses` on one channel ``y`` (1, H, W) float64 with noise level ``sigma``
-    and quantization steps ``quantum`` (1, H, W) or None: the repaired values and the impulses."""
+    and quantization steps ``quantum`` (1, H, W) or None: the repaired values and the impulses.
+    ``mirror``: judge the border by mirrored neighbours, else not at all."""
     from torchperiscope.analysis import NOISE_SAMPLES
 
     H, W = y.shape[-2:]
     # on the border the neighbours are mirrored (row -1 = row 1): 5 (3 in a corner) judge there
-    pad, pad_v = (torch.nn.functional.pad(t, (1, 1, 1, 1), mode="reflect") for t in (y, v.double()))
+    mode = "reflect" if mirror else "constant"
+    pad, pad_v = (torch.nn.functional.pad(t, (1, 1, 1, 1), mode=mode) for t in (y, v.double()))
     hi1, hi2 = torch.full_like(y, -math.inf), torch.full_like(y, -math.inf)  # the neighbours' 2 largest
     lo1, lo2 = torch.full_like(y, math.inf), torch.full_like(y, math.inf)  # and 2 smallest
     total, count, tmp = torch.zeros_like(y), torch.zeros_like(y), torch.empty_like(y)
