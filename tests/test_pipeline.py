@@ -620,6 +620,9 @@ def test_a_photo_the_model_cannot_explain_is_flagged(tmp_path):
     with pytest.warns(UserWarning, match=r"pose_crb: the model explains the photo only to .* the noise"):
         res = pipeline.reconstruct(tmp_path / "photo.npy", cfg, tmp_path / "rec")
     assert max(res["pose_crb"]["fit_chi2"]) > 4 and "suspect" in res["pose_crb"]["fit_warning"]
+    # a 10 x 10 spot and a 63^2 photo's falloff peaking on its border are no impulses (the border
+    # blocks, mirrored, read as 21 impulse values before they were left unjudged)
+    assert res["photo"]["impulses"]["count"] == [0, 0, 0]
 
 
 def test_a_noise_free_render_is_explained_to_the_models_own_error(tmp_path):
