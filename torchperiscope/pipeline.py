@@ -691,18 +691,17 @@ def _warn(out: dict, key: str, message: str) -> None:
     out[key] = message
 
 
-def _model_floor(cfg: Config, scene: torch.Tensor, position, geometry, model: dict) -> torch.Tensor:
+def _model_floor(cfg: Config, scene: torch.Tensor, occ, pose, geometry, model: dict) -> torch.Tensor:
     """The estimate's model's own error per channel (C,), relative to a photo's RMS: how closely it
     fits the recovered ``scene`` (C, h, w) as the finer reconstruction model (``cfg.model``: its
-    quadrature and visibility, the photo's resolution) renders it at ``position``, the scene free on
-    ``geometry``'s grid (``model``: background, quadrature, width, emitter). No model explains a
-    photo better than that, whatever the noise: a noise-free render of Table 1's card leaves
+    quadrature and visibility, the photo's resolution) renders it with ``occ`` at ``pose`` (1, P),
+    the scene free on ``geometry``'s grid (``model``: background, quadrature, width, emitter). No
+    model explains a photo better than that, whatever the noise: a noise-free render of Table 1's card leaves
     1.6-2.5e-4 of its RMS to the 32^2 x 63^2 refinement model, and this reads 2.5-2.9e-4 there."""
     from .analysis import fit_chi2
     from .geometry import area_resample
     from .transport import render
 
-    occ, pose = build_occluder(cfg), pose_tensor(cfg, position)
     M = cfg.model
     fine = render(
         scene[None].double(),
@@ -754,11 +753,12 @@ def _pose_uncertainty(ctx, position) -> dict:
     model = dict(quadrature=L.quadrature, width=width, emitter=cfg.model.emitter)
     t0 = time.perf_counter()
     fit = dict(valid=valid, background=background, **model)
-    floor = _model_floor(cfg, ctx["refine"]["scene"], position, g, dict(background=background, **model))
+    occ, pose = build_occluder(cfg), pose_tensor(cfg, position)
+    floor = _model_floor(cfg, ctx["refine"]["scene"], occ, pose, g, dict(background=background, **model))
     binned = area_resample(photo, wall_res)[0]  # (C, h, w)
     rms = binned.square().mean((-2, -1)).sqrt()
     sigma_fit = (sigma**2 + (floor * rms) ** 2).sqrt()  # the noise and the model's own error
-    args = (photo, g, build_occluder(cfg), pose_tensor(cfg, position), sigma_fit)
+    args = (photo, g, occ, pose, sigma_fit)
     test = None
     if L.gain is None:  # the photometry is trusted: test it
         test = gain_test(*args, **fit)
@@ -775,8 +775,8 @@ def _pose_uncertainty(ctx, position) -> dict:
     try:
         res = pose_crb(
             g,
-            build_occluder(cfg),
-            pose_tensor(cfg, position),
+            occ,
+            pose,
             scene,
             sigma,
             background=background,
