@@ -32,8 +32,15 @@ noise draws per layout (the same clean photo and lamps, Gaussian noise of the sa
 generator seeds 11, 12, ...; for the frame setup, photo and frame, seeds 100 (layout + 1) + 11, ...),
 so the fraction within 5 mm is not one draw's luck.
 
-Run:  python experiments/ambient_localization.py [--seeds 0,1,2,3] [--redraws 4]
-Writes results/ambient_localization.{json,png} and results/ambient_ripple.png.
+``--scene rings`` simulates the photos from another builtin truth (a scene lit up to its
+rectangle's edges, as a monitor filling the scene rectangle: there the edges tell the card's
+translation from a shift of the scene, and a free background no longer takes that information);
+``--setups`` runs only the named setups (separated by ``;``: the names hold commas); ``--tag T``
+appends ``_T`` to the result files' names (so a partial run leaves the full one's files as they are).
+
+Run:  python experiments/ambient_localization.py [--seeds 0,1,2,3] [--redraws 4] [--scene shapes]
+Writes results/ambient_localization.{json,png} and results/ambient_ripple.png (another scene:
+``ambient_localization_<scene>.*``, ``ambient_ripple_<scene>.png``; then ``_<tag>``).
 """
 
 from __future__ import annotations
@@ -95,18 +102,29 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1,2,3", help="lamp layouts (simulate.seed), comma-separated")
     ap.add_argument("--redraws", type=int, default=0, help="extra noise draws per layout (REDRAWN setups)")
     ap.add_argument("--drift", action="store_true", help="only the ambient frame under lamp drift")
+    ap.add_argument("--scene", default="shapes", help="the builtin truth (simulate.scene)")
+    ap.add_argument("--setups", default=";".join(SETUPS), help="setups to run, separated by ';'")
+    ap.add_argument("--tag", default="", help="appended to the result files' names")
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
     if args.drift:
         return _drift(seeds)
+    unknown = [k for k in args.setups.split(";") if k not in SETUPS]
+    if unknown:
+        ap.error(f"--setups: unknown {unknown}; expected names from {list(SETUPS)}")
+    setups = {k: SETUPS[k] for k in args.setups.split(";")}
+    scene = [f"simulate.scene=builtin:{args.scene}"]
+    suffix = "" if args.scene == "shapes" else f"_{args.scene}"
+    if args.tag:
+        suffix += f"_{args.tag}"
     rows, redraws = [], []
     for seed in seeds:
         # the frame config simulates the same photo as configs/ambient.yaml, and the frame after it
-        cfg = load_config(FRAME, [f"occluder.search={BOX}", f"simulate.seed={seed}"])
+        cfg = load_config(FRAME, [f"occluder.search={BOX}", f"simulate.seed={seed}", *scene])
         occ = build_occluder(cfg)
         sim, _, _ = simulate_from_config(cfg)
-        for name, (path, overrides) in SETUPS.items():
-            c = load_config(path, [f"occluder.search={BOX}", f"simulate.seed={seed}", *overrides])
+        for name, (path, overrides) in setups.items():
+            c = load_config(path, [f"occluder.search={BOX}", f"simulate.seed={seed}", *scene, *overrides])
             y = sim.photo - sim.ambient_frame if c.simulate.ambient_frame else sim.photo
             g = build_geometry(c)
             t0 = time.perf_counter()
@@ -137,14 +155,14 @@ def main() -> None:
                 f"({r['t_localize']:.0f} + {r['t_refine']:.0f} s)",
                 flush=True,
             )
-        for name in REDRAWN:
+        for name in [n for n in REDRAWN if n in setups]:
             path, overrides = SETUPS[name]
-            c = load_config(path, [f"occluder.search={BOX}", f"simulate.seed={seed}", *overrides])
+            c = load_config(path, [f"occluder.search={BOX}", f"simulate.seed={seed}", *scene, *overrides])
             redraws += _redraws(c, sim, args.redraws, name)
     cols = ["seed", "setup", "loc_mm", "refined_mm", "from_truth_mm", "t_localize", "t_refine"]
-    print(f"\nSBR 1, box centre 2 cm off ({machine()})")
+    print(f"\nSBR 1, box centre 2 cm off, the {args.scene} scene ({machine()})")
     print_table(rows, cols, {c: ".1f" for c in cols[2:]})
-    for name in SETUPS:
+    for name in setups:
         mine = [r for r in rows if r["setup"] == name]
         print(
             f"{name}: median refined {np.median([r['refined_mm'] for r in mine]):.1f} mm, "
@@ -154,7 +172,7 @@ def main() -> None:
         print(f"\n{' and '.join(REDRAWN)} on {args.redraws} more noise draws per layout")
         fmt = {"loc_mm": ".1f", "refined_mm": ".1f", "ambiguity_mm": ".1f"}
         print_table(redraws, ["setup", "seed", "noise", "loc_mm", "refined_mm", "ambiguity_mm"], fmt)
-    for name in REDRAWN:
+    for name in [n for n in REDRAWN if n in setups]:
         mine = [r for r in rows if r["setup"] == name] + [r for r in redraws if r["setup"] == name]
         ok = sum(r["refined_mm"] <= 5.0 for r in mine)
         med = np.median([r["refined_mm"] for r in mine])
@@ -169,20 +187,21 @@ def main() -> None:
         f"(> 2 mm between ends within 3 log units), {sum(r['refined_mm'] > 5.0 for r in flagged)} of "
         "them misses"
     )
-    ripple = _ripple(seeds[0])
+    ripple = _ripple(seeds[0], scene)
     write_json(
-        "ambient_localization.json",
+        f"ambient_localization{suffix}.json",
         dict(
             rows=rows,
             redraws=redraws,
             truth=TRUTH.tolist(),
             box=BOX,
-            setups={k: [p.name, o] for k, (p, o) in SETUPS.items()},
+            scene=args.scene,
+            setups={k: [p.name, o] for k, (p, o) in setups.items()},
             ripple=ripple,
         ),
     )
-    _plot(rows, seeds, redraws)
-    _plot_ripple(ripple)
+    _plot(rows, seeds, redraws, setups, args.scene, f"ambient_localization{suffix}.png")
+    _plot_ripple(ripple, f"ambient_ripple{suffix}.png")
 
 
 def _drift(seeds) -> None:
@@ -272,10 +291,10 @@ def _redraws(cfg, sim, n: int, name: str) -> list[dict]:
     return out
 
 
-def _ripple(seed: int) -> dict:
+def _ripple(seed: int, scene: list[str]) -> dict:
     """The shipped refinement score (its last width) along x and along z through the true pose,
     relative to each curve's maximum, for 16^2 and 32^2 scene models on the 63^2 wall."""
-    cfg = load_config(CONFIG, [f"simulate.seed={seed}"])
+    cfg = load_config(CONFIG, [f"simulate.seed={seed}", *scene])
     sim, _, _ = simulate_from_config(cfg)
     g, occ, opts = build_geometry(cfg), build_occluder(cfg), refine_options(cfg)
     score = {k: opts[k] for k in ("method", "background", "quadrature", "emitter")}
@@ -291,7 +310,7 @@ def _ripple(seed: int) -> dict:
     return out
 
 
-def _plot_ripple(ripple: dict) -> None:
+def _plot_ripple(ripple: dict, name: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -311,11 +330,11 @@ def _plot_ripple(ripple: dict) -> None:
         fontsize=9,
     )
     fig.tight_layout()
-    fig.savefig(RESULTS / "ambient_ripple.png", dpi=130)
+    fig.savefig(RESULTS / name, dpi=130)
     plt.close(fig)
 
 
-def _plot(rows, seeds, redraws) -> None:
+def _plot(rows, seeds, redraws, setups, scene: str, name: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -327,9 +346,9 @@ def _plot(rows, seeds, redraws) -> None:
         ("from_truth_mm", "refined from the truth", 0.6),
     ]
     fig, ax = plt.subplots(figsize=(10, 3.6))
-    n = len(SETUPS) * len(keys)
+    n = len(setups) * len(keys)
     w = 0.8 / n
-    for j, name in enumerate(SETUPS):
+    for j, name in enumerate(setups):
         for k, (key, label, alpha) in enumerate(keys):
             vals = [next(r[key] for r in rows if r["seed"] == s and r["setup"] == name) for s in seeds]
             ax.bar(
@@ -340,21 +359,24 @@ def _plot(rows, seeds, redraws) -> None:
                 alpha=alpha,
                 label=f"{name}: {label}",
             )
-    for name in REDRAWN:  # the refined error on the other noise draws, beside the setup's bar
-        j, k = list(SETUPS).index(name), 1
+    redrawn = [n for n in REDRAWN if n in setups]
+    for name in redrawn:  # the refined error on the other noise draws, beside the setup's bar
+        j, k = list(setups).index(name), 1
         mine = [r for r in redraws if r["setup"] == name]
         xs = [seeds.index(r["seed"]) + (j * len(keys) + k) * w for r in mine]
-        label = "other noise draws" if name == REDRAWN[0] else None
+        label = "other noise draws" if name == redrawn[0] else None
         ax.scatter(xs, [r["refined_mm"] for r in mine], s=12, color="k", zorder=3, label=label)
     ax.axhline(5, color="k", lw=0.6, ls=":")
     ax.set_yscale("log")
     ax.set_xticks(np.arange(len(seeds)) + 0.4 - w / 2, [f"layout {s}" for s in seeds])
     ax.set_ylabel("occluder error [mm] (log)")
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    ax.set_title("SBR 1 (three random lamps), search box centre 2 cm off; target 5 mm", fontsize=9)
+    ax.set_title(
+        f"SBR 1 (three random lamps), the {scene} scene, search box centre 2 cm off; target 5 mm", fontsize=9
+    )
     fig.tight_layout()
     RESULTS.mkdir(parents=True, exist_ok=True)
-    fig.savefig(RESULTS / "ambient_localization.png", dpi=120)
+    fig.savefig(RESULTS / name, dpi=120)
 
 
 if __name__ == "__main__":
