@@ -1,8 +1,11 @@
 # paper_synthetic.yaml with ambient light: a smooth background term at signal-to-background ratio
 # 1.0 added to the simulated photo (simulate.sbr). Everything else as configs/paper_synthetic.yaml.
 # A free background also takes the information that tells a translation of the card parallel to
-# the wall from a shift of the scene (pose CRB with a free scene: 4-13 cm, experiments/ambient_crb.py);
-# with an ambient frame (the scene dark) use configs/ambient_frame.yaml.
+# the wall from a shift of the scene (pose CRB with a free scene: 4-13 cm, experiments/ambient_crb.py),
+# but for the scene rectangle's edges: a scene lit up to them (simulate.scene=builtin:rings) is
+# localized within 5 mm from this one photo, the shapes scene (dark there) is not, and the run warns
+# (pose_crb: a lattice neighbour of the estimate scores about as well). With an ambient frame (the
+# scene dark) use configs/ambient_frame.yaml.
 # Run:  torchperiscope run configs/ambient.yaml
 scene:
   x: [0.021, 0.429]
@@ -66,6 +69,7 @@ localize:
   scene_resolution: [16, 16]      # the cheap search model
   wall_resolution: [63, 63]       # a free background needs the finer wall (the 32^2 search ended 9-30 mm off)
   quadrature: 2
+  beam: 3                         # the later stages follow the first grid's 3 best local maxima: one coarse grid point off the truth outscored its basin (rings scene: 2 of 20 photos 45-48 mm off -> 0.8 / 1.3 mm)
   method: profile                 # no Occam factor: with a free background it biases the pose (experiments/ambient_localization.py)
   background: 6                   # ambient model: degree of the wall polynomial projected out (lamp light is not quadratic)
   rank: 10

@@ -13,10 +13,12 @@ from torchperiscope.geometry import Geometry, ScenePlane, Wall
 from torchperiscope.localization import (
     OccluderLocalizer,
     SearchStage,
+    _local_maxima,
     localization_score,
     localize,
     refine,
     refinement_objective,
+    shift_neighbours,
 )
 from torchperiscope.occluders import card, chair, from_polygons
 from torchperiscope.simulate import builtin_scene, simulate_photo
@@ -111,6 +113,68 @@ def test_localize_finds_the_card_from_an_offset_box(photo):
     assert bool(res.reliable.all()) and float(res.contrast.min()) > 100
     assert res.score_map.shape == (1, 5, 5) and res.score_volume.shape == (1, 5, 5, 5)
     assert [len(a) for a in res.score_axes] == [5, 5, 5] and len(res.stages) == 3
+
+
+def test_local_maxima_are_ranked_then_the_best_other_points():
+    v = torch.zeros(2, 3, 3, 3, dtype=torch.float64)
+    v[0, 0, 0, 0], v[0, 2, 2, 2], v[0, 1, 1, 1] = 5.0, 3.0, 1.0  # two maxima; the centre is not one
+    v[1] = torch.arange(27.0).reshape(3, 3, 3)  # one maximum, in the far corner
+    v[1, 0, 0, 0] = -math.inf  # no shadow there: never a candidate
+    assert _local_maxima(v, 3).tolist() == [[0, 26, 13], [26, 25, 24]]
+    assert _local_maxima(v, 40).shape == (2, 27)  # at most every point
+
+
+def test_a_beam_follows_the_first_grids_best_maxima(photo):
+    """``beam``: the later stages follow each photo's best first-grid local maxima; the first is the
+    single search's own (the global best grid point is a local maximum), so its end is that search's
+    estimate to the bit, and the winner scores at least as well. Batched: each photo its own."""
+    g, y = photo
+    box = dict(x=[0.44, 0.60], y=[0.49, 0.65], z=[0.22, 0.38])  # a 16 cm box, the truth 2 cm off its centre
+    kw = dict(grid=(5, 5, 5), widths=(3.0, 1.5, 0.75))
+    one = localize(y, g, card(0.05), box, **kw)
+    two = localize(torch.cat([y, y]), g, card(0.05), box, beam=2, **kw)
+    assert one.candidates is None and two.candidates.shape == (2, 2, 3)
+    assert torch.allclose(two.candidates[0, 0], one.position[0], rtol=0, atol=1e-9)  # batched BLAS
+    assert torch.allclose(two.candidates[0], two.candidates[1], rtol=0, atol=1e-9)
+    best = two.candidate_scores.argmax(1)
+    assert torch.equal(two.position, two.candidates[torch.arange(2), best])
+    assert torch.equal(two.score, two.candidate_scores.amax(1))
+    assert bool((two.score >= one.score[0] - 1e-6).all())
+    assert two.stages[-1]["best"].shape == (2, 3) and two.stages[0]["box"].shape == (2, 3, 2)
+    assert _err_mm(two.position) < 10.0
+    with pytest.raises(PeriscopeError, match="beam"):
+        localize(y, g, card(0.05), box, beam=0, **kw)
+
+
+def test_shift_neighbours_tell_a_scene_lit_to_its_edges_from_a_dark_one():
+    """SBR 1 (three lamps) with a degree-6 background projected out: translating the card by one
+    patch of the 16^2 model (mapped to the card's depth) casts the shadows of the scene shifted by
+    one patch, so only the rectangle's edges tell them apart. The shapes scene (its ground 0.05, a
+    fifth of its mean) leaves a neighbour within a few log units (measured -0.5 to 1.6 on 126^2 /
+    252^2 photos); the rings scene, lit up to its edges, keeps every neighbour 270 lower or more."""
+    g = d11((20, 20), (126, 126))
+    gm = g.with_resolution(scene=(16, 16), wall=(63, 63))
+    t = pose(*TRUTH)
+    worst = {}
+    for name in ("shapes", "rings"):
+        y = simulate_photo(
+            builtin_scene(name, (40, 40))[None],
+            g,
+            card(0.05),
+            t,
+            quadrature=4,
+            snr_db=45,
+            sbr=1.0,
+            generator=torch.Generator().manual_seed(0),
+        ).photo
+        offsets, deficit = shift_neighbours(y, gm, card(0.05), t, method="profile", background=6, width=0.25)
+        assert offsets.shape == (1, 8, 3) and deficit.shape == (1, 8)
+        step = torch.tensor([0.408 / 16, 0.3085 / 16]) * (1.03 - 0.57) / 1.03  # 11.4, 8.6 mm
+        lattice = torch.tensor([(i, j) for i in (-1, 0, 1) for j in (-1, 0, 1) if i or j]).double()
+        xz = offsets[0][:, [0, 2]] / step  # in lattice steps: each within half a step of its point
+        assert float((xz - lattice).abs().max()) <= 0.5 + 1e-6 and float(offsets[0, :, 1].abs().max()) == 0.0
+        worst[name] = float(deficit.min())
+    assert worst["shapes"] < 10.0 and worst["rings"] > 100.0
 
 
 def test_refine_recovers_a_perturbed_pose(photo):

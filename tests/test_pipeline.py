@@ -485,6 +485,8 @@ def test_a_known_pose_scores_the_drift_with_the_frames_noise(tmp_path, monkeypat
         timings={},
         score_map=torch.zeros(1, 2, 2, 2),
         score_axes=[[0.0, 1.0]] * 3,
+        candidates=None,  # localize.beam 1
+        candidate_scores=None,
     )
     monkeypatch.setattr(localization, "localize", lambda *a, **k: found)
     seen.clear()
@@ -607,6 +609,40 @@ def test_pose_crb_warns_when_a_free_background_takes_the_pose(tmp_path):
         and crb["model"]["wall"] == [32, 32]
     )
     assert max(crb["std_m"][0], crb["std_m"][2]) > 0.005 and "ambient frame" in crb["warning"]
+    # the shapes scene is dark at its rectangle's edges: a lattice neighbour scores about as well
+    assert "shifted by one patch" in crb["warning"] and "std_placed_m" not in crb
+    assert min(crb["shift_neighbours"]["deficit"]) < pipeline.SHIFT_DEFICIT_WARNING
+
+
+def test_a_scene_lit_to_its_edges_fixes_its_placement(tmp_path):
+    """SBR 1 with a degree-6 background, the rings scene, lit up to its rectangle's edges, on a
+    126^2 photo and a 63^2 model wall (a 32^2 one holds too little of the edges' information), a
+    3^3 grid over a 2 cm box about the truth (the check, not the search, is tested): the
+    placement-free bound is as loose as for the shapes, but every lattice neighbour scores far
+    lower, so the run reports the bound with the placement known (under the 5 mm) and does not
+    warn about the pose."""
+    extra = ["simulate.sbr=1.0", "localize.background=6", "localize.method=profile", "refine.enabled=false"]
+    extra += [
+        "simulate.scene=builtin:rings",
+        "photo.resolution=[126, 126]",
+        "localize.wall_resolution=[63, 63]",
+    ]
+    extra += [
+        "occluder.search={x: [0.51, 0.53], y: [0.56, 0.58], z: [0.29, 0.31]}",
+        "localize.grid=[3, 3, 3]",
+    ]
+    extra += ["localize.widths=[0.75]"]  # one stage: the grid's best point, the truth's
+    cfg = load_config(
+        CONFIGS / "paper_synthetic.yaml", [*SMALL_SEARCH, *extra, f"output.dir={tmp_path / 'r'}"]
+    )
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = pipeline.run(cfg, tmp_path / "r")
+    crb = res["pose_crb"]
+    assert not [w for w in caught if "bounds the occluder position" in str(w.message)]
+    assert max(crb["std_m"][0], crb["std_m"][2]) > 0.005 and "warning" not in crb
+    assert min(crb["shift_neighbours"]["deficit"]) > pipeline.SHIFT_DEFICIT_WARNING
+    assert max(crb["std_placed_m"]) < 0.005 and res["metrics"]["occluder_error_m"] < 0.005
 
 
 def test_a_photo_the_model_cannot_explain_is_flagged(tmp_path):

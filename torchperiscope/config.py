@@ -457,7 +457,9 @@ class LocalizeConfig(_Section):
     wall polynomial projected out; 0 = a constant, 2 for rooms with ambient light), ``blur``: null
     or one sd per width (model wall pixels) of a Gaussian blur of the photo and the model alike
     (instead of a wide soft width, which blurs the model only), ``moves``: how many times a later
-    stage may re-centre its grid on a best point at the grid's face (0: never), ``rank`` for
+    stage may re-centre its grid on a best point at the grid's face (0: never), ``beam``: how many
+    of the first grid's best local maxima the later stages follow (the best last-stage score
+    wins; 1: the best grid point only), ``rank`` for
     ``method: projection``; ``gain``: degree of a free smooth wall gain multiplying the scene's
     light (lens vignetting, uneven wall albedo; null: the photometry is trusted), used by the
     search, the refinement and the scene recovery. A photo that is not flat-fielded
@@ -471,6 +473,7 @@ class LocalizeConfig(_Section):
     widths: tuple[float, ...] = _value(SEARCH_WIDTHS, _tuple(_positive, None, "a non-empty list of widths"))
     blur: tuple[float, ...] | None = _value(None, _optional(_tuple(_nonneg, None, "a list of blur sds")))
     moves: int = _value(2, _integer(0))
+    beam: int = _value(1, _integer(1))
     scene_resolution: tuple = _value((16, 16), _resolution_or_list(_resolution, _resolutions))
     wall_resolution: tuple = _value((32, 32), _resolution_or_list(_wall_resolution, _wall_resolutions))
     quadrature: int = _value(2, _integer(1))

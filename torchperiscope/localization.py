@@ -100,8 +100,12 @@ Finer scenes shrink the lattice but flatten what is left once a free background 
 falloff's smooth part. The lattice is the grid's, not the photo's: with the scene free and its
 placement free, a degree-6 background leaves a pose CRB of several centimetres along x and z
 (:func:`torchperiscope.analysis.pose_crb`, experiments/ambient_crb.py), so under such a background
-the estimate parallel to the wall follows the scene grid. A measured ambient frame
-(:func:`torchperiscope.camera.subtract_ambient`) gives the information back.
+the estimate parallel to the wall follows the scene grid -- unless the scene is lit up to its
+rectangle's edges: a shift of the scene then moves light across them, which the model, confined
+to the rectangle, cannot follow, and the lattice neighbours score hundreds of log units lower
+(:func:`shift_neighbours`; the rings scene at SBR 1: within 5 mm from one photo). A measured
+ambient frame (:func:`torchperiscope.camera.subtract_ambient`) gives the information back
+whatever the scene.
 
 Example:
     >>> import torch
@@ -150,6 +154,7 @@ __all__ = [
     "LocalizationResult",
     "localize",
     "refinement_objective",
+    "shift_neighbours",
     "RefinementResult",
     "refine",
     "OccluderLocalizer",
@@ -1046,6 +1051,28 @@ def _rows(x, idx, B: int):
     return x[idx] if isinstance(x, torch.Tensor) and x.ndim and x.shape[0] == B else x
 
 
+def _repeat_rows(x, k: int, B: int):
+    """A tensor batched over ``B`` photos with each row repeated ``k`` times; None and shared
+    (1, ...) ones as they are."""
+    return x.repeat_interleave(k, 0) if isinstance(x, torch.Tensor) and x.ndim and x.shape[0] == B else x
+
+
+def _local_maxima(volume: torch.Tensor, k: int) -> torch.Tensor:
+    """(B, k) flat indices into ``volume`` (B, nx, ny, nz) of each row's ``k`` best local maxima (a
+    finite point at least as high as its 26 neighbours), by score; where fewer, the best others."""
+    v = volume.unsqueeze(1)
+    peak = v >= torch.nn.functional.max_pool3d(v, 3, stride=1, padding=1)  # pads with -inf
+    flat = volume.flatten(1)
+    maxima = peak.flatten(1) & (flat > -math.inf)
+    k = min(k, flat.shape[1])
+    low = torch.full_like(flat, -math.inf)
+    top = torch.where(maxima, flat, low).topk(k, 1).indices
+    rest = torch.where(maxima, low, flat).topk(k, 1).indices
+    n = maxima.sum(1, keepdim=True).clamp_max(k)  # how many of the k are true maxima
+    j = torch.arange(k, device=flat.device)[None]
+    return torch.where(j < n, top, rest.gather(1, (j - n).clamp_min(0)))
+
+
 def _on_inner_face(i: torch.Tensor, n, blo, bhi, lo, hi) -> torch.Tensor:
     """(B,) whether flat grid index ``i`` (B,) of an ``n`` = (nx, ny, nz) grid over the boxes
     [``blo``, ``bhi``] (B, 3) lies on a face of its grid that is not a face of the search box
@@ -1076,6 +1103,9 @@ class LocalizationResult:
         timings: seconds per stage name.
         reliable: (B,) False where the contrast is below the warning threshold.
         drift: (B, C) with a drift ``frame``: its estimate at the last stage's best grid point.
+        candidates: (B, beam, 3) with ``beam`` > 1: every candidate's last-stage estimate (the
+            first grid's best local maxima followed), and ``candidate_scores`` (B, beam) their
+            last-stage scores; the best is ``position``.
     """
 
     position: torch.Tensor
@@ -1088,6 +1118,8 @@ class LocalizationResult:
     timings: dict = field(default_factory=dict)
     reliable: torch.Tensor | None = None
     drift: torch.Tensor | None = None
+    candidates: torch.Tensor | None = None
+    candidate_scores: torch.Tensor | None = None
 
     @property
     def history(self) -> list[dict]:
@@ -1139,6 +1171,7 @@ def localize(
     emitter=(0.0, 0.0),
     rotation: torch.Tensor | None = None,
     interpolate: bool = True,
+    beam: int = 1,
     verbose: bool = False,
 ) -> LocalizationResult:
     """Localize the occluder's reference point in ``search`` from photos (B, C, H0, W0).
@@ -1149,6 +1182,12 @@ def localize(
     estimate (clamped to the box). ``rotation`` (3,) fixes an axis-angle orientation of the
     occluder (translation search only). Scoring options as :func:`localization_score`.
     ``verbose``: a progress line per stage on stderr.
+
+    ``beam``: how many of the first grid's best local maxima (per photo) the later stages follow,
+    each its own search; the best score at the last stage wins (``candidates`` of the result). One
+    grid point of the coarse first stage can outscore the true pose's basin, whose later, sharper
+    stages score it far higher (a lit room: experiments/ambient_localization.py); the later
+    stages then cost ``beam`` times as much.
 
     ``blur`` (one sd per width, model wall pixels, or None) blurs the binned photo and every
     candidate's model with the same Gaussian. A soft ``width`` alone blurs the model's shadows but
@@ -1182,6 +1221,7 @@ def localize(
     )
     if not stages:
         raise PeriscopeError("stages: expected at least one SearchStage")
+    beam = check_int(beam, "beam", 1)
     rot = None
     if rotation is not None:
         rot = torch.as_tensor(rotation, dtype=torch.float64, device=photo.device).reshape(1, 3)
@@ -1245,6 +1285,8 @@ def localize(
             s = torch.where(res.shadow[None] > 1e-12, res.score, torch.full_like(res.score, -math.inf))
             i = s.argmax(1)
             est = P[i]
+            if beam > 1 and len(stages) > 1:  # the later stages follow each photo's best local maxima
+                est = P[_local_maxima(s.reshape(B, *st.grid), beam)].reshape(B * beam, 3)
             if st.blur:  # scored as if its blurred pixels were independent: the contrast without the blur
                 res0 = localization_score(
                     photo,
@@ -1267,6 +1309,10 @@ def localize(
                 dtype=torch.float64,
             )
             Pb = P[None].expand(B, -1, -1)
+            if beam > 1 and len(stages) > 1:  # from here on, one row per photo and candidate
+                photo, B = photo.repeat_interleave(beam, 0), B * beam
+                for key in ("valid", "nuisance", "frame"):
+                    kw[key] = _repeat_rows(kw[key], beam, B // beam)
         else:
             n, half, centre = st.grid, st.shrink * spacing, est
             todo, s, drifts = torch.arange(B, device=photo.device), None, None  # the photos to (re)score
@@ -1337,6 +1383,15 @@ def localize(
                 file=sys.stderr,
                 flush=True,
             )
+    candidates = candidate_scores = None
+    if beam > 1 and len(stages) > 1:  # each photo's best-scoring candidate at the last stage
+        B //= beam
+        candidates, candidate_scores = est.reshape(B, beam, -1), best_score.reshape(B, beam)
+        win = torch.arange(B, device=est.device) * beam + candidate_scores.argmax(1)
+        est, best_score = est[win], best_score[win]
+        drift = None if drift is None else drift[win]
+        for r in result_stages[1:]:
+            r.update(box=r["box"][win], best=r["best"][win], moves=r["moves"][win])
     low = _LOW_CONTRAST[method]
     reliable = contrast >= low
     what = {
@@ -1362,6 +1417,8 @@ def localize(
         timings=timings,
         reliable=reliable,
         drift=drift,
+        candidates=candidates,
+        candidate_scores=candidate_scores,
     )
 
 
@@ -1378,6 +1435,59 @@ def refinement_objective(
     :func:`localization_score` (``visibility`` is forced to ``"soft"``)."""
     kwargs = {**kwargs, "visibility": "soft"}
     return -localization_score(photo, geometry, occluder, pose[:, None], **kwargs).score[:, 0]
+
+
+def shift_neighbours(
+    photo: torch.Tensor,
+    geometry: Geometry,
+    occluder: Occluder,
+    pose: torch.Tensor,
+    **kwargs,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """How much worse the poses score that cast the shadows of the scene shifted by one patch.
+
+    Translating the occluder parallel to the wall by ``d`` casts the shadows of the scene shifted
+    by ``d D / (D - y)``; with a free scene on ``geometry``'s grid, the translations by one patch
+    (``patch (D - y) / D`` along x and z, ``y`` the pose's depth) are the same model but for the
+    scene rectangle's edges (a strip of patches gained at one side, lost at the other) and the
+    radiometric falloff. Their score deficit is what the photo holds against those neighbours:
+    small where the scene is dark at its rectangle's edges and a free background has taken the
+    falloff, large where the scene is lit up to its edges (experiments/ambient_localization.py).
+    Each lattice point, the pose's own included, is scored as the best of a 3 x 3 grid a quarter
+    of a lattice step apart in x and z around it (a local maximum need not sit exactly one step
+    away, nor exactly at the pose).
+
+    Args:
+        photo, geometry, occluder: as :func:`localization_score` (``geometry`` the model's grid).
+        pose: (B, 3|6) one pose per photo (its rotation kept).
+        **kwargs: scoring options of :func:`localization_score` (``visibility`` forced soft).
+
+    Returns:
+        ``offsets`` (B, 8, 3) m, the best point of each neighbour's neighbourhood from that of the
+        pose (the 3 x 3 lattice in x and z, its centre left out), and ``deficit`` (B, 8), the best
+        score around the pose minus that around each neighbour (log units; negative: the
+        neighbour scores higher).
+    """
+    pose = check_pose(pose).to(torch.float64)
+    B, P = pose.shape
+    s = geometry.scene
+    step = torch.tensor(
+        [(s.x[1] - s.x[0]) / s.resolution[1], (s.z[1] - s.z[0]) / s.resolution[0]],
+        dtype=torch.float64,
+        device=pose.device,
+    ) * ((geometry.depth - pose[:, 1:2]) / geometry.depth)  # (B, 2): one patch, mapped to the occluder
+    u = torch.tensor([-1.0, 0.0, 1.0], dtype=torch.float64)
+    ij = torch.cartesian_prod(u, u)  # (9, 2) the lattice, its centre (the pose) at index 4
+    local = 0.25 * ij  # (9, 2) the neighbourhood of each, in lattice steps
+    xz = (ij[:, None] + local[None]).to(pose.device)[None] * step[:, None, None]  # (B, 9, 9, 2)
+    offsets = torch.zeros(B, 9, 9, P, dtype=torch.float64, device=pose.device)
+    offsets[..., 0], offsets[..., 2] = xz[..., 0], xz[..., 1]
+    poses = (pose[:, None, None] + offsets).reshape(B, -1, P)
+    score = localization_score(photo, geometry, occluder, poses, **{**kwargs, "visibility": "soft"}).score
+    best, k = score.reshape(B, 9, 9).max(-1)
+    chosen = offsets.gather(2, k[..., None, None].expand(B, 9, 1, P))[:, :, 0, :3]
+    keep = [0, 1, 2, 3, 5, 6, 7, 8]
+    return chosen[:, keep] - chosen[:, 4:5], best[:, 4:5] - best[:, keep]
 
 
 @dataclass

@@ -25,6 +25,7 @@ from __future__ import annotations
 import hashlib
 import math
 import shutil
+import statistics
 import time
 import warnings
 from pathlib import Path
@@ -111,6 +112,7 @@ def localize_options(cfg: Config) -> dict:
         widths=L.widths,
         blur=L.blur,
         moves=L.moves,
+        beam=L.beam,
         scene_resolution=L.scene_resolution,
         wall_resolution=L.wall_resolution,
         rank=L.rank,
@@ -392,6 +394,9 @@ def _stage_localize(ctx) -> dict:
         "score_map": res.score_map[0].float(),
         "score_axes": [list(map(float, a)) for a in res.score_axes],
     }
+    if res.candidates is not None:  # localize.beam: every followed candidate's end and score
+        out["candidates"] = res.candidates[0].tolist()
+        out["candidate_scores"] = res.candidate_scores[0].tolist()
     if not cfg.refine.enabled:  # no refinement to profile the drift out: it is scored at the estimate
         out.update(_drift_at(ctx, out["position"]))
     return out
@@ -666,6 +671,9 @@ def _stage_evaluate(ctx) -> dict:
 
 
 POSE_CRB_WARNING_M = 0.005  # warn when the photo bounds a translation component less tightly
+# warn when a lattice neighbour of the estimate (shift_neighbours) scores within this many log units:
+# the chance that noise, and a model error as large, make it win is Phi(-sqrt(deficit / 4)) > 1e-3
+SHIFT_DEFICIT_WARNING = 4 * statistics.NormalDist().inv_cdf(1 - 1e-3) ** 2  # 38.2
 FIT_CHI2_WARNING = 4.0  # warn when the model's residual RMS exceeds twice the noise
 # localize.gain_fallback: a gain test below this p, with a fitted gain varying by more than this
 # peak to peak (right photometry reads 0.7-1.4 %, and a 2 % error already moves the pose by cm)
@@ -724,8 +732,10 @@ def _pose_uncertainty(ctx, position) -> dict:
     the recovered scene, with what that model left free: a gain per channel, every scene patch and
     the scene's placement, the wall polynomial, the drift images; a configured rotation is held
     fixed, as in the search. The noise level is estimated from the photo
-    (:func:`~torchperiscope.analysis.noise_sigma`). Warns when a translation's 1-sd bound exceeds
-    ``POSE_CRB_WARNING_M``: the photo does not pin the pose down, whatever the optimizer did; and,
+    (:func:`~torchperiscope.analysis.noise_sigma`). Where a translation's 1-sd bound exceeds
+    ``POSE_CRB_WARNING_M``, :func:`_placement` tells whether the scene's lit edges fix its
+    placement, and warns if not (or if even then): the photo does not pin the pose down, whatever
+    the optimizer did; and,
     from :func:`~torchperiscope.analysis.fit_chi2` on the same model, when the model leaves more
     than ``FIT_CHI2_WARNING`` times the noise variance unexplained; and when the photometry is
     trusted (no ``localize.gain``), from :func:`~torchperiscope.analysis.gain_test`, when a degree-2
@@ -741,7 +751,7 @@ def _pose_uncertainty(ctx, position) -> dict:
 
     cfg: Config = ctx["cfg"]
     L = cfg.localize
-    scene_res, wall_res, width, background, _ = _last_model(cfg, ctx["refine"]["refined"])
+    scene_res, wall_res, width, background, method = _last_model(cfg, ctx["refine"]["refined"])
     photo, valid = _photo(ctx)[None].double(), ctx["photo"]["valid"][None]
     sigma_photo = noise_sigma(photo, valid)[0]
     sigma = rebinned_sigma(float(sigma_photo.square().mean().sqrt()), tuple(photo.shape[-2:]), wall_res)
@@ -835,17 +845,53 @@ def _pose_uncertainty(ctx, position) -> dict:
         )
         _warn(out, "fit_warning", message)
     if float(std.max()) > POSE_CRB_WARNING_M:
-        bg = f", a degree-{background} ambient background" if background else ""
-        bg += f", a degree-{L.gain} wall gain" if L.gain is not None else ""
-        hint = "; an ambient frame (photo.ambient) removes the background instead" if background else ""
-        sd = " / ".join(f"{1e3 * v:.1f}" for v in std.tolist())
+        _placement(out, std, photo, valid, g, occ, pose, scene, sigma, fit, method, nu, L.gain, model)
+    return out
+
+
+def _placement(out, std, photo, valid, g, occ, pose, scene, sigma, fit, method, nu, gain, model) -> None:
+    """The bound ``std`` leaves the scene's placement free, so it warns under any free background:
+    whether the photo pins the placement is told by the estimate's lattice neighbours
+    (:func:`~torchperiscope.localization.shift_neighbours`, on the estimate's model). Where one
+    scores within ``SHIFT_DEFICIT_WARNING`` of the estimate, it warns that the pose is uncertain
+    by that much; where none does, the scene's lit edges fix its placement, and the bound with the
+    placement known (``std_placed_m``) is what warns, if anything."""
+    from .analysis import pose_crb
+    from .localization import shift_neighbours
+
+    background = fit["background"]
+    offsets, deficit = shift_neighbours(photo, g, occ, pose, method=method, gain=gain, **fit)
+    j = int(deficit[0].argmin())
+    worst, off = float(deficit[0, j]), (1e3 * offsets[0, j]).tolist()
+    out["shift_neighbours"] = {"offsets_m": offsets[0].tolist(), "deficit": deficit[0].tolist()}
+    bg = f", a degree-{background} ambient background" if background else ""
+    bg += f", a degree-{gain} wall gain" if gain is not None else ""
+    hint = "; an ambient frame (photo.ambient) removes the background instead" if background else ""
+    sd = " / ".join(f"{1e3 * v:.1f}" for v in std.tolist())
+    if worst < SHIFT_DEFICIT_WARNING:
+        than = f"only {worst:.1f} log units lower" if worst >= 0 else f"{-worst:.1f} log units higher"
         message = (
             f"pose_crb: the photo bounds the occluder position only to {sd} mm (x / y / z, 1 sd; "
-            f"Cramér–Rao bound with the scene, its placement{bg} unknown): the estimate may be off "
-            f"by that much{hint}"
+            f"Cramér–Rao bound with the scene, its placement{bg} unknown), and the pose "
+            f"{off[0]:+.1f} / {off[2]:+.1f} mm away in x / z, whose shadows are those of the scene "
+            f"shifted by one patch, scores {than} than the estimate: the scene is too dark at its "
+            f"rectangle's edges to fix its placement, and the estimate may be off by that much{hint}"
         )
         _warn(out, "warning", message)
-    return out
+        return
+    placed = pose_crb(
+        g, occ, pose, scene, sigma, background=background, free_scene=True, shift=False, nuisance=nu, **model
+    )
+    known = torch.linalg.inv(placed.fisher[0, :3, :3]).diagonal().sqrt()
+    out["std_placed_m"] = known.tolist()
+    if float(known.max()) > POSE_CRB_WARNING_M:
+        sd = " / ".join(f"{1e3 * v:.1f}" for v in known.tolist())
+        message = (
+            f"pose_crb: the photo bounds the occluder position only to {sd} mm (x / y / z, 1 sd; "
+            f"Cramér–Rao bound with the scene{bg} unknown, its placement fixed by its lit edges): the "
+            f"estimate may be off by that much{hint}"
+        )
+        _warn(out, "warning", message)
 
 
 def _stage_report(ctx) -> dict:
