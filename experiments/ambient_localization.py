@@ -310,7 +310,7 @@ def _ripple(seed: int, scene: list[str]) -> dict:
     return out
 
 
-def _plot_ripple(ripple: dict, name: str) -> None:
+def _plot_ripple(ripple: dict, filename: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -330,11 +330,11 @@ def _plot_ripple(ripple: dict, name: str) -> None:
         fontsize=9,
     )
     fig.tight_layout()
-    fig.savefig(RESULTS / name, dpi=130)
+    fig.savefig(RESULTS / filename, dpi=130)
     plt.close(fig)
 
 
-def _plot(rows, seeds, redraws, setups, scene: str, name: str) -> None:
+def _plot(rows, seeds, redraws, setups, scene: str, filename: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -376,7 +376,7 @@ def _plot(rows, seeds, redraws, setups, scene: str, name: str) -> None:
     )
     fig.tight_layout()
     RESULTS.mkdir(parents=True, exist_ok=True)
-    fig.savefig(RESULTS / name, dpi=120)
+    fig.savefig(RESULTS / filename, dpi=120)
 
 
 if __name__ == "__main__":
