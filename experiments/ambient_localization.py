@@ -299,6 +299,7 @@ def _ripple(seed: int, scene: list[str]) -> dict:
     g, occ, opts = build_geometry(cfg), build_occluder(cfg), refine_options(cfg)
     score = {k: opts[k] for k in ("method", "background", "quadrature", "emitter")}
     out = dict(seed=seed, offsets_mm=RIPPLE_MM.tolist(), width=opts["widths"][-1], curves={})
+    out["scene"] = cfg.simulate.scene.removeprefix("builtin:")
     for axis, name in ((0, "x"), (2, "z")):
         P = np.tile(TRUTH, (len(RIPPLE_MM), 1))
         P[:, axis] += RIPPLE_MM * 1e-3
@@ -324,9 +325,10 @@ def _plot_ripple(ripple: dict, filename: str) -> None:
         ax.set_xlabel(f"{name} - true {name} [mm]")
         ax.set_ylabel("profile score - max [log units]")
         ax.legend(fontsize=8)
+    scene = ripple.get("scene", "shapes")
     fig.suptitle(
-        f"Pose score through the truth (layout {ripple['seed']}, SBR 1, bg 6, width {ripple['width']:g}): "
-        "the scene grid's lattice",
+        f"Pose score through the truth ({scene} scene, layout {ripple['seed']}, SBR 1, bg 6, "
+        f"width {ripple['width']:g}): a lattice where the scene is dark at its rectangle's edges",
         fontsize=9,
     )
     fig.tight_layout()
