@@ -141,6 +141,7 @@ def test_a_beam_follows_the_first_grids_best_maxima(photo):
     assert torch.equal(two.score, two.candidate_scores.amax(1))
     assert bool((two.score >= one.score[0] - 1e-6).all())
     assert two.stages[-1]["best"].shape == (2, 3) and two.stages[0]["box"].shape == (2, 3, 2)
+    assert torch.equal(two.stages[0]["best"], one.stages[0]["best"].expand(2, 3))  # the best grid point
     assert _err_mm(two.position) < 10.0
     with pytest.raises(PeriscopeError, match="beam"):
         localize(y, g, card(0.05), box, beam=0, **kw)

@@ -1390,6 +1390,8 @@ def localize(
         win = torch.arange(B, device=est.device) * beam + candidate_scores.argmax(1)
         est, best_score = est[win], best_score[win]
         drift = None if drift is None else drift[win]
+        stage0 = result_stages[0]
+        stage0["best"] = stage0["best"].reshape(B, beam, -1)[:, 0]  # the first grid's best point
         for r in result_stages[1:]:
             r.update(box=r["box"][win], best=r["best"][win], moves=r["moves"][win])
     low = _LOW_CONTRAST[method]

@@ -22,6 +22,7 @@ Stages, run by :class:`~torchperiscope.runner.Runner` in a resumable run folder:
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 import shutil
@@ -782,18 +783,12 @@ def _pose_uncertainty(ctx, position) -> dict:
         gain_nu = polynomial_basis(*wall_res, L.gain, False, photo.dtype) * binned[:, None]
         nu = gain_nu if nu is None else torch.cat([nu, gain_nu], 1)
     scene = area_resample(ctx["refine"]["scene"][None].double(), scene_res)
+    # every patch free, the scene's placement too (shift), and the background, drift and gain images
+    bound = functools.partial(
+        pose_crb, g, occ, pose, scene, sigma, background=background, free_scene=True, nuisance=nu, **model
+    )
     try:
-        res = pose_crb(
-            g,
-            occ,
-            pose,
-            scene,
-            sigma,
-            background=background,
-            free_scene=True,
-            nuisance=nu,
-            **model,
-        )
+        res = bound()
     except PeriscopeError as e:
         warnings.warn(f"pose_crb: not computed ({e})", UserWarning, stacklevel=2)
         return {"error": str(e)}
@@ -845,25 +840,25 @@ def _pose_uncertainty(ctx, position) -> dict:
         )
         _warn(out, "fit_warning", message)
     if float(std.max()) > POSE_CRB_WARNING_M:
-        _placement(out, std, photo, valid, g, occ, pose, scene, sigma, fit, method, nu, L.gain, model)
+        _placement(out, std, photo, g, occ, pose, dict(method=method, gain=L.gain, **fit), bound)
     return out
 
 
-def _placement(out, std, photo, valid, g, occ, pose, scene, sigma, fit, method, nu, gain, model) -> None:
+def _placement(out, std, photo, g, occ, pose, score: dict, bound) -> None:
     """The bound ``std`` leaves the scene's placement free, so it warns under any free background:
     whether the photo pins the placement is told by the estimate's lattice neighbours
-    (:func:`~torchperiscope.localization.shift_neighbours`, on the estimate's model). Where one
-    scores within ``SHIFT_DEFICIT_WARNING`` of the estimate, it warns that the pose is uncertain
-    by that much; where none does, the scene's lit edges fix its placement, and the bound with the
-    placement known (``std_placed_m``) is what warns, if anything."""
-    from .analysis import pose_crb
+    (:func:`~torchperiscope.localization.shift_neighbours` with the estimate's ``score`` options,
+    on its model ``g``). Where one scores within ``SHIFT_DEFICIT_WARNING`` of the estimate, it
+    warns that the pose is uncertain by that much; where none does, the scene's lit edges fix its
+    placement, and the bound with the placement known (``bound(shift=False)``, ``std_placed_m``)
+    is what warns, if anything."""
     from .localization import shift_neighbours
 
-    background = fit["background"]
-    offsets, deficit = shift_neighbours(photo, g, occ, pose, method=method, gain=gain, **fit)
+    offsets, deficit = shift_neighbours(photo, g, occ, pose, **score)
     j = int(deficit[0].argmin())
     worst, off = float(deficit[0, j]), (1e3 * offsets[0, j]).tolist()
     out["shift_neighbours"] = {"offsets_m": offsets[0].tolist(), "deficit": deficit[0].tolist()}
+    background, gain = score["background"], score["gain"]
     bg = f", a degree-{background} ambient background" if background else ""
     bg += f", a degree-{gain} wall gain" if gain is not None else ""
     hint = "; an ambient frame (photo.ambient) removes the background instead" if background else ""
@@ -879,10 +874,7 @@ def _placement(out, std, photo, valid, g, occ, pose, scene, sigma, fit, method, 
         )
         _warn(out, "warning", message)
         return
-    placed = pose_crb(
-        g, occ, pose, scene, sigma, background=background, free_scene=True, shift=False, nuisance=nu, **model
-    )
-    known = torch.linalg.inv(placed.fisher[0, :3, :3]).diagonal().sqrt()
+    known = torch.linalg.inv(bound(shift=False).fisher[0, :3, :3]).diagonal().sqrt()
     out["std_placed_m"] = known.tolist()
     if float(known.max()) > POSE_CRB_WARNING_M:
         sd = " / ".join(f"{1e3 * v:.1f}" for v in known.tolist())
