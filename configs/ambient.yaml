@@ -84,6 +84,7 @@ refine:
   max_step: 0.01                  # metres one width may move a start (0.04 with localize.gain: its coarse models are biased in depth)
   method: null                    # the refinement's score (null: localize.method)
   background: null                # as localize: lamp light minus a degree-6 polynomial is < 0.1 sigma per pixel (degree 4: up to 0.33)
+  hops: 2                         # the kept end moves to a lattice neighbour (one scene patch's shift) that scores higher, up to twice
 analysis:
   cfov: true
   crb: false

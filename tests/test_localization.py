@@ -178,6 +178,36 @@ def test_shift_neighbours_tell_a_scene_lit_to_its_edges_from_a_dark_one():
     assert worst["shapes"] < 10.0 and worst["rings"] > 100.0
 
 
+def test_refine_hops_to_a_better_lattice_neighbour():
+    """SBR 1 with a degree-6 background and the shapes scene (dark at its rectangle's edges): from
+    a start one scene patch (11.4 mm in x) off the truth the refinement stays on that lattice
+    point; with ``hops`` it scores the kept end's lattice neighbours, runs from the better one and
+    keeps that end, which scores higher and lies near the truth (measured: 9.7 mm off without, one
+    hop to 2.5 mm, 12.2 log units higher)."""
+    g = d11((20, 20), (126, 126))
+    t = pose(*TRUTH)
+    y = simulate_photo(
+        builtin_scene("shapes", (40, 40))[None],
+        g,
+        card(0.05),
+        t,
+        quadrature=4,
+        snr_db=45,
+        sbr=1.0,
+        generator=torch.Generator().manual_seed(0),
+    ).photo
+    start = t + torch.tensor([[-0.0114, 0.0, 0.0]], dtype=torch.float64)
+    kw = dict(model_scene=(16, 16), model_wall=(63, 63), widths=(0.25,), iterations=6)
+    kw.update(method="profile", background=6)
+    stay = refine(y, g, card(0.05), start, **kw)
+    hop = refine(y, g, card(0.05), start, hops=2, **kw)
+    assert stay.hops.tolist() == [0] and hop.hops.tolist() >= [1]
+    assert _err_mm(stay.position) > 8.0 and _err_mm(hop.position) < 4.0
+    assert float(hop.end_scores.max()) > float(stay.end_scores.max())
+    with pytest.raises(PeriscopeError, match="hops"):
+        refine(y, g, card(0.05), start, hops=-1, **kw)
+
+
 def test_refine_recovers_a_perturbed_pose(photo):
     g, y = photo
     start = pose(*TRUTH) + torch.tensor([[0.003, -0.003, 0.002]], dtype=torch.float64)  # 4.7 mm off

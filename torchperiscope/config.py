@@ -507,7 +507,8 @@ class RefineConfig(_Section):
     its model resolutions and iteration cap. ``spread`` (m): extra starts at +-s along x, y, z
     around the estimate, the best-scoring end kept ([]: the estimate only). ``max_step`` (m): how
     far one width may move a start. ``method`` and ``background``: the refinement's own score and
-    ambient model (null: those of ``localize``)."""
+    ambient model (null: those of ``localize``). ``hops``: how many times the kept end may move to
+    a lattice neighbour (one scene patch's shift) that scores higher (0: never)."""
 
     enabled: bool = _value(True, _bool)
     widths: tuple[float, ...] = _value((0.5, 0.25), _tuple(_positive, None, "a non-empty list of widths"))
@@ -520,6 +521,7 @@ class RefineConfig(_Section):
     max_step: float = _value(0.01, _positive)
     method: str | None = _value(None, _optional(_choice(*_SCORE_METHODS)))
     background: int | None = _value(None, _optional(_integer(0)))
+    hops: int = _value(0, _integer(0))
 
     def _validate(self, name: str) -> None:
         n = len(self.widths)

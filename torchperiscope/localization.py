@@ -1516,6 +1516,8 @@ class RefinementResult:
             ``"projection"``) :func:`refine` warns that the photo shows no usable shadow there.
         drift: (B, C) with a drift ``frame``: its estimate at the kept end (the photo's ambient
             light ``1 + drift`` times the frame's).
+        hops: (B,) how many times the kept end moved to a better lattice neighbour (``hops`` of
+            :func:`refine`; its ``ends`` entry is then the hop's end, ``history`` still the start's).
     """
 
     position: torch.Tensor
@@ -1528,6 +1530,7 @@ class RefinementResult:
     ambiguity: torch.Tensor | None = None
     contrast: torch.Tensor | None = None
     drift: torch.Tensor | None = None
+    hops: torch.Tensor | None = None
 
 
 _TIE = 3.0  # log-likelihood units within which two refinement ends count as tied
@@ -1662,6 +1665,7 @@ def refine(
     gain: int | None = None,
     alpha: float = 0.1,
     emitter=(0.0, 0.0),
+    hops: int = 0,
     verbose: bool = False,
 ) -> RefinementResult:
     """Refine occluder poses (B, 3|6) from their localization estimates.
@@ -1681,6 +1685,11 @@ def refine(
     lies outside the refinement model's basin). The scene is marginalized in the objective;
     recover it at the refined pose with TV-FISTA (:func:`torchperiscope.solvers.tv_fista`, as the
     pipeline does; with a drift ``frame``, of ``photo - drift * frame``, ``RefinementResult.drift``).
+    ``hops``: up to that many times, the kept end's lattice neighbours are scored
+    (:func:`shift_neighbours`, on the last width's model) and, where one scores higher, the last
+    width runs again from it and its end replaces the kept one if it scores higher still
+    (``RefinementResult.hops``): a start on one point of the scene grid's pose lattice does not
+    leave it by itself (a lit room, the scene dark at its edges: experiments/ambient_localization.py).
     ``verbose``: progress lines on stderr, per width and start and per photo.
     """
     _check_occluder(occluder)
@@ -1704,6 +1713,7 @@ def refine(
         raise PeriscopeError(
             f"iterations: expected an integer >= 1 or one per width ({n}), got {iterations!r}"
         )
+    hops = check_int(hops, "hops", 0)
     radius = check_positive(max_step, "max_step") / 1e-3
     tol = check_positive(tol, "tol", strict=False)
     offsets = _start_offsets(spread, torch.float64, photo.device)
@@ -1726,7 +1736,7 @@ def refine(
     timings: dict = {}
     t_all = time.perf_counter()
     starts = pose[:, None, :3] + offsets
-    ends, end_scores, chosen, runs, ambiguity, contrast, drift = [], [], [], [], [], [], []
+    ends, end_scores, chosen, runs, ambiguity, contrast, drift, hopped = [], [], [], [], [], [], [], []
     for i in range(B):
         y_i = photo[i : i + 1]
         v_i = _rows(valid, slice(i, i + 1), B)
@@ -1740,18 +1750,40 @@ def refine(
         e = torch.cat([g[0] for g in got])
         t0 = time.perf_counter()  # the ends scored on the last model: which to keep, and its contrast
         wd, g_last, _ = schedule[-1]
-        with torch.no_grad():
-            res = localization_score(
-                y_i,
-                g_last,
-                occluder,
-                torch.cat([e, rest.expand(len(e), -1)], -1)[None],
-                valid=v_i,
-                visibility="soft",
-                width=wd,
-                **kw,
-            )
+
+        def last_scores(ends, y_i=y_i, v_i=v_i, rest=rest, g_last=g_last, wd=wd):
+            with torch.no_grad():
+                return localization_score(
+                    y_i,
+                    g_last,
+                    occluder,
+                    torch.cat([ends, rest.expand(len(ends), -1)], -1)[None],
+                    valid=v_i,
+                    visibility="soft",
+                    width=wd,
+                    **kw,
+                )
+
+        res = last_scores(e)
         timings["select"] = timings.get("select", 0.0) + time.perf_counter() - t0
+        hop = 0
+        while hop < hops:  # a lattice neighbour of the kept end that scores higher: run from it
+            t0 = time.perf_counter()
+            k = int(res.score[0].argmax())
+            here = torch.cat([e[k], rest[0]])[None]
+            with torch.no_grad():
+                off, deficit = shift_neighbours(y_i, g_last, occluder, here, valid=v_i, width=wd, **kw)
+            j = int(deficit[0].argmin())
+            timings["hops"] = timings.get("hops", 0.0) + time.perf_counter() - t0
+            if not float(deficit[0, j]) < 0:
+                break
+            start, last = (e[k] + off[0, j])[None], schedule[-1:]
+            end = _lbfgs_schedule(y_i, v_i, occluder, start, rest, last, tol, radius, kw, timings, verbose)[0]
+            if not float(last_scores(end).score[0, 0]) > float(res.score[0, k]):
+                break
+            e = torch.cat([e[:k], end, e[k + 1 :]])
+            res, hop = last_scores(e), hop + 1
+        hopped.append(hop)
         sc = res.score[0]
         contrast.append(_contrast(res, method)[0])
         shared.update(kw["_cache"])
@@ -1807,6 +1839,7 @@ def refine(
         ambiguity=torch.stack(ambiguity),
         contrast=torch.stack(contrast),
         drift=torch.stack(drift) if drift else None,
+        hops=torch.tensor(hopped, dtype=torch.long, device=photo.device),
     )
 
 

@@ -138,6 +138,7 @@ def refine_options(cfg: Config) -> dict:
         iterations=list(R.iterations),
         spread=R.spread,
         max_step=R.max_step,
+        hops=R.hops,
         **score,
     )
 
@@ -610,6 +611,7 @@ def _stage_refine(ctx) -> dict:
         "chosen_start": int(res.chosen[0]),
         "ambiguity_m": float(res.ambiguity[0]) if bool(res.ambiguity[0].isfinite()) else None,
         "contrast": float(res.contrast[0]),
+        "hops": int(res.hops[0]),
     }
 
 
