@@ -147,6 +147,21 @@ def test_a_beam_follows_the_first_grids_best_maxima(photo):
         localize(y, g, card(0.05), box, beam=0, **kw)
 
 
+def _lit_room_photo(g, scene: str) -> torch.Tensor:
+    """Table 1's card in ``g`` at SBR 1 (three random lamps, seed 0): a 40^2 builtin ``scene``,
+    4 x 4 sources per pixel, 45 dB."""
+    return simulate_photo(
+        builtin_scene(scene, (40, 40))[None],
+        g,
+        card(0.05),
+        pose(*TRUTH),
+        quadrature=4,
+        snr_db=45,
+        sbr=1.0,
+        generator=torch.Generator().manual_seed(0),
+    ).photo
+
+
 def test_shift_neighbours_tell_a_scene_lit_to_its_edges_from_a_dark_one():
     """SBR 1 (three lamps) with a degree-6 background projected out: translating the card by one
     patch of the 16^2 model (mapped to the card's depth) casts the shadows of the scene shifted by
@@ -158,16 +173,7 @@ def test_shift_neighbours_tell_a_scene_lit_to_its_edges_from_a_dark_one():
     t = pose(*TRUTH)
     worst = {}
     for name in ("shapes", "rings"):
-        y = simulate_photo(
-            builtin_scene(name, (40, 40))[None],
-            g,
-            card(0.05),
-            t,
-            quadrature=4,
-            snr_db=45,
-            sbr=1.0,
-            generator=torch.Generator().manual_seed(0),
-        ).photo
+        y = _lit_room_photo(g, name)
         offsets, deficit = shift_neighbours(y, gm, card(0.05), t, method="profile", background=6, width=0.25)
         assert offsets.shape == (1, 8, 3) and deficit.shape == (1, 8)
         step = torch.tensor([0.408 / 16, 0.3085 / 16]) * (1.03 - 0.57) / 1.03  # 11.4, 8.6 mm
@@ -186,16 +192,7 @@ def test_refine_hops_to_a_better_lattice_neighbour():
     hop to 2.5 mm, 12.2 log units higher)."""
     g = d11((20, 20), (126, 126))
     t = pose(*TRUTH)
-    y = simulate_photo(
-        builtin_scene("shapes", (40, 40))[None],
-        g,
-        card(0.05),
-        t,
-        quadrature=4,
-        snr_db=45,
-        sbr=1.0,
-        generator=torch.Generator().manual_seed(0),
-    ).photo
+    y = _lit_room_photo(g, "shapes")
     start = t + torch.tensor([[-0.0114, 0.0, 0.0]], dtype=torch.float64)
     kw = dict(model_scene=(16, 16), model_wall=(63, 63), widths=(0.25,), iterations=6)
     kw.update(method="profile", background=6)
