@@ -512,6 +512,7 @@ def test_run_localizes_and_refines_when_a_search_box_is_given(tmp_path):
     loc = res["localization"]
     assert loc["localized"] and loc["reliable"] and loc["score_contrast"] > 10
     assert len(loc["stage_positions"]) == 3 and res["refinement"]["refined"]
+    assert res["refinement"]["hops"] == 0 and "candidates" not in loc  # refine.hops 0, localize.beam 1
     assert res["metrics"]["localization_error_m"] < 0.015 and res["metrics"]["occluder_error_m"] < 0.015
     assert {f"report-figure_{k}.png" for k in ("score_map", "refine", "refine_pose")} <= {
         p.name for p in (tmp_path / "r" / "figures").iterdir()

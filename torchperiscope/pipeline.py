@@ -957,14 +957,21 @@ def _summary(ctx) -> dict:
         "photo": ctx["photo"]["meta"],
         "pose_crb": ev.get("pose_crb"),
         "localization": {k: v for k, v in ctx["localize"].items() if k not in ("score_map", "score_axes")},
-        "refinement": {
-            k: v
-            for k, v in ctx["refine"].items()
-            if k
-            in ("refined", "seconds", "starts", "chosen_start", "ambiguity_m", "wall_gain", "ambient_drift")
-        },
+        "refinement": {k: v for k, v in ctx["refine"].items() if k in _REFINEMENT_KEYS},
         "report": str(ctx["run"].root),
     }
+
+
+_REFINEMENT_KEYS = (  # what result.json keeps of the refinement stage
+    "refined",
+    "seconds",
+    "starts",
+    "chosen_start",
+    "ambiguity_m",
+    "hops",
+    "wall_gain",
+    "ambient_drift",
+)
 
 
 # -------------------------------------------------------------------------------------- entry points
