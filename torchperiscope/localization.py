@@ -1779,10 +1779,11 @@ def refine(
                 break
             start, last = (e[k] + off[0, j])[None], schedule[-1:]
             end = _lbfgs_schedule(y_i, v_i, occluder, start, rest, last, tol, radius, kw, timings, verbose)[0]
-            if not float(last_scores(end).score[0, 0]) > float(res.score[0, k]):
+            trial = torch.cat([e[:k], end, e[k + 1 :]])
+            new = last_scores(trial)  # every end, the hop's in the kept one's place: scored once
+            if not float(new.score[0, k]) > float(res.score[0, k]):
                 break
-            e = torch.cat([e[:k], end, e[k + 1 :]])
-            res, hop = last_scores(e), hop + 1
+            e, res, hop = trial, new, hop + 1
         hopped.append(hop)
         sc = res.score[0]
         contrast.append(_contrast(res, method)[0])
