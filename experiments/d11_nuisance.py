@@ -72,7 +72,7 @@ def _gain_test(cfg, run) -> dict:
         width=R.widths[-1],
         emitter=cfg.model.emitter,
     )
-    span = float(test.range.max())
+    span = test.resolved_range()
     return dict(p=test.p_value, range=span, falls_back=_gain_matters(test.p_value, span))
 
 

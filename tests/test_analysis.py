@@ -623,3 +623,15 @@ def test_fit_chi2_with_a_wall_gain_explains_vignetting(gen):
         assert math.isclose(float(vign.delta[c]), (rss[0] - rss[1]) / sigma**2, rel_tol=1e-6)
         gain = qf @ a  # the truncated directions share out the coefficients a little differently
         assert math.isclose(float(vign.range[c]), gain.max() - gain.min(), rel_tol=1e-4)
+    # range_se: what the noise alone makes of the range. The 8 % gain is resolved, the plain
+    # photo's range is not; over 20 noise draws the plain range's median is 0.76 of range_se with the
+    # model alone and 0.70 with a degree-6 background, which spans most of the gain's columns: there
+    # the plain range reads 12 % (up to 30 %), the ambient run's false alarm, and is never resolved
+    assert vign.resolved_range() == float(vign.range.max()) and plain.resolved_range() == 0.0
+    for background, lo, hi in ((0, 0.0, 0.03), (6, 0.08, 0.2)):
+        ys = [clean + sigma * torch.randn(clean.shape, generator=gen, dtype=torch.float64) for _ in range(20)]
+        tests = [gain_test(y, g, occ, p, sigma, background=background) for y in ys]
+        spans = torch.stack([t.range for t in tests])
+        ratio = float(spans.median() / torch.stack([t.range_se for t in tests]).mean())
+        assert lo < float(spans.median()) < hi and 0.5 < ratio < 1.0
+        assert sum(t.resolved_range() > 0 for t in tests) <= 1

@@ -63,6 +63,7 @@ __all__ = [
     "fit_chi2",
     "gain_test",
     "GainTest",
+    "resolved_range",
 ]
 
 _CHUNK_ELEMENTS = 1 << 21  # (B, sources, F, K, W) elements per chunk in cfov_mask
@@ -735,13 +736,35 @@ class GainTest:
     channel join; ``p_value``: the chance of a drop at least as large over all channels if the
     photo had no such gain (chi-square with ``C * dof`` degrees of freedom); ``range`` (C,): the
     fitted gain's peak-to-peak variation over the valid wall (0.05: 5 %), the size of the effect
-    where ``p_value`` gives its significance."""
+    where ``p_value`` gives its significance; ``range_se`` (C,): the range that noise of ``sigma``
+    alone gives, in scale (twice the fitted gain's largest standard error at a pixel; on photos
+    without a gain the range's median over noise draws is 0.7-0.8 of it). A range below
+    ``RESOLVED_RANGE`` times its ``range_se`` is no size: the photo does not resolve the gain, as
+    where a free wall ``background`` of high degree spans most of the gain's columns (the gain
+    times the photo's smooth part is a smooth wall image itself) and the coefficients left follow
+    the noise and the model's own error (:meth:`resolved_range`)."""
 
     chi2: torch.Tensor
     delta: torch.Tensor
     dof: int
     p_value: float
     range: torch.Tensor
+    range_se: torch.Tensor
+
+    def resolved_range(self) -> float:
+        """The largest channel's ``range`` among those above ``RESOLVED_RANGE`` times their
+        ``range_se`` (0.0 where none is): the gain's size where the photo resolves it."""
+        return resolved_range(self.range.tolist(), self.range_se.tolist())
+
+
+# a gain's range counts as its size beyond this many times range_se (noise alone passed it in 3 of
+# 240 channels: tests/test_analysis.py's photo, 20 draws, a free background of degree 0, 2, 4, 6)
+RESOLVED_RANGE = 2.0
+
+
+def resolved_range(ranges, ses) -> float:
+    """:meth:`GainTest.resolved_range` from the lists a run's ``result.json`` keeps."""
+    return max([r for r, s in zip(ranges, ses, strict=True) if r > RESOLVED_RANGE * s], default=0.0)
 
 
 def gain_test(
@@ -769,21 +792,22 @@ def gain_test(
     simulated D11 photo: p = 0 at an estimate 11.7 mm off, 0.97 at the truth)."""
     sigma = _channel_sigma(sigma, check_shape(photo, [1, "C", "H", "W"], "photo")["C"])
     degree = check_int(degree, "degree", what="a polynomial degree")
-    rss, dof, nq, span = _fits(
+    rss, dof, nq, (span, unit_se) = _fits(
         photo, geometry, occluder, pose, valid, background, nuisance, degree, quadrature, width, emitter
     )
     sigma = sigma.to(rss.device)
     delta = (rss[0] - rss[1]) / sigma**2
     k = photo.shape[1] * nq
     p = float(torch.special.gammaincc(torch.tensor(k / 2, dtype=torch.float64), delta.sum().clamp_min(0) / 2))
-    return GainTest(rss[0] / (sigma**2 * dof[0]), delta, nq, p, span)
+    return GainTest(rss[0] / (sigma**2 * dof[0]), delta, nq, p, span, 2 * sigma * unit_se)
 
 
 def _fits(photo, geometry, occluder, pose, valid, background, nuisance, gain, quadrature, width, emitter):
     """Least-squares fits of one photo at ``pose`` (see :func:`fit_chi2`): residual sums of squares
     and degrees of freedom per channel, (k, C) each, k = 1 without ``gain`` and 2 with it (the fit
-    without the gain first), the number of gain terms per channel and the fitted gain's
-    peak-to-peak range per channel (C,) (None without ``gain``)."""
+    without the gain first), the number of gain terms per channel and, with ``gain``, the fitted
+    gain's peak-to-peak range per channel (C,) and its largest standard error at a pixel under
+    white noise of unit variance (C,) (None without ``gain``)."""
     from .camera import bin_area
     from .geometry import area_resample
     from .transport import Transport
@@ -812,13 +836,13 @@ def _fits(photo, geometry, occluder, pose, valid, background, nuisance, gain, qu
     U, s0 = _unit_range(X)
     fitted = U @ (U.T @ Y)
     rss, rank = [(Y - fitted).square().sum(0)], [torch.full((Y.shape[1],), U.shape[1])]
-    nq, span = 0, None
+    nq = 0
     if gain is not None:  # per channel: the gain's columns come from that channel's fit
         q = polynomial_basis(*res, gain, False, torch.float64, y.device).flatten(-2).T[keep]  # (m, nq)
         nq = q.shape[1]
         rss.append(torch.empty_like(rss[0]))
         rank.append(torch.empty_like(rank[0]))
-        span = torch.empty_like(rss[0])
+        span, unit_se = torch.empty_like(rss[0]), torch.empty_like(rss[0])
         for c in range(Y.shape[1]):
             # the gain's columns beside the model's range (Frisch-Waugh: the joint fit's residual and
             # the gain's coefficients from the parts of the gain and the photo that U leaves)
@@ -831,14 +855,16 @@ def _fits(photo, geometry, occluder, pose, valid, background, nuisance, gain, qu
             proj = Ur.T @ left
             rss[1][c] = (left - Ur @ proj).square().sum()
             rank[1][c] = U.shape[1] + Ur.shape[1]
-            g = q @ (Vh.T @ (proj / Sr) / norm)
+            dg = (q / norm) @ Vh.T / Sr  # (m, r): the gain per unit of each projection of the photo
+            g = dg @ proj
             span[c] = g.max() - g.min()
+            unit_se[c] = dg.norm(dim=1).max()  # the projections' noise is white: Ur is orthonormal
     dof = X.shape[0] - torch.stack(rank)
     if bool((dof < 1).any()):
         raise PeriscopeError(
             f"fit_chi2: {X.shape[0]} valid pixels leave no degrees of freedom for {int(dof.min())} unknowns"
         )
-    return torch.stack(rss), dof.to(torch.float64), nq, span
+    return torch.stack(rss), dof.to(torch.float64), nq, None if gain is None else (span, unit_se)
 
 
 def _unit_range(X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

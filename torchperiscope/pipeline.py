@@ -686,7 +686,8 @@ GAIN_FALLBACK_RANGE = 0.03
 
 def _gain_matters(p_value: float, span: float) -> bool:
     """A gain test that is significant (p < ``GAIN_FALLBACK_P``) with a gain large enough to move
-    the pose (peak-to-peak ``span`` > ``GAIN_FALLBACK_RANGE``): warned, and the fallback's rule."""
+    the pose (its resolved peak-to-peak ``span`` > ``GAIN_FALLBACK_RANGE``, see
+    :meth:`~torchperiscope.analysis.GainTest.resolved_range`): warned, and the fallback's rule."""
     return p_value < GAIN_FALLBACK_P and span > GAIN_FALLBACK_RANGE
 
 
@@ -743,7 +744,8 @@ def _pose_uncertainty(ctx, position) -> dict:
     than ``FIT_CHI2_WARNING`` times the noise variance unexplained; and when the photometry is
     trusted (no ``localize.gain``), from :func:`~torchperiscope.analysis.gain_test`, when a degree-2
     wall gain would explain significantly more and vary by more than ``GAIN_WARNING_RANGE`` (p
-    below ``GAIN_TEST_P_WARNING``), or matters (:func:`_gain_matters`): vignetting or an uneven
+    below ``GAIN_TEST_P_WARNING``; the range where the photo resolves it, not one that a free
+    background leaves to the noise), or matters (:func:`_gain_matters`): vignetting or an uneven
     wall, which such a model reads as occluder position. Both tests measure the residual against
     the noise and the model's own error (:func:`_model_floor`) together, ``sqrt(sigma^2 + (floor
     rms)^2)`` per channel: a noise-free render is explained to the model's error, not to zero; the
@@ -818,8 +820,9 @@ def _pose_uncertainty(ctx, position) -> dict:
             "dof": test.dof,
             "p_value": test.p_value,
             "range": test.range.tolist(),
+            "range_se": test.range_se.tolist(),
         }
-        p, span = test.p_value, float(test.range.max())
+        p, span = test.p_value, test.resolved_range()
         if (p < GAIN_TEST_P_WARNING and span > GAIN_WARNING_RANGE) or _gain_matters(p, span):
             terms, span = photo.shape[1] * test.dof, 100 * span
             message = (
@@ -1022,7 +1025,8 @@ def run(cfg: Config, out_dir: Path) -> dict:
 
     With ``localize.gain_fallback`` (a degree) the photometry is trusted first; when the run's gain
     test (``pose_crb.gain_test``) rejects it at the estimate (p below ``GAIN_FALLBACK_P``) *and* the
-    fitted gain varies by more than ``GAIN_FALLBACK_RANGE`` over the wall, the whole run is
+    fitted gain varies by more than ``GAIN_FALLBACK_RANGE`` over the wall, resolved (beyond
+    ``analysis.RESOLVED_RANGE`` times what noise alone makes of it, ``range_se``), the whole run is
     repeated with that wall gain (:func:`with_gain`) into ``out_dir/gain``, and that result is
     returned. Both ``result.json`` files then carry ``photometry_fallback``: the test, the trusted
     estimate and where each run is. (Significance alone is not enough: at high SNR the model's own
@@ -1030,7 +1034,10 @@ def run(cfg: Config, out_dir: Path) -> dict:
     result = _run_stages(cfg, out_dir)
     degree = cfg.localize.gain_fallback
     test = (result.get("pose_crb") or {}).get("gain_test") or {}
-    p, span = test.get("p_value"), max(test.get("range") or [0.0])
+    from .analysis import resolved_range
+
+    ranges = test.get("range") or []
+    p, span = test.get("p_value"), resolved_range(ranges, test.get("range_se", [0.0] * len(ranges)))
     gain_dir = Path(out_dir) / "gain"
     if degree is None or p is None or not _gain_matters(p, span):
         from .runner import RunFolder
