@@ -27,6 +27,12 @@ is the same as shifting the scene by ``D / (D - y)`` times as much, so a piecewi
 model scores a lattice of poses (period: one scene patch, mapped back) where its patch edges meet
 the scene's own edges.
 
+``--deficits`` measures, instead, what each photo (the same layouts and ``--redraws`` noise
+draws) holds against the truth's lattice neighbours: ``localization.shift_neighbours`` at the true
+pose with the shipped score (last refinement width), the lattice of the 16^2 scene grid (11.4 mm in
+x, 8.6 mm in z), scored on 16^2 and 32^2 scene models (63^2 wall); a negative deficit is a
+neighbour that scores higher than the truth (results/ambient_deficits[_<scene>].{json,png}).
+
 ``--redraws N`` repeats the shipped setup and the ambient-frame setup (localize + refine) on N more
 noise draws per layout (the same clean photo and lamps, Gaussian noise of the same sigma from
 generator seeds 11, 12, ...; for the frame setup, photo and frame, seeds 100 (layout + 1) + 11, ...),
@@ -39,6 +45,7 @@ translation from a shift of the scene, and a free background no longer takes tha
 appends ``_T`` to the result files' names (so a partial run leaves the full one's files as they are).
 
 Run:  python experiments/ambient_localization.py [--seeds 0,1,2,3] [--redraws 4] [--scene shapes]
+      [--deficits]
 Writes results/ambient_localization.{json,png} and results/ambient_ripple.png (another scene:
 ``ambient_localization_<scene>.*``, ``ambient_ripple_<scene>.png``; then ``_<tag>``).
 """
@@ -55,7 +62,7 @@ from _common import RESULTS, machine, print_table, write_json
 from table1 import OFFSET, TRUTH, _box
 
 from torchperiscope.config import load_config
-from torchperiscope.localization import localization_score, localize, refine
+from torchperiscope.localization import localization_score, localize, refine, shift_neighbours
 from torchperiscope.pipeline import (
     build_geometry,
     build_occluder,
@@ -105,10 +112,13 @@ def main() -> None:
     ap.add_argument("--scene", default="shapes", help="the builtin truth (simulate.scene)")
     ap.add_argument("--setups", default=";".join(SETUPS), help="setups to run, separated by ';'")
     ap.add_argument("--tag", default="", help="appended to the result files' names")
+    ap.add_argument("--deficits", action="store_true", help="only the truth's lattice-neighbour deficits")
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
     if args.drift:
         return _drift(seeds)
+    if args.deficits:
+        return _deficits(seeds, args.redraws, args.scene, args.tag)
     unknown = [k for k in args.setups.split(";") if k not in SETUPS]
     if unknown:
         ap.error(f"--setups: unknown {unknown}; expected names from {list(SETUPS)}")
@@ -202,6 +212,91 @@ def main() -> None:
     )
     _plot(rows, seeds, redraws, setups, args.scene, f"ambient_localization{suffix}.png")
     _plot_ripple(ripple, f"ambient_ripple{suffix}.png")
+
+
+DEFICIT_MODELS = (16, 32)  # scene models (n^2, on the 63^2 wall) that score the 16^2 lattice
+NEIGHBOURS = ["x-, z-", "x-", "x-, z+", "z-", "z+", "x+, z-", "x+", "x+, z+"]  # shift_neighbours' order
+
+
+def _deficits(seeds, n_redraws: int, scene: str, tag: str) -> None:
+    """Per photo (layout, noise draw), the truth's lattice neighbours' deficits on each model."""
+    rows = []
+    for seed in seeds:
+        cfg = load_config(
+            CONFIG, [f"occluder.search={BOX}", f"simulate.seed={seed}", f"simulate.scene=builtin:{scene}"]
+        )
+        sim, _, _ = simulate_from_config(cfg)
+        g, occ, opts = build_geometry(cfg), build_occluder(cfg), refine_options(cfg)
+        score = {k: opts[k] for k in ("method", "background", "quadrature", "emitter")}
+        photos = [("table", sim.photo)]
+        for k in range(n_redraws):  # the noise draws of _redraws
+            gen = torch.Generator().manual_seed(11 + k)
+            noise = sim.sigma * torch.randn(sim.clean.shape, generator=gen, dtype=sim.clean.dtype)
+            photos.append((11 + k, sim.clean + sim.ambient + noise))
+        truth = torch.from_numpy(TRUTH[None].copy())
+        for noise, y in photos:
+            for n in DEFICIT_MODELS:
+                gm = g.with_resolution(scene=(n, n), wall=(63, 63))
+                t0 = time.perf_counter()
+                _, deficit = shift_neighbours(
+                    y, gm, occ, truth, lattice=(16, 16), width=opts["widths"][-1], **score
+                )
+                d = deficit[0].tolist()
+                rows.append(
+                    dict(seed=seed, noise=noise, model=n, deficits=d, seconds=time.perf_counter() - t0)
+                )
+                j = int(np.argmin(d))
+                print(
+                    f"layout {seed}, noise {noise}, {n}^2: nearest {NEIGHBOURS[j]} {d[j]:+.1f} "
+                    f"({' '.join(f'{v:.0f}' for v in d)})",
+                    flush=True,
+                )
+    summary = {}
+    for n in DEFICIT_MODELS:
+        D = np.array([r["deficits"] for r in rows if r["model"] == n])
+        summary[f"{n}^2"] = dict(
+            photos=len(D),
+            truth_outscored=int((D.min(1) < 0).sum()),
+            median=np.median(D, 0).tolist(),
+            sd=D.std(0, ddof=1).tolist() if len(D) > 1 else None,
+        )
+        print(
+            f"{n}^2 model: a neighbour outscores the truth on {summary[f'{n}^2']['truth_outscored']} of "
+            f"{len(D)} photos; median deficit per neighbour "
+            + ", ".join(f"{k} {v:.0f}" for k, v in zip(NEIGHBOURS, summary[f"{n}^2"]["median"], strict=True))
+        )
+    name = "ambient_deficits" + ("" if scene == "shapes" else f"_{scene}") + (f"_{tag}" if tag else "")
+    write_json(
+        f"{name}.json", dict(rows=rows, summary=summary, scene=scene, truth=TRUTH.tolist(), machine=machine())
+    )
+    _plot_deficits(rows, scene, f"{name}.png")
+
+
+def _plot_deficits(rows, scene: str, filename: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(DEFICIT_MODELS), figsize=(10, 3.4), sharey=True)
+    for ax, n in zip(axes, DEFICIT_MODELS, strict=True):
+        D = np.array([r["deficits"] for r in rows if r["model"] == n])
+        for j in range(D.shape[1]):
+            ax.scatter(np.full(len(D), j) + np.linspace(-0.2, 0.2, len(D)), D[:, j], s=10, color=f"C{j % 10}")
+        ax.axhline(0, color="k", lw=0.6)
+        ax.set_yscale("symlog", linthresh=10)
+        ax.set_xticks(range(len(NEIGHBOURS)), NEIGHBOURS, fontsize=7, rotation=30)
+        ax.set_title(f"{n}^2 scene model, 63^2 wall", fontsize=9)
+    axes[0].set_ylabel("score(truth) - score(neighbour) [log units]")
+    fig.suptitle(
+        f"What each photo holds against the truth's 16^2-lattice neighbours ({scene} scene, SBR 1, bg 6; "
+        "below 0: the neighbour wins)",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    fig.savefig(RESULTS / filename, dpi=120)
+    plt.close(fig)
 
 
 def _drift(seeds) -> None:

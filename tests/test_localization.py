@@ -182,6 +182,14 @@ def test_shift_neighbours_tell_a_scene_lit_to_its_edges_from_a_dark_one():
         assert float((xz - lattice).abs().max()) <= 0.5 + 1e-6 and float(offsets[0, :, 1].abs().max()) == 0.0
         worst[name] = float(deficit.min())
     assert worst["shapes"] < 10.0 and worst["rings"] > 100.0
+    # the lattice of an 8^2 grid, scored on the 16^2 model: twice as far, the same pattern
+    coarse, _ = shift_neighbours(
+        y, gm, card(0.05), t, lattice=(8, 8), method="profile", background=6, width=0.25
+    )
+    xz = coarse[0][:, [0, 2]] / (2 * step)
+    assert float((xz - lattice).abs().max()) <= 0.5 + 1e-6
+    with pytest.raises(PeriscopeError, match=r"lattice: expected \[rows, columns\] of positive integers"):
+        shift_neighbours(y, gm, card(0.05), t, lattice=(0, 8))
 
 
 def test_refine_hops_to_a_better_lattice_neighbour():

@@ -140,7 +140,7 @@ from ._checks import (
     check_range,
     check_shape,
 )
-from .geometry import Geometry, area_resample
+from .geometry import Geometry, _resolution, area_resample
 from .occluders import Occluder, check_pose
 from .operators import Complement, div2d, edge_weights, gaussian_blur, grad2d, monomials, polynomial_basis
 from .transport import Transport
@@ -1444,6 +1444,7 @@ def shift_neighbours(
     geometry: Geometry,
     occluder: Occluder,
     pose: torch.Tensor,
+    lattice: tuple[int, int] | None = None,
     **kwargs,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """How much worse the poses score that cast the shadows of the scene shifted by one patch.
@@ -1462,6 +1463,8 @@ def shift_neighbours(
     Args:
         photo, geometry, occluder: as :func:`localization_score` (``geometry`` the model's grid).
         pose: (B, 3|6) one pose per photo (its rotation kept).
+        lattice: (rows, cols) of the scene grid whose one-patch shifts make the lattice (None:
+            ``geometry``'s own): a finer model's verdict on a coarser model's lattice points.
         **kwargs: scoring options of :func:`localization_score` (``visibility`` forced soft).
 
     Returns:
@@ -1473,8 +1476,9 @@ def shift_neighbours(
     pose = check_pose(pose).to(torch.float64)
     B, P = pose.shape
     s = geometry.scene
+    rows, cols = s.resolution if lattice is None else _resolution(lattice, "lattice")
     step = torch.tensor(
-        [(s.x[1] - s.x[0]) / s.resolution[1], (s.z[1] - s.z[0]) / s.resolution[0]],
+        [(s.x[1] - s.x[0]) / cols, (s.z[1] - s.z[0]) / rows],
         dtype=torch.float64,
         device=pose.device,
     ) * ((geometry.depth - pose[:, 1:2]) / geometry.depth)  # (B, 2): one patch, mapped to the occluder
