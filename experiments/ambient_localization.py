@@ -30,8 +30,10 @@ the scene's own edges.
 ``--deficits`` measures, instead, what each photo (the same layouts and ``--redraws`` noise
 draws) holds against the truth's lattice neighbours: ``localization.shift_neighbours`` at the true
 pose with the shipped score (last refinement width), the lattice of the 16^2 scene grid (11.4 mm in
-x, 8.6 mm in z), scored on 16^2 and 32^2 scene models (63^2 wall); a negative deficit is a
-neighbour that scores higher than the truth (results/ambient_deficits[_<scene>].{json,png}).
+x, 8.6 mm in z), scored on 16^2 and 32^2 scene models (63^2 wall; ``--models``); a negative
+deficit is a neighbour that scores higher than the truth (results/ambient_deficits[_<scene>].{json,png}).
+``--ground G1,G2,...`` repeats it with the truth plus a uniform ground of each level (the scene
+lit up to its rectangle's edges by that much; ``ambient_deficits_<scene>_ground.json``, .png).
 
 ``--redraws N`` repeats the shipped setup and the ambient-frame setup (localize + refine) on N more
 noise draws per layout (the same clean photo and lamps, Gaussian noise of the same sigma from
@@ -45,7 +47,7 @@ translation from a shift of the scene, and a free background no longer takes tha
 appends ``_T`` to the result files' names (so a partial run leaves the full one's files as they are).
 
 Run:  python experiments/ambient_localization.py [--seeds 0,1,2,3] [--redraws 4] [--scene shapes]
-      [--deficits]
+      [--deficits [--ground 0.02,0.05] [--models 16,32]]
 Writes results/ambient_localization.{json,png} and results/ambient_ripple.png (another scene:
 ``ambient_localization_<scene>.*``, ``ambient_ripple_<scene>.png``; then ``_<tag>``).
 """
@@ -113,12 +115,16 @@ def main() -> None:
     ap.add_argument("--setups", default=";".join(SETUPS), help="setups to run, separated by ';'")
     ap.add_argument("--tag", default="", help="appended to the result files' names")
     ap.add_argument("--deficits", action="store_true", help="only the truth's lattice-neighbour deficits")
+    ap.add_argument("--ground", default="", help="with --deficits: uniform ground levels added to the truth")
+    ap.add_argument("--models", default="16,32", help="with --deficits: scene models n (n^2, 63^2 wall)")
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
     if args.drift:
         return _drift(seeds)
     if args.deficits:
-        return _deficits(seeds, args.redraws, args.scene, args.tag)
+        models = [int(n) for n in args.models.split(",")]
+        grounds = [float(v) for v in args.ground.split(",")] if args.ground else [0.0]
+        return _deficits(seeds, args.redraws, args.scene, args.tag, models, grounds)
     unknown = [k for k in args.setups.split(";") if k not in SETUPS]
     if unknown:
         ap.error(f"--setups: unknown {unknown}; expected names from {list(SETUPS)}")
@@ -214,28 +220,31 @@ def main() -> None:
     _plot_ripple(ripple, f"ambient_ripple{suffix}.png")
 
 
-DEFICIT_MODELS = (16, 32)  # scene models (n^2, on the 63^2 wall) that score the 16^2 lattice
 NEIGHBOURS = ["x-, z-", "x-", "x-, z+", "z-", "z+", "x+, z-", "x+", "x+, z+"]  # shift_neighbours' order
 
 
-def _deficits(seeds, n_redraws: int, scene: str, tag: str) -> None:
-    """Per photo (layout, noise draw), the truth's lattice neighbours' deficits on each model."""
+def _deficits(seeds, n_redraws: int, scene: str, tag: str, models, grounds) -> None:
+    """Per photo (layout, noise draw, ground level), the truth's lattice neighbours' deficits on
+    each scene model (n^2, on the 63^2 wall)."""
+    from torchperiscope.simulate import BUILTIN_SCENES
+
     rows = []
-    for seed in seeds:
+    for ground, seed in [(v, s) for v in grounds for s in seeds]:
+        truth_name = scene if ground == 0 else f"{scene}+{ground:g}"
+        if truth_name not in BUILTIN_SCENES:  # the truth lit up to its edges by ``ground``
+            BUILTIN_SCENES[truth_name] = lambda h, w, f=BUILTIN_SCENES[scene], v=ground: f(h, w) + v
         cfg = load_config(
-            CONFIG, [f"occluder.search={BOX}", f"simulate.seed={seed}", f"simulate.scene=builtin:{scene}"]
+            CONFIG,
+            [f"occluder.search={BOX}", f"simulate.seed={seed}", f"simulate.scene=builtin:{truth_name}"],
         )
         sim, _, _ = simulate_from_config(cfg)
         g, occ, opts = build_geometry(cfg), build_occluder(cfg), refine_options(cfg)
         score = {k: opts[k] for k in ("method", "background", "quadrature", "emitter")}
-        photos = [("table", sim.photo)]
-        for k in range(n_redraws):  # the noise draws of _redraws
-            gen = torch.Generator().manual_seed(11 + k)
-            noise = sim.sigma * torch.randn(sim.clean.shape, generator=gen, dtype=sim.clean.dtype)
-            photos.append((11 + k, sim.clean + sim.ambient + noise))
+        photos = [("table", sim.photo)]  # and the noise draws of _redraws
+        photos += [(11 + k, _redrawn(sim, torch.Generator().manual_seed(11 + k))) for k in range(n_redraws)]
         truth = torch.from_numpy(TRUTH[None].copy())
         for noise, y in photos:
-            for n in DEFICIT_MODELS:
+            for n in models:
                 gm = g.with_resolution(scene=(n, n), wall=(63, 63))
                 t0 = time.perf_counter()
                 _, deficit = shift_neighbours(
@@ -243,43 +252,73 @@ def _deficits(seeds, n_redraws: int, scene: str, tag: str) -> None:
                 )
                 d = deficit[0].tolist()
                 rows.append(
-                    dict(seed=seed, noise=noise, model=n, deficits=d, seconds=time.perf_counter() - t0)
+                    dict(
+                        ground=ground,
+                        seed=seed,
+                        noise=noise,
+                        model=n,
+                        deficits=d,
+                        seconds=time.perf_counter() - t0,
+                    )
                 )
                 j = int(np.argmin(d))
                 print(
-                    f"layout {seed}, noise {noise}, {n}^2: nearest {NEIGHBOURS[j]} {d[j]:+.1f} "
+                    f"{truth_name}, layout {seed}, noise {noise}, {n}^2: nearest {NEIGHBOURS[j]} {d[j]:+.1f} "
                     f"({' '.join(f'{v:.0f}' for v in d)})",
                     flush=True,
                 )
-    summary = {}
-    for n in DEFICIT_MODELS:
-        D = np.array([r["deficits"] for r in rows if r["model"] == n])
-        summary[f"{n}^2"] = dict(
-            photos=len(D),
-            truth_outscored=int((D.min(1) < 0).sum()),
-            median=np.median(D, 0).tolist(),
-            sd=D.std(0, ddof=1).tolist() if len(D) > 1 else None,
+    edges = {v: _edge_ratio(scene, v) for v in grounds}
+    summary = []
+    for ground, n in [(v, n) for v in grounds for n in models]:
+        D = np.array([r["deficits"] for r in rows if r["model"] == n and r["ground"] == ground])
+        summary.append(
+            dict(
+                ground=ground,
+                edges_to_mean=edges[ground],
+                model=n,
+                photos=len(D),
+                truth_outscored=int((D.min(1) < 0).sum()),
+                nearest_median=float(np.median(D.min(1))),
+                median=np.median(D, 0).tolist(),
+                sd=D.std(0, ddof=1).tolist() if len(D) > 1 else None,
+            )
         )
+        r = summary[-1]
         print(
-            f"{n}^2 model: a neighbour outscores the truth on {summary[f'{n}^2']['truth_outscored']} of "
-            f"{len(D)} photos; median deficit per neighbour "
-            + ", ".join(f"{k} {v:.0f}" for k, v in zip(NEIGHBOURS, summary[f"{n}^2"]["median"], strict=True))
+            f"ground +{ground:g} (edges {edges[ground]:.2f} of the mean), {n}^2 model: a neighbour "
+            f"outscores the truth on {r['truth_outscored']} of {len(D)} photos; nearest neighbour's "
+            f"median {r['nearest_median']:.1f}; median per neighbour "
+            + ", ".join(f"{k} {v:.0f}" for k, v in zip(NEIGHBOURS, r["median"], strict=True))
         )
-    name = "ambient_deficits" + ("" if scene == "shapes" else f"_{scene}") + (f"_{tag}" if tag else "")
-    write_json(
-        f"{name}.json", dict(rows=rows, summary=summary, scene=scene, truth=TRUTH.tolist(), machine=machine())
-    )
-    _plot_deficits(rows, scene, f"{name}.png")
+    name = "ambient_deficits" + ("" if scene == "shapes" else f"_{scene}")
+    name += "_ground" if grounds != [0.0] else ""
+    name += f"_{tag}" if tag else ""
+    out = dict(rows=rows, summary=summary, scene=scene, truth=TRUTH.tolist(), machine=machine())
+    write_json(f"{name}.json", out)
+    if grounds == [0.0]:
+        _plot_deficits(rows, models, scene, f"{name}.png")
+    else:
+        _plot_ground(summary, models, scene, f"{name}.png")
 
 
-def _plot_deficits(rows, scene: str, filename: str) -> None:
+def _edge_ratio(scene: str, ground: float) -> float:
+    """The 100^2 truth's (plus ``ground``) mean over its outermost rows and columns, relative to
+    its mean (README: "edges / mean")."""
+    from torchperiscope.simulate import builtin_scene
+
+    f = builtin_scene(scene) + ground
+    edges = torch.stack([f[:, 0].mean(), f[:, -1].mean(), f[:, :, 0].mean(), f[:, :, -1].mean()]).mean()
+    return float(edges / f.mean())
+
+
+def _plot_deficits(rows, models, scene: str, filename: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(DEFICIT_MODELS), figsize=(10, 3.4), sharey=True)
-    for ax, n in zip(axes, DEFICIT_MODELS, strict=True):
+    fig, axes = plt.subplots(1, len(models), figsize=(5 * len(models), 3.4), sharey=True, squeeze=False)
+    for ax, n in zip(axes[0], models, strict=True):
         D = np.array([r["deficits"] for r in rows if r["model"] == n])
         for j in range(D.shape[1]):
             ax.scatter(np.full(len(D), j) + np.linspace(-0.2, 0.2, len(D)), D[:, j], s=10, color=f"C{j % 10}")
@@ -287,12 +326,38 @@ def _plot_deficits(rows, scene: str, filename: str) -> None:
         ax.set_yscale("symlog", linthresh=10)
         ax.set_xticks(range(len(NEIGHBOURS)), NEIGHBOURS, fontsize=7, rotation=30)
         ax.set_title(f"{n}^2 scene model, 63^2 wall", fontsize=9)
-    axes[0].set_ylabel("score(truth) - score(neighbour) [log units]")
+    axes[0, 0].set_ylabel("score(truth) - score(neighbour) [log units]")
     fig.suptitle(
         f"What each photo holds against the truth's 16^2-lattice neighbours ({scene} scene, SBR 1, bg 6; "
         "below 0: the neighbour wins)",
         fontsize=9,
     )
+    fig.tight_layout()
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    fig.savefig(RESULTS / filename, dpi=120)
+    plt.close(fig)
+
+
+def _plot_ground(summary, models, scene: str, filename: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.4))
+    for k, n in enumerate(models):
+        mine = [r for r in summary if r["model"] == n]
+        x = [r["edges_to_mean"] for r in mine]
+        a.plot(x, [r["nearest_median"] for r in mine], "o-", color=f"C{k}", label=f"{n}^2 scene model")
+        b.plot(x, [r["truth_outscored"] / r["photos"] for r in mine], "o-", color=f"C{k}", label=f"{n}^2")
+    a.axhline(0, color="k", lw=0.6)
+    a.set_yscale("symlog", linthresh=10)
+    a.set_ylabel("nearest neighbour's deficit,\nmedian [log units]")
+    b.set_ylabel("fraction of photos where\na neighbour outscores the truth")
+    for ax in (a, b):
+        ax.set_xlabel("scene brightness at its rectangle's edges / its mean")
+        ax.legend(fontsize=8)
+    fig.suptitle(f"The {scene} scene plus a uniform ground: SBR 1, bg 6, the 16^2 lattice", fontsize=9)
     fig.tight_layout()
     RESULTS.mkdir(parents=True, exist_ok=True)
     fig.savefig(RESULTS / filename, dpi=120)
@@ -358,8 +423,7 @@ def _redraws(cfg, sim, n: int, name: str) -> list[dict]:
     out = []
     for k in range(n):
         gen = torch.Generator().manual_seed(base + k)
-        noise = sim.sigma * torch.randn(sim.clean.shape, generator=gen, dtype=sim.clean.dtype)
-        y = sim.clean + sim.ambient + noise
+        y = _redrawn(sim, gen)
         if cfg.simulate.ambient_frame:
             y = (
                 y
@@ -384,6 +448,15 @@ def _redraws(cfg, sim, n: int, name: str) -> list[dict]:
             f"{name}, layout {r['seed']}, noise {r['noise']}: {r['loc_mm']:.1f} -> {r['refined_mm']:.1f} mm"
         )
     return out
+
+
+def _redrawn(sim, gen: torch.Generator) -> torch.Tensor:
+    """``sim``'s photo with new Gaussian noise of its sigma, drawn from ``gen``."""
+    return (
+        sim.clean
+        + sim.ambient
+        + sim.sigma * torch.randn(sim.clean.shape, generator=gen, dtype=sim.clean.dtype)
+    )
 
 
 def _ripple(seed: int, scene: list[str]) -> dict:
