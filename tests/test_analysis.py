@@ -623,11 +623,15 @@ def test_fit_chi2_with_a_wall_gain_explains_vignetting(gen):
         assert math.isclose(float(vign.delta[c]), (rss[0] - rss[1]) / sigma**2, rel_tol=1e-6)
         gain = qf @ a  # the truncated directions share out the coefficients a little differently
         assert math.isclose(float(vign.range[c]), gain.max() - gain.min(), rel_tol=1e-4)
+        # the gain itself (coefficients in polynomial_basis order: what the pipeline divides out)
+        fitted = qf @ vign.coefficients[c].numpy()
+        assert np.abs(fitted - gain).max() < 1e-4 * (gain.max() - gain.min())
     # range_se: what the noise alone makes of the range. The 8 % gain is resolved, the plain
     # photo's range is not; over 20 noise draws the plain range's median is 0.76 of range_se with the
     # model alone and 0.70 with a degree-6 background, which spans most of the gain's columns: there
     # the plain range reads 12 % (up to 30 %), the ambient run's false alarm, and is never resolved
     assert vign.resolved_range() == float(vign.range.max()) and plain.resolved_range() == 0.0
+    assert bool(vign.resolved().all()) and not bool(plain.resolved().any())
     for background, lo, hi in ((0, 0.0, 0.03), (6, 0.08, 0.2)):
         ys = [clean + sigma * torch.randn(clean.shape, generator=gen, dtype=torch.float64) for _ in range(20)]
         tests = [gain_test(y, g, occ, p, sigma, background=background) for y in ys]

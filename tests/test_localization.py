@@ -13,6 +13,7 @@ from torchperiscope.geometry import Geometry, ScenePlane, Wall
 from torchperiscope.localization import (
     OccluderLocalizer,
     SearchStage,
+    _first_equal,
     _local_maxima,
     localization_score,
     localize,
@@ -122,6 +123,14 @@ def test_local_maxima_are_ranked_then_the_best_other_points():
     v[1, 0, 0, 0] = -math.inf  # no shadow there: never a candidate
     assert _local_maxima(v, 3).tolist() == [[0, 26, 13], [26, 25, 24]]
     assert _local_maxima(v, 40).shape == (2, 27)  # at most every point
+
+
+def test_candidates_that_reach_one_point_are_scored_once():
+    """``_first_equal``: within each photo's block of candidates, a row holding an earlier row's
+    point points to that row (the later stages score it once and copy it), never across photos."""
+    pts = torch.tensor([[0, 0, 0], [1, 0, 0], [0, 0, 0], [0, 0, 0], [2, 0, 0], [2, 0, 0]], dtype=float)
+    assert _first_equal(pts, 3).tolist() == [0, 1, 0, 3, 4, 4]
+    assert _first_equal(pts, 1).tolist() == list(range(6))
 
 
 def test_a_beam_follows_the_first_grids_best_maxima(photo):

@@ -11,7 +11,7 @@ import pytest
 import torch
 from _setups import SHARED
 
-from torchperiscope import pipeline
+from torchperiscope import analysis, pipeline
 from torchperiscope._checks import PeriscopeError
 from torchperiscope.cli import main
 from torchperiscope.config import load_config
@@ -544,8 +544,8 @@ def test_vignetting_is_divided_out_by_a_flat_frame_or_fitted_as_a_wall_gain(tmp_
     coarse model's depth is biased; 45 mm until 2026-12-18's local sub-grid fit, whose peak stays
     within one grid step of the best point where the whole-grid quadratic pulled 7.5 mm inward by
     extrapolation; 24 mm with the product-of-edges coverage and a first search width of 4 px,
-    before the strip coverage) and whose fit sees the falloff (the scene takes part of it: 0.66
-    for 0.76 here)."""
+    before the strip coverage) and whose fit sees the falloff (the scene takes part of it:
+    0.68-0.70 for 0.76 here; 0.66 when the divided gain multiplied the scene's light only)."""
     from torchperiscope.simulate import vignetting
 
     base = [*SMALL_SEARCH, "simulate.vignetting=0.8"]
@@ -571,13 +571,35 @@ def test_vignetting_is_divided_out_by_a_flat_frame_or_fitted_as_a_wall_gain(tmp_
     fitted = runs["gain"]["stages"]["refine"]["values"]["wall_gain"]
     v = vignetting(pipeline.build_geometry(cfg), 0.8)
     ratio = [lo / hi for lo, hi in zip(fitted["min"], fitted["max"], strict=True)]
-    assert all(0.55 < r < 0.9 for r in ratio), (ratio, float(v.min()))  # measured 0.66 against 0.76
+    assert all(0.55 < r < 0.9 for r in ratio), (ratio, float(v.min()))  # measured 0.68-0.70 against 0.76
+    assert fitted["applied"] == [True] * 3 and min(fitted["range_se"]) > 0
     assert runs["gain"]["pose_crb"]["model"]["gain"] == 2 and "gain_test" not in runs["gain"]["pose_crb"]
     # trusted, the wrong pose fits well (reduced chi-square ~1), but a wall gain explains more: warned
     trusted = runs["trusted"]["pose_crb"]
     assert trusted["gain_test"]["p_value"] < 1e-4 and "photometry_warning" in trusted
     assert fallback["range"] == max(trusted["gain_test"]["range"]) > 0.03
     assert "photometry_warning" not in runs["flat"]["pose_crb"]
+
+
+def test_a_wall_gain_the_photo_does_not_resolve_is_not_divided_out(tmp_path):
+    """SBR 1 with a degree-6 background and ``localize.gain: 2`` (8 % cos^4 vignetting): the
+    background spans most of the gain's columns, so its fit follows the noise (gains of -1.6 to
+    4.1 here, within the noise's range); divided out, it made the scene 14 times too bright
+    (PSNR -20.6 dB). Such channels keep gain 1, and the run says so."""
+    extra = ["simulate.sbr=1.0", "localize.background=6", "localize.method=profile", "localize.gain=2"]
+    extra += ["simulate.vignetting=1.5", "localize.wall_resolution=[[32, 32], [32, 32], [32, 32]]"]
+    cfg = load_config(
+        CONFIGS / "paper_synthetic.yaml", [*SMALL_SEARCH, *extra, f"output.dir={tmp_path / 'r'}"]
+    )
+    with pytest.warns(UserWarning, match=r"localize.gain: the photo does not resolve .*\(gain 1\)"):
+        res = pipeline.run(cfg, tmp_path / "r")
+    for stage in ("reconstruct", "refine"):
+        gain = res["stages"][stage]["values"]["wall_gain"]
+        assert gain["applied"] == [False] * 3, gain
+        assert all(
+            r < analysis.RESOLVED_RANGE * e for r, e in zip(gain["range"], gain["range_se"], strict=True)
+        )
+    assert res["metrics"]["psnr"] > 8.0, res["metrics"]  # measured 10.6 dB (-20.6 dB divided out)
 
 
 def test_a_constant_photo_finishes_without_a_pose_bound(tmp_path):

@@ -750,6 +750,12 @@ class GainTest:
     p_value: float
     range: torch.Tensor
     range_se: torch.Tensor
+    coefficients: torch.Tensor
+
+    def resolved(self) -> torch.Tensor:
+        """(C,) bool: the channels whose ``range`` exceeds ``RESOLVED_RANGE`` times their
+        ``range_se`` (the photo resolves their gain)."""
+        return self.range > RESOLVED_RANGE * self.range_se
 
     def resolved_range(self) -> float:
         """The largest channel's ``range`` among those above ``RESOLVED_RANGE`` times their
@@ -792,14 +798,14 @@ def gain_test(
     simulated D11 photo: p = 0 at an estimate 11.7 mm off, 0.97 at the truth)."""
     sigma = _channel_sigma(sigma, check_shape(photo, [1, "C", "H", "W"], "photo")["C"])
     degree = check_int(degree, "degree", what="a polynomial degree")
-    rss, dof, nq, (span, unit_se) = _fits(
+    rss, dof, nq, (span, unit_se, coef) = _fits(
         photo, geometry, occluder, pose, valid, background, nuisance, degree, quadrature, width, emitter
     )
     sigma = sigma.to(rss.device)
     delta = (rss[0] - rss[1]) / sigma**2
     k = photo.shape[1] * nq
     p = float(torch.special.gammaincc(torch.tensor(k / 2, dtype=torch.float64), delta.sum().clamp_min(0) / 2))
-    return GainTest(rss[0] / (sigma**2 * dof[0]), delta, nq, p, span, 2 * sigma * unit_se)
+    return GainTest(rss[0] / (sigma**2 * dof[0]), delta, nq, p, span, 2 * sigma * unit_se, coef)
 
 
 def _fits(photo, geometry, occluder, pose, valid, background, nuisance, gain, quadrature, width, emitter):
@@ -843,6 +849,7 @@ def _fits(photo, geometry, occluder, pose, valid, background, nuisance, gain, qu
         rss.append(torch.empty_like(rss[0]))
         rank.append(torch.empty_like(rank[0]))
         span, unit_se = torch.empty_like(rss[0]), torch.empty_like(rss[0])
+        coef = rss[0].new_empty(Y.shape[1], nq)
         for c in range(Y.shape[1]):
             # the gain's columns beside the model's range (Frisch-Waugh: the joint fit's residual and
             # the gain's coefficients from the parts of the gain and the photo that U leaves)
@@ -856,7 +863,8 @@ def _fits(photo, geometry, occluder, pose, valid, background, nuisance, gain, qu
             rss[1][c] = (left - Ur @ proj).square().sum()
             rank[1][c] = U.shape[1] + Ur.shape[1]
             dg = (q / norm) @ Vh.T / Sr  # (m, r): the gain per unit of each projection of the photo
-            g = dg @ proj
+            coef[c] = (Vh.T @ (proj / Sr)) / norm
+            g = q @ coef[c]
             span[c] = g.max() - g.min()
             unit_se[c] = dg.norm(dim=1).max()  # the projections' noise is white: Ur is orthonormal
     dof = X.shape[0] - torch.stack(rank)
@@ -864,7 +872,7 @@ def _fits(photo, geometry, occluder, pose, valid, background, nuisance, gain, qu
         raise PeriscopeError(
             f"fit_chi2: {X.shape[0]} valid pixels leave no degrees of freedom for {int(dof.min())} unknowns"
         )
-    return torch.stack(rss), dof.to(torch.float64), nq, None if gain is None else (span, unit_se)
+    return torch.stack(rss), dof.to(torch.float64), nq, None if gain is None else (span, unit_se, coef)
 
 
 def _unit_range(X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -1073,6 +1073,15 @@ def _local_maxima(volume: torch.Tensor, k: int) -> torch.Tensor:
     return torch.where(j < n, top, rest.gather(1, (j - n).clamp_min(0)))
 
 
+def _first_equal(points: torch.Tensor, group: int) -> torch.Tensor:
+    """(B,) for each row of ``points`` (B, 3), the first row of its block of ``group`` consecutive
+    rows (one photo's candidates) holding the same point; the row itself where none does."""
+    B = points.shape[0]
+    block = torch.arange(B, device=points.device) // group
+    same = (points[:, None] == points[None]).all(-1) & (block[:, None] == block[None])
+    return same.int().argmax(1)  # the first True: the diagonal is True
+
+
 def _on_inner_face(i: torch.Tensor, n, blo, bhi, lo, hi) -> torch.Tensor:
     """(B,) whether flat grid index ``i`` (B,) of an ``n`` = (nx, ny, nz) grid over the boxes
     [``blo``, ``bhi``] (B, 3) lies on a face of its grid that is not a face of the search box
@@ -1315,7 +1324,10 @@ def localize(
                     kw[key] = _repeat_rows(kw[key], beam, B // beam)
         else:
             n, half, centre = st.grid, st.shrink * spacing, est
-            todo, s, drifts = torch.arange(B, device=photo.device), None, None  # the photos to (re)score
+            # a photo's candidates that reached one point go on as one: scored once, copied
+            src = _first_equal(est, beam if beam > 1 else 1)
+            own = src == torch.arange(B, device=src.device)
+            todo, s, drifts = torch.nonzero(own).flatten(), None, None  # the rows to (re)score
             while True:
                 blo = torch.maximum(centre - half, lo)
                 bhi = torch.minimum(centre + half, hi)
@@ -1333,11 +1345,12 @@ def localize(
                 )
                 new = torch.where(res.shadow > 1e-12, res.score, torch.full_like(res.score, -math.inf))
                 if s is None:
-                    s, drifts = new, res.drift
-                else:
-                    s[todo] = new
-                    if drifts is not None:
-                        drifts[todo] = res.drift
+                    s = new.new_full((B, new.shape[1]), -math.inf)
+                    drifts = None if res.drift is None else res.drift.new_zeros((B, *res.drift.shape[1:]))
+                s[todo] = new
+                if drifts is not None:
+                    drifts[todo] = res.drift
+                s, drifts = s[src], None if drifts is None else drifts[src]
                 i = s.argmax(1)
                 est = Pb[torch.arange(B), i]
                 # (B,) photos whose best point lies on a face to move past, with moves left
@@ -1345,7 +1358,7 @@ def localize(
                 if not bool(face.any()):
                     break
                 moved = moved + face
-                todo = torch.nonzero(face).flatten()
+                todo = torch.nonzero(face & own).flatten()
                 centre = torch.where(face[:, None], est, centre)
                 bar.reset()
             best_score = s.gather(1, i[:, None])[:, 0]

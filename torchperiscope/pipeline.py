@@ -483,28 +483,75 @@ def _last_model(cfg: Config, refined: bool):
 
 def _wall_gain(cfg: Config, photo, valid, position, refined: bool):
     """The free wall gain (``localize.gain``) fitted at ``position`` on the estimate's model, at the
-    photo's resolution (C, H, W), or None without one."""
+    photo's resolution (C, H, W), and its summary for result.json (``wall_gain``: its range, the
+    range noise alone gives, which channels it divides); (None, {}) without one.
+
+    The gain multiplies all the model's light, the hidden scene's and the background's, as a lens's
+    vignetting and the wall's albedo do (:func:`~torchperiscope.analysis.gain_test`'s fit, the
+    noise estimated from the photo), so the photo divided by it is the model without it. A
+    channel whose gain the photo does not resolve (:meth:`~torchperiscope.analysis.GainTest.resolved`)
+    keeps gain 1 and is warned: where a free background of high degree spans most of the gain's
+    columns the fit follows the noise (a lit room's degree-6 background: gains of -1.8 to 3.2 on
+    the test photo, and divided out they made the scene a thousand times too bright)."""
     degree = cfg.localize.gain
     if degree is None:
-        return None
-    from .localization import gain_image, localization_score
+        return None, {}
+    from .analysis import RESOLVED_RANGE, gain_test
+    from .localization import gain_image
 
-    scene_res, wall_res, width, background, method = _last_model(cfg, refined)
-    res = localization_score(
-        photo[None].double(),
+    scene_res, wall_res, width, background, _ = _last_model(cfg, refined)
+    y = photo[None].double()
+    test = gain_test(
+        y,
         build_geometry(cfg, scene=scene_res, wall=wall_res),
         build_occluder(cfg),
-        pose_tensor(cfg, position)[None],
+        pose_tensor(cfg, position),
+        _model_sigma(y, valid[None], wall_res)[1],
+        degree=degree,
         valid=valid[None],
-        gain=degree,
-        method=method,
         background=background,
         quadrature=cfg.localize.quadrature,
         emitter=cfg.model.emitter,
-        visibility="soft",
         width=width,
     )
-    return gain_image(res.gain[0, 0], degree, wall_res, tuple(photo.shape[-2:]))
+    gain = gain_image(test.coefficients, degree, wall_res, tuple(photo.shape[-2:])).to(photo.dtype)
+    resolved = test.resolved()
+    summary = {
+        "min": gain.amin((1, 2)).tolist(),
+        "max": gain.amax((1, 2)).tolist(),
+        "range": test.range.tolist(),
+        "range_se": test.range_se.tolist(),
+        "applied": resolved.tolist(),
+    }
+    if not bool(resolved.all()):
+        off = [c for c, ok in enumerate(resolved.tolist()) if not ok]
+        bg = f" (a degree-{background} background spans most of its columns)" if background else ""
+        warnings.warn(
+            f"localize.gain: the photo does not resolve the degree-{degree} wall gain in channel(s) "
+            f"{off}{bg}: its fit there varies by "
+            + ", ".join(f"{100 * summary['range'][c]:.0f} %" for c in off)
+            + " peak to peak, where the noise alone gives about "
+            + ", ".join(f"{100 * summary['range_se'][c]:.0f} %" for c in off)
+            + f" (range_se; resolved beyond {RESOLVED_RANGE:g} times that), so those channels are "
+            "recovered without it (gain 1); the search and the refinement profiled it out all the "
+            "same; a flat field (photo.flat) or an ambient frame (photo.ambient) lets the photo tell "
+            "the gain apart",
+            UserWarning,
+            stacklevel=3,
+        )
+        gain = torch.where(resolved[:, None, None].to(gain.device), gain, torch.ones_like(gain))
+    return gain, {"wall_gain": summary}
+
+
+def _model_sigma(photo, valid, wall_res) -> tuple[torch.Tensor, float]:
+    """The photo's (1, C, H, W) white-noise level per pixel and channel (C,)
+    (:func:`~torchperiscope.analysis.noise_sigma`), and per pixel of a ``wall_res`` model wall,
+    channels pooled (rebinned)."""
+    from .analysis import noise_sigma, rebinned_sigma
+
+    sigma_photo = noise_sigma(photo, valid)[0]
+    pooled = float(sigma_photo.square().mean().sqrt())
+    return sigma_photo, rebinned_sigma(pooled, tuple(photo.shape[-2:]), wall_res)
 
 
 def _solve(cfg: Config, photo, valid, position, gain=None, cache=None):
@@ -547,18 +594,11 @@ def _solve(cfg: Config, photo, valid, position, gain=None, cache=None):
     return f[0].float().cpu(), hist
 
 
-def _gain_summary(gain) -> dict:
-    """The fitted wall gain's range per channel, for result.json."""
-    if gain is None:
-        return {}
-    return {"wall_gain": {"min": gain.amin((1, 2)).tolist(), "max": gain.amax((1, 2)).tolist()}}
-
-
 def _stage_reconstruct(ctx) -> dict:
     cfg: Config = ctx["cfg"]
     photo, valid = _photo(ctx, "localize"), ctx["photo"]["valid"]  # a known pose's drift, if any
     position = ctx["localize"]["position"]
-    gain = _wall_gain(cfg, photo, valid, position, refined=False)
+    gain, summary = _wall_gain(cfg, photo, valid, position, refined=False)
     f, hist = _solve(cfg, photo, valid, position, gain, _operators(ctx))
     obj = torch.stack(hist.objective).double().mean((1, 2)) if hist.objective else torch.zeros(0)
     return {
@@ -566,7 +606,7 @@ def _stage_reconstruct(ctx) -> dict:
         "objective": obj,
         "iterations": hist.n_iter,
         "converged": bool(hist.converged),
-        **_gain_summary(gain),
+        **summary,
     }
 
 
@@ -593,14 +633,14 @@ def _stage_refine(ctx) -> dict:
     drift = _drift_summary(res.drift)
     photo = _photo(ctx, eps=drift.get("ambient_drift"))
     position = [float(v) for v in res.position[0, :3]]
-    gain = _wall_gain(cfg, photo, valid, position, refined=True)
+    gain, summary = _wall_gain(cfg, photo, valid, position, refined=True)
     f, _ = _solve(cfg, photo, valid, position, gain, _operators(ctx))
     return {
         "position": position,
         "scene": f,
         "refined": True,
         **drift,
-        **_gain_summary(gain),
+        **summary,
         "seconds": dict(res.timings),
         "loss": res.history["loss"].double().flatten(),
         "trajectory": res.history["position"].double().reshape(-1, 3),
@@ -750,7 +790,7 @@ def _pose_uncertainty(ctx, position) -> dict:
     the noise and the model's own error (:func:`_model_floor`) together, ``sqrt(sigma^2 + (floor
     rms)^2)`` per channel: a noise-free render is explained to the model's error, not to zero; the
     pose bound is the noise's alone."""
-    from .analysis import fit_chi2, gain_test, noise_sigma, pose_crb, rebinned_sigma
+    from .analysis import fit_chi2, gain_test, pose_crb
     from .geometry import area_resample
     from .operators import polynomial_basis
 
@@ -758,8 +798,7 @@ def _pose_uncertainty(ctx, position) -> dict:
     L = cfg.localize
     scene_res, wall_res, width, background, method = _last_model(cfg, ctx["refine"]["refined"])
     photo, valid = _photo(ctx)[None].double(), ctx["photo"]["valid"][None]
-    sigma_photo = noise_sigma(photo, valid)[0]
-    sigma = rebinned_sigma(float(sigma_photo.square().mean().sqrt()), tuple(photo.shape[-2:]), wall_res)
+    sigma_photo, sigma = _model_sigma(photo, valid, wall_res)
     if not sigma > 0:  # a noise-free photo (simulated without noise, or constant): no bound to give
         message = "pose_crb: not computed (the photo shows no noise to bound the pose with)"
         warnings.warn(message, UserWarning, stacklevel=2)
