@@ -11,7 +11,9 @@ the photo saved as .npy) with:
   the photo's SNR, as ``simulate.flat_frame`` makes them) -- for the lens's vignetting only: a flat
   of the lens does not see the wall's albedo;
 * ``gain``: a free degree-2 wall gain (``localize.gain: 2``, ``refine.max_step: 0.04``,
-  ``refine.spread: [0.01]``).
+  ``refine.spread: [0.01]``);
+* ``emitter fit``: ``localize.emitter_fit`` over ``EMITTERS`` (the run repeated with the profile
+  that scores best at its estimate), for the emitter mismatch and the right photo.
 
 Mismatches: cos^4 vignetting of a camera 1.5 m and 0.8 m from the wall (0.92 and 0.76 in the
 corners), a wall albedo varying by 5 % and 15 % (linear and cross terms), and an LCD-like emitter
@@ -41,6 +43,7 @@ from torchperiscope.pipeline import build_geometry, reconstruct, simulate_from_c
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "paper_synthetic.yaml"
 TRUTH = np.array([0.52, 0.57, 0.30])
 GAIN = ["localize.gain=2", "refine.max_step=0.04", "refine.spread=[0.01]"]
+EMITTERS = "[[0, 0], [1, 6], [1, 12], [1, 18], [1, 25]]"  # localize.emitter_fit's profiles
 
 
 def _albedo(cfg, amplitude: float) -> torch.Tensor:
@@ -52,7 +55,7 @@ def _albedo(cfg, amplitude: float) -> torch.Tensor:
 
 
 CASES = {  # name: (simulate overrides, albedo amplitude, remedies)
-    "none": ([], 0.0, ("trusted", "gain")),
+    "none": ([], 0.0, ("trusted", "gain", "emitter fit")),
     "vignetting 1.5 m": (
         ["simulate.vignetting=1.5", "simulate.flat_frame=true"],
         0.0,
@@ -65,7 +68,7 @@ CASES = {  # name: (simulate overrides, albedo amplitude, remedies)
     ),
     "albedo 5 %": ([], 0.05, ("trusted", "gain")),
     "albedo 15 %": ([], 0.15, ("trusted", "gain")),
-    "LCD emitter, Lambertian model": (["simulate.emitter=[1, 18]"], 0.0, ("trusted", "gain")),
+    "LCD emitter, Lambertian model": (["simulate.emitter=[1, 18]"], 0.0, ("trusted", "gain", "emitter fit")),
 }
 
 
@@ -87,7 +90,12 @@ def main() -> None:
             if sim.flat_frame is not None:
                 np.save(tmp / "flat.npy", sim.flat_frame[0].numpy())
             for remedy in remedies:
-                over = {"trusted": [], "flat": [f"photo.flat={tmp / 'flat.npy'}"], "gain": GAIN}[remedy]
+                over = {
+                    "trusted": [],
+                    "flat": [f"photo.flat={tmp / 'flat.npy'}"],
+                    "gain": GAIN,
+                    "emitter fit": [f"localize.emitter_fit={EMITTERS}"],
+                }[remedy]
                 cfg = load_config(CONFIG, [*over, "analysis.cfov=false", "simulate=null"])
                 t0 = time.perf_counter()
                 with warnings.catch_warnings(record=True) as caught:
@@ -108,7 +116,10 @@ def main() -> None:
                         crb_max_mm=1e3 * max(crb.get("std_m", [float("nan")])),
                         chi2_max=max(crb.get("fit_chi2", [float("nan")])),
                         gain_p=crb.get("gain_test", {}).get("p_value", float("nan")),
-                        warned=_warned(caught),
+                        warned=_warned(res, caught),
+                        emitter="cos^{:g} x cos^{:g}".format(
+                            *res.get("emitter_fit", {}).get("emitter", (0, 0))
+                        ),
                         seconds=wall,
                         position=res["occluder_position"],
                     )
@@ -130,17 +141,24 @@ def main() -> None:
         "chi2_max",
         "gain_p",
         "warned",
+        "emitter",
         "seconds",
     ]
     print_table(rows, cols, {**{c: ".2f" for c in cols[2:]}, "gain_p": ".1e"})
-    write_json("mismatch.json", dict(rows=rows, truth=TRUTH.tolist(), gain_overrides=GAIN))
+    write_json(
+        "mismatch.json", dict(rows=rows, truth=TRUTH.tolist(), gain_overrides=GAIN, emitter_fit=EMITTERS)
+    )
     _plot(rows)
 
 
-def _warned(caught) -> str:
-    """Which of the run's checks warned: the pose bound, the fit's chi-square, the gain test."""
+def _warned(res: dict, caught) -> str:
+    """Which of the kept run's checks warned (the pose bound, the fit's chi-square, the gain test),
+    and ``emitter`` where the run was repeated with another emitter profile."""
+    said = [w for st in res["stages"].values() for w in st.get("warnings", [])]
     keys = {"bounds the occluder position": "bound", "explains the photo only": "fit", "photometry:": "gain"}
-    return " ".join(v for k, v in keys.items() if any(k in str(w.message) for w in caught)) or "-"
+    out = [v for k, v in keys.items() if any(k in w for w in said)]
+    out += ["emitter"] if any("model.emitter: the photo prefers" in str(w.message) for w in caught) else []
+    return " ".join(out) or "-"
 
 
 def _plot(rows) -> None:
@@ -150,7 +168,7 @@ def _plot(rows) -> None:
     import matplotlib.pyplot as plt
 
     cases = list(dict.fromkeys(r["case"] for r in rows))
-    remedies = ["trusted", "flat", "gain"]
+    remedies = ["trusted", "flat", "gain", "emitter fit"]
     fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
     w = 0.8 / len(remedies)
     for j, remedy in enumerate(remedies):

@@ -146,6 +146,16 @@ def test_defaults_and_plain_dict():
             "refine.method: projection has no scene fit",
         ),
         (
+            {"localize": {"emitter_fit": [[1, 18]]}, "refine": {"method": "projection"}},
+            "localize.emitter_fit: the profiles are compared by their log-likelihood",
+        ),
+        (
+            {"localize": {"emitter_fit": [[1, -2]]}},
+            "localize.emitter_fit[0][1]: expected a finite number >= 0",
+        ),
+        ({"localize": {"emitter_fit": [1, 18]}}, "localize.emitter_fit[0]: expected [horizontal, vertical]"),
+        ({"localize": {"emitter_fit": []}}, "localize.emitter_fit: expected a list of emitters"),
+        (
             {"simulate": {"scene": "builtin:x", "vignetting": -1}},
             "simulate.vignetting: expected a finite number > 0",
         ),

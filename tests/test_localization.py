@@ -15,6 +15,7 @@ from torchperiscope.localization import (
     SearchStage,
     _first_equal,
     _local_maxima,
+    emitter_scores,
     localization_score,
     localize,
     refine,
@@ -169,6 +170,41 @@ def _lit_room_photo(g, scene: str) -> torch.Tensor:
         sbr=1.0,
         generator=torch.Generator().manual_seed(0),
     ).photo
+
+
+def test_emitter_scores_pick_the_profile_the_photo_was_rendered_with():
+    """``emitter_scores``: the shapes scene rendered with 4 x 4 sources per pixel of a 40^2 truth
+    as an LCD (cos^1 x cos^12) and as a Lambertian surface (one photo each, batched, 45 dB, a
+    63^2 wall binned from 126^2), scored at the true pose on a 16^2 model: each photo's own
+    profile wins, by thousands of log units over the nearest other (measured: 1.2e4 and 1.7e4)."""
+    g = d11((16, 16), (63, 63))
+    photos = [
+        simulate_photo(
+            builtin_scene("shapes", (40, 40))[None],
+            g,
+            card(0.05),
+            pose(*TRUTH),
+            photo_resolution=(126, 126),
+            quadrature=4,
+            emitter=e,
+            snr_db=45,
+            generator=torch.Generator().manual_seed(0),
+        ).photo
+        for e in ((1.0, 12.0), (0.0, 0.0))
+    ]
+    emitters = [[0, 0], [1, 6], [1, 12], [1, 18]]
+    s = emitter_scores(
+        torch.cat(photos), g, card(0.05), pose(*TRUTH).expand(2, 3), emitters, method="profile"
+    )
+    assert s.shape == (2, 4) and s.argmax(1).tolist() == [2, 0], s
+    top2 = s.topk(2, dim=1).values
+    assert bool((top2[:, 0] - top2[:, 1] > 3000).all()), s
+    with pytest.raises(PeriscopeError, match="emitters"):
+        emitter_scores(photos[0], g, card(0.05), pose(*TRUTH), [[1, -2]])
+    with pytest.raises(PeriscopeError, match="as emitters"):
+        emitter_scores(photos[0], g, card(0.05), pose(*TRUTH), emitters, emitter=(1, 12))
+    with pytest.raises(PeriscopeError, match=r"pose: expected shape \(1, P\)"):
+        emitter_scores(photos[0], g, card(0.05), pose(*TRUTH).expand(2, 3), emitters)
 
 
 def test_shift_neighbours_tell_a_scene_lit_to_its_edges_from_a_dark_one():

@@ -46,7 +46,8 @@ def test_run_writes_the_result_contract(tmp_path):
     m = on_disk["metrics"]
     assert m["occluder_error_m"] == 0.0 and np.isfinite(m["psnr"]) and -1 <= m["ssim"] <= 1
     assert m["si_psnr"] >= m["psnr"] - 1e-9
-    assert set(on_disk["timings"]) == {"photo", "localize", "reconstruct", "refine", "evaluate", "report"}
+    stages = {"photo", "emitter", "localize", "reconstruct", "refine", "evaluate", "report"}
+    assert set(on_disk["timings"]) == stages and "emitter_fit" not in on_disk  # no localize.emitter_fit
     assert (tmp_path / "r" / "scene.png").exists() and list((tmp_path / "r" / "figures").glob("*.png"))
 
 
@@ -600,6 +601,38 @@ def test_a_wall_gain_the_photo_does_not_resolve_is_not_divided_out(tmp_path):
             r < analysis.RESOLVED_RANGE * e for r, e in zip(gain["range"], gain["range_se"], strict=True)
         )
     assert res["metrics"]["psnr"] > 8.0, res["metrics"]  # measured 10.6 dB (-20.6 dB divided out)
+
+
+def test_the_emitter_profile_that_explains_the_photo_best_is_the_runs(tmp_path):
+    """``localize.emitter_fit``: the photo of an LCD-like scene (cos^1 x cos^12), configured as
+    Lambertian, at the known pose: the listed profile cos^1 x cos^12 scores far above the
+    configured one (7.5e3 log units), so the run models the scene with it (warned), and the check
+    at the pose agrees. With a search, each profile is searched and the localize stage takes the
+    chosen one's search."""
+    extra = ["occluder.search=null", "simulate.emitter=[1, 12]", f"output.dir={tmp_path / 'r'}"]
+    extra += ["localize.emitter_fit=[[1, 6], [1, 12], [1, 18]]"]
+    cfg = load_config(CONFIGS / "paper_synthetic.yaml", [*SMALL_SEARCH, *extra])
+    with pytest.warns(UserWarning, match=r"model.emitter: the profile cos\^1 x cos\^12 .* at the known pose"):
+        res = pipeline.run(cfg, tmp_path / "r")
+    fit = res["emitter_fit"]
+    assert fit["emitters"] == [[1.0, 6.0], [1.0, 12.0], [1.0, 18.0], [0.0, 0.0]]  # the configured one added
+    assert fit["emitter"] == [1.0, 12.0] and fit["configured"] == [0.0, 0.0]
+    assert max(fit["scores"]) - fit["scores"][3] > 5000 and "positions" not in fit
+    assert fit["at_estimate"]["best"] == [1.0, 12.0] and fit["at_estimate"]["lead"] == 0.0
+    assert (tmp_path / "r" / "figures" / "report-figure_emitter_fit.png").stat().st_size > 1000
+    # searched: one search per profile, the chosen one's is the localize stage's
+    extra = ["simulate.emitter=[1, 12]", "localize.emitter_fit=[[1, 12]]", "refine.enabled=false"]
+    cfg = load_config(
+        CONFIGS / "paper_synthetic.yaml", [*SMALL_SEARCH, *extra, f"output.dir={tmp_path / 's'}"]
+    )
+    res = pipeline.run(cfg, tmp_path / "s")
+    fit = res["emitter_fit"]
+    assert len(fit["positions"]) == 2 and fit["emitter"] == fit["emitters"][int(np.argmax(fit["scores"]))]
+    assert res["localization"]["position"] == fit["positions"][fit["emitters"].index(fit["emitter"])]
+    # a simulated photo keeps the profile it was rendered with
+    plain = load_config(CONFIGS / "paper_synthetic.yaml")
+    again = pipeline.with_emitter(plain, [1, 12])
+    assert again.model.emitter == (1.0, 12.0) and again.simulate.emitter == plain.model.emitter
 
 
 def test_a_constant_photo_finishes_without_a_pose_bound(tmp_path):

@@ -467,7 +467,12 @@ class LocalizeConfig(_Section):
     centimetres, at the price of a coarser estimate when the photometry is right
     (experiments/mismatch.py; needs ``method`` evidence or profile). ``gain_fallback`` (a degree,
     with ``gain`` null): trust the photometry, and when the run's gain test rejects it at the
-    estimate with a gain of more than 3 %, run again with that gain (:func:`torchperiscope.pipeline.run`)."""
+    estimate with a gain of more than 3 %, run again with that gain (:func:`torchperiscope.pipeline.run`).
+    ``emitter_fit``: null, or the emitter profiles ``[horizontal, vertical]`` (cos exponents, as
+    ``model.emitter``) to choose from, for a monitor whose angular profile is unknown: the search
+    runs once per profile (and ``model.emitter``), and the run models the scene with the profile
+    whose search scores best (with a known pose: scored there); needs ``method`` evidence or
+    profile."""
 
     grid: tuple[int, int, int] = _value((7, 7, 7), _tuple(_integer(1), 3, "[nx, ny, nz] (positive integers)"))
     widths: tuple[float, ...] = _value(SEARCH_WIDTHS, _tuple(_positive, None, "a non-empty list of widths"))
@@ -482,6 +487,10 @@ class LocalizeConfig(_Section):
     rank: int = _value(10, _integer(1))
     gain: int | None = _value(None, _optional(_integer(1)))
     gain_fallback: int | None = _value(None, _optional(_integer(1)))
+    emitter_fit: tuple[tuple[float, float], ...] | None = _value(
+        None,
+        _optional(_tuple(_tuple(_nonneg, 2, "[horizontal, vertical] exponents"), None, "a list of emitters")),
+    )
 
     def _validate(self, name: str) -> None:
         n = len(self.widths)
@@ -604,6 +613,12 @@ class Config(_Section):
                         f"{key}.method: projection has no scene fit to carry localize.gain; use "
                         "evidence or profile"
                     )
+        last = self.refine.method or self.localize.method
+        if self.localize.emitter_fit is not None and last == "projection":
+            raise PeriscopeError(
+                "localize.emitter_fit: the profiles are compared by their log-likelihood, which the "
+                "projection score is not; use evidence or profile (refine.method, localize.method)"
+            )
 
         lo_y, hi_y = self._occluder_depths()
 

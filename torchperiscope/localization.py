@@ -155,6 +155,7 @@ __all__ = [
     "localize",
     "refinement_objective",
     "shift_neighbours",
+    "emitter_scores",
     "RefinementResult",
     "refine",
     "OccluderLocalizer",
@@ -1450,6 +1451,37 @@ def refinement_objective(
     :func:`localization_score` (``visibility`` is forced to ``"soft"``)."""
     kwargs = {**kwargs, "visibility": "soft"}
     return -localization_score(photo, geometry, occluder, pose[:, None], **kwargs).score[:, 0]
+
+
+def emitter_scores(
+    photo: torch.Tensor,
+    geometry: Geometry,
+    occluder: Occluder,
+    pose: torch.Tensor,
+    emitters,
+    **kwargs,
+) -> torch.Tensor:
+    """Scores (B, K) of each photo (B, C, H, W) at its pose (B, 3 | 6) under each of ``emitters``
+    (K pairs ``[horizontal, vertical]`` of cos exponents, as ``Transport``'s ``emitter``), with
+    :func:`localization_score`'s other options ``kwargs`` (no ``emitter``). The scene's angular
+    emission shapes the falloff across the wall, so the photo tells profiles apart by thousands
+    of log units where the pose is within centimetres (a simulated D11 photo, cos^1 x cos^12:
+    12 beats 18 by 24000 at the truth, by 1100 at the estimate a cos^18 model gave, 157 mm off)."""
+    if "emitter" in kwargs:
+        raise PeriscopeError("emitter_scores: give the profiles as emitters, not emitter")
+    check_shape(photo, ["B", "C", "H", "W"], "photo")
+    pose = torch.as_tensor(pose, dtype=torch.float64, device=photo.device)
+    check_shape(pose, [photo.shape[0], "P"], "pose")
+    pairs = [tuple(float(v) for v in e) for e in emitters]
+    if not pairs or any(len(e) != 2 or min(e) < 0 or not all(map(math.isfinite, e)) for e in pairs):
+        raise PeriscopeError(
+            f"emitters: expected one or more [horizontal, vertical] exponents >= 0, got {emitters!r}"
+        )
+    cols = [
+        localization_score(photo, geometry, occluder, pose[:, None], emitter=e, **kwargs).score[:, 0]
+        for e in pairs
+    ]
+    return torch.stack(cols, 1)
 
 
 def shift_neighbours(

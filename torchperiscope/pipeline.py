@@ -27,6 +27,7 @@ import hashlib
 import math
 import shutil
 import statistics
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -370,6 +371,97 @@ def simulate_from_config(cfg: Config):
     return sim, gt, truth
 
 
+def _stage_emitter(ctx) -> dict:
+    """``localize.emitter_fit``: the scene's emitter profile, chosen among the listed ones and
+    ``model.emitter`` by the photo ({} without the option). With a search the search runs once per
+    profile, and the profile whose search ends with the best score is the run's: a joint search
+    over pose and profile, since a profile's signature in the photo is coupled to the pose's (at
+    the estimate that a Lambertian model gave Table 1's LCD photo, 128 mm off, cos^1 x cos^25
+    scored 883 log units above the true cos^1 x cos^18). With a known pose each profile is scored
+    there (:func:`~torchperiscope.localization.emitter_scores`, on the search's last model). The
+    later stages model the scene with the chosen profile (and the localize stage takes its search)."""
+    cfg: Config = ctx["cfg"]
+    if cfg.localize.emitter_fit is None:
+        return {}
+    from .localization import localize
+
+    own = list(cfg.model.emitter)
+    emitters = [list(e) for e in cfg.localize.emitter_fit]
+    emitters += [] if own in emitters else [own]
+    photo, valid = ctx["photo"]["photo"][None].double(), ctx["photo"]["valid"][None]
+    t0, out = time.perf_counter(), {}
+    if cfg.occluder.search is None:
+        scores = _emitter_scores_at(cfg, photo, valid, cfg.occluder.position, emitters, refined=False)
+    else:
+        scores, searches = [], []
+        for e in emitters:
+            c = with_emitter(cfg, e)
+            res = localize(
+                photo,
+                build_geometry(c),
+                build_occluder(c),
+                search_box(c),
+                valid=valid,
+                verbose=progress_enabled(),
+                **localize_options(c),
+            )
+            scores.append(float(res.score[0]))
+            searches.append(_search_summary(res))
+            if progress_enabled():
+                print(
+                    f"emitter cos^{e[0]:g} x cos^{e[1]:g}: search score {scores[-1]:.1f}, estimate "
+                    f"{' '.join(f'{v:.4f}' for v in res.position[0, :3].tolist())} m",
+                    file=sys.stderr,
+                    flush=True,
+                )
+    k = max(range(len(emitters)), key=scores.__getitem__)
+    if cfg.occluder.search is not None:  # the chosen search, its tensor on its own (stage values)
+        out["search"] = {key: v for key, v in searches[k].items() if key != "score_map"}
+        out["search_score_map"] = searches[k]["score_map"]
+        out["positions"] = [r["position"] for r in searches]
+    if emitters[k] != own:
+        warnings.warn(
+            f"model.emitter: the profile cos^{emitters[k][0]:g} x cos^{emitters[k][1]:g} (horizontal x "
+            f"vertical) explains the photo {scores[k] - scores[emitters.index(own)]:.0f} log units better "
+            f"than the configured cos^{own[0]:g} x cos^{own[1]:g} (localize.emitter_fit"
+            f"{', each searched' if cfg.occluder.search is not None else ', at the known pose'}); the "
+            "run models the scene with it",
+            UserWarning,
+            stacklevel=2,
+        )
+    return {
+        "emitter": emitters[k],
+        "emitters": emitters,
+        "scores": scores,
+        "configured": own,
+        "seconds": time.perf_counter() - t0,
+        **out,
+    }
+
+
+def _emitter_scores_at(cfg: Config, photo, valid, position, emitters, refined: bool) -> list[float]:
+    """Each of ``emitters``' score of the photo (1, C, H, W) at ``position`` on the last model of
+    the search (or of the refinement, ``refined``), with the run's score options
+    (:func:`~torchperiscope.localization.emitter_scores`)."""
+    from .localization import emitter_scores
+
+    scene_res, wall_res, width, background, method = _last_model(cfg, refined)
+    return emitter_scores(
+        photo,
+        build_geometry(cfg, scene=scene_res, wall=wall_res),
+        build_occluder(cfg),
+        pose_tensor(cfg, position),
+        emitters,
+        valid=valid,
+        method=method,
+        background=background,
+        gain=cfg.localize.gain,
+        quadrature=cfg.localize.quadrature,
+        visibility="soft",
+        width=width,
+    )[0].tolist()
+
+
 def _stage_localize(ctx) -> dict:
     cfg: Config = ctx["cfg"]
     if cfg.occluder.search is None:
@@ -377,15 +469,29 @@ def _stage_localize(ctx) -> dict:
         return {"position": position, "localized": False, **_drift_at(ctx, position)}
     from .localization import localize
 
-    res = localize(
-        ctx["photo"]["photo"][None].double(),
-        build_geometry(cfg),
-        build_occluder(cfg),
-        search_box(cfg),
-        valid=ctx["photo"]["valid"][None],
-        verbose=progress_enabled(),
-        **localize_options(cfg),
-    )
+    fit = ctx.get("emitter") or {}
+    if "search" in fit:  # the emitter stage searched with this profile
+        out = {**fit["search"], "score_map": fit["search_score_map"]}
+    else:
+        out = _search_summary(
+            localize(
+                ctx["photo"]["photo"][None].double(),
+                build_geometry(cfg),
+                build_occluder(cfg),
+                search_box(cfg),
+                valid=ctx["photo"]["valid"][None],
+                verbose=progress_enabled(),
+                **localize_options(cfg),
+            )
+        )
+    if not cfg.refine.enabled:  # no refinement to profile the drift out: it is scored at the estimate
+        out.update(_drift_at(ctx, out["position"]))
+    return out
+
+
+def _search_summary(res) -> dict:
+    """The localize stage's values from a :class:`~torchperiscope.localization.LocalizationResult`
+    of one photo."""
     out = {
         "position": [float(v) for v in res.position[0]],
         "localized": True,
@@ -399,8 +505,6 @@ def _stage_localize(ctx) -> dict:
     if res.candidates is not None:  # localize.beam: every followed candidate's end and score
         out["candidates"] = res.candidates[0].tolist()
         out["candidate_scores"] = res.candidate_scores[0].tolist()
-    if not cfg.refine.enabled:  # no refinement to profile the drift out: it is scored at the estimate
-        out.update(_drift_at(ctx, out["position"]))
     return out
 
 
@@ -697,6 +801,8 @@ def _stage_evaluate(ctx) -> dict:
         out["baseline_least_squares"], out["baseline_tikhonov"] = ls[0].float(), tk[0].float()
     if cfg.analysis.pose_crb and cfg.occluder.search is not None:
         out["pose_crb"] = _pose_uncertainty(ctx, position)
+    if cfg.localize.emitter_fit is not None:
+        out["emitter_check"] = _emitter_check(ctx, position)
     if cfg.analysis.crb:
         from .analysis import crb_map
 
@@ -711,6 +817,29 @@ def _stage_evaluate(ctx) -> dict:
         out["crb_occluded"], out["crb_unoccluded"] = cm.occluded[0].float(), cm.unoccluded[0].float()
         out["crb_summary"] = json_ready(cm.summary()[0], default=str)
     return out
+
+
+def _emitter_check(ctx, position) -> dict:
+    """The emitter stage's profiles scored again at the run's estimate (or the known pose) on its
+    last stage's model (:func:`~torchperiscope.localization.emitter_scores`): their scores, the
+    best, and its lead over the run's profile (0 where the run's is the best; warned beyond
+    ``EMITTER_WARNING`` log units)."""
+    cfg: Config = ctx["cfg"]
+    emitters, own = ctx["emitter"]["emitters"], list(cfg.model.emitter)
+    t0 = time.perf_counter()
+    photo, valid = _photo(ctx)[None].double(), ctx["photo"]["valid"][None]
+    scores = _emitter_scores_at(cfg, photo, valid, position, emitters, refined=ctx["refine"]["refined"])
+    k = max(range(len(emitters)), key=scores.__getitem__)
+    lead = scores[k] - scores[emitters.index(own)]
+    if lead > EMITTER_WARNING:
+        warnings.warn(
+            f"model.emitter: at the estimate the profile cos^{emitters[k][0]:g} x cos^{emitters[k][1]:g} "
+            f"scores {lead:.0f} log units above the run's cos^{own[0]:g} x cos^{own[1]:g}, which the "
+            "searches preferred: the profile and the pose are not both right",
+            UserWarning,
+            stacklevel=3,
+        )
+    return {"scores": scores, "best": emitters[k], "lead": lead, "seconds": time.perf_counter() - t0}
 
 
 POSE_CRB_WARNING_M = 0.005  # warn when the photo bounds a translation component less tightly
@@ -870,8 +999,9 @@ def _pose_uncertainty(ctx, position) -> dict:
                 f"{test.p_value:.1g}, a gain varying by {span:.1f} %): lens vignetting or an uneven "
                 "wall that the model reads as occluder position (divide the camera's flat field out, "
                 "photo.flat, or fit the gain, localize.gain: 2), room light that the model lacks "
-                "(subtract an ambient frame, photo.ambient), or an estimate off the truth, which "
-                "leaves such a residual too"
+                "(subtract an ambient frame, photo.ambient), a scene that emits with another "
+                "angular profile than model.emitter (a monitor; localize.emitter_fit lists profiles "
+                "to try), or an estimate off the truth, which leaves such a residual too"
             )
             _warn(out, "photometry_warning", message)
     if float(chi2.max()) > FIT_CHI2_WARNING:
@@ -977,6 +1107,11 @@ def _stage_report(ctx) -> dict:
         figs["score_map"] = plotting.figure_score_map(
             sm, ext, truth=tp[:2] if tp else None, estimate=ctx["localize"]["position"][:2]
         )
+    if "emitter_check" in ev:
+        fit = ctx["emitter"]
+        figs["emitter_fit"] = plotting.figure_emitter_scan(
+            fit["emitters"], ev["emitter_check"]["scores"], fit["emitter"]
+        )
     if "crb_occluded" in ev:
         g = build_geometry(cfg, scene=cfg.analysis.crb_resolution)
         figs["crb"] = plotting.figure_crb(
@@ -998,10 +1133,21 @@ def _summary(ctx) -> dict:
         "metrics": ev.get("metrics", {}),
         "photo": ctx["photo"]["meta"],
         "pose_crb": ev.get("pose_crb"),
+        **_emitter_summary(ctx),
         "localization": {k: v for k, v in ctx["localize"].items() if k not in ("score_map", "score_axes")},
         "refinement": {k: v for k, v in ctx["refine"].items() if k in _REFINEMENT_KEYS},
         "report": str(ctx["run"].root),
     }
+
+
+def _emitter_summary(ctx) -> dict:
+    """result.json's ``emitter_fit``: the emitter stage's choice and its scores, and the check at
+    the estimate (``at_estimate``); {} without ``localize.emitter_fit``."""
+    fit = ctx.get("emitter") or {}
+    if not fit:
+        return {}
+    keep = {k: v for k, v in fit.items() if k not in ("search", "search_score_map")}
+    return {"emitter_fit": {**keep, "at_estimate": ctx["evaluate"].get("emitter_check")}}
 
 
 _REFINEMENT_KEYS = (  # what result.json keeps of the refinement stage
@@ -1019,6 +1165,7 @@ _REFINEMENT_KEYS = (  # what result.json keeps of the refinement stage
 # -------------------------------------------------------------------------------------- entry points
 _STAGES = [
     ("photo", _stage_photo, ("scene", "wall", "occluder", "photo", "model.emitter", "simulate")),
+    ("emitter", _stage_emitter, ("scene", "wall", "occluder", "photo", "model", "localize")),
     ("localize", _stage_localize, ("scene", "wall", "occluder", "photo", "model", "localize")),
     ("reconstruct", _stage_reconstruct, ("scene", "model", "solver")),
     ("refine", _stage_refine, ("model", "refine", "solver")),
@@ -1026,6 +1173,11 @@ _STAGES = [
     ("report", _stage_report, None),
 ]
 
+
+# localize.emitter_fit: warn when, at the run's estimate, another listed emitter profile beats the
+# run's by more than this many log units (as SHIFT_DEFICIT_WARNING: noise and a model error as large
+# make such a lead a chance of 1e-3; profiles differ by thousands, README *Fitting the emitter profile*)
+EMITTER_WARNING = SHIFT_DEFICIT_WARNING
 
 # the gain mode's refinement step (experiments/mismatch.py): without the falloff's information its
 # coarse models are biased in depth, so a start may move farther per width
@@ -1049,14 +1201,27 @@ def _run_stages(cfg: Config, out_dir: Path) -> dict:
     from .runner import Runner, Stage
 
     def wrap(fn):
-        def stage(ctx):
-            ctx["cfg"] = cfg
+        def stage(ctx):  # after the emitter stage, the model has the profile it chose
+            chosen = (ctx.get("emitter") or {}).get("emitter")
+            ctx["cfg"] = cfg if chosen is None else with_emitter(cfg, chosen)
             return fn(ctx)
 
         return stage
 
     stages = [Stage(name, wrap(fn), deps) for name, fn, deps in _STAGES]
     return Runner(Path(out_dir), stages, cfg.to_dict(), summarize=_summary, code=_source_hash()).run()
+
+
+def with_emitter(cfg: Config, emitter) -> Config:
+    """``cfg`` with the scene's emitter profile ``model.emitter`` = ``emitter``; a simulated photo
+    keeps the profile it was rendered with (``simulate.emitter``)."""
+    from dataclasses import replace
+
+    sim = cfg.simulate
+    if sim is not None and sim.emitter is None:
+        sim = replace(sim, emitter=cfg.model.emitter)
+    e = tuple(float(v) for v in emitter)
+    return replace(cfg, model=replace(cfg.model, emitter=e), simulate=sim)
 
 
 def run(cfg: Config, out_dir: Path) -> dict:

@@ -142,6 +142,33 @@ def figure_score_map(score: np.ndarray, extent, truth=None, estimate=None, label
     return fig
 
 
+def figure_emitter_scan(emitters, scores, chosen):
+    """``localize.emitter_fit``'s check: each emitter profile's score at the estimate above the
+    lowest (log units); the best's bar green, the profile the run chose (``chosen``) in orange, bar
+    and label (one profile can be both: a green bar)."""
+    plt = _plt()
+    lead = np.asarray(scores, dtype=float)
+    lead = lead - lead.min()
+    best = int(lead.argmax())
+    colours = [
+        "tab:green" if i == best else "tab:orange" if list(e) == list(chosen) else "tab:blue"
+        for i, e in enumerate(emitters)
+    ]
+    fig, ax = plt.subplots(figsize=(max(4.5, 0.55 * len(lead) + 2.0), 3.6))
+    ax.bar(range(len(lead)), lead, color=colours)
+    ax.set_xticks(range(len(lead)), [f"{e[0]:g} x {e[1]:g}" for e in emitters], rotation=45, ha="right")
+    for tick, e in zip(ax.get_xticklabels(), emitters, strict=True):  # the run's, also where its bar is 0
+        if list(e) == list(chosen):
+            tick.set(color="tab:orange", fontweight="bold")
+    ax.set(xlabel="cos exponents, horizontal x vertical", ylabel="score - lowest (log units)")
+    ax.set_title("emitter profiles at the estimate", fontsize=10)
+    handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in ("tab:green", "tab:orange")]
+    ax.legend(handles, ["best here", "the run's"], loc="upper left", fontsize=8)
+    ax.grid(True, axis="y", alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
 def figure_crb(maps: dict, geometry, cfov_polygon=None):
     """log10 CRB maps ``{title: (h, w)}`` on a shared colour scale, CFOV boundary dashed red."""
     from .analysis import plot_cfov, scene_extent
