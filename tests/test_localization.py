@@ -199,8 +199,9 @@ def test_emitter_scores_pick_the_profile_the_photo_was_rendered_with():
     assert s.shape == (2, 4) and s.argmax(1).tolist() == [2, 0], s
     top2 = s.topk(2, dim=1).values
     assert bool((top2[:, 0] - top2[:, 1] > 3000).all()), s
-    with pytest.raises(PeriscopeError, match="emitters"):
-        emitter_scores(photos[0], g, card(0.05), pose(*TRUTH), [[1, -2]])
+    for bad in ([[1, -2]], [[1, "x"]], [1, 12], [], [[1, 2, 3]]):
+        with pytest.raises(PeriscopeError, match="emitters: expected"):
+            emitter_scores(photos[0], g, card(0.05), pose(*TRUTH), bad)
     with pytest.raises(PeriscopeError, match="as emitters"):
         emitter_scores(photos[0], g, card(0.05), pose(*TRUTH), emitters, emitter=(1, 12))
     with pytest.raises(PeriscopeError, match=r"pose: expected shape \(1, P\)"):

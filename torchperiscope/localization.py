@@ -1472,11 +1472,15 @@ def emitter_scores(
     check_shape(photo, ["B", "C", "H", "W"], "photo")
     pose = torch.as_tensor(pose, dtype=torch.float64, device=photo.device)
     check_shape(pose, [photo.shape[0], "P"], "pose")
-    pairs = [tuple(float(v) for v in e) for e in emitters]
+    bad = PeriscopeError(
+        f"emitters: expected one or more [horizontal, vertical] exponents >= 0, got {emitters!r}"
+    )
+    try:
+        pairs = [tuple(float(v) for v in e) for e in emitters]
+    except (TypeError, ValueError):
+        raise bad from None
     if not pairs or any(len(e) != 2 or min(e) < 0 or not all(map(math.isfinite, e)) for e in pairs):
-        raise PeriscopeError(
-            f"emitters: expected one or more [horizontal, vertical] exponents >= 0, got {emitters!r}"
-        )
+        raise bad
     cols = [
         localization_score(photo, geometry, occluder, pose[:, None], emitter=e, **kwargs).score[:, 0]
         for e in pairs
