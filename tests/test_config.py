@@ -150,6 +150,13 @@ def test_defaults_and_plain_dict():
             "localize.emitter_fit: the profiles are compared by their log-likelihood",
         ),
         (
+            {
+                "localize": {"emitter_fit": [[1, 18]], "method": "projection"},
+                "refine": {"method": "evidence"},
+            },
+            "localize.emitter_fit: the profiles are compared by their log-likelihood",
+        ),
+        (
             {"localize": {"emitter_fit": [[1, -2]]}},
             "localize.emitter_fit[0][1]: expected a finite number >= 0",
         ),

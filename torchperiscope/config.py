@@ -613,8 +613,8 @@ class Config(_Section):
                         f"{key}.method: projection has no scene fit to carry localize.gain; use "
                         "evidence or profile"
                     )
-        last = self.refine.method or self.localize.method
-        if self.localize.emitter_fit is not None and last == "projection":
+        methods = (self.localize.method, self.refine.method or self.localize.method)  # searches, check
+        if self.localize.emitter_fit is not None and "projection" in methods:
             raise PeriscopeError(
                 "localize.emitter_fit: the profiles are compared by their log-likelihood, which the "
                 "projection score is not; use evidence or profile (refine.method, localize.method)"

@@ -595,8 +595,8 @@ def _wall_gain(cfg: Config, photo, valid, position, refined: bool):
     noise estimated from the photo), so the photo divided by it is the model without it. A
     channel whose gain the photo does not resolve (:meth:`~torchperiscope.analysis.GainTest.resolved`)
     keeps gain 1 and is warned: where a free background of high degree spans most of the gain's
-    columns the fit follows the noise (a lit room's degree-6 background: gains of -1.8 to 3.2 on
-    the test photo, and divided out they made the scene a thousand times too bright)."""
+    columns the fit follows the noise (``configs/ambient.yaml`` with 8 % vignetting and ``gain: 2``:
+    gains of -1.1 to 1.7, and divided out they made the scene 38 times too bright, -32.85 dB)."""
     degree = cfg.localize.gain
     if degree is None:
         return None, {}
