@@ -255,8 +255,33 @@ def test_refine_hops_to_a_better_lattice_neighbour():
     assert stay.hops.tolist() == [0] and hop.hops.tolist() >= [1]
     assert _err_mm(stay.position) > 8.0 and _err_mm(hop.position) < 4.0
     assert float(hop.end_scores.max()) > float(stay.end_scores.max())
+    # the trajectory goes on with the hop's run and ends where the kept end is
+    steps = hop.history["position"][:, 0]
+    assert len(steps) > len(stay.history["position"])
+    assert float((steps[-1] - hop.position[0, :3]).abs().max()) < 1e-4
+    # the final end's neighbours: none scores higher; without hops, none were scored
+    assert hop.neighbour_offsets.shape == (1, 8, 3) and hop.neighbour_deficit.shape == (1, 8)
+    assert float(hop.neighbour_deficit.min()) >= 0.0
+    assert stay.neighbour_deficit is None and bool(stay.ambiguity.isnan().all())
     with pytest.raises(PeriscopeError, match="hops"):
         refine(y, g, card(0.05), start, hops=-1, **kw)
+
+
+def test_a_tied_lattice_neighbour_counts_as_ambiguity(photo, monkeypatch):
+    """A neighbour of the final end within 3 log units (none higher, so no hop) is a tie as a
+    tied end is: ``ambiguity`` is its distance, and refine warns."""
+    import torchperiscope.localization as loc
+
+    g, y = photo
+    offsets = torch.zeros(1, 8, 3, dtype=torch.float64)
+    offsets[0, :, 0] = 0.0114 * torch.arange(1, 9)
+    deficit = torch.tensor([[2.0, *[50.0] * 7]], dtype=torch.float64)
+    monkeypatch.setattr(loc, "shift_neighbours", lambda *a, **k: (offsets, deficit))
+    kw = dict(model_scene=(16, 16), model_wall=(32, 32), widths=(0.5,), iterations=2, hops=1)
+    with pytest.warns(UserWarning, match=r"the end and its lattice neighbour .* 11.4 mm apart"):
+        res = refine(y, g, card(0.05), pose(*TRUTH), **kw)
+    assert res.hops.tolist() == [0] and abs(float(res.ambiguity[0]) - 0.0114) < 1e-9
+    torch.testing.assert_close(res.neighbour_deficit, deficit)
 
 
 def test_refine_recovers_a_perturbed_pose(photo):

@@ -670,6 +670,19 @@ def test_pose_crb_warns_when_a_free_background_takes_the_pose(tmp_path):
     assert min(crb["shift_neighbours"]["deficit"]) < pipeline.SHIFT_DEFICIT_WARNING
 
 
+def test_the_pose_check_takes_the_neighbours_the_refinement_scored(monkeypatch):
+    """With ``refine.hops`` the refinement scored the estimate's lattice neighbours on the pose
+    check's model and photo already (``refinement.neighbours``): the check warns from those."""
+    import torchperiscope.localization as loc
+
+    monkeypatch.setattr(loc, "shift_neighbours", lambda *a, **k: pytest.fail("scored again"))
+    near = {"offsets_m": [[0.0114 * i, 0.0, 0.0] for i in range(1, 9)], "deficit": [5.0, -1.5, *[100.0] * 6]}
+    out, std, score = {}, torch.tensor([0.078, 0.0004, 0.046]), dict(background=6, gain=None)
+    with pytest.warns(UserWarning, match=r"\+22.8 / \+0.0 mm away in x / z.* 1.5 log units higher"):
+        pipeline._placement(out, std, None, None, None, None, score, None, near)
+    assert out["shift_neighbours"] is near and "std_placed_m" not in out
+
+
 def test_a_scene_lit_to_its_edges_fixes_its_placement(tmp_path):
     """SBR 1 with a degree-6 background, the rings scene, lit up to its rectangle's edges, on a
     126^2 photo and a 63^2 model wall (a 32^2 one holds too little of the edges' information), a

@@ -1560,17 +1560,22 @@ class RefinementResult:
         starts: (B, S, 3) the starts (the estimate first), ``ends`` (B, S, 3) where they ended,
             ``end_scores`` (B, S) their scores on the last width's model (higher is better) and
             ``chosen`` (B,) the index kept.
-        ambiguity: (B,) metres from the kept end to the farthest end scoring within
-            ``_TIE`` = 3 log units of it (0: none; NaN with a single start or ``"projection"``,
-            whose scores are not log-likelihoods). Above 2 mm, :func:`refine` warns: typically
-            neighbouring points of the scene grid's pose lattice that the photo cannot tell apart.
+        ambiguity: (B,) metres from the kept end to the farthest end, or with ``hops`` lattice
+            neighbour, scoring within ``_TIE`` = 3 log units of it (0: none; NaN with a single
+            start and no hops, or ``"projection"``, whose scores are not log-likelihoods). Above
+            2 mm, :func:`refine` warns: typically neighbouring points of the scene grid's pose
+            lattice that the photo cannot tell apart.
         contrast: (B,) the kept end's score contrast on the last width's model over the same model
             without an occluder (as :class:`LocalizationResult`'s); below 10 (1.02 for
             ``"projection"``) :func:`refine` warns that the photo shows no usable shadow there.
         drift: (B, C) with a drift ``frame``: its estimate at the kept end (the photo's ambient
             light ``1 + drift`` times the frame's).
         hops: (B,) how many times the kept end moved to a better lattice neighbour (``hops`` of
-            :func:`refine`; its ``ends`` entry is then the hop's end, ``history`` still the start's).
+            :func:`refine`; its ``ends`` entry is then the hop's end, and ``history`` goes on with
+            the hops' runs of the last width).
+        neighbour_offsets, neighbour_deficit: with ``hops``, :func:`shift_neighbours` at the kept
+            end on the last width's model: (B, 8, 3) m and (B, 8) log units (negative: the
+            neighbour scores higher); None without.
     """
 
     position: torch.Tensor
@@ -1584,6 +1589,8 @@ class RefinementResult:
     contrast: torch.Tensor | None = None
     drift: torch.Tensor | None = None
     hops: torch.Tensor | None = None
+    neighbour_offsets: torch.Tensor | None = None
+    neighbour_deficit: torch.Tensor | None = None
 
 
 _TIE = 3.0  # log-likelihood units within which two refinement ends count as tied
@@ -1743,6 +1750,8 @@ def refine(
     width runs again from it and its end replaces the kept one if it scores higher still
     (``RefinementResult.hops``): a start on one point of the scene grid's pose lattice does not
     leave it by itself (a lit room, the scene dark at its edges: experiments/ambient_localization.py).
+    The neighbours of the final end are scored too (``RefinementResult.neighbour_deficit``), and
+    one within 3 log units of it counts in ``ambiguity`` as a tied end does.
     ``verbose``: progress lines on stderr, per width and start and per photo.
     """
     _check_occluder(occluder)
@@ -1790,6 +1799,7 @@ def refine(
     t_all = time.perf_counter()
     starts = pose[:, None, :3] + offsets
     ends, end_scores, chosen, runs, ambiguity, contrast, drift, hopped = [], [], [], [], [], [], [], []
+    neighbours = []  # with hops: (offsets (8, 3), deficit (8,)) at each photo's kept end
     for i in range(B):
         y_i = photo[i : i + 1]
         v_i = _rows(valid, slice(i, i + 1), B)
@@ -1819,24 +1829,29 @@ def refine(
 
         res = last_scores(e)
         timings["select"] = timings.get("select", 0.0) + time.perf_counter() - t0
-        hop = 0
-        while hop < hops:  # a lattice neighbour of the kept end that scores higher: run from it
+        hop, near, extra = 0, None, {key: [] for key in got[0][1]}
+        while hops:  # the kept end's lattice neighbours; a better one: the last width again from it
             t0 = time.perf_counter()
             k = int(res.score[0].argmax())
             here = torch.cat([e[k], rest[0]])[None]
             with torch.no_grad():
                 off, deficit = shift_neighbours(y_i, g_last, occluder, here, valid=v_i, width=wd, **kw)
+            near = (off[0], deficit[0])  # at the kept end, as it stands
             j = int(deficit[0].argmin())
             timings["hops"] = timings.get("hops", 0.0) + time.perf_counter() - t0
-            if not float(deficit[0, j]) < 0:
+            if hop == hops or not float(deficit[0, j]) < 0:
                 break
             start, last = (e[k] + off[0, j])[None], schedule[-1:]
-            end = _lbfgs_schedule(y_i, v_i, occluder, start, rest, last, tol, radius, kw, timings, verbose)[0]
+            end, run = _lbfgs_schedule(
+                y_i, v_i, occluder, start, rest, last, tol, radius, kw, timings, verbose
+            )
             trial = torch.cat([e[:k], end, e[k + 1 :]])
             new = last_scores(trial)  # every end, the hop's in the kept one's place: scored once
             if not float(new.score[0, k]) > float(res.score[0, k]):
                 break
             e, res, hop = trial, new, hop + 1
+            for key, v in run.items():
+                extra[key] += v
         hopped.append(hop)
         sc = res.score[0]
         contrast.append(_contrast(res, method)[0])
@@ -1844,17 +1859,23 @@ def refine(
         k = int(sc.argmax())
         if res.drift is not None:
             drift.append(res.drift[0, k])
-        dist = (e - e[k]).norm(dim=1)
-        tied = sc >= sc[k] - _TIE  # all False with NaN scores
-        scored = len(e) > 1 and method != "projection"  # log-likelihood units to compare
+        # the poses the kept one is compared with: every end, and with hops its lattice neighbours
+        cand, cand_sc = e, sc
+        if near is not None:
+            neighbours.append(near)
+            cand, cand_sc = torch.cat([e, e[k] + near[0]]), torch.cat([sc, sc[k] - near[1]])
+        dist = (cand - e[k]).norm(dim=1)
+        tied = cand_sc >= sc[k] - _TIE  # all False with NaN scores
+        scored = len(cand) > 1 and method != "projection"  # log-likelihood units to compare
         amb = dist[tied].max() if scored else torch.full_like(dist[0], math.nan)
         ambiguity.append(amb)
         if float(amb) > _AMBIGUOUS:
             far = int(torch.where(tied, dist, -1.0).argmax())
-            pos = " and ".join(f"({', '.join(f'{v:.4f}' for v in e[j].tolist())})" for j in (k, far))
+            pos = " and ".join(f"({', '.join(f'{v:.4f}' for v in p.tolist())})" for p in (e[k], cand[far]))
+            what = "end" if far < len(e) else "end and its lattice neighbour"
             warnings.warn(
-                f"refine: photo {i}: the ends {pos} m, {1e3 * float(amb):.1f} mm apart, score within "
-                f"{_TIE:g} log units of each other ({float(sc[k] - sc[far]):.2f}): the photo does not "
+                f"refine: photo {i}: the {what} {pos} m, {1e3 * float(amb):.1f} mm apart, score within "
+                f"{_TIE:g} log units of each other ({float(sc[k] - cand_sc[far]):.2f}): the photo does not "
                 "tell these poses apart (typically neighbouring points of the scene grid's pose "
                 "lattice); see RefinementResult.ambiguity",
                 stacklevel=2,
@@ -1870,7 +1891,7 @@ def refine(
         ends.append(e)
         end_scores.append(sc)
         chosen.append(k)
-        runs.append(got[k][1])
+        runs.append({key: v + extra[key] for key, v in got[k][1].items()})  # and the hops' runs
         if verbose:
             print(
                 f"refine photo {i}: {len(e)} start(s), kept {k} at {_fmt(e[k].tolist())} m "
@@ -1894,6 +1915,8 @@ def refine(
         contrast=torch.stack(contrast),
         drift=torch.stack(drift) if drift else None,
         hops=torch.tensor(hopped, dtype=torch.long, device=photo.device),
+        neighbour_offsets=torch.stack([n[0] for n in neighbours]) if neighbours else None,
+        neighbour_deficit=torch.stack([n[1] for n in neighbours]) if neighbours else None,
     )
 
 

@@ -756,6 +756,16 @@ def _stage_refine(ctx) -> dict:
         "ambiguity_m": float(res.ambiguity[0]) if bool(res.ambiguity[0].isfinite()) else None,
         "contrast": float(res.contrast[0]),
         "hops": int(res.hops[0]),
+        **(
+            {}
+            if res.neighbour_deficit is None
+            else {
+                "neighbours": {
+                    "offsets_m": res.neighbour_offsets[0].tolist(),
+                    "deficit": res.neighbour_deficit[0].tolist(),
+                }
+            }
+        ),
     }
 
 
@@ -1014,24 +1024,29 @@ def _pose_uncertainty(ctx, position) -> dict:
         )
         _warn(out, "fit_warning", message)
     if float(std.max()) > POSE_CRB_WARNING_M:
-        _placement(out, std, photo, g, occ, pose, dict(method=method, gain=L.gain, **fit), bound)
+        # with hops the refinement scored the estimate's neighbours on this model and photo already
+        near = ctx["refine"].get("neighbours") if frame is None else None
+        _placement(out, std, photo, g, occ, pose, dict(method=method, gain=L.gain, **fit), bound, near)
     return out
 
 
-def _placement(out, std, photo, g, occ, pose, score: dict, bound) -> None:
+def _placement(out, std, photo, g, occ, pose, score: dict, bound, near: dict | None = None) -> None:
     """The bound ``std`` leaves the scene's placement free, so it warns under any free background:
     whether the photo pins the placement is told by the estimate's lattice neighbours
     (:func:`~torchperiscope.localization.shift_neighbours` with the estimate's ``score`` options,
     on its model ``g``). Where one scores within ``SHIFT_DEFICIT_WARNING`` of the estimate, it
     warns that the pose is uncertain by that much; where none does, the scene's lit edges fix its
     placement, and the bound with the placement known (``bound(shift=False)``, ``std_placed_m``)
-    is what warns, if anything."""
+    is what warns, if anything. ``near``: those neighbours' ``offsets_m`` and ``deficit``, scored
+    already (the refinement's hops), else they are scored here."""
     from .localization import shift_neighbours
 
-    offsets, deficit = shift_neighbours(photo, g, occ, pose, **score)
-    j = int(deficit[0].argmin())
-    worst, off = float(deficit[0, j]), (1e3 * offsets[0, j]).tolist()
-    out["shift_neighbours"] = {"offsets_m": offsets[0].tolist(), "deficit": deficit[0].tolist()}
+    if near is None:
+        offsets, deficit = shift_neighbours(photo, g, occ, pose, **score)
+        near = {"offsets_m": offsets[0].tolist(), "deficit": deficit[0].tolist()}
+    j = min(range(len(near["deficit"])), key=near["deficit"].__getitem__)
+    worst, off = near["deficit"][j], [1e3 * v for v in near["offsets_m"][j]]
+    out["shift_neighbours"] = near
     background, gain = score["background"], score["gain"]
     bg = f", a degree-{background} ambient background" if background else ""
     bg += f", a degree-{gain} wall gain" if gain is not None else ""
@@ -1157,6 +1172,7 @@ _REFINEMENT_KEYS = (  # what result.json keeps of the refinement stage
     "chosen_start",
     "ambiguity_m",
     "hops",
+    "neighbours",
     "wall_gain",
     "ambient_drift",
 )
