@@ -229,6 +229,8 @@ def test_callbacks_and_default_printer(tmp_path, capsys):
     lines = capsys.readouterr().err.splitlines()
     assert lines[:2] == ["[1/2] one: " + lines[0].split(": ")[1], "[2/2] two: failed (ValueError)"]
     assert lines[2] == "[1/2] one: reused" and lines[-1].startswith("run finished in ")
+    Runner(tmp_path / "idle", [Stage("idle", lambda ctx: {})], {}, callbacks=[PrintProgress()]).run()
+    assert capsys.readouterr().err.splitlines()[0] == "[1/1] idle: nothing to do"
 
 
 def test_progress_switch(monkeypatch):

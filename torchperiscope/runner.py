@@ -111,7 +111,8 @@ class Callback:
 
 
 class PrintProgress(Callback):
-    """One line per stage on ``stream`` (default stderr): ``[2/5] localize: 3.21 s``."""
+    """One line per stage on ``stream`` (default stderr): ``[2/5] localize: 3.21 s`` (``reused``;
+    ``nothing to do`` for a stage that produced nothing)."""
 
     def __init__(self, stream: IO[str] | None = None) -> None:
         self.stream = stream
@@ -124,6 +125,8 @@ class PrintProgress(Callback):
 
     def on_stage_end(self, runner: Runner, stage: Stage, record: dict[str, Any]) -> None:
         state = "reused" if record["skipped"] else f"{record['seconds']:.2f} s"
+        if not (record["values"] or record["files"]):  # a stage the config does not use
+            state = "nothing to do"
         self._print(f"{self._index} {stage.name}: {state}")
 
     def on_stage_error(self, runner: Runner, stage: Stage, error: BaseException) -> None:
