@@ -747,6 +747,7 @@ def _stage_refine(ctx) -> dict:
         **summary,
         "seconds": dict(res.timings),
         "loss": res.history["loss"].double().flatten(),
+        "step_width": res.history["width"].double(),
         "trajectory": res.history["position"].double().reshape(-1, 3),
         "starts": [
             {"start": a.tolist(), "end": e.tolist(), "score": float(v) if bool(v.isfinite()) else None}
@@ -1103,8 +1104,16 @@ def _stage_report(ctx) -> dict:
     if "loss" in ctx["refine"]:
         loss = ctx["refine"]["loss"].numpy()
         label = f"-score ({cfg.refine.method or cfg.localize.method})"
+        steps = ctx["refine"]["step_width"].tolist()  # each width's model: a block of its own
+        blocks = [(i + 1, f"{w:g} px") for i, w in enumerate(steps) if not i or w != steps[i - 1]]
+        firsts = [f - 1 for f, _ in blocks]
+        first = np.repeat(firsts, np.diff([*firsts, len(loss)]))  # each step's block start
         figs["refine"] = plotting.figure_curves(
-            {label: loss - loss[0]}, xlabel="evaluation", ylabel="objective - start", logy=False
+            {label: loss - loss[first]},
+            xlabel="evaluation (soft width)",
+            ylabel="objective - its width's start",
+            logy=False,
+            sections=blocks,
         )
         traj = ctx["refine"]["trajectory"].numpy()
         tp = ctx["photo"].get("true_position")
@@ -1113,7 +1122,9 @@ def _stage_report(ctx) -> dict:
             if tp
             else {f"{k} - start [mm]": 1e3 * (traj[:, i] - traj[0, i]) for i, k in enumerate("xyz")}
         )
-        figs["refine_pose"] = plotting.figure_curves(curves, xlabel="evaluation", ylabel="mm", logy=False)
+        figs["refine_pose"] = plotting.figure_curves(
+            curves, xlabel="evaluation (soft width)", ylabel="mm", logy=False, sections=blocks
+        )
     if "score_map" in ctx["localize"]:
         ax = ctx["localize"]["score_axes"]
         sm = ctx["localize"]["score_map"].numpy()

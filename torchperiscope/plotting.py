@@ -93,18 +93,37 @@ def figure_reconstruction(scenes: dict, geometry, cfov_polygon=None):
     return fig
 
 
-def figure_curves(curves: dict, xlabel="iteration", ylabel="objective", logy=True):
-    """Line plots ``{label: sequence}``."""
+def figure_curves(curves: dict, xlabel="iteration", ylabel="objective", logy=True, sections=None):
+    """Line plots ``{label: sequence}`` against 1, 2, ...; ``sections``: ``[(first, label), ...]``,
+    each a block of the x axis from step ``first`` on (e.g. one soft width of a refinement, whose
+    model differs from the last): the lines break there, marked by a dotted line labelled at the top."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(5, 3.5))
     positive = True
     for label, ys in curves.items():
         ys = np.asarray(ys, dtype=float)
         if ys.size:
-            ax.plot(np.arange(1, ys.size + 1), ys, label=label)
+            x = np.arange(1, ys.size + 1)
+            cuts = sorted({0, ys.size, *(f - 1 for f, _ in sections or () if 0 < f - 1 < ys.size)})
+            line = None
+            for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+                kw = {"label": label} if line is None else {"color": line.get_color()}
+                (line,) = ax.plot(x[a:b], ys[a:b], **kw)
             positive &= bool((ys[np.isfinite(ys)] > 0).all())
     if logy and positive:  # a log axis only for positive curves (an objective can reach 0 or below)
         ax.set_yscale("log")
+    for first, text in sections or ():
+        ax.axvline(first - 0.5, color="0.5", linestyle=":", linewidth=1)
+        ax.annotate(
+            text,
+            (first - 0.5, 1),
+            xycoords=("data", "axes fraction"),
+            xytext=(3, -3),
+            textcoords="offset points",
+            va="top",
+            fontsize=7,
+            color="0.35",
+        )
     ax.set(xlabel=xlabel, ylabel=ylabel)
     ax.grid(True, alpha=0.3)
     ax.legend()
