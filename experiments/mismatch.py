@@ -12,8 +12,8 @@ the photo saved as .npy) with:
   of the lens does not see the wall's albedo;
 * ``gain``: a free degree-2 wall gain (``localize.gain: 2``, ``refine.max_step: 0.04``,
   ``refine.spread: [0.01]``);
-* ``emitter fit``: ``localize.emitter_fit`` over ``EMITTERS`` (the run repeated with the profile
-  that scores best at its estimate), for the emitter mismatch and the right photo.
+* ``emitter fit``: ``localize.emitter_fit`` over ``EMITTERS`` (one search per profile, the run
+  modelling the one whose search scores best), for the emitter mismatch and the right photo.
 
 Mismatches: cos^4 vignetting of a camera 1.5 m and 0.8 m from the wall (0.92 and 0.76 in the
 corners), a wall albedo varying by 5 % and 15 % (linear and cross terms), and an LCD-like emitter
@@ -153,11 +153,11 @@ def main() -> None:
 
 def _warned(res: dict, caught) -> str:
     """Which of the kept run's checks warned (the pose bound, the fit's chi-square, the gain test),
-    and ``emitter`` where the run was repeated with another emitter profile."""
+    and ``emitter`` where the run modelled another emitter profile than the configured one."""
     said = [w for st in res["stages"].values() for w in st.get("warnings", [])]
     keys = {"bounds the occluder position": "bound", "explains the photo only": "fit", "photometry:": "gain"}
     out = [v for k, v in keys.items() if any(k in w for w in said)]
-    out += ["emitter"] if any("model.emitter: the photo prefers" in str(w.message) for w in caught) else []
+    out += ["emitter"] if any("model.emitter: the profile" in str(w.message) for w in caught) else []
     return " ".join(out) or "-"
 
 

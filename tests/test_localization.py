@@ -383,15 +383,20 @@ def test_refinement_warns_when_distant_ends_tie(photo):
         dict(differencing=True),
         dict(blur=1.3, background=0),
         dict(method="profile", differencing=True, background=1, valid="holes"),
+        dict(rotation=(0.03, -0.02, 0.08)),
     ],
-    ids=["evidence", "gain", "profile-bg2-mask", "differencing", "blur", "profile-diff-mask"],
+    ids=["evidence", "gain", "profile-bg2-mask", "differencing", "blur", "profile-diff-mask", "rotation"],
 )
 def test_refinement_gradient_matches_finite_differences(photo, extra):
     """Through the soft visibility, the scene fit (the score's closed-form gradient, every data
-    transform) and, with ``gain``, the gain's Gauss-Newton step (autograd)."""
+    transform) and, with ``gain``, the gain's Gauss-Newton step (autograd); with a rotation (the
+    general transport) in all six pose components."""
     g, y = photo
     gm = g.with_resolution(scene=(10, 10), wall=(21, 21))
-    p = pose(0.5213, 0.5688, 0.3021).requires_grad_(True)
+    extra = dict(extra)
+    p = pose(0.5213, 0.5688, 0.3021)
+    p = torch.cat([p, torch.tensor([extra.pop("rotation", ())], dtype=torch.float64).reshape(1, -1)], 1)
+    p.requires_grad_(True)
     kw = dict(width=1.0, quadrature=2, **extra)
     if kw.get("valid") == "holes":
         valid = torch.ones(1, 1, *y.shape[-2:], dtype=torch.bool)
@@ -406,8 +411,8 @@ def _assert_pose_gradient(p, y, g, kw):
     refinement_objective(p, y, g, card(0.05), **kw).sum().backward()
     h = 1e-6
     fd = []
-    for i in range(3):
-        e = torch.zeros(1, 3, dtype=torch.float64)
+    for i in range(p.shape[1]):
+        e = torch.zeros_like(p)
         e[0, i] = h
         with torch.no_grad():
             fp = refinement_objective(p + e, y, g, card(0.05), **kw)

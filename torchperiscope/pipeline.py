@@ -1012,7 +1012,9 @@ def _pose_uncertainty(ctx, position) -> dict:
                 "photo.flat, or fit the gain, localize.gain: 2), room light that the model lacks "
                 "(subtract an ambient frame, photo.ambient), a scene that emits with another "
                 "angular profile than model.emitter (a monitor; localize.emitter_fit lists profiles "
-                "to try), or an estimate off the truth, which leaves such a residual too"
+                "to try), an occluder turned from its modelled orientation (a card a few degrees off "
+                "parallel to the wall; occluder.rotation), or an estimate off the truth, which leaves "
+                "such a residual too"
             )
             _warn(out, "photometry_warning", message)
     if float(chi2.max()) > FIT_CHI2_WARNING:
