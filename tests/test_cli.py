@@ -89,6 +89,26 @@ def test_unknown_key_in_file_and_missing_mesh_exit_2(tmp_path, capsys, stub):
     assert stub.calls == []
 
 
+def test_a_run_ends_with_what_it_found():
+    """The line before ``report:``: the position, its bound, the truth's errors, the warnings."""
+    from torchperiscope.cli import _outcome
+
+    res = {
+        "occluder_position": [0.52031, 0.57094, 0.3, 0.0, 0.0, 0.1],
+        "pose_crb": {"std_m": [3e-4, 4.2e-4, 8e-5]},
+        "metrics": {"occluder_error_m": 9.7e-4, "psnr": 20.3312},
+        "stages": {"refine": {"warnings": ["a"]}, "evaluate": {"warnings": ["b", "c"]}},
+    }
+    assert _outcome(res) == (
+        "occluder at (0.5203, 0.5709, 0.3000) m ± 0.3 / 0.4 / 0.1 mm (1 sd), 0.97 mm from the truth; "
+        "scene 20.33 dB PSNR against the truth; 3 warnings above"
+    )
+    assert (
+        _outcome({"occluder_position": [0.5, 0.6, 0.2], "pose_crb": None})
+        == "occluder at (0.5000, 0.6000, 0.2000) m"
+    )
+
+
 def test_run_calls_the_pipeline(tmp_path, capsys, stub):
     out = tmp_path / "run1"
     assert main(["run", SYNTHETIC, "--out", str(out), "--set", "solver.iterations=7"]) == 0

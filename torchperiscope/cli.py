@@ -169,8 +169,27 @@ def _pipeline() -> Any:
 
 def _done(result: Any, default: Path) -> int:
     report = result.get("report", default) if isinstance(result, dict) else default
+    if isinstance(result, dict) and "occluder_position" in result:
+        print(f"{PROG}: {_outcome(result)}")
     print(f"{PROG}: report: {report}")
     return 0
+
+
+def _outcome(result: dict) -> str:
+    """One line of what a run found: the occluder's position and its bound, the errors against a
+    known truth, and how many warnings the stages gave (all in result.json)."""
+    pos = ", ".join(f"{v:.4f}" for v in result["occluder_position"][:3])
+    text = f"occluder at ({pos}) m"
+    std = (result.get("pose_crb") or {}).get("std_m")
+    if std:
+        text += " ± " + " / ".join(f"{1e3 * v:.1f}" for v in std) + " mm (1 sd)"
+    m = result.get("metrics") or {}
+    if m.get("occluder_error_m") is not None:
+        text += f", {1e3 * m['occluder_error_m']:.2f} mm from the truth"
+    if m.get("psnr") is not None:
+        text += f"; scene {m['psnr']:.2f} dB PSNR against the truth"
+    said = sum(len(st.get("warnings", [])) for st in (result.get("stages") or {}).values())
+    return text + (f"; {said} warning{'s' * (said != 1)} above" if said else "")
 
 
 def _run(args: argparse.Namespace) -> int:
