@@ -178,3 +178,23 @@ def finish_error_psnr(
     fig.tight_layout()
     RESULTS.mkdir(parents=True, exist_ok=True)
     fig.savefig(RESULTS / name, dpi=120)
+
+
+def reconstruct_recorded(photo_path: Path, config: Path, overrides: list[str], out: Path):
+    """``torchperiscope reconstruct`` (pipeline.reconstruct) of a saved photo with ``config`` and
+    ``overrides`` (its simulate section dropped, no CFOV), every warning recorded. Returns the
+    result, the caught warnings, the wall seconds and the recovered scene (1, C, h, w) float64."""
+    import warnings
+
+    import numpy as np
+
+    from torchperiscope.config import load_config
+    from torchperiscope.pipeline import reconstruct
+
+    cfg = load_config(config, [*overrides, "analysis.cfov=false", "simulate=null"])
+    t0 = time.perf_counter()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = reconstruct(photo_path, cfg, out)
+    wall = time.perf_counter() - t0
+    return res, caught, wall, torch.from_numpy(np.load(res["scene_path"])).double()[None]

@@ -31,20 +31,17 @@ from __future__ import annotations
 
 import argparse
 import tempfile
-import time
-import warnings
 from pathlib import Path
 
 import numpy as np
-import torch
-from _common import finish_error_psnr, machine, print_table, write_json
+from _common import finish_error_psnr, machine, print_table, reconstruct_recorded, write_json
 from mismatch import _warned
 from scipy.ndimage import rotate
 
 from torchperiscope.config import load_config
 from torchperiscope.geometry import area_resample
 from torchperiscope.metrics import compare
-from torchperiscope.pipeline import reconstruct, simulate_from_config
+from torchperiscope.pipeline import simulate_from_config
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "paper_synthetic.yaml"
 TRUTH = np.array([0.52, 0.57, 0.30])
@@ -104,13 +101,9 @@ def main() -> None:
             if roll:  # about the centre, bilinear, the edge pixels repeated outwards
                 photo = rotate(photo, roll, axes=(2, 1), reshape=False, order=1, mode="nearest")
             np.save(tmp / "photo.npy", photo)
-            cfg = load_config(CONFIG, [*over, "analysis.cfov=false", "simulate=null"])
-            t0 = time.perf_counter()
-            with warnings.catch_warnings(record=True) as caught:
-                warnings.simplefilter("always")
-                res = reconstruct(tmp / "photo.npy", cfg, tmp / f"run-{len(rows)}")
-            wall = time.perf_counter() - t0
-            scene = torch.from_numpy(np.load(res["scene_path"])).double()[None]
+            res, caught, wall, scene = reconstruct_recorded(
+                tmp / "photo.npy", CONFIG, over, tmp / f"run-{len(rows)}"
+            )
             m = compare(scene, truth)
             est, loc = (
                 np.asarray(res["occluder_position"][:3]),

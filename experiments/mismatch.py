@@ -27,18 +27,16 @@ from __future__ import annotations
 
 import argparse
 import tempfile
-import time
-import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
-from _common import finish_error_psnr, machine, print_table, write_json
+from _common import finish_error_psnr, machine, print_table, reconstruct_recorded, write_json
 
 from torchperiscope.config import load_config
 from torchperiscope.geometry import area_resample
 from torchperiscope.metrics import compare
-from torchperiscope.pipeline import build_geometry, reconstruct, simulate_from_config
+from torchperiscope.pipeline import build_geometry, simulate_from_config
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "paper_synthetic.yaml"
 TRUTH = np.array([0.52, 0.57, 0.30])
@@ -96,14 +94,10 @@ def main() -> None:
                     "gain": GAIN,
                     "emitter fit": [f"localize.emitter_fit={EMITTERS}"],
                 }[remedy]
-                cfg = load_config(CONFIG, [*over, "analysis.cfov=false", "simulate=null"])
-                t0 = time.perf_counter()
-                with warnings.catch_warnings(record=True) as caught:
-                    warnings.simplefilter("always")
-                    res = reconstruct(tmp / "photo.npy", cfg, tmp / f"run-{len(rows)}")
-                wall = time.perf_counter() - t0
-                scene = torch.from_numpy(np.load(res["scene_path"])).double()[None]
-                truth = area_resample(gt[None].double(), tuple(cfg.scene.resolution))
+                res, caught, wall, scene = reconstruct_recorded(
+                    tmp / "photo.npy", CONFIG, over, tmp / f"run-{len(rows)}"
+                )
+                truth = area_resample(gt[None].double(), tuple(sim_cfg.scene.resolution))
                 loc = res["localization"]["position"]
                 crb = res.get("pose_crb", {})
                 rows.append(
