@@ -47,7 +47,7 @@ CONFIG = Path(__file__).resolve().parents[1] / "configs" / "paper_synthetic.yaml
 TRUTH = np.array([0.52, 0.57, 0.30])
 # a rotated card takes the general (non-separable) transport: the 1008^2 photo with 8 x 8 sources
 # per truth pixel would take minutes, so those photos (and a parallel card's, to compare with) are
-# rendered with 4 x 4 sources per truth pixel on a 504^2 wall (binned to 126^2): still 16 times the
+# rendered with 4 x 4 sources per truth pixel on a 504^2 wall (binned to 126^2): still 39 times the
 # refinement model's sources and 64 times its wall pixels
 ROTATED_SIM = ["simulate.photo_resolution=[504, 504]", "simulate.quadrature=4"]
 
