@@ -16,6 +16,10 @@ off each:
   farther (``wall.depth``), the scene rectangle 1 cm right (``scene.x``);
 * the camera rolled 0.5 degrees (the binned photo rotated about its centre: corners clicked 0.5
   degrees off);
+* a measured pose given instead of a search, 2 to 10 mm off (``KNOWN``; ``offset_mm`` is then 0:
+  the pose is the given one): what the scene loses, and the pipeline's pose check (``check_gain``,
+  ``pose_check.score_gain``: how much better the photo explains the pose a few refinement
+  iterations reach from it);
 * the card not parallel to the wall (simulated rotated about its lower-left corner: 5 degrees
   about z, yaw, or about x, tilt, or 2 degrees about y, roll; modelled parallel; these photos
   rendered coarser, ``ROTATED_SIM``, beside a parallel card's rendered alike).
@@ -45,6 +49,16 @@ from torchperiscope.pipeline import simulate_from_config
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "paper_synthetic.yaml"
 TRUTH = np.array([0.52, 0.57, 0.30])
+# a measured pose given instead of a search (occluder.search null): the pipeline's pose check
+KNOWN = {
+    "right": np.zeros(3),
+    "2 mm off in x": np.array([0.002, 0, 0]),
+    "2 mm off in y": np.array([0, 0.002, 0]),
+    "5 mm off in x": np.array([0.005, 0, 0]),
+    "5 mm off in y": np.array([0, 0.005, 0]),
+    "5 mm off in z": np.array([0, 0, 0.005]),
+    "10 mm off in x": np.array([0.01, 0, 0]),
+}
 # a rotated card takes the general (non-separable) transport: the 1008^2 photo with 8 x 8 sources
 # per truth pixel would take minutes, so those photos (and a parallel card's, to compare with) are
 # rendered with 4 x 4 sources per truth pixel on a 504^2 wall (binned to 126^2): still 39 times the
@@ -78,6 +92,14 @@ def _cases(cfg) -> dict:
         "card yaw 5 deg": ([], 0.0, none, [*ROTATED_SIM, "occluder.rotation=[0, 0, 0.0873]"]),
         "card tilt 5 deg": ([], 0.0, none, [*ROTATED_SIM, "occluder.rotation=[0.0873, 0, 0]"]),
         "card roll 2 deg": ([], 0.0, none, [*ROTATED_SIM, "occluder.rotation=[0, 0.0349, 0]"]),
+        **{
+            f"known pose {label}": (
+                ["occluder.search=null", f"occluder.position={(TRUTH + d).tolist()}"],
+                0.0,
+                d,
+            )
+            for label, d in KNOWN.items()
+        },
     }
 
 
@@ -109,7 +131,7 @@ def main() -> None:
                 np.asarray(res["occluder_position"][:3]),
                 np.asarray(res["localization"]["position"][:3]),
             )
-            crb = res.get("pose_crb", {})
+            crb = res.get("pose_crb") or {}  # None with a known pose
             rows.append(
                 dict(
                     case=name,
@@ -120,6 +142,7 @@ def main() -> None:
                     si_psnr=m["si_psnr"],
                     chi2_max=max(crb.get("fit_chi2", [float("nan")])),
                     gain_p=crb.get("gain_test", {}).get("p_value", float("nan")),
+                    check_gain=res.get("pose_check", {}).get("score_gain", float("nan")),
                     warned=_warned(res, caught),
                     seconds=wall,
                     position=est.tolist(),
@@ -142,6 +165,7 @@ def main() -> None:
         "si_psnr",
         "chi2_max",
         "gain_p",
+        "check_gain",
         "warned",
         "seconds",
     ]
@@ -157,11 +181,13 @@ def _plot(rows) -> None:
     import matplotlib.pyplot as plt
 
     cases = [r["case"] for r in rows]
-    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
+    fig, ax = plt.subplots(1, 2, figsize=(14, 4.2))
     w = 0.4
     i = np.arange(len(rows))
     ax[0].bar(i, [r["refined_mm"] for r in rows], w, color="C0", label="from the truth")
-    ax[0].bar(i + w, [r["offset_mm"] for r in rows], w, color="C1", label="from the consistent pose")
+    shifted = [np.nan if r["case"].startswith("known pose") else r["offset_mm"] for r in rows]  # given
+    ax[0].bar(i + w, shifted, w, color="C1", label="from the consistent pose")
+    ax[0].set_ylim(0.3, 30)
     ax[1].bar(i, [r["psnr"] for r in rows], w, color="C0", label="PSNR")
     ax[1].bar(i + w, [r["si_psnr"] for r in rows], w, color="C1", label="scale-invariant PSNR")
     ax[1].set_ylim(0, 25)  # room for the legend above the bars

@@ -146,10 +146,12 @@ def main() -> None:
 
 
 def _warned(res: dict, caught) -> str:
-    """Which of the kept run's checks warned (the pose bound, the fit's chi-square, the gain test),
-    and ``emitter`` where the run modelled another emitter profile than the configured one."""
+    """Which of the kept run's checks warned (the pose bound, the fit's chi-square, the gain test,
+    a known pose's check), and ``emitter`` where the run modelled another emitter profile than the
+    configured one."""
     said = [w for st in res["stages"].values() for w in st.get("warnings", [])]
     keys = {"bounds the occluder position": "bound", "explains the photo only": "fit", "photometry:": "gain"}
+    keys["the photo prefers a pose"] = "pose"  # the pose check of a known pose
     out = [v for k, v in keys.items() if any(k in w for w in said)]
     out += ["emitter"] if any("model.emitter: the profile" in str(w.message) for w in caught) else []
     return " ".join(out) or "-"

@@ -38,7 +38,7 @@ def tiny(out, extra=()):
 def test_run_writes_the_result_contract(tmp_path):
     res = pipeline.run(tiny(tmp_path / "r"), tmp_path / "r")
     on_disk = json.loads((tmp_path / "r" / "result.json").read_text())
-    for key in ("occluder_position", "scene_path", "timings", "metrics"):
+    for key in ("occluder_position", "scene_path", "timings", "metrics", "pose_check"):
         assert key in on_disk and key in res
     scene = np.load(on_disk["scene_path"])
     assert scene.shape == (3, 9, 11) and scene.dtype == np.float32
@@ -633,6 +633,33 @@ def test_the_emitter_profile_that_explains_the_photo_best_is_the_runs(tmp_path):
     plain = load_config(CONFIGS / "paper_synthetic.yaml")
     again = pipeline.with_emitter(plain, [1, 12])
     assert again.model.emitter == (1.0, 12.0) and again.simulate.emitter == plain.model.emitter
+
+
+@pytest.fixture(scope="module")
+def known_pose_photo():
+    """The default config's photo (the card at (0.52, 0.57, 0.30)) and its valid mask."""
+    sim = pipeline.simulate_from_config(load_config(CONFIGS / "paper_synthetic.yaml"))[0]
+    return sim.photo[0], torch.ones(1, *sim.photo.shape[-2:], dtype=torch.bool)
+
+
+@pytest.mark.parametrize("off", [0.0, 0.005])
+def test_a_known_pose_is_checked_against_the_photo(known_pose_photo, off):
+    """No search, the pose given (the default config's photo and its refinement's first model):
+    two iterations from it tell a pose 5 mm off (measured: a gain of 74.5 log units; warned) from
+    the right one (7.5, within the model's own error; not warned)."""
+    cfg = load_config(CONFIGS / "paper_synthetic.yaml", ["occluder.search=null"])
+    photo, valid = known_pose_photo
+    ctx = {"cfg": cfg, "photo": {"photo": photo, "valid": valid}}
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check = pipeline._pose_check(ctx, [0.52 + off, 0.57, 0.30])
+    said = [str(w.message) for w in caught if "the photo prefers a pose" in str(w.message)]
+    if off:
+        assert check["score_gain"] > pipeline.POSE_CHECK_GAIN and len(said) == 1 and "warning" in check
+        assert check["position"][0] < 0.52 + off - 0.002  # back toward the truth
+    else:
+        assert check["score_gain"] < pipeline.POSE_CHECK_GAIN and not said and "warning" not in check
+        assert check["moved_m"] < 0.002
 
 
 def test_a_constant_photo_finishes_without_a_pose_bound(tmp_path):

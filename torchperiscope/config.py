@@ -544,13 +544,15 @@ class RefineConfig(_Section):
 class AnalysisConfig(_Section):
     """Computable field of view, Cramér–Rao bound of the scene (grid size, noise standard
     deviation) and of the estimated occluder pose (``pose_crb``: its noise is estimated from the
-    photo)."""
+    photo); ``pose_check``: a known pose (no ``occluder.search``) checked against the photo (a few
+    refinement iterations from it; warned where it is off)."""
 
     cfov: bool = _value(True, _bool)
     crb: bool = _value(False, _bool)
     crb_resolution: tuple[int, int] = _value((10, 10), _resolution)
     noise_sigma: float = _value(1.0, _positive)
     pose_crb: bool = _value(True, _bool)
+    pose_check: bool = _value(True, _bool)
 
 
 @dataclass(frozen=True)

@@ -812,6 +812,8 @@ def _stage_evaluate(ctx) -> dict:
         out["baseline_least_squares"], out["baseline_tikhonov"] = ls[0].float(), tk[0].float()
     if cfg.analysis.pose_crb and cfg.occluder.search is not None:
         out["pose_crb"] = _pose_uncertainty(ctx, position)
+    if cfg.analysis.pose_check and cfg.occluder.search is None:
+        out["pose_check"] = _pose_check(ctx, position)
     if cfg.localize.emitter_fit is not None:
         out["emitter_check"] = _emitter_check(ctx, position)
     if cfg.analysis.crb:
@@ -853,10 +855,64 @@ def _emitter_check(ctx, position) -> dict:
     return {"scores": scores, "best": emitters[k], "lead": lead, "seconds": time.perf_counter() - t0}
 
 
+def _pose_check(ctx, position) -> dict:
+    """A known pose (no ``occluder.search``) checked against the photo: ``POSE_CHECK_ITERATIONS``
+    L-BFGS iterations of the refinement's first width from it (its coarse model and the score, one
+    start, no hops; :func:`~torchperiscope.localization.refine`), and how much better the photo
+    explains the pose they reach (``score_gain``, log units). Beyond ``POSE_CHECK_GAIN`` the given
+    pose is off, and the scene recovered there loses detail: warned, with the way the photo
+    points."""
+    from .localization import refine
+
+    cfg: Config = ctx["cfg"]
+    R = cfg.refine
+    photo = ctx["photo"]["photo"]
+    wall = [min(m, n) for m, n in zip(R.wall_resolutions[0], photo.shape[-2:], strict=True)]
+    first = dict(  # on a photo smaller than that model, its wall at the photo's resolution
+        widths=R.widths[:1],
+        model_scene=R.scene_resolutions[:1],
+        model_wall=[wall],
+        iterations=[POSE_CHECK_ITERATIONS],
+    )
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():  # the refinement's own checks are not this one's
+        warnings.simplefilter("ignore")
+        res = refine(
+            photo[None].double(),
+            build_geometry(cfg),
+            build_occluder(cfg),
+            pose_tensor(cfg, position),
+            valid=ctx["photo"]["valid"][None],
+            frame=_frame(ctx),
+            frame_noise=1.0 / cfg.photo.ambient_exposures,
+            **{**refine_options(cfg), "spread": (), "hops": 0, **first},
+        )
+    # the first evaluation is at the given pose (u = 0): the objective there is minus its score
+    gain = float(res.end_scores[0, 0] + res.history["loss"][0, 0])
+    moved = [float(v) for v in res.position[0, :3]]
+    step = [1e3 * (a - b) for a, b in zip(moved, position, strict=True)]
+    out = {"position": moved, "moved_m": 1e-3 * math.hypot(*step), "score_gain": gain}
+    out["seconds"] = time.perf_counter() - t0
+    if gain > POSE_CHECK_GAIN:
+        message = (
+            f"occluder.position: the photo prefers a pose at least {math.hypot(*step):.1f} mm away "
+            f"({' / '.join(f'{v:+.1f}' for v in step)} mm in x / y / z), which it explains {gain:.0f} "
+            "log units better on the refinement's first model: the given pose is off, and the scene "
+            "recovered there loses detail (measure it again, or localize it: occluder.search)"
+        )
+        _warn(out, "warning", message)
+    return out
+
+
+# a known pose: warn when POSE_CHECK_ITERATIONS iterations from it gain more than this many log
+# units (as SHIFT_DEFICIT_WARNING; Table 1's photo on its 24^2 x 42^2 model: 7.5 at the truth, 4.7
+# for a pose 2 mm off in x, 74-77 for 5 mm off in x or y; README *A known pose*)
+POSE_CHECK_ITERATIONS = 2
 POSE_CRB_WARNING_M = 0.005  # warn when the photo bounds a translation component less tightly
 # warn when a lattice neighbour of the estimate (shift_neighbours) scores within this many log units:
 # the chance that noise, and a model error as large, make it win is Phi(-sqrt(deficit / 4)) > 1e-3
 SHIFT_DEFICIT_WARNING = 4 * statistics.NormalDist().inv_cdf(1 - 1e-3) ** 2  # 38.2
+POSE_CHECK_GAIN = SHIFT_DEFICIT_WARNING
 FIT_CHI2_WARNING = 4.0  # warn when the model's residual RMS exceeds twice the noise
 # localize.gain_fallback: a gain test below this p, with a fitted gain varying by more than this
 # peak to peak (right photometry reads 0.7-1.4 %, and a 2 % error already moves the pose by cm)
@@ -1161,6 +1217,7 @@ def _summary(ctx) -> dict:
         "metrics": ev.get("metrics", {}),
         "photo": ctx["photo"]["meta"],
         "pose_crb": ev.get("pose_crb"),
+        **({"pose_check": ev["pose_check"]} if "pose_check" in ev else {}),
         **_emitter_summary(ctx),
         "localization": {k: v for k, v in ctx["localize"].items() if k not in ("score_map", "score_axes")},
         "refinement": {k: v for k, v in ctx["refine"].items() if k in _REFINEMENT_KEYS},
