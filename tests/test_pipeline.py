@@ -662,6 +662,20 @@ def test_a_known_pose_is_checked_against_the_photo(known_pose_photo, off):
         assert check["moved_m"] < 0.002
 
 
+def test_a_pose_check_that_cannot_run_is_reported_not_raised(known_pose_photo, monkeypatch):
+    import torchperiscope.localization as loc
+
+    def refuse(*a, **k):
+        raise PeriscopeError("pose: the occluder leaves the room")
+
+    monkeypatch.setattr(loc, "refine", refuse)
+    cfg = load_config(CONFIGS / "paper_synthetic.yaml", ["occluder.search=null"])
+    photo, valid = known_pose_photo
+    with pytest.warns(UserWarning, match=r"pose_check: not computed \(pose: the occluder leaves the room\)"):
+        out = pipeline._pose_check({"cfg": cfg, "photo": {"photo": photo, "valid": valid}}, [0.52, 0.57, 0.3])
+    assert out == {"error": "pose: the occluder leaves the room"}
+
+
 def test_a_constant_photo_finishes_without_a_pose_bound(tmp_path):
     """A constant photo (e.g. a photo divided by itself as its flat): the search warns that there
     is no shadow, there is no noise to bound the pose with, and the run still finishes."""

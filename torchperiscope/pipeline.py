@@ -875,18 +875,22 @@ def _pose_check(ctx, position) -> dict:
         iterations=[POSE_CHECK_ITERATIONS],
     )
     t0 = time.perf_counter()
-    with warnings.catch_warnings():  # the refinement's own checks are not this one's
-        warnings.simplefilter("ignore")
-        res = refine(
-            photo[None].double(),
-            build_geometry(cfg),
-            build_occluder(cfg),
-            pose_tensor(cfg, position),
-            valid=ctx["photo"]["valid"][None],
-            frame=_frame(ctx),
-            frame_noise=1.0 / cfg.photo.ambient_exposures,
-            **{**refine_options(cfg), "spread": (), "hops": 0, **first},
-        )
+    try:
+        with warnings.catch_warnings():  # the refinement's own checks are not this one's
+            warnings.simplefilter("ignore")
+            res = refine(
+                photo[None].double(),
+                build_geometry(cfg),
+                build_occluder(cfg),
+                pose_tensor(cfg, position),
+                valid=ctx["photo"]["valid"][None],
+                frame=_frame(ctx),
+                frame_noise=1.0 / cfg.photo.ambient_exposures,
+                **{**refine_options(cfg), "spread": (), "hops": 0, **first},
+            )
+    except PeriscopeError as e:  # e.g. a step that would take the occluder out of the room
+        warnings.warn(f"pose_check: not computed ({e})", UserWarning, stacklevel=2)
+        return {"error": str(e)}
     # the first evaluation is at the given pose (u = 0): the objective there is minus its score
     gain = float(res.end_scores[0, 0] + res.history["loss"][0, 0])
     moved = [float(v) for v in res.position[0, :3]]
