@@ -1872,7 +1872,7 @@ def refine(
         if float(amb) > _AMBIGUOUS:
             far = int(torch.where(tied, dist, -1.0).argmax())
             pos = " and ".join(f"({', '.join(f'{v:.4f}' for v in p.tolist())})" for p in (e[k], cand[far]))
-            what = "end" if far < len(e) else "end and its lattice neighbour"
+            what = "ends" if far < len(e) else "end and its lattice neighbour"
             warnings.warn(
                 f"refine: photo {i}: the {what} {pos} m, {1e3 * float(amb):.1f} mm apart, score within "
                 f"{_TIE:g} log units of each other ({float(sc[k] - cand_sc[far]):.2f}): the photo does not "

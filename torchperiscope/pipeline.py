@@ -714,26 +714,31 @@ def _stage_reconstruct(ctx) -> dict:
     }
 
 
+def _refine(ctx, cfg: Config, position, **options):
+    """:func:`~torchperiscope.localization.refine` of the run's photo (its ambient frame's drift
+    profiled, if kept) from ``position`` with ``cfg``'s options, ``options`` overriding them."""
+    from .localization import refine
+
+    return refine(
+        ctx["photo"]["photo"][None].double(),
+        build_geometry(cfg),
+        build_occluder(cfg),
+        pose_tensor(cfg, position),
+        valid=ctx["photo"]["valid"][None],
+        frame=_frame(ctx),
+        frame_noise=1.0 / cfg.photo.ambient_exposures,
+        **{**refine_options(cfg), **options},
+    )
+
+
 def _stage_refine(ctx) -> dict:
     cfg: Config = ctx["cfg"]
     start = ctx["localize"]["position"]
     if cfg.occluder.search is None or not cfg.refine.enabled:  # the localization's drift, if any
         drift = {k: v for k, v in ctx["localize"].items() if k == "ambient_drift"}
         return {"position": start, "scene": ctx["reconstruct"]["scene"], "refined": False, **drift}
-    from .localization import refine
-
     valid = ctx["photo"]["valid"]
-    res = refine(
-        ctx["photo"]["photo"][None].double(),
-        build_geometry(cfg),
-        build_occluder(cfg),
-        pose_tensor(cfg, start),
-        valid=valid[None],
-        frame=_frame(ctx),
-        frame_noise=1.0 / cfg.photo.ambient_exposures,
-        verbose=progress_enabled(),
-        **refine_options(cfg),
-    )
+    res = _refine(ctx, cfg, start, verbose=progress_enabled())
     drift = _drift_summary(res.drift)
     photo = _photo(ctx, eps=drift.get("ambient_drift"))
     position = [float(v) for v in res.position[0, :3]]
@@ -862,8 +867,6 @@ def _pose_check(ctx, position) -> dict:
     explains the pose they reach (``score_gain``, log units). Beyond ``POSE_CHECK_GAIN`` the given
     pose is off, and the scene recovered there loses detail: warned, with the way the photo
     points."""
-    from .localization import refine
-
     cfg: Config = ctx["cfg"]
     R = cfg.refine
     photo = ctx["photo"]["photo"]
@@ -878,16 +881,7 @@ def _pose_check(ctx, position) -> dict:
     try:
         with warnings.catch_warnings():  # the refinement's own checks are not this one's
             warnings.simplefilter("ignore")
-            res = refine(
-                photo[None].double(),
-                build_geometry(cfg),
-                build_occluder(cfg),
-                pose_tensor(cfg, position),
-                valid=ctx["photo"]["valid"][None],
-                frame=_frame(ctx),
-                frame_noise=1.0 / cfg.photo.ambient_exposures,
-                **{**refine_options(cfg), "spread": (), "hops": 0, **first},
-            )
+            res = _refine(ctx, cfg, position, spread=(), hops=0, **first)
     except PeriscopeError as e:  # e.g. a step that would take the occluder out of the room
         warnings.warn(f"pose_check: not computed ({e})", UserWarning, stacklevel=2)
         return {"error": str(e)}
